@@ -1,0 +1,3 @@
+from lfscan_cli.cli.main import main
+
+raise SystemExit(main())

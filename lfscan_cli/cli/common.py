@@ -1,0 +1,123 @@
+"""Shared CLI conventions: --json output, tables, progress bars on a terminal only, confirmation."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+JsonOpt = Annotated[
+    bool, typer.Option("--json", help="Print one JSON document on stdout instead of a table.")
+]
+
+
+def _default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def print_json(obj: Any) -> None:
+    """One JSON document on stdout."""
+    sys.stdout.write(json.dumps(obj, indent=2, default=_default, allow_nan=True) + "\n")
+    sys.stdout.flush()
+
+
+def print_table(title: str | None, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    """A readable table on stdout (rich), plain when stdout is not a terminal."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_lines=False)
+    for c in columns:
+        table.add_column(str(c))
+    for r in rows:
+        table.add_row(*[fmt(v) for v in r])
+    Console(file=sys.stdout, width=max(100, _term_width())).print(table)
+
+
+def print_kv(title: str | None, pairs: Sequence[tuple[str, Any]]) -> None:
+    """Key/value table on stdout."""
+    print_table(title, ["", "value"], [(k, v) for k, v in pairs])
+
+
+def info(msg: str) -> None:
+    """A human line on stderr (keeps stdout clean for --json)."""
+    sys.stderr.write(msg + "\n")
+    sys.stderr.flush()
+
+
+def fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if v != v:
+            return "-"
+        if v == 0 or 1e-3 <= abs(v) < 1e6:
+            return f"{v:.4g}" if abs(v) < 1 else f"{v:,.3f}".rstrip("0").rstrip(".")
+        return f"{v:.3e}"
+    if v is None:
+        return "-"
+    return str(v)
+
+
+def _term_width() -> int:
+    import shutil
+
+    return shutil.get_terminal_size((100, 24)).columns
+
+
+def is_terminal() -> bool:
+    return sys.stderr.isatty()
+
+
+@contextmanager
+def progress(description: str, total: float | None, unit: str = "") -> Iterator[Any]:
+    """Yield `update(completed, **fields)`; draws a rich bar on a terminal and nothing in a pipe."""
+    if not is_terminal():
+        yield lambda *a, **k: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.0f}/{task.total:.0f} " + unit),
+        TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    ]
+    with Progress(*cols, console=Console(file=sys.stderr), transient=False) as bar:
+        task = bar.add_task(description, total=total, status="")
+
+        def update(completed: float, status: str = "") -> None:
+            bar.update(task, completed=completed, status=status)
+
+        yield update
+
+
+def confirm(question: str, assume_yes: bool) -> None:
+    """Ask for a yes; with no terminal on stdin and no --yes, refuse (raise)."""
+    from lfscan_cli.errors import FlightError
+
+    if assume_yes:
+        return
+    if not sys.stdin.isatty():
+        raise FlightError(f"{question} - refusing without confirmation (pass --yes)")
+    if not typer.confirm(question, default=False, err=True):
+        raise FlightError("not confirmed; nothing was sent")

@@ -1,0 +1,44 @@
+"""Shared fixtures: run the CLI in-process and capture its streams."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+REAL_LOGS = REPO_ROOT.parent / "shared" / "real-logs"
+
+
+@dataclass
+class CliResult:
+    code: int
+    out: str
+    err: str
+
+    def json(self) -> Any:
+        return json.loads(self.out)
+
+
+@pytest.fixture
+def run_cli(capsys: pytest.CaptureFixture[str]):
+    """Call `lfscan ARGS...` in-process: returns CliResult(code, out, err)."""
+    from lfscan_cli.cli.main import main
+
+    def _run(*args: str) -> CliResult:
+        capsys.readouterr()
+        code = main([str(a) for a in args])
+        cap = capsys.readouterr()
+        return CliResult(code, cap.out, cap.err)
+
+    return _run
+
+
+@pytest.fixture
+def real_logs() -> Path:
+    if not REAL_LOGS.is_dir():
+        pytest.skip(f"real ArduPilot logs not present at {REAL_LOGS}")
+    return REAL_LOGS
