@@ -1,0 +1,396 @@
+"""Fast ArduPilot DataFlash (.bin) reader: FMT-driven, decoding only the wanted message types.
+
+A record is `0xA3 0x95 type payload`, its length given by the FMT record (type 128) describing `type`.
+The reader finds every FMT first, then chains the records from header to header over the whole file
+(vectorised candidate tables plus a short integer walk), resynchronising after damage on the next
+header that chains on to two more records. Only the wanted types are decoded, as numpy structured
+views of their payload bytes.
+
+Units: values come back in the units ArduPilot logs them, with the scaled format characters applied:
+`c`/`C` (int16/uint16 * 0.01), `e`/`E` (int32/uint32 * 0.01) and `L` (int32 * 1e-7, degrees of
+latitude/longitude) are returned as float64 already scaled. `TimeUS` (microseconds since boot) also
+gives `time_boot_s`; `time_unix_s` follows from the GPS week and milliseconds (`GWk`, `GMS`) minus the
+GPS-UTC leap seconds, or, without GPS time, equals boot time (and a warning says so).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from lfscan_cli.errors import LogFormatError
+from lfscan_cli.logs.tlog import _gather, _read_bytes
+
+HEAD1, HEAD2, FMT_TYPE = 0xA3, 0x95, 0x80
+FMT_LEN = 89
+
+# format char -> (numpy type, scale or None)
+FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
+    "a": ("(32,)<i2", None),
+    "b": ("i1", None),
+    "B": ("u1", None),
+    "h": ("<i2", None),
+    "H": ("<u2", None),
+    "i": ("<i4", None),
+    "I": ("<u4", None),
+    "f": ("<f4", None),
+    "d": ("<f8", None),
+    "n": ("S4", None),
+    "N": ("S16", None),
+    "Z": ("S64", None),
+    "c": ("<i2", 0.01),
+    "C": ("<u2", 0.01),
+    "e": ("<i4", 0.01),
+    "E": ("<u4", 0.01),
+    "L": ("<i4", 1e-7),
+    "M": ("u1", None),
+    "q": ("<i8", None),
+    "Q": ("<u8", None),
+}
+
+GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
+# (UTC date from which it holds, GPS - UTC seconds)
+_LEAP_TABLE = [
+    ((1981, 7, 1), 1),
+    ((1982, 7, 1), 2),
+    ((1983, 7, 1), 3),
+    ((1985, 7, 1), 4),
+    ((1988, 1, 1), 5),
+    ((1990, 1, 1), 6),
+    ((1991, 1, 1), 7),
+    ((1992, 7, 1), 8),
+    ((1993, 7, 1), 9),
+    ((1994, 7, 1), 10),
+    ((1996, 1, 1), 11),
+    ((1997, 7, 1), 12),
+    ((1999, 1, 1), 13),
+    ((2006, 1, 1), 14),
+    ((2009, 1, 1), 15),
+    ((2012, 7, 1), 16),
+    ((2015, 7, 1), 17),
+    ((2017, 1, 1), 18),
+]
+_LEAP_UNIX = np.array([datetime(*d, tzinfo=UTC).timestamp() for d, _ in _LEAP_TABLE])
+_LEAP_S = np.array([s for _, s in _LEAP_TABLE], dtype=np.float64)
+
+
+def gps_to_unix_s(week: np.ndarray, ms_of_week: np.ndarray) -> np.ndarray:
+    """UNIX seconds from GPS week and milliseconds of week, minus the GPS-UTC leap seconds then in force."""
+    gps_as_unix = (
+        GPS_EPOCH_UNIX_S + np.asarray(week, np.float64) * 604800.0 + np.asarray(ms_of_week, np.float64) * 1e-3
+    )
+    idx = np.searchsorted(_LEAP_UNIX, gps_as_unix - 18.0, side="right") - 1
+    leap = np.where(idx >= 0, _LEAP_S[np.maximum(idx, 0)], 0.0)
+    return gps_as_unix - leap
+
+
+@dataclass(frozen=True)
+class DfFormat:
+    """One FMT record: type id, record length (with the 3-byte header), name, format chars, columns."""
+
+    type_id: int
+    length: int
+    name: str
+    fmt: str
+    columns: tuple[str, ...]
+
+    def dtype(self) -> np.dtype:
+        return np.dtype([(c, FORMAT_CHARS[ch][0]) for c, ch in zip(self.columns, self.fmt, strict=True)])
+
+
+@dataclass
+class BinStats:
+    """What the reader saw."""
+
+    records: int = 0
+    formats: int = 0
+    damaged_bytes: int = 0
+    """Bytes outside any chained record (garbage, damaged records, a truncated tail)."""
+    truncated_tail_bytes: int = 0
+    """Bytes of an incomplete last record (normal when logging stopped mid-record)."""
+    damaged_records: int = 0
+    """Damaged stretches skipped (each holds one or more unreadable records)."""
+    unknown_types: int = 0
+    """Distinct record type ids seen in headers without a FMT (not decodable)."""
+    time_jumps: int = 0
+    """Backward steps of TimeUS in the wanted series (a reboot inside the log, or damage)."""
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class BinData:
+    """Decoded DataFlash records: `series[name]` maps column -> numpy array.
+
+    Every series with TimeUS has `time_boot_s` (float64, seconds since boot) and `time_unix_s`
+    (UNIX seconds via GPS time; boot seconds when `time_source == 'boot'`).
+    """
+
+    path: Path
+    series: dict[str, dict[str, np.ndarray]]
+    formats: dict[str, DfFormat]
+    counts: dict[str, int]
+    """Message name -> number of records in the log (every type, not only decoded ones)."""
+    first_last_boot_s: dict[str, tuple[float, float]]
+    stats: BinStats
+    time_source: str
+    """'gps' when UNIX time came from GPS week/ms, 'boot' when it fell back to boot time."""
+    unix_offset_s: float | None
+    """time_unix_s - time_boot_s, or None without GPS time."""
+    params: dict[str, float]
+    messages: list[str]
+    """MSG texts (firmware banner, mode changes, ...)."""
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def sysid(self) -> int | None:
+        """SYSID_THISMAV from the logged parameters."""
+        v = self.params.get("SYSID_THISMAV")
+        return int(v) if v is not None else None
+
+    @property
+    def vehicle(self) -> str | None:
+        """Firmware banner, e.g. 'ArduCopter V4.5.7 (...)'."""
+        for m in self.messages:
+            if m.startswith(
+                ("ArduCopter", "ArduPlane", "ArduRover", "ArduSub", "APM:", "Blimp", "AntennaTracker")
+            ):
+                return m
+        return None
+
+    def get(self, name: str) -> dict[str, np.ndarray] | None:
+        return self.series.get(name)
+
+
+def _parse_fmts(buf: np.ndarray) -> tuple[dict[int, DfFormat], int]:
+    n = buf.size
+    pos = np.flatnonzero(buf[: max(n - 2, 0)] == HEAD1)
+    pos = pos[(buf[pos + 1] == HEAD2) & (buf[pos + 2] == FMT_TYPE) & (pos + FMT_LEN <= n)]
+    fmts: dict[int, DfFormat] = {}
+    conflicts = 0
+    raw = _gather(buf, pos, FMT_LEN) if pos.size else np.zeros((0, FMT_LEN), np.uint8)
+    for row in raw:
+        b = row.tobytes()
+        type_id, length = b[3], b[4]
+        try:
+            name = b[5:9].rstrip(b"\0").decode("ascii")
+            fmt = b[9:25].rstrip(b"\0").decode("ascii")
+            cols = tuple(b[25:89].rstrip(b"\0").decode("ascii").split(","))
+        except UnicodeDecodeError:
+            continue
+        if not name or not name.isprintable() or any(ch not in FORMAT_CHARS for ch in fmt):
+            continue
+        if len(cols) != len(fmt) or not all(cols):
+            continue
+        try:
+            f = DfFormat(type_id, length, name, fmt, cols)
+            if f.dtype().itemsize + 3 != length:
+                continue
+        except (TypeError, ValueError):
+            continue
+        if type_id in fmts and fmts[type_id] != f:
+            conflicts += 1
+            continue
+        fmts[type_id] = f
+    return fmts, conflicts
+
+
+class _Chain:
+    def __init__(self, buf: np.ndarray, lengths: np.ndarray) -> None:
+        n = buf.size
+        cand = np.flatnonzero(buf[: max(n - 2, 0)] == HEAD1)
+        cand = cand[buf[cand + 1] == HEAD2]
+        typ = buf[cand + 2].astype(np.int64)
+        ln = lengths[typ]
+        self.unknown_types = np.unique(typ[ln == 0])
+        end = cand + ln
+        valid = (ln > 0) & (end <= n)
+        self.cand, self.typ, self.end = cand[valid], typ[valid], end[valid]
+        j = np.searchsorted(self.cand, self.end)
+        jc = np.minimum(j, max(self.cand.size - 1, 0))
+        self.link = (
+            (j < self.cand.size) & (self.cand[jc] == self.end) if self.cand.size else np.zeros(0, bool)
+        )
+        self.nxt = jc
+        self.at_eof = self.end == n
+
+    def _good(self, i: int) -> bool:
+        if self.at_eof[i]:
+            return True
+        if not self.link[i]:
+            return False
+        k = self.nxt[i]
+        return bool(self.at_eof[k] or self.link[k])
+
+    def _resync(self, from_idx: int, min_pos: int) -> int | None:
+        i = max(from_idx, int(np.searchsorted(self.cand, min_pos)))
+        while i < self.cand.size:
+            if self._good(i):
+                return i
+            i += 1
+        return None
+
+    def walk(self) -> tuple[np.ndarray, int]:
+        if self.cand.size == 0:
+            return np.zeros(0, np.int64), 0
+        link, nxt, end = self.link.tolist(), self.nxt.tolist(), self.end.tolist()
+        chain: list[int] = []
+        gaps = 0
+        i = 0 if self._good(0) else self._resync(0, 0)
+        if i is not None and int(self.cand[i]) != 0:
+            gaps += 1
+        while i is not None:
+            chain.append(i)
+            if link[i]:
+                i = nxt[i]
+                continue
+            if self.at_eof[i]:
+                break
+            j = self._resync(i + 1, int(self.cand[i]) + 1)
+            if j is not None:
+                gaps += 1
+                if int(self.cand[j]) < end[i]:
+                    chain.pop()  # the record that led nowhere overlaps a good one: it was the damaged one
+            i = j
+        return np.asarray(chain, np.int64), gaps
+
+
+def _decode(buf: np.ndarray, starts: np.ndarray, f: DfFormat) -> dict[str, np.ndarray]:
+    dt = f.dtype()
+    pay = _gather(buf, starts + 3, dt.itemsize)
+    rec = np.ascontiguousarray(pay).view(dt).reshape(-1)
+    cols: dict[str, np.ndarray] = {}
+    for c, ch in zip(f.columns, f.fmt, strict=True):
+        scale = FORMAT_CHARS[ch][1]
+        v = rec[c]
+        cols[c] = v.astype(np.float64) * scale if scale is not None else np.ascontiguousarray(v)
+    return cols
+
+
+def _text(v: bytes) -> str:
+    return v.split(b"\0", 1)[0].decode("latin-1").strip()
+
+
+def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
+    """Read a DataFlash log, decoding only the message `types` (e.g. {'XKF1', 'GPS'}; None = all).
+
+    GPS, PARM and MSG are always read (time base, system id, vehicle). Damaged records are skipped and
+    counted. Raises LogFormatError when the file holds no DataFlash records.
+    """
+    path = Path(path)
+    buf = _read_bytes(path)
+    if buf.size == 0:
+        raise LogFormatError(f"{path} is empty")
+    fmts, _conflicts = _parse_fmts(buf)
+    if not fmts:
+        raise LogFormatError(
+            f"{path} holds no DataFlash FMT records (not a .bin log, or damaged beyond reading)"
+        )
+    lengths = np.zeros(256, dtype=np.int64)
+    for t, f in fmts.items():
+        lengths[t] = f.length
+    ch = _Chain(buf, lengths)
+    chain, gaps = ch.walk()
+    if chain.size == 0:
+        raise LogFormatError(f"{path} holds no readable DataFlash records")
+    starts = ch.cand[chain]
+    typ = ch.typ[chain]
+    stats = BinStats(records=int(chain.size), formats=len(fmts), damaged_records=gaps)
+    stats.truncated_tail_bytes = int(buf.size - ch.end[chain[-1]])
+    stats.damaged_bytes = int(buf.size - (ch.end[chain] - starts).sum()) - stats.truncated_tail_bytes
+    stats.unknown_types = int(ch.unknown_types.size)
+
+    by_name = {f.name: f for f in fmts.values()}
+    tcount = np.bincount(typ, minlength=256)
+    counts = {fmts[t].name: int(c) for t, c in enumerate(tcount.tolist()) if c and t in fmts}
+
+    wanted = set(by_name) if types is None else set(types)
+    wanted |= {"GPS", "PARM", "MSG"}
+    series: dict[str, dict[str, np.ndarray]] = {}
+    for name in sorted(wanted & set(by_name)):
+        f = by_name[name]
+        rows = starts[typ == f.type_id]
+        if rows.size == 0:
+            continue
+        cols = _decode(buf, rows, f)
+        if "TimeUS" in cols:
+            cols["time_boot_s"] = cols["TimeUS"].astype(np.float64) * 1e-6
+        elif "TimeMS" in cols:
+            cols["time_boot_s"] = cols["TimeMS"].astype(np.float64) * 1e-3
+        if "time_boot_s" in cols:
+            stats.time_jumps += int((np.diff(cols["time_boot_s"]) < 0).sum())
+        series[name] = cols
+
+    first_last: dict[str, tuple[float, float]] = {}
+    tus_types = [f for f in fmts.values() if f.columns and f.columns[0] == "TimeUS" and f.fmt[0] in "QI"]
+    for f in tus_types:
+        rows = starts[typ == f.type_id]
+        if rows.size == 0:
+            continue
+        sz = 8 if f.fmt[0] == "Q" else 4
+        raw = _gather(buf, rows[[0, -1]] + 3, sz)
+        v = raw.view("<u8" if sz == 8 else "<u4").reshape(-1).astype(np.float64) * 1e-6
+        first_last[f.name] = (float(v[0]), float(v[1]))
+
+    warnings: list[str] = []
+    params: dict[str, float] = {}
+    if "PARM" in series:
+        for nm, val in zip(series["PARM"]["Name"].tolist(), series["PARM"]["Value"].tolist(), strict=True):
+            params[_text(nm)] = float(val)
+    messages = [_text(m) for m in series["MSG"]["Message"].tolist()] if "MSG" in series else []
+
+    offset, source = _unix_offset(series.get("GPS"))
+    if offset is None:
+        warnings.append(f"{path.name}: no GPS time in the log; times are seconds since boot, not UNIX time")
+    for cols in series.values():
+        if "time_boot_s" in cols:
+            cols["time_unix_s"] = cols["time_boot_s"] + (offset if offset is not None else 0.0)
+    if stats.damaged_records:
+        warnings.append(
+            f"{path.name}: skipped {stats.damaged_bytes} damaged bytes in {stats.damaged_records} stretch(es)"
+        )
+    if stats.time_jumps:
+        warnings.append(f"{path.name}: boot time steps backwards {stats.time_jumps} times")
+    return BinData(
+        path=path,
+        series=series,
+        formats=by_name,
+        counts=counts,
+        first_last_boot_s=first_last,
+        stats=stats,
+        time_source=source,
+        unix_offset_s=offset,
+        params=params,
+        messages=messages,
+        warnings=warnings,
+    )
+
+
+def _unix_offset(gps: dict[str, np.ndarray] | None) -> tuple[float | None, str]:
+    """Median (UNIX - boot) seconds over GPS records with a valid week, preferring 3D fixes."""
+    if gps is None or "GWk" not in gps or "GMS" not in gps or "time_boot_s" not in gps:
+        return None, "boot"
+    ok = gps["GWk"] > 0
+    if "I" in gps:
+        ok &= gps["I"] == 0
+    if "Status" in gps and (ok & (gps["Status"] >= 3)).any():
+        ok &= gps["Status"] >= 3
+    if not ok.any():
+        return None, "boot"
+    unix = gps_to_unix_s(gps["GWk"][ok], gps["GMS"][ok])
+    return float(np.median(unix - gps["time_boot_s"][ok])), "gps"
+
+
+def is_dataflash(path: str | Path) -> bool:
+    """Cheap sniff: the file starts with a DataFlash header (ArduPilot logs start with FMT records)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(3)
+    except OSError:
+        return False
+    return len(head) == 3 and head[0] == HEAD1 and head[1] == HEAD2

@@ -1,0 +1,386 @@
+"""Fast tlog reader: MAVLink 1/2 frames behind 8-byte big-endian UNIX-microsecond stamps.
+
+The scanner works on the whole file as one numpy byte array:
+
+1. every 0xFE / 0xFD byte is a frame candidate; its length byte gives where the next record must start;
+2. the records are chained from candidate to candidate (a short Python walk over integer arrays);
+   where the chain breaks (garbage, text, a damaged length byte) it resynchronises on the next
+   candidate that chains on to two more records (or ends the file) and has a good CRC;
+3. the X.25 CRC (with the message's CRC_EXTRA from pymavlink's ardupilotmega dialect) of every chained
+   frame is checked at once, vectorised across frames;
+4. only the wanted message ids are decoded, with `np.frombuffer`-style views on a structured dtype
+   built from the message's wire format (MAVLink 2 zero-truncated payloads are padded back).
+
+Field values are returned raw, exactly as on the wire (e.g. GLOBAL_POSITION_INT vx in cm/s, lat in
+degE7); `TlogData.units` gives each field's unit as the dialect states it. Times are UNIX seconds from
+the tlog stamp (when the logger received or sent the frame).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lfscan_cli.errors import LogError, LogFormatError
+from lfscan_cli.logs.mavlink_defs import X25_TABLE, crc_extra_table, ids_by_name, message_defs, x25_crc
+
+# Stamps outside 2001..2100 are not UNIX microseconds; used only to judge resynchronisation points.
+_TS_MIN_US = 978_307_200_000_000
+_TS_MAX_US = 4_102_444_800_000_000
+
+
+@dataclass
+class TlogStats:
+    """What the scanner saw: frame counts and damage."""
+
+    frames: int = 0
+    """Frames with a good CRC (or of a message id the dialect does not know)."""
+    mavlink1_frames: int = 0
+    mavlink2_frames: int = 0
+    signed_frames: int = 0
+    damaged_bytes: int = 0
+    """Bytes not part of any good record (garbage, text, damaged frames)."""
+    truncated_tail_bytes: int = 0
+    """Bytes of an incomplete last record (the logger stopped mid-write)."""
+    crc_errors: int = 0
+    """Frames that chained correctly but failed the CRC check (skipped)."""
+    unknown_msgids: int = 0
+    """Frames whose message id is not in the dialect (kept in counts, CRC not checkable)."""
+    resyncs: int = 0
+    """Times the scanner lost the record chain and searched for the next frame."""
+    time_jumps: int = 0
+    """Consecutive record stamps going backwards or forward by more than `time_jump_s`."""
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class TlogData:
+    """Decoded messages of a tlog. `series[(sysid, name)]` maps field name -> numpy array.
+
+    Every series has `time_unix_s` (float64, UNIX seconds of the tlog stamp) and `compid`; the other
+    fields are raw wire values in the units of `units[name][field]`.
+    """
+
+    path: Path
+    series: dict[tuple[int, str], dict[str, np.ndarray]]
+    units: dict[str, dict[str, str]]
+    counts: dict[tuple[int, str], int]
+    """(sysid, message name) -> number of good frames, for every message in the log (not only decoded)."""
+    first_last_unix_s: dict[tuple[int, str], tuple[float, float]]
+    stats: TlogStats
+    t_first_unix_s: float
+    t_last_unix_s: float
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def sysids(self) -> list[int]:
+        """System ids that sent at least one good frame."""
+        return sorted({s for s, _ in self.counts})
+
+    def get(self, sysid: int, name: str) -> dict[str, np.ndarray] | None:
+        return self.series.get((sysid, name))
+
+
+def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
+    """(len(pos), width) bytes starting at each pos; positions past the end read as 0."""
+    idx = pos[:, None] + np.arange(width)[None, :]
+    ok = idx < buf.size
+    out = buf[np.minimum(idx, buf.size - 1)]
+    out[~ok] = 0
+    return out
+
+
+def _stamps(buf: np.ndarray, magic_pos: np.ndarray) -> np.ndarray:
+    raw = _gather(buf, magic_pos - 8, 8)
+    return raw.view(">u8").reshape(-1).astype(np.int64)
+
+
+def _crc_ok(
+    buf: np.ndarray, start: np.ndarray, hdr: np.ndarray, plen: np.ndarray, extra: np.ndarray
+) -> np.ndarray:
+    """Vectorised X.25 check of many frames: start = magic position, crc over [start+1, start+hdr+plen)."""
+    n = start.size
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    span = (hdr - 1 + plen).astype(np.int64)  # bytes covered before CRC_EXTRA
+    order = np.argsort(-span, kind="stable")
+    s_start = start[order] + 1
+    s_span = span[order]
+    crc = np.full(n, 0xFFFF, dtype=np.uint16)
+    tab = X25_TABLE
+    # Sorted by span descending, the frames still active at step k (span > k) are a prefix.
+    max_span = int(s_span.max())
+    active = np.searchsorted(-s_span, -np.arange(max_span), side="left").tolist()
+    for k in range(max_span):
+        m = active[k]
+        c = crc[:m]
+        b = buf[s_start[:m] + k]
+        crc[:m] = (c >> 8) ^ tab[(c ^ b) & 0xFF]
+    e = extra[order].astype(np.uint16)
+    crc = (crc >> 8) ^ tab[(crc ^ e) & 0xFF]
+    pos = s_start + s_span
+    got = buf[pos].astype(np.uint16) | (buf[np.minimum(pos + 1, buf.size - 1)].astype(np.uint16) << 8)
+    ok_sorted = got == crc
+    ok = np.empty(n, dtype=bool)
+    ok[order] = ok_sorted
+    return ok
+
+
+class _Scanner:
+    """The candidate tables and chain walk of one file."""
+
+    def __init__(self, buf: np.ndarray) -> None:
+        self.buf = buf
+        n = buf.size
+        cand = np.flatnonzero((buf == 0xFE) | (buf == 0xFD))
+        cand = cand[(cand >= 8) & (cand + 1 < n)]
+        v2 = buf[cand] == 0xFD
+        plen = buf[cand + 1].astype(np.int64)
+        incompat = np.where(v2, buf[np.minimum(cand + 2, n - 1)], 0)
+        signed = (incompat & 1).astype(np.int64)
+        flen = np.where(v2, 12 + plen + 13 * signed, 8 + plen)
+        end = cand + flen
+        valid = (end <= n) & ((incompat & 0xFE) == 0)
+        cand, v2, plen, flen, end, signed = (a[valid] for a in (cand, v2, plen, flen, end, signed))
+        self.cand, self.v2, self.plen, self.flen, self.end, self.signed = cand, v2, plen, flen, end, signed
+        nxt = end + 8
+        j = np.searchsorted(cand, nxt)
+        jc = np.minimum(j, max(cand.size - 1, 0))
+        self.link = (j < cand.size) & (cand[jc] == nxt) if cand.size else np.zeros(0, bool)
+        self.nxt = jc
+        self.at_eof = end == n
+        self.ts = _stamps(buf, cand) if cand.size else np.zeros(0, np.int64)
+        self.ts_ok = (self.ts >= _TS_MIN_US) & (self.ts <= _TS_MAX_US)
+        extra, known = crc_extra_table()
+        self._extra, self._known = extra, known
+        self.msgid, self.sysid, self.compid, self.hdr = self._header_fields(cand, v2)
+
+    def _header_fields(self, s: np.ndarray, v2: np.ndarray):
+        buf, n = self.buf, self.buf.size
+
+        def at(off: int) -> np.ndarray:
+            return buf[np.minimum(s + off, n - 1)].astype(np.int64)
+
+        msgid = np.where(v2, at(7) | (at(8) << 8) | (at(9) << 16), at(5))
+        sysid = np.where(v2, at(5), at(3))
+        compid = np.where(v2, at(6), at(4))
+        hdr = np.where(v2, 10, 6)
+        return msgid, sysid, compid, hdr
+
+    def extra_of(self, msgid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        inside = msgid < self._known.size
+        mi = np.where(inside, msgid, 0)
+        known = inside & self._known[mi]
+        return self._extra[mi], known
+
+    def _good_start(self, i: int) -> bool:
+        """A resynchronisation point: plausible stamp, chains on twice (or ends the file), good CRC."""
+        if not self.ts_ok[i]:
+            return False
+        if not self.at_eof[i]:
+            if not self.link[i]:
+                return False
+            k = self.nxt[i]
+            if not (self.at_eof[k] or self.link[k]):
+                return False
+        mid = int(self.msgid[i])
+        extra, known = self.extra_of(np.array([mid]))
+        if not known[0]:
+            return bool(self.link[i])  # unknown id: trust the chain alone
+        s = int(self.cand[i])
+        stop = s + int(self.hdr[i]) + int(self.plen[i])
+        crc = x25_crc(bytes(self.buf[s + 1 : stop]))
+        crc = (crc >> 8) ^ int(X25_TABLE[(crc ^ int(extra[0])) & 0xFF])
+        got = int(self.buf[stop]) | (int(self.buf[stop + 1]) << 8)
+        return crc == got
+
+    def _resync(self, from_idx: int, min_pos: int) -> int | None:
+        """First candidate index >= from_idx whose magic is at >= min_pos and is a good start."""
+        i = max(from_idx, int(np.searchsorted(self.cand, min_pos)))
+        while i < self.cand.size:
+            if self._good_start(i):
+                return i
+            i += 1
+        return None
+
+    def walk(self) -> tuple[np.ndarray, int]:
+        """Indices (into the candidate arrays) of the chained records, and the resync count."""
+        if self.cand.size == 0:
+            return np.zeros(0, dtype=np.int64), 0
+        link = self.link.tolist()
+        nxt = self.nxt.tolist()
+        end = self.end.tolist()
+        chain: list[int] = []
+        resyncs = 0
+        i = 0 if self._good_start(0) else self._resync(0, 8)
+        if i is not None and int(self.cand[i]) != 8:
+            resyncs += 1
+        while i is not None:
+            chain.append(i)
+            if link[i]:
+                i = nxt[i]
+                continue
+            if self.at_eof[i]:
+                break
+            # Record i leads nowhere: either it or what follows is damaged. Search from just after its
+            # magic; if the next good record starts inside it, record i itself was bogus.
+            j = self._resync(i + 1, int(self.cand[i]) + 1)
+            if j is not None:
+                resyncs += 1
+                if int(self.cand[j]) - 8 < end[i]:
+                    chain.pop()
+            i = j
+        return np.asarray(chain, dtype=np.int64), resyncs
+
+
+def _read_bytes(path: Path) -> np.ndarray:
+    try:
+        raw = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise LogError(f"no such log: {path}") from None
+    except IsADirectoryError:
+        raise LogError(f"{path} is a folder, not a log file") from None
+    except OSError as e:
+        raise LogError(f"cannot read {path}: {e.strerror or e}") from None
+    return np.frombuffer(raw, dtype=np.uint8)
+
+
+def read_tlog(
+    path: str | Path,
+    types: Iterable[str] | None = None,
+    sysids: Iterable[int] | None = None,
+    *,
+    time_jump_s: float = 10.0,
+) -> TlogData:
+    """Read a tlog, decoding only the message `types` (names such as 'GLOBAL_POSITION_INT'; None = all).
+
+    `sysids` limits decoded series to these system ids (counts still cover everything). Damaged frames
+    are skipped and counted in `stats`. Raises LogFormatError when the file holds no MAVLink frames.
+    """
+    path = Path(path)
+    buf = _read_bytes(path)
+    if buf.size == 0:
+        raise LogFormatError(f"{path} is empty")
+    names = ids_by_name()
+    defs = message_defs()
+    if types is None:
+        want_ids = set(defs)
+    else:
+        want_ids = set()
+        for t in types:
+            if t not in names:
+                raise LogError(f"unknown MAVLink message type {t!r}")
+            want_ids.add(names[t])
+    want_sys = None if sysids is None else {int(s) for s in sysids}
+
+    sc = _Scanner(buf)
+    chain, resyncs = sc.walk()
+    stats = TlogStats(resyncs=resyncs)
+    if chain.size == 0:
+        raise LogFormatError(f"{path} holds no MAVLink tlog records (not a tlog, or damaged beyond reading)")
+
+    start = sc.cand[chain]
+    v2 = sc.v2[chain]
+    plen = sc.plen[chain]
+    msgid = sc.msgid[chain]
+    hdr = sc.hdr[chain]
+    extra, known = sc.extra_of(msgid)
+    ok = np.ones(chain.size, dtype=bool)
+    ok[known] = _crc_ok(buf, start[known], hdr[known], plen[known], extra[known])
+    stats.crc_errors = int((~ok).sum())
+    stats.unknown_msgids = int((ok & ~known).sum())
+    good = ok
+    stats.frames = int(good.sum())
+    if stats.frames == 0:
+        raise LogFormatError(f"{path} holds no MAVLink frame with a valid checksum")
+    stats.mavlink2_frames = int((good & v2).sum())
+    stats.mavlink1_frames = stats.frames - stats.mavlink2_frames
+    stats.signed_frames = int((good & (sc.signed[chain] == 1)).sum())
+    stats.truncated_tail_bytes = int(buf.size - sc.end[chain[-1]])
+    stats.damaged_bytes = int(buf.size - (sc.flen[chain][good] + 8).sum()) - stats.truncated_tail_bytes
+
+    g_start = start[good]
+    g_ts = sc.ts[chain][good]
+    g_msgid = msgid[good]
+    g_sys = sc.sysid[chain][good]
+    g_comp = sc.compid[chain][good]
+    g_plen = plen[good]
+    g_hdr = hdr[good]
+    t_s = g_ts.astype(np.float64) * 1e-6
+    dts = np.diff(t_s)
+    stats.time_jumps = int(((dts < 0) | (dts > time_jump_s)).sum())
+
+    key = (g_sys << 24) | g_msgid
+    uniq, first_idx, inv = np.unique(key, return_index=True, return_inverse=True)
+    cnt = np.bincount(inv, minlength=uniq.size)
+    last_idx = key.size - 1 - np.unique(key[::-1], return_index=True)[1]
+    counts: dict[tuple[int, str], int] = {}
+    first_last: dict[tuple[int, str], tuple[float, float]] = {}
+    for k, c, fi, la in zip(uniq.tolist(), cnt.tolist(), first_idx.tolist(), last_idx.tolist(), strict=True):
+        sid, mid = k >> 24, k & 0xFFFFFF
+        name = defs[mid].name if mid in defs else f"MSGID_{mid}"
+        counts[(sid, name)] = c
+        first_last[(sid, name)] = (float(t_s[fi]), float(t_s[la]))
+
+    series: dict[tuple[int, str], dict[str, np.ndarray]] = {}
+    units: dict[str, dict[str, str]] = {}
+    present = {k & 0xFFFFFF for k in uniq.tolist()}
+    for mid in sorted(want_ids & present):
+        d = defs[mid]
+        sel = g_msgid == mid
+        if want_sys is not None:
+            sel &= np.isin(g_sys, list(want_sys))
+        rows = np.flatnonzero(sel)
+        if rows.size == 0:
+            continue
+        pay = _gather(buf, g_start[rows] + g_hdr[rows], d.wire_len)
+        # Zero-truncated MAVLink 2 payloads (and v1 frames without extensions) end early: pad with 0.
+        short = np.minimum(g_plen[rows], d.wire_len)
+        pay[np.arange(d.wire_len)[None, :] >= short[:, None]] = 0
+        rec = np.ascontiguousarray(pay).view(d.dtype).reshape(-1)
+        sys_rows = g_sys[rows]
+        for sid in np.unique(sys_rows).tolist():
+            m = sys_rows == sid
+            r = rec[m]
+            cols: dict[str, np.ndarray] = {"time_unix_s": t_s[rows][m], "compid": g_comp[rows][m]}
+            for f in d.dtype.names:
+                cols[f] = np.ascontiguousarray(r[f])
+            series[(sid, d.name)] = cols
+        units[d.name] = {"time_unix_s": "s", "compid": "", **d.units}
+
+    warnings: list[str] = []
+    if stats.crc_errors or stats.damaged_bytes:
+        warnings.append(
+            f"{path.name}: skipped {stats.damaged_bytes} damaged bytes ({stats.crc_errors} frames failed the CRC)"
+        )
+    if stats.time_jumps:
+        warnings.append(f"{path.name}: {stats.time_jumps} time jumps in the record stamps")
+    return TlogData(
+        path=path,
+        series=series,
+        units=units,
+        counts=counts,
+        first_last_unix_s=first_last,
+        stats=stats,
+        t_first_unix_s=float(t_s.min()),
+        t_last_unix_s=float(t_s.max()),
+        warnings=warnings,
+    )
+
+
+def is_tlog(path: str | Path) -> bool:
+    """Cheap sniff: the first record looks like a stamp plus a MAVLink magic byte."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError:
+        return False
+    if len(head) < 10 or head[8] not in (0xFE, 0xFD):
+        return False
+    ts = int.from_bytes(head[:8], "big")
+    return _TS_MIN_US <= ts <= _TS_MAX_US
