@@ -32,6 +32,8 @@ app = typer.Typer(
 # Each command module has `register(app)`. Keep one line per module.
 COMMAND_MODULES = [
     "lfscan_cli.cli.plot_cmd",
+    "lfscan_cli.cli.logs_cmd",
+    "lfscan_cli.cli.latency_cmd",
 ]
 
 
