@@ -115,7 +115,7 @@ class BinStats:
     damaged_records: int = 0
     """Damaged stretches skipped (each holds one or more unreadable records)."""
     unknown_types: int = 0
-    """Distinct record type ids seen in headers without a FMT (not decodable)."""
+    """Distinct record type ids met in the record chain without a FMT (those records are skipped)."""
     time_jumps: int = 0
     """Backward steps of TimeUS in the wanted series (a reboot inside the log, or damage)."""
 
@@ -202,12 +202,13 @@ def _parse_fmts(buf: np.ndarray) -> tuple[dict[int, DfFormat], int]:
 
 class _Chain:
     def __init__(self, buf: np.ndarray, lengths: np.ndarray) -> None:
+        self.buf, self.lengths = buf, lengths
+        self.unknown_types: set[int] = set()
         n = buf.size
         cand = np.flatnonzero(buf[: max(n - 2, 0)] == HEAD1)
         cand = cand[buf[cand + 1] == HEAD2]
         typ = buf[cand + 2].astype(np.int64)
         ln = lengths[typ]
-        self.unknown_types = np.unique(typ[ln == 0])
         end = cand + ln
         valid = (ln > 0) & (end <= n)
         self.cand, self.typ, self.end = cand[valid], typ[valid], end[valid]
@@ -251,6 +252,10 @@ class _Chain:
                 continue
             if self.at_eof[i]:
                 break
+            e = end[i]
+            if e + 2 < self.buf.size and self.buf[e] == HEAD1 and self.buf[e + 1] == HEAD2:
+                if self.lengths[self.buf[e + 2]] == 0:
+                    self.unknown_types.add(int(self.buf[e + 2]))
             j = self._resync(i + 1, int(self.cand[i]) + 1)
             if j is not None:
                 gaps += 1
@@ -303,7 +308,7 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     stats = BinStats(records=int(chain.size), formats=len(fmts), damaged_records=gaps)
     stats.truncated_tail_bytes = int(buf.size - ch.end[chain[-1]])
     stats.damaged_bytes = int(buf.size - (ch.end[chain] - starts).sum()) - stats.truncated_tail_bytes
-    stats.unknown_types = int(ch.unknown_types.size)
+    stats.unknown_types = len(ch.unknown_types)
 
     by_name = {f.name: f for f in fmts.values()}
     tcount = np.bincount(typ, minlength=256)

@@ -1,0 +1,273 @@
+"""Command propagation of a flight run: leader position sampled -> follower command sent -> follower acts.
+
+Input: the run's `events.jsonl` (one JSON object per line) and the vehicles' velocity series from its
+`flight.tlog`. Events used:
+
+- `{"kind": "leader_target", "t_unix_s", "sysid", "step", "action", "north_m", "east_m", "down_m", ...}`
+- `{"kind": "follower_target", "t_unix_s" (send time), "sysid", "leader_sample_t_unix_s" (receive time
+  of the leader telemetry the command was computed from), "north_m", "east_m", "down_m", ...}`
+
+For each leader step (a leader_target event), the first follower command of that step whose target has
+moved more than `target_change_m` from the step's starting target is the one that carries the leader's
+motion to the follower. The follower "begins to act" when its velocity along the direction of its
+target's motion has risen `act_speed_m_s` above its value before the command; the onset time is
+extrapolated back along the rise to where the rise began. Per step:
+
+    sample_to_send_s = command send time - leader sample time       (the follower loop's own delay)
+    send_to_act_s    = follower onset - command send time          (link + autopilot reaction, as seen
+                                                                    in the follower's telemetry)
+    propagation_s    = sample_to_send_s + send_to_act_s
+
+The run's propagation is the median over steps. Times are UNIX seconds; the follower's onset is seen
+through its telemetry, so the telemetry downlink delay is part of send_to_act_s.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfscan_cli.analysis.series import VehicleSeries
+from lfscan_cli.errors import LogFormatError
+
+
+@dataclass
+class PropagationConfig:
+    """Thresholds of the propagation analysis (metres, m/s, seconds)."""
+
+    target_change_m: float = 0.15
+    """A follower target counts as moved once it is this far from the step's starting target."""
+    act_speed_m_s: float = 0.15
+    """The follower acts once its velocity toward the target rose this much above its baseline."""
+    baseline_s: float = 0.5
+    """Window before the command over which the follower's baseline velocity is averaged."""
+    max_react_s: float = 2.0
+    """A follower that has not acted this long after the command is not counted for that step."""
+
+
+def read_events(path: Path) -> list[dict[str, Any]]:
+    """The events of an events.jsonl file; LogFormatError on a line that is not a JSON object."""
+    out: list[dict[str, Any]] = []
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as e:
+        raise LogFormatError(f"cannot read {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise LogFormatError(f"{path} is not UTF-8 text") from None
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise LogFormatError(f"{path}:{i}: not JSON ({e.msg})") from None
+        if not isinstance(obj, dict):
+            raise LogFormatError(f"{path}:{i}: an event must be a JSON object")
+        out.append(obj)
+    return out
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        nan = float("nan")
+        return {"median_s": nan, "mean_s": nan, "p95_s": nan, "n": 0}
+    return {
+        "median_s": float(np.median(x)),
+        "mean_s": float(np.mean(x)),
+        "p95_s": float(np.percentile(x, 95)),
+        "n": int(x.size),
+    }
+
+
+@dataclass
+class PropagationResult:
+    """Propagation delays of a run (seconds)."""
+
+    propagation_s: float
+    """Median over steps of follower onset - leader sample time (NaN when no step could be measured)."""
+    sample_to_send: dict[str, float]
+    """Over every follower command: send time - leader sample time (median_s, mean_s, p95_s, n)."""
+    send_to_act: dict[str, float]
+    """Over the measured steps: follower onset - command send time."""
+    per_step: dict[str, float]
+    """Over the measured steps: the total propagation."""
+    leader_reaction: dict[str, float]
+    """Over the steps: leader onset - leader_target event time (the leader's own command reaction)."""
+    command_rate_hz: float
+    steps_total: int
+    steps_measured: int
+    steps: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _ned(e: dict[str, Any]) -> np.ndarray | None:
+    try:
+        return np.array([float(e["north_m"]), float(e["east_m"]), float(e["down_m"])])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _onset(v: VehicleSeries, u: np.ndarray, t_from: float, cfg: PropagationConfig) -> float | None:
+    """When the vehicle's velocity along unit vector u starts to rise after t_from (UNIX s), or None."""
+    t = v.t_s
+    along = v.vel_ned_m_s @ u
+    before = (t >= t_from - cfg.baseline_s) & (t <= t_from)
+    if before.any():
+        v0 = float(along[before].mean())
+    else:
+        k = int(np.searchsorted(t, t_from, side="right")) - 1
+        if k < 0:
+            return None
+        v0 = float(along[k])
+    i0 = int(np.searchsorted(t, t_from, side="right"))
+    i1 = int(np.searchsorted(t, t_from + cfg.max_react_s, side="right"))
+    dv = along[i0:i1] - v0
+    above = np.flatnonzero(dv > cfg.act_speed_m_s)
+    if above.size == 0:
+        return None
+    i = i0 + int(above[0])
+    lo = max(t_from, float(t[i - 1])) if i > 0 else t_from
+    d_i = along[i] - v0
+    # Back-extrapolate the rise to where it left the baseline, using the slope over the next sample.
+    if i + 1 < t.size and t[i + 1] > t[i]:
+        slope = (along[i + 1] - along[i]) / (t[i + 1] - t[i])
+        if slope > 0:
+            return float(np.clip(t[i] - d_i / slope, lo, t[i]))
+    # Fall back to the crossing of the threshold between the last sample below and the first above.
+    if i > 0 and t[i] > t[i - 1]:
+        d_p = along[i - 1] - v0
+        frac = (cfg.act_speed_m_s - d_p) / (d_i - d_p) if d_i != d_p else 1.0
+        return float(np.clip(t[i - 1] + frac * (t[i] - t[i - 1]), lo, t[i]))
+    return float(t[i])
+
+
+def propagation_from_events(
+    events_path: Path,
+    leader: VehicleSeries,
+    follower: VehicleSeries,
+    config: PropagationConfig | None = None,
+) -> PropagationResult:
+    """Propagation delays of a flight run from its events and the two vehicles' velocity series."""
+    cfg = config or PropagationConfig()
+    events = read_events(events_path)
+    warnings: list[str] = []
+    lts = sorted(
+        (e for e in events if e.get("kind") == "leader_target" and "t_unix_s" in e),
+        key=lambda e: e["t_unix_s"],
+    )
+    fts = sorted(
+        (e for e in events if e.get("kind") == "follower_target" and "t_unix_s" in e),
+        key=lambda e: e["t_unix_s"],
+    )
+    f_t = np.array([float(e["t_unix_s"]) for e in fts])
+    f_sample = np.array([float(e.get("leader_sample_t_unix_s", np.nan)) for e in fts])
+    f_pos = [_ned(e) for e in fts]
+    s2s_all = (f_t - f_sample)[np.isfinite(f_sample)]
+    rate = float((f_t.size - 1) / (f_t[-1] - f_t[0])) if f_t.size > 1 and f_t[-1] > f_t[0] else float("nan")
+    if not fts:
+        warnings.append(f"{events_path.name}: no follower_target events; no command propagation")
+    if not lts:
+        warnings.append(f"{events_path.name}: no leader_target events; no command propagation per step")
+
+    steps: list[dict[str, Any]] = []
+    for k, e in enumerate(lts):
+        t_k = float(e["t_unix_s"])
+        t_next = float(lts[k + 1]["t_unix_s"]) if k + 1 < len(lts) else np.inf
+        row: dict[str, Any] = {
+            "step": e.get("step", k),
+            "action": e.get("action"),
+            "t_leader_cmd_unix_s": t_k,
+        }
+        # The leader's own reaction to its command.
+        lp, lp_prev = _ned(e), _ned(lts[k - 1]) if k > 0 else None
+        if lp is not None and lp_prev is not None and np.linalg.norm(lp - lp_prev) > 1e-6:
+            on = _onset(leader, (lp - lp_prev) / np.linalg.norm(lp - lp_prev), t_k, cfg)
+            row["leader_reaction_s"] = None if on is None else on - t_k
+        a = int(np.searchsorted(f_t, t_k, side="left"))
+        b = int(np.searchsorted(f_t, t_next, side="left"))
+        if b - a < 2:
+            steps.append({**row, "measured": False, "reason": "fewer than 2 follower commands in the step"})
+            continue
+        p0 = f_pos[a - 1] if a > 0 and f_pos[a - 1] is not None else f_pos[a]
+        p_end = f_pos[b - 1]
+        if p0 is None or p_end is None or np.linalg.norm(p_end - p0) < cfg.target_change_m:
+            steps.append({**row, "measured": False, "reason": "the follower target did not move"})
+            continue
+        u = (p_end - p0) / np.linalg.norm(p_end - p0)
+        j = next(
+            (
+                i
+                for i in range(a, b)
+                if f_pos[i] is not None and np.linalg.norm(f_pos[i] - p0) > cfg.target_change_m
+            ),
+            None,
+        )
+        if j is None or not np.isfinite(f_sample[j]):
+            steps.append(
+                {**row, "measured": False, "reason": "no moved follower target with a leader sample time"}
+            )
+            continue
+        on = _onset(follower, u, float(f_t[j]), cfg)
+        if on is None:
+            steps.append({**row, "measured": False, "reason": "the follower did not visibly act"})
+            continue
+        s2s = float(f_t[j] - f_sample[j])
+        s2a = float(on - f_t[j])
+        steps.append(
+            {
+                **row,
+                "measured": True,
+                "t_leader_sample_unix_s": float(f_sample[j]),
+                "t_follower_cmd_unix_s": float(f_t[j]),
+                "t_follower_act_unix_s": float(on),
+                "sample_to_send_s": s2s,
+                "send_to_act_s": s2a,
+                "propagation_s": s2s + s2a,
+            }
+        )
+    measured = [s for s in steps if s.get("measured")]
+    prop = np.array([s["propagation_s"] for s in measured])
+    if lts and not measured:
+        warnings.append("no leader step could be traced to a follower reaction; propagation unknown")
+    return PropagationResult(
+        propagation_s=float(np.median(prop)) if prop.size else float("nan"),
+        sample_to_send=_stats(s2s_all),
+        send_to_act=_stats(np.array([s["send_to_act_s"] for s in measured])),
+        per_step=_stats(prop),
+        leader_reaction=_stats(
+            np.array([s["leader_reaction_s"] for s in steps if s.get("leader_reaction_s") is not None])
+        ),
+        command_rate_hz=rate,
+        steps_total=len(lts),
+        steps_measured=len(measured),
+        steps=steps,
+        warnings=warnings,
+    )
+
+
+def compose(total_s: float, propagation_s: float, update_interval_s: float) -> list[dict[str, Any]]:
+    """The lag composition: total, propagation, update interval and the unexplained remainder (s, share)."""
+    parts = [
+        ("total lag (speed-shift estimate)", total_s),
+        ("command propagation", propagation_s),
+        ("position update interval (leader, median)", update_interval_s),
+    ]
+    explained = (propagation_s if np.isfinite(propagation_s) else 0.0) + (
+        update_interval_s if np.isfinite(update_interval_s) else 0.0
+    )
+    parts.append(("unexplained", total_s - explained))
+    return [
+        {
+            "part": name,
+            "seconds": float(v),
+            "share": float(v / total_s) if total_s and np.isfinite(v) else float("nan"),
+        }
+        for name, v in parts
+    ]

@@ -1,0 +1,200 @@
+"""`lfscan latency LOG...`: the follower's lag behind the leader, from flight logs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lfscan_cli.cli.common import JsonOpt, fmt, info, print_json, print_kv, print_table
+
+
+def latency(
+    logs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="A tlog with both vehicles, LEADER FOLLOWER logs (tlog or .bin), or a flight run folder."
+        ),
+    ],
+    leader_sysid: Annotated[
+        int | None, typer.Option(help="Leader system id (default: lower of two, or the run's).")
+    ] = None,
+    follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    source: Annotated[
+        str | None,
+        typer.Option(
+            help="Velocity source: gpi (GLOBAL_POSITION_INT), lpn (LOCAL_POSITION_NED), xkf1 (XKF1 core 0, .bin); "
+            "or LEADER,FOLLOWER like xkf1,gpi. Default: xkf1 for .bin, gpi for tlogs."
+        ),
+    ] = None,
+    resample_dt: Annotated[float, typer.Option("--resample-dt", help="Spline resampling step, s.")] = 0.02,
+    min_shift: Annotated[
+        float, typer.Option("--min-shift", help="First follower shift of the sweep, s.")
+    ] = 0.0,
+    max_shift: Annotated[
+        float, typer.Option("--max-shift", help="Last follower shift of the sweep, s.")
+    ] = 3.0,
+    shift_step: Annotated[float, typer.Option("--shift-step", help="Shift sweep step, s.")] = 0.005,
+    refine: Annotated[
+        bool, typer.Option("--refine/--no-refine", help="Parabolic sub-step refinement.")
+    ] = True,
+    horizontal: Annotated[
+        bool, typer.Option("--horizontal/--3d", help="Speed from north/east only, or the 3D norm.")
+    ] = False,
+    max_gap: Annotated[
+        float, typer.Option("--max-gap", help="Leave out sample gaps longer than this, s.")
+    ] = 1.0,
+    min_compare: Annotated[
+        float, typer.Option("--min-compare", help="Least span compared at every shift, s.")
+    ] = 5.0,
+    bootstrap: Annotated[
+        int, typer.Option("--bootstrap", help="Bootstrap replicates for the CI (0: off).")
+    ] = 400,
+    block: Annotated[float, typer.Option("--block", help="Bootstrap block length, s.")] = 5.0,
+    seed: Annotated[int, typer.Option("--seed", help="Bootstrap random seed.")] = 0,
+    flat_depth: Annotated[
+        float, typer.Option("--flat-depth", help="Flag flat below this depth 1-min/median.")
+    ] = 0.2,
+    flat_nmae: Annotated[
+        float, typer.Option("--flat-nmae", help="Flag flat above this MAE_min/MAD(leader).")
+    ] = 0.5,
+    flat_ci: Annotated[
+        float, typer.Option("--flat-ci", help="Flag flat when the CI is wider than this, s.")
+    ] = 0.5,
+    events: Annotated[
+        Path | None, typer.Option(help="events.jsonl for the propagation (default: the run folder's).")
+    ] = None,
+    target_change: Annotated[
+        float, typer.Option("--target-change", help="Propagation: follower target moved this far, m.")
+    ] = 0.15,
+    act_speed: Annotated[
+        float, typer.Option("--act-speed", help="Propagation: follower acts at this velocity rise, m/s.")
+    ] = 0.15,
+    json_out: JsonOpt = False,
+) -> None:
+    """Measure how far the follower lags behind the leader (the paper's speed-shift method).
+
+    Both speeds are cubic-spline resampled every 20 ms on their common span, the follower is shifted
+    0..3 s in 5 ms steps, and the shift with the least mean absolute speed difference is the lag;
+    refined between steps, with a block-bootstrap 95 % interval and flags for a flat curve (no
+    following) or a minimum on the sweep's edge. A flight run folder also gives the command
+    propagation and the lag composition.
+
+    \b
+    Examples:
+      lfscan latency runs/fly-2026-01-01T12-00-00
+      lfscan latency flight.tlog --leader-sysid 1 --follower-sysid 2
+      lfscan latency leader.bin follower.bin --json
+      lfscan latency leader.bin follower.tlog --source xkf1,gpi --max-shift 5
+    """
+    from lfscan_cli.analysis.latency import LatencyConfig, latency_from_logs
+    from lfscan_cli.analysis.propagation import PropagationConfig
+
+    cfg = LatencyConfig(
+        resample_dt_s=resample_dt,
+        min_shift_s=min_shift,
+        max_shift_s=max_shift,
+        shift_step_s=shift_step,
+        refine=refine,
+        horizontal_only=horizontal,
+        max_gap_s=max_gap,
+        min_compare_s=min_compare,
+        bootstrap_n=bootstrap,
+        bootstrap_block_s=block,
+        bootstrap_seed=seed,
+        flat_depth_min=flat_depth,
+        flat_nmae_max=flat_nmae,
+        flat_ci_width_max_s=flat_ci,
+    )
+    pcfg = PropagationConfig(target_change_m=target_change, act_speed_m_s=act_speed)
+    res = latency_from_logs(
+        list(logs),
+        leader_sysid=leader_sysid,
+        follower_sysid=follower_sysid,
+        source=source,
+        config=cfg,
+        events=events,
+        propagation_config=pcfg,
+    )
+    if json_out:
+        print_json(res.to_dict())
+        return
+    lo, hi = res.ci95_s
+    ci = f"{lo:.3f} .. {hi:.3f} s" if math.isfinite(lo) else "-"
+    print_kv(
+        "follower latency",
+        [
+            ("latency", f"{res.latency_s:.3f} s"),
+            ("95 % interval", ci),
+            ("verdict", res.verdict),
+            ("flat", res.flat),
+            ("edge", res.edge),
+            ("MAE at minimum", f"{res.mae_at_min:.4f} m/s"),
+            ("MAE at zero shift", f"{res.mae_at_zero:.4f} m/s"),
+            ("depth / nmae", f"{res.depth:.3f} / {res.nmae:.3f}"),
+            ("overlap", f"{res.overlap_s:.1f} s (compared {res.compared_s:.1f} s)"),
+            (
+                "leader",
+                f"sysid {res.leader_sysid} {res.leader.get('message')} ({Path(res.leader['path']).name})",
+            ),
+            (
+                "follower",
+                f"sysid {res.follower_sysid} {res.follower.get('message')} ({Path(res.follower['path']).name})",
+            ),
+        ],
+    )
+    rows = []
+    for role in ("leader", "follower"):
+        u = res.update_interval_s[role]
+        rows.append(
+            (
+                role,
+                u["message"],
+                u["clock"],
+                u["n"],
+                u["median_s"] * 1e3,
+                u["mean_s"] * 1e3,
+                u["p95_s"] * 1e3,
+                u["hz"],
+            )
+        )
+    print_table(
+        "update interval", ["vehicle", "message", "clock", "n", "median ms", "mean ms", "p95 ms", "Hz"], rows
+    )
+    if res.propagation is not None:
+        p = res.propagation
+        print_kv(
+            "command propagation",
+            [
+                ("steps measured", f"{p['steps_measured']} of {p['steps_total']}"),
+                ("leader sample -> command sent (median)", _ms(p["sample_to_send"]["median_s"])),
+                ("command sent -> follower acts (median)", _ms(p["send_to_act"]["median_s"])),
+                ("propagation (median per step)", _ms(p["propagation_s"])),
+                ("follower command rate", f"{fmt(p['command_rate_hz'])} Hz"),
+            ],
+        )
+    if res.composition is not None:
+        print_table(
+            "lag composition",
+            ["part", "ms", "share"],
+            [
+                (
+                    c["part"],
+                    c["seconds"] * 1e3,
+                    f"{c['share'] * 100:.0f} %" if math.isfinite(c["share"]) else "-",
+                )
+                for c in res.composition
+            ],
+        )
+    for w in res.warnings:
+        info(f"warning: {w}")
+
+
+def _ms(v: float) -> str:
+    return f"{v * 1e3:.1f} ms" if math.isfinite(v) else "-"
+
+
+def register(app: typer.Typer) -> None:
+    app.command("latency")(latency)
