@@ -1,0 +1,672 @@
+"""The batched leader-follower scan environment: N pairs in numpy arrays, no Python loop over pairs."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from lfscan_cli.env.actions import ACTION_BEARING_STEP, ACTION_DELTA_VOX, NUM_ACTIONS, RETURN
+from lfscan_cli.env.config import ENV_VERSION, EnvConfig
+from lfscan_cli.env.observation import (
+    MAP_CHANNELS,
+    _rtl_cost,
+    coarse_block_count,
+    coarse_block_index,
+    make_tables,
+    vec_layout,
+    vec_size,
+)
+from lfscan_cli.env.state import ScanState
+from lfscan_cli.errors import EnvError, LfscanError
+from lfscan_cli.world.geometry import NUM_BEARINGS
+from lfscan_cli.world.grid import World, generate_world
+
+EPISODE_STAT_KEYS = (
+    "env_idx",
+    "world_idx",
+    "coverage",
+    "reward",
+    "steps",
+    "collisions",
+    "boundary_hits",
+    "battery_leader",
+    "battery_follower",
+    "depleted",
+    "returned_home",
+    "truncated",
+    "measured_vox",
+)
+
+_WORLD_CACHE: dict[tuple, World] = {}
+_WORLD_CACHE_MAX = 4096
+
+
+def world_pool(config: EnvConfig) -> list[World]:
+    """The worlds episodes draw from: generate_world(config.world, world_seed + k), k < pool size.
+
+    Worlds are cached per process (they are read-only), so many envs with one config share them.
+    With `procedural = False` the pool is the single world `world_seed`.
+    """
+    count = config.world_pool_size if config.procedural else 1
+    wkey = repr(dataclasses.astuple(config.world))
+    out = []
+    for k in range(count):
+        key = (wkey, config.world_seed + k)
+        w = _WORLD_CACHE.get(key)
+        if w is None:
+            if len(_WORLD_CACHE) >= _WORLD_CACHE_MAX:
+                _WORLD_CACHE.clear()
+            w = _WORLD_CACHE[key] = generate_world(config.world, config.world_seed + k)
+            w.occupied.setflags(write=False)
+        out.append(w)
+    return out
+
+
+_G = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_J = np.uint64(0xD1B54A32D192ED03)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64 finaliser on a uint64 array (wrapping arithmetic; bit-exact on every machine)."""
+    z = x + _G
+    z = (z ^ (z >> np.uint64(30))) * _M1
+    z = (z ^ (z >> np.uint64(27))) * _M2
+    return z ^ (z >> np.uint64(31))
+
+
+def _uniform(keys: np.ndarray, episodes: np.ndarray, draw: int) -> np.ndarray:
+    """Counter-based uniform [0, 1) per (env key, episode, draw index)."""
+    z = _splitmix64(keys ^ _splitmix64(episodes * _J + np.uint64(draw)))
+    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def env_keys(seed: int, num_envs: int) -> np.ndarray:
+    """(num_envs,) uint64 stream keys: env i of a batch seeded s uses the key of seed s + i."""
+    base = np.uint64(int(seed) % (1 << 64))
+    return _splitmix64(np.arange(num_envs, dtype=np.uint64) + base)
+
+
+class BatchedScanEnv:
+    """N leader-follower pairs scanning voxel worlds, stepped together (lfscan/LeaderFollowerScan-v0).
+
+    Actions (per pair, int in 0..8, see `lfscan_cli.env.actions`): north, south, east, west, up, down
+    (the pair translates one voxel), orbit clockwise / counter-clockwise (the follower flies the 45 deg
+    arc around the hovering leader), return to launch (ends the episode).
+
+    Observation: dict `map` (N, 3, W, W, W) uint8 {0, 1} (channels obstacle - outside the grid counts
+    as obstacle -, measured, follower; window centred on the leader) and `vec` (N, F) float32 in
+    [-1, 1] (batteries, bearing one-hot, home offset and distance, position, step fraction, battery
+    margin after flying home, coverage, coarse unmeasured map); see `lfscan_cli.env.observation`.
+    `observation_space` / `action_space` are the batched gymnasium spaces,
+    `single_observation_space` / `single_action_space` those of one pair.
+
+    Dynamics and reward per step (weights in EnvConfig):
+    - A move is blocked (both UAVs stay) if either UAV would leave the grid (a boundary hit per such
+      UAV) or enter an occupied voxel (a collision per such UAV). An orbit is blocked if any voxel of
+      the follower's arc is outside (boundary hit) or occupied (collision).
+    - After the step, the beam line leader -> follower (3D Bresenham, endpoints included) measures its
+      voxels if every one of them is free and inside the grid.
+    - Batteries: every step but return costs each UAV its hover rate; a move that happens adds that
+      UAV's horizontal / climb / descend rate; an orbit that happens adds the follower's arc length
+      times its horizontal rate. Return to launch costs each UAV the trip home (`rtl_cost_frac`).
+    - reward = r_scan * new voxels - r_collision * collisions - r_boundary * boundary hits
+      - r_battery * depleted UAVs - r_energy * battery drained (both UAVs) + r_return * safe return.
+    Episode end: terminated on return to launch or when a UAV's battery is below its cost home plus
+    the reserve (depleted); truncated at `max_steps`.
+
+    Auto-reset: a pair whose episode ended this step is reset at once; the obs returned for it is the
+    first obs of its next episode (gymnasium's SAME_STEP mode). Its terminal obs is in `final_obs`
+    (rows where `final_mask`), its metrics are queued for `pop_episode_stats()`.
+
+    Randomness: only at resets (world draw, spawn), from counter-based per-pair streams: pair i of a
+    batch seeded s behaves exactly like a single env seeded s + i (gymnasium's SyncVectorEnv seeding
+    convention), which is what makes batched == N single envs testable. `reset(seed=None)` continues
+    the streams. Worlds come from `world_pool(config)` (seeded by `config.world_seed`, not by the env
+    seed), or the fixed `world` / `worlds` given.
+
+    Buffers: `step` and `reset` return the same preallocated arrays every time (overwritten by the next
+    call; copy what you keep). `state` is a ScanState of live views of the env's arrays.
+
+    Version history: v0 (this) - first release.
+    """
+
+    version = ENV_VERSION
+
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        num_envs: int = 1,
+        seed: int | None = None,
+        world: World | None = None,
+        *,
+        worlds: Sequence[World] | None = None,
+    ) -> None:
+        cfg = config if config is not None else EnvConfig()
+        if not isinstance(cfg, EnvConfig):
+            raise EnvError(f"config must be an EnvConfig, got {type(cfg).__name__}")
+        if not isinstance(num_envs, int | np.integer) or int(num_envs) < 1:
+            raise EnvError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if world is not None and worlds is not None:
+            raise EnvError("give either world or worlds, not both")
+        pool = [world] if world is not None else (list(worlds) if worlds is not None else None)
+        if pool is not None:
+            if not pool or not all(isinstance(w, World) for w in pool):
+                raise EnvError("worlds must be a non-empty sequence of World")
+            shapes = {w.shape for w in pool}
+            if len(shapes) != 1:
+                raise EnvError(f"all worlds must have one shape, got {sorted(shapes)}")
+            cfg = self._config_for_world(cfg, pool[0])
+        else:
+            try:
+                pool = world_pool(cfg)
+            except LfscanError as e:
+                raise EnvError(f"cannot generate the world pool: {e}") from None
+        self.config = cfg
+        self.num_envs = n = int(num_envs)
+        self.worlds = pool
+        self._procedural = cfg.procedural and len(pool) > 1
+        self._tables = make_tables(cfg)
+        self._build_pool(pool)
+        self._alloc(n)
+        self._make_spaces()
+        self._seed = seed
+        self._seeded = False
+
+    # --- construction -----------------------------------------------------------------------------
+
+    @staticmethod
+    def _config_for_world(cfg: EnvConfig, world: World) -> EnvConfig:
+        x, y, z = world.shape
+        wc = cfg.world
+        if (wc.size_n_vox, wc.size_e_vox, wc.size_u_vox, wc.voxel_m, wc.origin_lla) == (
+            x,
+            y,
+            z,
+            world.voxel_m,
+            world.origin_lla,
+        ):
+            return cfg
+        try:
+            new_world = dataclasses.replace(
+                wc,
+                size_n_vox=x,
+                size_e_vox=y,
+                size_u_vox=z,
+                voxel_m=world.voxel_m,
+                ground_base_vox=min(wc.ground_base_vox, max(z - 2, 1)),
+                clear_top_vox=min(wc.clear_top_vox, max(z - 2, 1) - min(wc.ground_base_vox, max(z - 2, 1)))
+                or 1,
+                origin_lat_deg=world.origin_lla[0],
+                origin_lon_deg=world.origin_lla[1],
+                origin_alt_m=world.origin_lla[2],
+            )
+            return dataclasses.replace(cfg, world=new_world)
+        except ValueError as e:
+            raise EnvError(f"the given world ({x} x {y} x {z}) does not fit the env config: {e}") from None
+
+    def _build_pool(self, pool: list[World]) -> None:
+        cfg = self.config
+        w = cfg.window_vox
+        h = self._h = w // 2
+        x, y, z = self._shape = cfg.world.shape
+        xp, yp, zp = self._pshape = (x + 2 * h, y + 2 * h, z + 2 * h)
+        self._strides = np.array([yp * zp, zp, 1], dtype=np.int64)
+        self._psize = p = xp * yp * zp
+        m = len(pool)
+        occ_pad = np.ones((m, xp, yp, zp), dtype=np.uint8)
+        occ_pad[:, h : h + x, h : h + y, h : h + z] = np.stack([wd.occupied for wd in pool])
+        self._pool_occ = np.stack([wd.occupied for wd in pool]).astype(bool)
+        self._pool_occ_flat = occ_pad.reshape(-1)
+        outside = np.ones((xp, yp, zp), dtype=bool)
+        outside[h : h + x, h : h + y, h : h + z] = False
+        self._outside_flat = outside.reshape(-1)
+        self._pool_free = np.array([wd.free_count for wd in pool], dtype=np.int64)
+        if np.any(self._pool_free == 0):
+            raise EnvError("a world has no free voxel")
+        # Window views: element q is the W^3 window whose min corner is at padded flat offset q.
+        s0, s1 = int(self._strides[0]), int(self._strides[1])
+        self._corner = h * (s0 + s1 + 1)
+        span = (w - 1) * (s0 + s1 + 1) + 1
+        self._win_occ = np.lib.stride_tricks.as_strided(
+            self._pool_occ_flat, shape=(m * p - span + 1, w, w, w), strides=(1, s0, s1, 1), writeable=False
+        )
+        # Coarse map: block id per padded flat offset (outside -> a dummy block nb).
+        nb = self._nb = coarse_block_count(cfg)
+        if nb:
+            bidx = np.full((xp, yp, zp), nb, dtype=np.int64)
+            bidx[h : h + x, h : h + y, h : h + z] = coarse_block_index(cfg)
+            self._block_flat = bidx.reshape(-1)
+            vol = np.bincount(coarse_block_index(cfg).reshape(-1), minlength=nb).astype(np.float64)
+            self._block_inv_vol = (1.0 / vol).astype(np.float64)
+            blk = coarse_block_index(cfg).reshape(-1)
+            self._pool_block_free = np.stack(
+                [np.bincount(blk, weights=(~wd.occupied).reshape(-1), minlength=nb) for wd in pool]
+            )
+        # Spawn candidates per world: leader 0..spawn_max_agl_vox above the column top, follower free.
+        t = self._tables
+        cands, starts, counts = [], [], []
+        total = 0
+        for wd in pool:
+            c = _spawn_candidates(wd, cfg.spawn_max_agl_vox, t.formation)
+            if len(c) == 0:
+                raise EnvError(
+                    "a world has no spawn point (free leader voxel with a free formation position)"
+                )
+            cands.append(c)
+            starts.append(total)
+            counts.append(len(c))
+            total += len(c)
+        self._cand = np.concatenate(cands)
+        self._cand_start = np.array(starts, dtype=np.int64)
+        self._cand_count = np.array(counts, dtype=np.int64)
+        # Flat offset tables.
+        st = self._strides
+        self._delta_flat = ACTION_DELTA_VOX @ st
+        self._form_flat = t.formation @ st
+        self._line_flat = t.line_offsets @ st
+        self._arc_flat = t.arc_offsets @ st
+        templ = np.zeros((NUM_BEARINGS, w, w, w), dtype=np.uint8)
+        for b in range(NUM_BEARINGS):
+            f = t.formation[b] + h
+            templ[b, f[0], f[1], f[2]] = 1
+        self._follower_templ = templ.reshape(NUM_BEARINGS, -1)
+        self._eye8 = np.eye(NUM_BEARINGS, dtype=np.float32)
+        shp = np.asarray(self._shape, dtype=np.float64)
+        self._inv_shape = 1.0 / shp
+        self._inv_shape_m1 = 1.0 / np.maximum(shp - 1.0, 1.0)
+        self._inv_diag = 1.0 / float(np.sqrt((shp * shp).sum()))
+
+    def _alloc(self, n: int) -> None:
+        cfg = self.config
+        w = cfg.window_vox
+        x, y, z = self._shape
+        h = self._h
+        p = self._psize
+        c = len(MAP_CHANNELS)
+        f = vec_size(cfg)
+        self._occ = np.zeros((n, x, y, z), dtype=bool)
+        self._meas_pad = np.zeros((n, *self._pshape), dtype=bool)
+        self._meas = self._meas_pad[:, h : h + x, h : h + y, h : h + z]
+        self._meas_flat = self._meas_pad.reshape(-1)
+        s0, s1 = int(self._strides[0]), int(self._strides[1])
+        span = (w - 1) * (s0 + s1 + 1) + 1
+        self._win_meas = np.lib.stride_tricks.as_strided(
+            self._meas_flat.view(np.uint8),
+            shape=(n * p - span + 1, w, w, w),
+            strides=(1, s0, s1, 1),
+            writeable=False,
+        )
+        self._env_base = np.arange(n, dtype=np.int64) * p
+        self._rows = np.arange(n, dtype=np.int64)
+        self.leader_vox = np.zeros((n, 3), dtype=np.int64)
+        self.follower_vox = np.zeros((n, 3), dtype=np.int64)
+        self.bearing_idx = np.zeros((n,), dtype=np.int64)
+        self.home_vox = np.zeros((n, 3), dtype=np.int64)
+        self.battery_frac = np.ones((n, 2), dtype=np.float32)
+        self.step_idx = np.zeros((n,), dtype=np.int64)
+        self.world_idx = np.zeros((n,), dtype=np.int64)
+        self._lflat = np.zeros((n,), dtype=np.int64)
+        self._rtl = np.zeros((n, 2), dtype=np.float64)
+        self._meas_count = np.zeros((n,), dtype=np.int64)
+        self._unmeasured = np.zeros((n, max(self._nb, 1) + 1), dtype=np.float64)
+        self._ep_reward = np.zeros((n,), dtype=np.float64)
+        self._ep_coll = np.zeros((n,), dtype=np.int64)
+        self._ep_bound = np.zeros((n,), dtype=np.int64)
+        self._keys = np.zeros((n,), dtype=np.uint64)
+        self._episode = np.zeros((n,), dtype=np.uint64)
+        self.obs = {
+            "map": np.zeros((n, c, w, w, w), dtype=np.uint8),
+            "vec": np.zeros((n, f), dtype=np.float32),
+        }
+        self._map3 = self.obs["map"].reshape(n, c, w * w * w)
+        self.final_obs = {"map": np.zeros_like(self.obs["map"]), "vec": np.zeros_like(self.obs["vec"])}
+        self.final_mask = np.zeros((n,), dtype=bool)
+        self.reward = np.zeros((n,), dtype=np.float32)
+        self.terminated = np.zeros((n,), dtype=bool)
+        self.truncated = np.zeros((n,), dtype=bool)
+        self._stats: list[dict[str, np.ndarray]] = []
+        self._state = ScanState(
+            occupied=self._occ,
+            measured=self._meas,
+            leader_vox=self.leader_vox,
+            follower_vox=self.follower_vox,
+            bearing_idx=self.bearing_idx,
+            home_vox=self.home_vox,
+            battery_frac=self.battery_frac,
+            step_idx=self.step_idx,
+            spacing_vox=cfg.spacing_vox,
+        )
+        self._lay = vec_layout(cfg)
+
+    def _make_spaces(self) -> None:
+        from gymnasium import spaces
+        from gymnasium.vector.utils import batch_space
+
+        cfg = self.config
+        w = cfg.window_vox
+        self.single_observation_space = spaces.Dict(
+            {
+                "map": spaces.Box(0, 1, shape=(len(MAP_CHANNELS), w, w, w), dtype=np.uint8),
+                "vec": spaces.Box(-1.0, 1.0, shape=(vec_size(cfg),), dtype=np.float32),
+            }
+        )
+        self.single_action_space = spaces.Discrete(NUM_ACTIONS)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+    # --- public API -------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> ScanState:
+        """Live views of the env's arrays (valid across steps; rows change at auto-reset)."""
+        return self._state
+
+    @property
+    def free_count(self) -> np.ndarray:
+        """(N,) free voxels of each pair's current world."""
+        return self._pool_free[self.world_idx]
+
+    @property
+    def measured_count(self) -> np.ndarray:
+        """(N,) voxels measured so far this episode."""
+        return self._meas_count
+
+    def reset(self, *, seed: int | None = None) -> dict[str, np.ndarray]:
+        """Start a new episode in every pair; returns the observation buffers.
+
+        `seed` re-seeds (pair i gets stream seed + i); None continues the streams (the first reset uses
+        the constructor's seed, or fresh OS entropy when that was None too).
+        """
+        if seed is not None or not self._seeded:
+            s = seed if seed is not None else self._seed
+            if s is None:
+                s = int(np.random.SeedSequence().entropy % (1 << 63))
+            if not isinstance(s, int | np.integer) or isinstance(s, bool) or s < 0:
+                raise EnvError(f"seed must be a non-negative integer, got {s!r}")
+            self._keys[:] = env_keys(int(s), self.num_envs)
+            self._episode[:] = 0
+            self._seeded = True
+        self._stats.clear()
+        self.final_mask[:] = False
+        self._reset_rows(self._rows)
+        self._write_obs(None)
+        return self.obs
+
+    def step(self, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """Advance every pair by one action; returns (obs, reward, terminated, truncated) buffers."""
+        if not self._seeded:
+            raise EnvError("call reset() before step()")
+        a = self._check_actions(actions)
+        cfg = self.config
+        t = self._tables
+        occ = self._pool_occ_flat
+        outside = self._outside_flat
+        wbase = self.world_idx * self._psize
+        lflat = self._lflat
+        bearing = self.bearing_idx
+
+        # Moves: both UAVs translate; blocked if either would leave the grid or hit an obstacle.
+        dflat = self._delta_flat[a]
+        l_new = lflat + dflat
+        f_new = l_new + self._form_flat[bearing]
+        l_out = outside[l_new]
+        f_out = outside[f_new]
+        l_occ = occ[wbase + l_new].view(bool)  # outside counts as occupied in the padded world
+        f_occ = occ[wbase + f_new].view(bool)
+        boundary = l_out.astype(np.int64) + f_out
+        collision = (l_occ & ~l_out).astype(np.int64) + (f_occ & ~f_out)
+        move_ok = ~(l_occ | f_occ) & (a < 6)
+
+        # Orbit: the follower's whole arc must be inside and free.
+        is_orbit = (a == 6) | (a == 7)
+        dirj = (a == 7).astype(np.int64)
+        arc = self._arc_flat[bearing, dirj] + lflat[:, None]
+        arc_out = outside[arc].any(axis=1)
+        arc_occ = occ[wbase[:, None] + arc].any(axis=1)
+        orbit_ok = is_orbit & ~arc_occ
+        boundary += is_orbit & arc_out
+        collision += is_orbit & ~arc_out & arc_occ
+
+        is_ret = a == RETURN
+        # Energy: hover every step (not on return), moves and orbits that happen, the trip home on return.
+        drain = np.empty((self.num_envs, 2), dtype=np.float64)
+        drain[:] = t.hover_frac
+        drain += t.move_cost_frac[:, a].T * move_ok[:, None]
+        drain[:, 1] += t.arc_cost_frac[bearing, dirj] * orbit_ok
+        drain[is_ret] = self._rtl[is_ret]
+
+        # Apply the motion.
+        self.leader_vox += ACTION_DELTA_VOX[a] * move_ok[:, None]
+        np.copyto(self.leader_vox, self.home_vox, where=is_ret[:, None])
+        lflat[:] = np.where(move_ok, l_new, lflat)
+        if is_ret.any():
+            lflat[is_ret] = (self.home_vox[is_ret] + self._h) @ self._strides
+        new_bearing = (bearing + ACTION_BEARING_STEP[a] * orbit_ok) % NUM_BEARINGS
+        bearing[:] = new_bearing
+        np.add(self.leader_vox, t.formation[bearing], out=self.follower_vox)
+        self.battery_frac -= drain.astype(np.float32)
+
+        # Beam measurement from the new positions (not on return: the pair is flying home).
+        new_vox = self._measure(self._rows, wbase, skip=is_ret)
+
+        # Batteries: depleted when below the cost home (plus the reserve); on return, when below zero.
+        self._rtl[:] = _rtl_cost(self.leader_vox, self.home_vox, t.rates)
+        need = self._rtl + cfg.battery_reserve_frac
+        need[is_ret] = 0.0
+        depleted_uav = self.battery_frac < need
+        n_depleted = depleted_uav.sum(axis=1)
+        np.maximum(self.battery_frac, 0.0, out=self.battery_frac)
+        depleted = n_depleted > 0
+
+        rew = (
+            cfg.r_scan * new_vox
+            - cfg.r_collision * collision
+            - cfg.r_boundary * boundary
+            - cfg.r_battery * n_depleted
+            - cfg.r_energy * drain.sum(axis=1)
+            + cfg.r_return * (is_ret & ~depleted)
+        )
+        self.reward[:] = rew
+        self.step_idx += 1
+        np.logical_or(is_ret, depleted, out=self.terminated)
+        np.logical_and(~self.terminated, self.step_idx >= cfg.max_steps, out=self.truncated)
+        self._ep_reward += rew
+        self._ep_coll += collision
+        self._ep_bound += boundary
+
+        done = self.terminated | self.truncated
+        self._write_obs(None)
+        self.final_mask[:] = done
+        if done.any():
+            rows = np.flatnonzero(done)
+            self._record(rows, depleted[rows], (is_ret & ~depleted)[rows])
+            self.final_obs["map"][rows] = self.obs["map"][rows]
+            self.final_obs["vec"][rows] = self.obs["vec"][rows]
+            self._reset_rows(rows)
+            self._write_obs(rows)
+        return self.obs, self.reward, self.terminated, self.truncated
+
+    def pop_episode_stats(self) -> dict[str, np.ndarray]:
+        """Metrics of the episodes finished since the last call (arrays keyed by EPISODE_STAT_KEYS).
+
+        coverage = measured free voxels / free voxels of the world; batteries are what was left;
+        returned_home = ended by return to launch without depletion. Order: by finishing step, then env.
+        """
+        if not self._stats:
+            out = {k: np.zeros((0,), dtype=np.float64) for k in EPISODE_STAT_KEYS}
+        else:
+            out = {k: np.concatenate([s[k] for s in self._stats]) for k in EPISODE_STAT_KEYS}
+        self._stats.clear()
+        return out
+
+    def action_masks(self) -> np.ndarray:
+        """(N, 9) bool valid-action mask for the current state (see `valid_action_mask`)."""
+        occ = self._pool_occ_flat
+        wbase = self.world_idx * self._psize
+        lflat = self._lflat
+        mask = np.ones((self.num_envs, NUM_ACTIONS), dtype=bool)
+        ff = lflat + self._form_flat[self.bearing_idx]
+        for a in range(6):
+            d = self._delta_flat[a]
+            mask[:, a] = (occ[wbase + lflat + d] == 0) & (occ[wbase + ff + d] == 0)
+        for j in range(2):
+            arc = self._arc_flat[self.bearing_idx, j] + lflat[:, None]
+            mask[:, 6 + j] = ~occ[wbase[:, None] + arc].any(axis=1)
+        return mask
+
+    # --- internals --------------------------------------------------------------------------------
+
+    def _check_actions(self, actions) -> np.ndarray:
+        try:
+            a = np.asarray(actions)
+        except (TypeError, ValueError) as e:
+            raise EnvError(f"actions must be an integer array: {e}") from None
+        if a.shape != (self.num_envs,):
+            raise EnvError(f"actions must have shape ({self.num_envs},), got {a.shape}")
+        if a.dtype.kind not in "iu":
+            raise EnvError(f"actions must be integers, got dtype {a.dtype}")
+        lo, hi = int(a.min()), int(a.max())
+        if lo < 0 or hi >= NUM_ACTIONS:
+            bad = lo if lo < 0 else hi
+            raise EnvError(f"action {bad} out of range 0..{NUM_ACTIONS - 1}")
+        return a.astype(np.int64, copy=False)
+
+    def _measure(self, rows: np.ndarray, wbase: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
+        """Mark the beam voxels of `rows` measured where the line is clear; returns new voxels per row."""
+        line = self._line_flat[self.bearing_idx[rows]] + self._lflat[rows, None]
+        clear = ~self._pool_occ_flat[wbase[:, None] + line].any(axis=1)
+        if skip is not None:
+            clear &= ~skip
+        cells = self._env_base[rows, None] + line
+        new = ~self._meas_flat[cells] & self._tables.line_valid[self.bearing_idx[rows]] & clear[:, None]
+        self._meas_flat[cells[new]] = True
+        count = new.sum(axis=1)
+        self._meas_count[rows] += count
+        if self._nb:
+            nb1 = self._nb + 1
+            ids = (np.arange(len(rows), dtype=np.int64)[:, None] * nb1 + self._block_flat[line])[new]
+            self._unmeasured[rows] -= np.bincount(ids, minlength=len(rows) * nb1).reshape(len(rows), nb1)
+        return count
+
+    def _reset_rows(self, rows: np.ndarray) -> None:
+        cfg = self.config
+        keys = self._keys[rows]
+        ep = self._episode[rows]
+        if self._procedural:
+            widx = np.minimum(
+                (_uniform(keys, ep, 0) * len(self.worlds)).astype(np.int64), len(self.worlds) - 1
+            )
+        else:
+            widx = np.zeros(len(rows), dtype=np.int64)
+        cnt = self._cand_count[widx]
+        pick = self._cand_start[widx] + np.minimum((_uniform(keys, ep, 1) * cnt).astype(np.int64), cnt - 1)
+        self._episode[rows] += np.uint64(1)
+        c = self._cand[pick]
+        self.world_idx[rows] = widx
+        self.leader_vox[rows] = c[:, :3]
+        self.home_vox[rows] = c[:, :3]
+        self.bearing_idx[rows] = c[:, 3]
+        self.follower_vox[rows] = c[:, :3] + self._tables.formation[c[:, 3]]
+        self._lflat[rows] = (c[:, :3] + self._h) @ self._strides
+        self.battery_frac[rows] = np.asarray(cfg.battery_start_frac, dtype=np.float32)
+        self.step_idx[rows] = 0
+        self._rtl[rows] = 0.0
+        self._occ[rows] = self._pool_occ[widx]
+        self._meas_pad[rows] = False
+        self._meas_count[rows] = 0
+        if self._nb:
+            self._unmeasured[rows, : self._nb] = self._pool_block_free[widx]
+            self._unmeasured[rows, self._nb] = 0.0
+        self._ep_reward[rows] = 0.0
+        self._ep_coll[rows] = 0
+        self._ep_bound[rows] = 0
+        # The beam is on from the start: the spawn line counts for coverage (no reward).
+        self._measure(rows, widx * self._psize)
+
+    def _record(self, rows: np.ndarray, depleted: np.ndarray, returned: np.ndarray) -> None:
+        self._stats.append(
+            {
+                "env_idx": rows.copy(),
+                "world_idx": self.world_idx[rows].copy(),
+                "coverage": self._meas_count[rows] / self._pool_free[self.world_idx[rows]],
+                "reward": self._ep_reward[rows].copy(),
+                "steps": self.step_idx[rows].copy(),
+                "collisions": self._ep_coll[rows].copy(),
+                "boundary_hits": self._ep_bound[rows].copy(),
+                "battery_leader": self.battery_frac[rows, 0].astype(np.float64),
+                "battery_follower": self.battery_frac[rows, 1].astype(np.float64),
+                "depleted": depleted.copy(),
+                "returned_home": returned.copy(),
+                "truncated": self.truncated[rows].copy(),
+                "measured_vox": self._meas_count[rows].copy(),
+            }
+        )
+
+    def _write_obs(self, rows: np.ndarray | None) -> None:
+        """Fill the observation buffers for `rows` (None = all) from the current state."""
+        lay = self._lay
+        vec = self.obs["vec"]
+        if rows is None:
+            start = self._lflat - self._corner
+            self._map3[:, 0] = self._win_occ[self.world_idx * self._psize + start].reshape(self.num_envs, -1)
+            self._map3[:, 1] = self._win_meas[self._env_base + start].reshape(self.num_envs, -1)
+            self._map3[:, 2] = self._follower_templ[self.bearing_idx]
+            self._write_vec(vec, slice(None))
+            return
+        start = self._lflat[rows] - self._corner
+        k = len(rows)
+        self._map3[rows, 0] = self._win_occ[self.world_idx[rows] * self._psize + start].reshape(k, -1)
+        self._map3[rows, 1] = self._win_meas[self._env_base[rows] + start].reshape(k, -1)
+        self._map3[rows, 2] = self._follower_templ[self.bearing_idx[rows]]
+        tmp = np.empty((k, vec.shape[1]), dtype=np.float32)
+        self._write_vec(tmp, rows)
+        vec[rows] = tmp
+        del lay
+
+    def _write_vec(self, out: np.ndarray, rows) -> None:
+        lay = self._lay
+        leader = self.leader_vox[rows]
+        d = (self.home_vox[rows] - leader).astype(np.float64)
+        out[:, lay["battery"]] = self.battery_frac[rows]
+        out[:, lay["bearing_onehot"]] = self._eye8[self.bearing_idx[rows]]
+        out[:, lay["home_offset"]] = d * self._inv_shape
+        out[:, lay["home_dist"].start] = np.sqrt((d * d).sum(axis=1)) * self._inv_diag
+        out[:, lay["position"]] = leader * self._inv_shape_m1
+        out[:, lay["step_frac"].start] = np.minimum(self.step_idx[rows] * (1.0 / self.config.max_steps), 1.0)
+        out[:, lay["battery_margin"]] = np.clip(self.battery_frac[rows] - self._rtl[rows], -1.0, 1.0)
+        out[:, lay["coverage"].start] = self._meas_count[rows] / self._pool_free[self.world_idx[rows]]
+        if self._nb:
+            out[:, lay["coarse_unmeasured"]] = self._unmeasured[rows, : self._nb] * self._block_inv_vol
+
+
+def _spawn_candidates(world: World, max_agl_vox: int, formation: np.ndarray) -> np.ndarray:
+    """(K, 4) int64 rows (n, e, u, bearing_idx): leader free near the ground, follower free in the grid."""
+    x, y, z = world.shape
+    top = world.ground_top_vox()
+    nn, ee = np.meshgrid(np.arange(x), np.arange(y), indexing="ij")
+    out = []
+    for k in range(max_agl_vox + 1):
+        u = top + k
+        ok = u < z
+        for b in range(NUM_BEARINGS):
+            fn = nn + formation[b, 0]
+            fe = ee + formation[b, 1]
+            inside = ok & (fn >= 0) & (fn < x) & (fe >= 0) & (fe < y)
+            cn, ce = np.clip(fn, 0, x - 1), np.clip(fe, 0, y - 1)
+            cu = np.clip(u, 0, z - 1)
+            good = inside & ~world.occupied[cn, ce, cu] & ~world.occupied[nn, ee, cu]
+            sel = np.flatnonzero(good.reshape(-1))
+            out.append(
+                np.stack(
+                    [nn.reshape(-1)[sel], ee.reshape(-1)[sel], u.reshape(-1)[sel], np.full(len(sel), b)],
+                    axis=1,
+                )
+            )
+    c = np.concatenate(out).astype(np.int64)
+    # A fixed order (n, e, u, b) so the same world and draw give the same spawn everywhere.
+    order = np.lexsort((c[:, 3], c[:, 2], c[:, 1], c[:, 0]))
+    return c[order]
