@@ -7,19 +7,21 @@ Input: the run's `events.jsonl` (one JSON object per line) and the vehicles' vel
 - `{"kind": "follower_target", "t_unix_s" (send time), "sysid", "leader_sample_t_unix_s" (receive time
   of the leader telemetry the command was computed from), "north_m", "east_m", "down_m", ...}`
 
-For each leader step (a leader_target event), the first follower command of that step whose target has
-moved more than `target_change_m` from the step's starting target is the one that carries the leader's
-motion to the follower. The follower "begins to act" when its velocity along the direction of its
-target's motion has risen `act_speed_m_s` above its value before the command; the onset time is
-extrapolated back along the rise to where the rise began. Per step:
+The propagation is split where the logs can see it:
 
-    sample_to_send_s = command send time - leader sample time       (the follower loop's own delay)
-    send_to_act_s    = follower onset - command send time          (link + autopilot reaction, as seen
-                                                                    in the follower's telemetry)
-    propagation_s    = sample_to_send_s + send_to_act_s
+    sample_to_send   = follower command send time - leader sample time (exact, from the events: the
+                       follower loop's wait for its next tick plus its own computing time)
+    command_to_act   = vehicle's velocity onset - command send time, measured on step-like commands,
+                       where the onset is sharp: follower commands whose target jumps by more than
+                       `jump_m` (orbit moves); without such jumps, the leader's step commands
+                       (leader_target events) stand in (`command_to_act.source` says which). The onset
+                       is seen through the vehicle's telemetry, so the downlink delay is included.
+    propagation_s    = median sample_to_send + median command_to_act
 
-The run's propagation is the median over steps. Times are UNIX seconds; the follower's onset is seen
-through its telemetry, so the telemetry downlink delay is part of send_to_act_s.
+Also per leader step (informational): the first follower command whose target moved more than
+`target_change_m`, and when the follower's velocity toward it first rose `act_speed_m_s`
+(`follower_visible_reaction`). That reaction to a smoothly accelerating leader is ramp-like, so it
+includes part of the follower's own dynamics and is not used for propagation_s.
 """
 
 from __future__ import annotations
@@ -42,7 +44,9 @@ class PropagationConfig:
     target_change_m: float = 0.15
     """A follower target counts as moved once it is this far from the step's starting target."""
     act_speed_m_s: float = 0.15
-    """The follower acts once its velocity toward the target rose this much above its baseline."""
+    """A vehicle acts once its velocity toward its target rose this much above its baseline."""
+    jump_m: float = 1.0
+    """A follower command whose target moved this far from the previous one is a step-like command."""
     baseline_s: float = 0.5
     """Window before the command over which the follower's baseline velocity is averaged."""
     max_react_s: float = 2.0
@@ -88,18 +92,19 @@ class PropagationResult:
     """Propagation delays of a run (seconds)."""
 
     propagation_s: float
-    """Median over steps of follower onset - leader sample time (NaN when no step could be measured)."""
+    """median sample_to_send + median command_to_act (NaN when either is unknown)."""
     sample_to_send: dict[str, float]
     """Over every follower command: send time - leader sample time (median_s, mean_s, p95_s, n)."""
-    send_to_act: dict[str, float]
-    """Over the measured steps: follower onset - command send time."""
-    per_step: dict[str, float]
-    """Over the measured steps: the total propagation."""
+    command_to_act: dict[str, Any]
+    """Velocity onset - send time over step-like commands; `source` names which commands were used."""
+    follower_visible_reaction: dict[str, float]
+    """Per leader step: first visible follower reaction after the first moved command (informational)."""
     leader_reaction: dict[str, float]
-    """Over the steps: leader onset - leader_target event time (the leader's own command reaction)."""
+    """Over the leader steps: leader velocity onset - leader_target event time."""
     command_rate_hz: float
     steps_total: int
     steps_measured: int
+    follower_jumps: int
     steps: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
@@ -115,7 +120,12 @@ def _ned(e: dict[str, Any]) -> np.ndarray | None:
 
 
 def _onset(v: VehicleSeries, u: np.ndarray, t_from: float, cfg: PropagationConfig) -> float | None:
-    """When the vehicle's velocity along unit vector u starts to rise after t_from (UNIX s), or None."""
+    """When the vehicle's velocity along unit vector u starts to rise after t_from (UNIX s), or None.
+
+    The rise is detected where it exceeds `act_speed_m_s` above the mean before t_from; its start is
+    extrapolated back along the slope of the next two samples (exact for a linear rise; a slower,
+    ramp-like rise is reported later than it began, by up to about one telemetry interval).
+    """
     t = v.t_s
     along = v.vel_ned_m_s @ u
     before = (t >= t_from - cfg.baseline_s) & (t <= t_from)
@@ -135,12 +145,10 @@ def _onset(v: VehicleSeries, u: np.ndarray, t_from: float, cfg: PropagationConfi
     i = i0 + int(above[0])
     lo = max(t_from, float(t[i - 1])) if i > 0 else t_from
     d_i = along[i] - v0
-    # Back-extrapolate the rise to where it left the baseline, using the slope over the next sample.
     if i + 1 < t.size and t[i + 1] > t[i]:
         slope = (along[i + 1] - along[i]) / (t[i + 1] - t[i])
         if slope > 0:
             return float(np.clip(t[i] - d_i / slope, lo, t[i]))
-    # Fall back to the crossing of the threshold between the last sample below and the first above.
     if i > 0 and t[i] > t[i - 1]:
         d_p = along[i - 1] - v0
         frac = (cfg.act_speed_m_s - d_p) / (d_i - d_p) if d_i != d_p else 1.0
@@ -185,11 +193,6 @@ def propagation_from_events(
             "action": e.get("action"),
             "t_leader_cmd_unix_s": t_k,
         }
-        # The leader's own reaction to its command.
-        lp, lp_prev = _ned(e), _ned(lts[k - 1]) if k > 0 else None
-        if lp is not None and lp_prev is not None and np.linalg.norm(lp - lp_prev) > 1e-6:
-            on = _onset(leader, (lp - lp_prev) / np.linalg.norm(lp - lp_prev), t_k, cfg)
-            row["leader_reaction_s"] = None if on is None else on - t_k
         a = int(np.searchsorted(f_t, t_k, side="left"))
         b = int(np.searchsorted(f_t, t_next, side="left"))
         if b - a < 2:
@@ -201,6 +204,13 @@ def propagation_from_events(
             steps.append({**row, "measured": False, "reason": "the follower target did not move"})
             continue
         u = (p_end - p0) / np.linalg.norm(p_end - p0)
+        # The leader's own reaction: when its velocity along its step starts to rise.
+        lp, lp_prev = _ned(e), _ned(lts[k - 1]) if k > 0 else None
+        u_lead = u
+        if lp is not None and lp_prev is not None and np.linalg.norm(lp - lp_prev) > 1e-6:
+            u_lead = (lp - lp_prev) / np.linalg.norm(lp - lp_prev)
+        lead_on = _onset(leader, u_lead, t_k, cfg)
+        row["leader_reaction_s"] = None if lead_on is None else lead_on - t_k
         j = next(
             (
                 i
@@ -211,7 +221,7 @@ def propagation_from_events(
         )
         if j is None or not np.isfinite(f_sample[j]):
             steps.append(
-                {**row, "measured": False, "reason": "no moved follower target with a leader sample time"}
+                {**row, "measured": False, "reason": "no follower command carrying the leader's motion"}
             )
             continue
         on = _onset(follower, u, float(f_t[j]), cfg)
@@ -220,6 +230,8 @@ def propagation_from_events(
             continue
         s2s = float(f_t[j] - f_sample[j])
         s2a = float(on - f_t[j])
+        if lead_on is not None:
+            row["leader_onset_to_follower_onset_s"] = float(on - lead_on)
         steps.append(
             {
                 **row,
@@ -229,24 +241,41 @@ def propagation_from_events(
                 "t_follower_act_unix_s": float(on),
                 "sample_to_send_s": s2s,
                 "send_to_act_s": s2a,
-                "propagation_s": s2s + s2a,
             }
         )
     measured = [s for s in steps if s.get("measured")]
-    prop = np.array([s["propagation_s"] for s in measured])
-    if lts and not measured:
-        warnings.append("no leader step could be traced to a follower reaction; propagation unknown")
+    lead_react = np.array([s["leader_reaction_s"] for s in steps if s.get("leader_reaction_s") is not None])
+
+    # Step-like follower commands: the target jumps (orbit moves), so the onset is sharp.
+    jumps: list[float] = []
+    for i in range(1, len(fts)):
+        if f_pos[i] is None or f_pos[i - 1] is None:
+            continue
+        d = f_pos[i] - f_pos[i - 1]
+        if np.linalg.norm(d) < cfg.jump_m:
+            continue
+        on = _onset(follower, d / np.linalg.norm(d), float(f_t[i]), cfg)
+        if on is not None:
+            jumps.append(on - float(f_t[i]))
+    if jumps:
+        c2a: dict[str, Any] = {**_stats(np.array(jumps)), "source": "follower target jumps"}
+    elif lead_react.size:
+        c2a = {**_stats(lead_react), "source": "leader step commands (no follower target jumps in the run)"}
+    else:
+        c2a = {**_stats(np.zeros(0)), "source": "none"}
+        if fts:
+            warnings.append("no step-like command to time the command -> motion delay; propagation unknown")
+    s2s_med = _stats(s2s_all)["median_s"]
     return PropagationResult(
-        propagation_s=float(np.median(prop)) if prop.size else float("nan"),
+        propagation_s=float(s2s_med + c2a["median_s"]),
         sample_to_send=_stats(s2s_all),
-        send_to_act=_stats(np.array([s["send_to_act_s"] for s in measured])),
-        per_step=_stats(prop),
-        leader_reaction=_stats(
-            np.array([s["leader_reaction_s"] for s in steps if s.get("leader_reaction_s") is not None])
-        ),
+        command_to_act=c2a,
+        follower_visible_reaction=_stats(np.array([s["send_to_act_s"] for s in measured])),
+        leader_reaction=_stats(lead_react),
         command_rate_hz=rate,
         steps_total=len(lts),
         steps_measured=len(measured),
+        follower_jumps=len(jumps),
         steps=steps,
         warnings=warnings,
     )

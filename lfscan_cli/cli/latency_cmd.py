@@ -168,10 +168,16 @@ def latency(
         print_kv(
             "command propagation",
             [
-                ("steps measured", f"{p['steps_measured']} of {p['steps_total']}"),
                 ("leader sample -> command sent (median)", _ms(p["sample_to_send"]["median_s"])),
-                ("command sent -> follower acts (median)", _ms(p["send_to_act"]["median_s"])),
-                ("propagation (median per step)", _ms(p["propagation_s"])),
+                ("command sent -> vehicle acts (median)", _ms(p["command_to_act"]["median_s"])),
+                ("  measured on", f"{p['command_to_act']['source']} (n={p['command_to_act']['n']})"),
+                ("propagation", _ms(p["propagation_s"])),
+                (
+                    "follower's first visible reaction",
+                    f"{_ms(p['follower_visible_reaction']['median_s'])} after the command "
+                    f"({p['steps_measured']} of {p['steps_total']} leader steps)",
+                ),
+                ("leader reaction to its steps", _ms(p["leader_reaction"]["median_s"])),
                 ("follower command rate", f"{fmt(p['command_rate_hz'])} Hz"),
             ],
         )
