@@ -37,6 +37,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from lfscan_cli.flight.safety import CheckedTarget
 
 log = logging.getLogger("lfscan.flight.link")
+log.addHandler(logging.NullHandler())
 
 # ArduCopter custom modes (HEARTBEAT.custom_mode).
 COPTER_MODES: dict[str, int] = {
@@ -386,6 +387,21 @@ class VehicleLink:
         with self._cond:
             return [txt for t, txt in self._statustext if t >= since_unix_s]
 
+    def wait_update(self, timeout_s: float) -> None:
+        """Return when the next message from this vehicle arrives, or after `timeout_s`."""
+        with self._cond:
+            self._cond.wait(timeout=max(0.0, timeout_s))
+
+    def ned(
+        self, origin_lla: tuple[float, float, float], s: VehicleState | None = None
+    ) -> tuple[float, float, float]:
+        """Position (north_m, east_m, down_m) from `origin_lla` (pymap3d), of `s` or the latest state."""
+        import pymap3d
+
+        s = s or self.state()
+        n, e, d = pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, s.alt_m, *origin_lla)
+        return float(n), float(e), float(d)
+
     def wait_until(
         self,
         predicate: Callable[[VehicleState], bool],
@@ -446,7 +462,8 @@ class VehicleLink:
         """
         from mavsdk.plugins.mavlink_direct import MavlinkDirectError
 
-        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        # JSON has no NaN: unused params go as 0, which ArduPilot reads as "not set" for these commands.
+        p = [float(x) if math.isfinite(float(x)) else 0.0 for x in params] + [0.0] * (7 - len(params))
         fields = {
             "target_system": self.sysid,
             "target_component": 1,
@@ -549,9 +566,7 @@ class VehicleLink:
 
     def takeoff(self, rel_alt_m: float) -> None:
         """MAV_CMD_NAV_TAKEOFF to `rel_alt_m` above home (GUIDED and armed first)."""
-        self._command_ok(
-            CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, float(rel_alt_m), what="takeoff"
-        )
+        self._command_ok(CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float(rel_alt_m), what="takeoff")
 
     def set_param(self, name: str, value: float, *, timeout_s: float = 5.0) -> None:
         """PARAM_SET and wait for the vehicle's PARAM_VALUE echo (ArduPilot encodes every type as a float)."""

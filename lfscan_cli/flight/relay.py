@@ -173,7 +173,7 @@ class Relay:
         try:
             if ep.kind == "udpin":
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                # No SO_REUSEADDR: two listeners on one UDP port would each get part of the traffic.
                 s.bind((ep.host, ep.port))
                 s.setblocking(False)
                 self._veh = s

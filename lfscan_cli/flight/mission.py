@@ -1,0 +1,930 @@
+"""The policy-in-the-loop mission of a leader-follower pair, with every way out ending at home.
+
+`Mission.run()` flies:
+
+1. Pre-flight: both vehicles heard, telemetry streams set, GPS 3D fix and home known, batteries above
+   `battery_start_min_frac`, both homes inside the mission volume's horizontal extent (else
+   SafetyError: the world is not where the vehicles are). RTL_ALT is set per vehicle so the two return
+   at altitudes one stagger apart, both above every obstacle of the world.
+2. Launch: GUIDED (set explicitly, ArduPilot), arm, take off to the start altitude over their own
+   launch points (horizontally apart), then move into formation (shield-checked targets).
+3. Steps: observation from the world and the voxels measured so far -> policy action -> safety shield
+   (action mask; a refused choice is replaced by an allowed one and logged) -> leader target; the
+   follower loop keeps formation (or flies the orbit arc); wait until both reach their targets ->
+   measure the beam from the actual positions (line of sight checked on the world) -> next step.
+4. End by the return action, the step limit, the policy's battery budget, or the real battery reserve.
+
+Whatever ends the flight (normal end, error, link loss beyond `link_timeout_s`, low battery, a stop
+request from Ctrl-C, any exception), `run()` puts both vehicles into RTL, waits for both to land and
+disarm, and writes the summary. While a link is lost for more than `link_loss_s`, the other vehicle
+holds (no new targets); when the link comes back within `link_timeout_s` the mission goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from lfscan_cli.atomic import atomic_write_bytes, atomic_write_json
+from lfscan_cli.config import to_dict
+from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
+from lfscan_cli.errors import FlightError, LfscanError, SafetyError
+from lfscan_cli.flight.follower import FollowerLoop, MotionLimits
+from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState, WaitCancelled
+from lfscan_cli.flight.runlog import EventLog
+from lfscan_cli.flight.safety import SafetyConfig, Shield
+from lfscan_cli.world import World, formation_offset_vox, measured_line
+
+PAPER_COMMAND_PROPAGATION_MS = 70.0
+"""The paper's measured command propagation delay (leader sample -> follower command), for comparison."""
+
+
+@dataclass
+class FlightConfig:
+    """How the pair is flown (times in seconds, distances in metres)."""
+
+    max_steps: int = 40
+    """Mission steps before both return (the policy's own step limit also applies)."""
+    follower_mode: Literal["mirror", "predictive"] = "predictive"
+    """mirror: leader position + offset (the paper); predictive: feed forward the leader's command."""
+    follower_rate_hz: float = 20.0
+    """Follower loop tick rate (at least 14 Hz); it also runs on every leader position received."""
+    stream_rate_hz: float = 20.0
+    """GLOBAL_POSITION_INT rate requested from both vehicles, Hz."""
+    start_agl_vox: int = 1
+    """Start altitude: this many voxels above the higher of the two launch columns' tops."""
+    arrive_tolerance_m: float = 1.0
+    """A vehicle has reached its target within this distance (capped at 0.3 voxel)..."""
+    arrive_speed_m_s: float = 0.5
+    """...and below this speed."""
+    step_timeout_s: float = 30.0
+    """A step whose targets are not reached in this time ends the mission (error)."""
+    resend_s: float = 0.5
+    """The leader's target is re-sent this often until reached (lossy links)."""
+    link_loss_s: float = 2.0
+    """No telemetry for this long counts as link loss: the other vehicle holds."""
+    link_timeout_s: float = 10.0
+    """Link loss longer than this ends the mission: both return to launch."""
+    battery_start_min_frac: float = 0.5
+    """Pre-flight: both batteries must report at least this charge."""
+    battery_reserve_frac: float = 0.3
+    """Both return when a battery falls below this plus the estimated charge needed to get home."""
+    rtl_stagger_m: float | None = None
+    """Vertical separation of the two return altitudes; None = one voxel."""
+    connect_timeout_s: float = 20.0
+    preflight_timeout_s: float = 60.0
+    """Time allowed for GPS fix, home and arming checks to pass."""
+    takeoff_timeout_s: float = 60.0
+    land_timeout_s: float = 240.0
+    """After RTL, time allowed for both to land and disarm."""
+    home_max_outside_m: float = 0.0
+    """How far outside the grid's horizontal extent a home may be (0 = must be inside)."""
+    seed: int = 0
+    """Seed of the fallback choice when the shield refuses the policy's action."""
+
+
+@dataclass
+class MissionEnd(Exception):
+    """Raised inside the mission to end it; `exit_code` 0 (normal), 1 (error) or 130 (interrupted)."""
+
+    reason: str
+    message: str = ""
+    exit_code: int = 0
+
+
+@dataclass
+class FlightResult:
+    """What `Mission.run()` returns: the summary (also in summary.json) and the exit code to use."""
+
+    summary: dict[str, Any]
+    exit_code: int
+    message: str = ""
+
+
+@dataclass
+class LaunchPlan:
+    """Where the pair starts: the leader's start voxel, the bearing, and both launch columns."""
+
+    leader_vox: np.ndarray
+    bearing_idx: int
+    follower_vox: np.ndarray
+
+
+def choose_launch(
+    world: World, spacing_vox: int, seed: int, shield: Shield, start_agl_vox: int = 1
+) -> LaunchPlan:
+    """A start for the embedded simulator: leader and follower columns `spacing_vox` apart, both flyable.
+
+    The start altitude is `start_agl_vox` above the higher column top; candidates at least two voxels
+    inside the grid are preferred; the pick among them is uniform with `seed`.
+    """
+    top = world.ground_top_vox()
+    nx, ny, nz = world.shape
+    cands: list[tuple[int, int, int, int]] = []
+    for b in range(8):
+        dn, de = (int(x) for x in formation_offset_vox(b, spacing_vox))
+        for n in range(nx):
+            for e in range(ny):
+                fn, fe = n + dn, e + de
+                if not (0 <= fn < nx and 0 <= fe < ny):
+                    continue
+                u = max(int(top[n, e]), int(top[fn, fe])) + start_agl_vox
+                if u >= nz:
+                    continue
+                if shield._flyable(np.array([n, e, u])) and shield._flyable(np.array([fn, fe, u])):
+                    cands.append((n, e, u, b))
+    if not cands:
+        raise SafetyError("the world has no launch spot where both vehicles can take off in formation")
+    inner = [c for c in cands if 2 <= c[0] < nx - 2 and 2 <= c[1] < ny - 2]
+    pool = inner or cands
+    n, e, u, b = pool[int(np.random.default_rng(seed).integers(len(pool)))]
+    dn, de = (int(x) for x in formation_offset_vox(b, spacing_vox))
+    return LaunchPlan(np.array([n, e, u], dtype=np.int64), b, np.array([n + dn, e + de, u], dtype=np.int64))
+
+
+def env_config_for_world(env_config: Any, world: World) -> Any:
+    """The policy's EnvConfig with its world size, voxel and origin replaced by `world`'s."""
+    x, y, z = world.shape
+    wc = env_config.world
+    if (wc.size_n_vox, wc.size_e_vox, wc.size_u_vox, wc.voxel_m) == (x, y, z, world.voxel_m):
+        return env_config
+    try:
+        new_world = dataclasses.replace(
+            wc,
+            size_n_vox=x,
+            size_e_vox=y,
+            size_u_vox=z,
+            voxel_m=world.voxel_m,
+            ground_base_vox=min(wc.ground_base_vox, max(z - 2, 1)),
+            clear_top_vox=min(wc.clear_top_vox, max(1, z - 1 - min(wc.ground_base_vox, max(z - 2, 1)))),
+            origin_lat_deg=world.origin_lla[0],
+            origin_lon_deg=world.origin_lla[1],
+            origin_alt_m=world.origin_lla[2],
+        )
+        return dataclasses.replace(env_config, world=new_world)
+    except ValueError as e:
+        raise FlightError(f"the world ({x} x {y} x {z}) does not fit the policy's environment: {e}") from None
+
+
+@dataclass
+class _Track:
+    """Per-vehicle bookkeeping of the mission thread."""
+
+    link: VehicleLink
+    home_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    lost_since: float | None = None
+    rtl_alt_m: float = math.nan
+
+
+class Mission:
+    """One flight of the pair (see the module docstring). Build, then call `run()` once."""
+
+    def __init__(
+        self,
+        links: PairLinks,
+        world: World,
+        env_config: Any,
+        policy: Any,
+        run_dir: Path,
+        events: EventLog,
+        *,
+        config: FlightConfig | None = None,
+        safety: SafetyConfig | None = None,
+        stop: threading.Event | None = None,
+        launch: LaunchPlan | None = None,
+        info: dict[str, Any] | None = None,
+        step_hook: Callable[[int, Mission], None] | None = None,
+        progress: Callable[[int, int, str], None] | None = None,
+    ) -> None:
+        self.links = links
+        self.world = world
+        self.env_config = env_config_for_world(env_config, world)
+        self.policy = policy
+        self.run_dir = Path(run_dir)
+        self.events = events
+        self.config = config or FlightConfig()
+        self.safety = safety or SafetyConfig()
+        self.shield = Shield(world, self.safety)
+        self.stop = stop or threading.Event()
+        self.launch = launch
+        self.info = dict(info or {})
+        self.step_hook = step_hook
+        self.progress = progress
+        self.spacing_vox = int(self.env_config.spacing_vox)
+        self.origin = world.origin_lla
+        self.tracks = {"leader": _Track(links.leader), "follower": _Track(links.follower)}
+        self.measured = np.zeros(world.shape, dtype=bool)
+        self.free_count = max(1, world.free_count)
+        self.bearing_idx = 0
+        self.home_vox = np.zeros(3, dtype=np.int64)
+        self.budget = np.asarray(self.env_config.battery_start_frac, dtype=np.float64).copy()
+        self.steps: list[dict[str, Any]] = []
+        self.follower_loop: FollowerLoop | None = None
+        self.t_start = time.time()
+        self.t_mission_start: float | None = None
+        self.t_mission_end: float | None = None
+        self.rng = np.random.default_rng(self.config.seed)
+        self.battery_start = {"leader": math.nan, "follower": math.nan}
+        self.limits = MotionLimits()
+        v = world.voxel_m
+        self.tol_m = min(self.config.arrive_tolerance_m, 0.3 * v)
+        self._leader_target: np.ndarray | None = None
+        self._leader_target_t = 0.0
+
+    # --- helpers ------------------------------------------------------------------------------
+
+    @property
+    def leader(self) -> VehicleLink:
+        return self.links.leader
+
+    @property
+    def follower(self) -> VehicleLink:
+        return self.links.follower
+
+    def _ned(self, s: VehicleState) -> np.ndarray:
+        n, e, d = self.world.lla_to_ned(s.lat_deg, s.lon_deg, s.alt_m)
+        return np.array([float(n), float(e), float(d)])
+
+    def _vox(self, ned: np.ndarray) -> np.ndarray:
+        return self.world.ned_to_voxel(ned[0], ned[1], ned[2]).astype(np.int64)
+
+    def _center(self, vox: np.ndarray) -> np.ndarray:
+        n, e, d = self.world.voxel_center_ned(np.asarray(vox))
+        return np.array([float(n), float(e), float(d)])
+
+    def coverage(self) -> float:
+        return float(np.count_nonzero(self.measured & ~self.world.occupied)) / self.free_count
+
+    def _check(self) -> None:
+        """Raise MissionEnd when the flight must end now (stop request, link timeout, battery, errors)."""
+        if self.stop.is_set():
+            raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130)
+        fl = self.follower_loop
+        if fl is not None and fl.error is not None:
+            raise fl.error
+        now = time.time()
+        for role, tr in self.tracks.items():
+            s = tr.link.state()
+            age = s.age_s(now)
+            if age > self.config.link_loss_s:
+                if tr.lost_since is None:
+                    tr.lost_since = now - age
+                    self.events.log("link_lost", sysid=tr.link.sysid, role=role, silent_s=round(age, 3))
+                    if fl is not None:
+                        fl.hold()
+                if now - tr.lost_since > self.config.link_timeout_s:
+                    raise MissionEnd(
+                        "link_lost",
+                        f"link to the {role} (system {tr.link.sysid}) lost for more than {self.config.link_timeout_s:g} s",
+                        1,
+                    )
+            elif tr.lost_since is not None:
+                self.events.log(
+                    "link_restored", sysid=tr.link.sysid, role=role, lost_s=round(now - tr.lost_since, 3)
+                )
+                tr.lost_since = None
+                if fl is not None and all(t.lost_since is None for t in self.tracks.values()):
+                    fl.resume()
+            if self.t_mission_start is not None and s.has_position:
+                self._check_battery(role, tr, s)
+                if s.custom_mode != 4:
+                    raise MissionEnd(
+                        "mode_change",
+                        f"the {role} left GUIDED (now {s.mode_name}): the vehicle or its pilot took over",
+                        1,
+                    )
+
+    def _check_battery(self, role: str, tr: _Track, s: VehicleState) -> None:
+        if not math.isfinite(s.battery_frac):
+            return
+        need = self.config.battery_reserve_frac + self._charge_home(role, tr, s)
+        if s.battery_frac < need:
+            raise MissionEnd(
+                "battery_reserve",
+                f"{role} battery {s.battery_frac * 100:.0f}% is below the reserve to get home ({need * 100:.0f}%)",
+                0,
+            )
+
+    def _charge_home(self, role: str, tr: _Track, s: VehicleState) -> float:
+        """Charge needed to fly home from here at the drain rate seen so far (1.5x margin)."""
+        b0 = self.battery_start[role]
+        elapsed = time.time() - self.t_start
+        if not math.isfinite(b0) or elapsed < 5.0:
+            return 0.0
+        rate = max(0.0, (b0 - s.battery_frac) / elapsed)
+        dist = float(np.linalg.norm(self._ned(s)[:2] - tr.home_ned[:2]))
+        up = max(0.0, tr.rtl_alt_m - (s.rel_alt_m if math.isfinite(s.rel_alt_m) else 0.0))
+        t_home = dist / max(self.limits.speed_m_s, 0.1) + up / max(self.limits.speed_up_m_s, 0.1)
+        t_home += max(tr.rtl_alt_m, 0.0) / max(self.limits.speed_down_m_s, 0.1) + 10.0
+        return 1.5 * rate * t_home
+
+    def _wait(
+        self, pred: Callable[[VehicleState, VehicleState], bool], timeout_s: float, what: str, on_tick=None
+    ) -> None:
+        """Wait for `pred(leader, follower)`, checking for every way out; the clock stops during link loss."""
+        deadline = time.monotonic() + timeout_s
+        last = time.monotonic()
+        while True:
+            self._check()
+            ls, fs = self.leader.state(), self.follower.state()
+            if ls.has_position and fs.has_position and pred(ls, fs):
+                return
+            now = time.monotonic()
+            if any(t.lost_since is not None for t in self.tracks.values()):
+                deadline += now - last
+            last = now
+            if now > deadline:
+                raise MissionEnd("timeout", f"timed out after {timeout_s:g} s waiting for {what}", 1)
+            if on_tick is not None:
+                on_tick()
+            self.leader.wait_update(0.1)
+
+    def _arrived(self, s: VehicleState, target: np.ndarray) -> bool:
+        speed = math.sqrt(s.vn_m_s**2 + s.ve_m_s**2 + s.vd_m_s**2)
+        return (
+            float(np.linalg.norm(self._ned(s) - target)) < self.tol_m and speed < self.config.arrive_speed_m_s
+        )
+
+    def _send_leader(self, target: np.ndarray, action: str, step: int) -> float:
+        ls = self.leader.state()
+        ct = self.shield.check(self.leader.sysid, tuple(target), tuple(self._ned(ls)))
+        t = self.leader.send_target(ct)
+        self._leader_target, self._leader_target_t = target, time.monotonic()
+        self.events.log(
+            "leader_target",
+            t_unix_s=t,
+            sysid=self.leader.sysid,
+            step=step,
+            action=action,
+            north_m=ct.north_m,
+            east_m=ct.east_m,
+            down_m=ct.down_m,
+            lat_deg=ct.lat_deg,
+            lon_deg=ct.lon_deg,
+            alt_m=ct.alt_m,
+        )
+        return t
+
+    def _resend_leader(self, step: int, action: str) -> None:
+        if self._leader_target is None or time.monotonic() - self._leader_target_t < self.config.resend_s:
+            return
+        if any(t.lost_since is not None for t in self.tracks.values()):
+            return
+        if self._arrived(self.leader.state(), self._leader_target):
+            self._leader_target_t = time.monotonic()
+            return
+        try:
+            self._send_leader(self._leader_target, action, step)
+        except SafetyError as e:
+            self.events.log("leader_target_refused", sysid=self.leader.sysid, reason=str(e))
+            self._leader_target_t = time.monotonic()
+
+    def _offset_ned(self) -> np.ndarray:
+        dn, de = formation_offset_vox(self.bearing_idx, self.spacing_vox)
+        v = self.world.voxel_m
+        return np.array([int(dn) * v, int(de) * v, 0.0])
+
+    # --- phases -------------------------------------------------------------------------------
+
+    def _preflight(self) -> None:
+        cfg = self.config
+        from lfscan_cli.flight.link import DEFAULT_STREAM_HZ, MSG_GLOBAL_POSITION_INT
+
+        rates = dict(DEFAULT_STREAM_HZ)
+        rates[MSG_GLOBAL_POSITION_INT] = cfg.stream_rate_hz
+        for role, tr in self.tracks.items():
+            res = tr.link.request_streams(rates)
+            self.events.log(
+                "streams", sysid=tr.link.sysid, role=role, results={str(k): v for k, v in res.items()}
+            )
+        for role, tr in self.tracks.items():
+            try:
+                s = tr.link.wait_until(
+                    lambda s: s.has_position and s.has_home and s.gps_fix_type >= 3,
+                    cfg.preflight_timeout_s,
+                    "GPS 3D fix and home position",
+                    cancel=self.stop,
+                )
+            except WaitCancelled:
+                raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130) from None
+            if s.armed and not s.on_ground:
+                raise SafetyError(f"the {role} is already flying: land it before starting a mission")
+            if math.isfinite(s.battery_frac) and s.battery_frac < cfg.battery_start_min_frac:
+                raise SafetyError(
+                    f"{role} battery {s.battery_frac * 100:.0f}% is below the start threshold {cfg.battery_start_min_frac * 100:.0f}%"
+                )
+            self.battery_start[role] = s.battery_frac
+            n, e, d = self.world.lla_to_ned(s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
+            tr.home_ned = np.array([float(n), float(e), float(d)])
+            ext_n, ext_e, _ = self.shield.extent_m
+            out_n = max(0.0, -tr.home_ned[0], tr.home_ned[0] - ext_n)
+            out_e = max(0.0, -tr.home_ned[1], tr.home_ned[1] - ext_e)
+            off = math.hypot(out_n, out_e)
+            if off > cfg.home_max_outside_m:
+                raise SafetyError(
+                    f"the {role}'s home ({s.home_lat_deg:.6f}, {s.home_lon_deg:.6f}) is {off:,.0f} m outside the "
+                    f"world's {ext_n:g} x {ext_e:g} m area (origin {self.origin[0]:.6f}, {self.origin[1]:.6f}): "
+                    "wrong world for these vehicles"
+                )
+        # Controller limits for the predictive model, as the leader's autopilot has them.
+        names = {"speed_m_s": "WPNAV_SPEED", "speed_up_m_s": "WPNAV_SPEED_UP", "speed_down_m_s": "WPNAV_SPEED_DN",
+                 "accel_m_s2": "WPNAV_ACCEL", "accel_z_m_s2": "WPNAV_ACCEL_Z"}  # fmt: skip
+        got: dict[str, float] = {}
+        for key, pname in names.items():
+            try:
+                val = self.leader.get_param(pname, timeout_s=2.0) / 100.0
+                if val > 0:
+                    got[key] = val
+            except FlightError:
+                pass
+        self.limits = dataclasses.replace(MotionLimits(), **got)
+        self.events.log("limits", **dataclasses.asdict(self.limits))
+        # Staggered return altitudes, both above the highest obstacle of the world.
+        v = self.world.voxel_m
+        top_up_m = float(self.world.ground_top_vox().max()) * v
+        stagger = v if cfg.rtl_stagger_m is None else cfg.rtl_stagger_m
+        for i, (role, tr) in enumerate(self.tracks.items()):
+            rtl_up_m = top_up_m + v + i * stagger
+            home_up_m = -tr.home_ned[2]
+            tr.rtl_alt_m = max(2.0, rtl_up_m - home_up_m)
+            try:
+                tr.link.set_param("RTL_ALT", round(tr.rtl_alt_m * 100.0))
+                self.events.log("rtl_alt", sysid=tr.link.sysid, role=role, rtl_alt_m=tr.rtl_alt_m)
+            except FlightError as e:
+                raise SafetyError(f"cannot set the {role}'s return altitude: {e}") from None
+
+    def _takeoff(self) -> None:
+        cfg = self.config
+        if self.launch is None:
+            self.launch = self._launch_from_homes()
+        lp = self.launch
+        self.home_vox = lp.leader_vox.copy()
+        self.bearing_idx = int(lp.bearing_idx)
+        start_alt_up = float(self._center(lp.leader_vox)[2]) * -1.0
+        # Take off straight up over each launch point; the climb's column must be free.
+        for role, tr in self.tracks.items():
+            col_top = np.array([tr.home_ned[0], tr.home_ned[1], -start_alt_up])
+            why = self.shield.violation(tuple(col_top), tuple(tr.home_ned + np.array([0, 0, -0.5])))
+            if why is not None:
+                raise SafetyError(f"the {role} cannot take off to the start altitude over its home: {why}")
+        deadline = time.monotonic() + cfg.preflight_timeout_s
+        for role, tr in self.tracks.items():
+            tr.link.set_mode("GUIDED", timeout_s=10.0, cancel=self.stop)
+            self.events.log("mode", sysid=tr.link.sysid, role=role, mode="GUIDED")
+            while True:
+                self._check()
+                try:
+                    tr.link.arm()
+                    break
+                except FlightError as e:
+                    if time.monotonic() > deadline:
+                        raise FlightError(f"the {role} does not arm: {e}") from None
+                    self.events.log("arm_retry", sysid=tr.link.sysid, role=role, reason=str(e))
+                    # Pre-arm checks clear by themselves (GPS, EKF): give them a moment, woken by telemetry.
+                    tr.link.wait_update(0.5)
+            self.events.log("armed", sysid=tr.link.sysid, role=role)
+        for role, tr in self.tracks.items():
+            rel = start_alt_up - (-tr.home_ned[2])
+            tr.link.takeoff(rel)
+            self.events.log("takeoff", sysid=tr.link.sysid, role=role, rel_alt_m=rel)
+        self._wait(
+            lambda ls, fs: all(abs(-self._ned(s)[2] - start_alt_up) < max(self.tol_m, 0.5) for s in (ls, fs)),
+            cfg.takeoff_timeout_s,
+            "both vehicles to reach the start altitude",
+        )
+
+    def _launch_from_homes(self) -> LaunchPlan:
+        """Start voxel over the leader's home; the follower's bearing closest to where it stands."""
+        lh = self.tracks["leader"].home_ned
+        fh = self.tracks["follower"].home_ned
+        top = self.world.ground_top_vox()
+        lv = self._vox(lh)
+        nx, ny, nz = self.world.shape
+        lv[0], lv[1] = np.clip(lv[0], 0, nx - 1), np.clip(lv[1], 0, ny - 1)
+        want = math.atan2(fh[1] - lh[1], fh[0] - lh[0])
+        order = sorted(
+            range(8), key=lambda b: abs((b * math.pi / 4 - want + math.pi) % (2 * math.pi) - math.pi)
+        )
+        for b in order:
+            dn, de = (int(x) for x in formation_offset_vox(b, self.spacing_vox))
+            fn, fe = lv[0] + dn, lv[1] + de
+            if not (0 <= fn < nx and 0 <= fe < ny):
+                continue
+            u = max(int(top[lv[0], lv[1]]), int(top[fn, fe])) + self.config.start_agl_vox
+            if (
+                u < nz
+                and self.shield._flyable(np.array([lv[0], lv[1], u]))
+                and self.shield._flyable(np.array([fn, fe, u]))
+            ):
+                return LaunchPlan(np.array([lv[0], lv[1], u]), b, np.array([fn, fe, u]))
+        raise SafetyError("no flyable formation around the leader's home in this world")
+
+    def _formation(self) -> None:
+        lp = self.launch
+        assert lp is not None
+        lt = self._center(lp.leader_vox)
+        ft = self._center(lp.follower_vox)
+        self._send_leader(lt, "formation", 0)
+        fs = self.follower.state()
+        ct = self.shield.check(self.follower.sysid, tuple(ft), tuple(self._ned(fs)))
+        self.follower.send_target(ct)
+        self.events.log(
+            "formation_target",
+            sysid=self.follower.sysid,
+            north_m=ct.north_m,
+            east_m=ct.east_m,
+            down_m=ct.down_m,
+        )
+
+        def resend() -> None:
+            self._resend_leader(0, "formation")
+
+        self._wait(
+            lambda ls, fs: self._arrived(ls, lt) and self._arrived(fs, ft),
+            self.config.step_timeout_s,
+            "both vehicles to reach formation",
+            on_tick=resend,
+        )
+        fl = FollowerLoop(
+            self.leader,
+            self.follower,
+            self.shield,
+            self.events,
+            mode=self.config.follower_mode,
+            rate_hz=self.config.follower_rate_hz,
+            stale_s=self.config.link_loss_s,
+            limits=self.limits,
+            path_tolerance_m=self.tol_m,
+        )
+        self.follower_loop = fl
+        fl.start()
+        fl.set_formation(self._offset_ned())
+        self._measure(-1, None)
+
+    def _state(self) -> Any:
+        from lfscan_cli.env.state import ScanState
+
+        ls, fs = self.leader.state(), self.follower.state()
+        lv = self._vox(self._ned(ls))
+        fv = self._vox(self._ned(fs))
+        return ScanState(
+            occupied=self.world.occupied[None],
+            measured=self.measured[None],
+            leader_vox=lv[None].astype(np.int64),
+            follower_vox=fv[None].astype(np.int64),
+            bearing_idx=np.array([self.bearing_idx], dtype=np.int64),
+            home_vox=self.home_vox[None].astype(np.int64),
+            battery_frac=self.budget[None].astype(np.float32),
+            step_idx=np.array([len(self.steps)], dtype=np.int64),
+            spacing_vox=self.spacing_vox,
+        )
+
+    def _choose(self, state: Any) -> tuple[int, int, np.ndarray]:
+        """(action flown, action the policy chose, shield mask)."""
+        from lfscan_cli.env import build_observation
+
+        obs = build_observation(state, self.env_config)
+        chosen = int(np.asarray(self.policy.act(obs, state)).reshape(-1)[0])
+        mask = self.shield.action_mask(
+            state.leader_vox[0], state.follower_vox[0], self.bearing_idx, self.spacing_vox
+        )
+        if 0 <= chosen < NUM_ACTIONS and mask[chosen]:
+            return chosen, chosen, mask
+        allowed = [a for a in range(NUM_ACTIONS) if mask[a] and a != RETURN]
+        flown = int(self.rng.choice(allowed)) if allowed else RETURN
+        return flown, chosen, mask
+
+    def _measure(self, step: int, action: int | None) -> int:
+        ls, fs = self.leader.state(), self.follower.state()
+        lv, fv = self._vox(self._ned(ls)), self._vox(self._ned(fs))
+        line = measured_line(self.world.occupied, lv, fv)
+        before = int(np.count_nonzero(self.measured))
+        if len(line):
+            self.measured[line[:, 0], line[:, 1], line[:, 2]] = True
+        new = int(np.count_nonzero(self.measured)) - before
+        return new
+
+    def _drain(self, action: int, moved: bool) -> None:
+        from lfscan_cli.env.observation import make_tables
+
+        t = make_tables(self.env_config)
+        d = t.hover_frac.astype(np.float64).copy()
+        if moved and action < 6:
+            d += t.move_cost_frac[:, action]
+        if moved and action in (ORBIT_CW, ORBIT_CCW):
+            d[1] += t.arc_cost_frac[self.bearing_idx, 0 if action == ORBIT_CW else 1]
+        self.budget = np.maximum(self.budget - d, 0.0)
+
+    def _step(self, k: int) -> bool:
+        """Fly one step; False when the mission ends by the return action or the policy's budget."""
+        from lfscan_cli.env.observation import rtl_cost_frac
+
+        state = self._state()
+        action, chosen, mask = self._choose(state)
+        if action != chosen:
+            self.events.log(
+                "shield_override",
+                step=k,
+                chosen=ACTION_NAMES[chosen] if 0 <= chosen < NUM_ACTIONS else chosen,
+                flown=ACTION_NAMES[action],
+                mask=[ACTION_NAMES[a] for a in range(NUM_ACTIONS) if mask[a]],
+            )
+        name = ACTION_NAMES[action]
+        if action == RETURN:
+            self.steps.append({"step": k, "action": name, "t_unix_s": time.time(), "new_voxels": 0})
+            raise MissionEnd("return_action", "the policy chose to return", 0)
+        lp, fp, new_b = self.shield.action_targets(
+            state.leader_vox[0], state.follower_vox[0], self.bearing_idx, self.spacing_vox, action
+        )
+        fl = self.follower_loop
+        assert fl is not None
+        lt = self._center(lp[-1])
+        if action in (ORBIT_CW, ORBIT_CCW):
+            self.events.log("orbit", step=k, action=name, bearing_from=self.bearing_idx, bearing_to=new_b)
+            self._send_leader(lt, name, k)
+            fl.set_path([self._center(v) for v in fp[1:]])
+            ft = self._center(fp[-1])
+        else:
+            t_cmd = self._send_leader(lt, name, k)
+            fl.set_leader_plan(self._center(lp[0]), lt, t_cmd)
+            fl.set_formation(self._offset_ned())
+            ft = lt + self._offset_ned()
+        self._wait(
+            lambda ls, fs: self._arrived(ls, lt) and self._arrived(fs, ft),
+            self.config.step_timeout_s,
+            f"step {k} ({name}) targets",
+            on_tick=lambda: self._resend_leader(k, name),
+        )
+        if action in (ORBIT_CW, ORBIT_CCW):
+            self.bearing_idx = new_b
+            fl.set_formation(self._offset_ned())
+        self._drain(action, True)
+        new = self._measure(k, action)
+        ls, fs = self.leader.state(), self.follower.state()
+        rec = {
+            "step": k,
+            "action": name,
+            "t_unix_s": time.time(),
+            "leader_vox": self._vox(self._ned(ls)).tolist(),
+            "follower_vox": self._vox(self._ned(fs)).tolist(),
+            "bearing_idx": self.bearing_idx,
+            "new_voxels": new,
+            "coverage": self.coverage(),
+            "budget": self.budget.tolist(),
+        }
+        self.steps.append(rec)
+        self.events.log("step", **rec)
+        self._write_coverage()
+        if self.progress is not None:
+            self.progress(k + 1, self.config.max_steps, f"{name} cov {self.coverage() * 100:.1f}%")
+        if self.step_hook is not None:
+            self.step_hook(k, self)
+        need = rtl_cost_frac(self._state().leader_vox, self.home_vox[None], self.env_config)[0]
+        if np.any(self.budget < need + self.env_config.battery_reserve_frac):
+            raise MissionEnd("budget", "the policy's battery budget only just covers the way home", 0)
+        return True
+
+    # --- the way out ------------------------------------------------------------------------
+
+    def _return_both(self) -> dict[str, Any]:
+        """RTL both (in parallel, retried through outages), wait until landed and disarmed."""
+        cfg = self.config
+        if self.follower_loop is not None:
+            self.follower_loop.stop()
+        out: dict[str, Any] = {}
+        errors: dict[str, str] = {}
+
+        def rtl(role: str, tr: _Track) -> None:
+            try:
+                s = tr.link.state()
+                if not s.armed and s.on_ground:
+                    out[role] = "on_ground"
+                    return
+                tr.link.set_mode("RTL", timeout_s=cfg.link_timeout_s + 20.0)
+                out[role] = "rtl"
+                self.events.log("mode", sysid=tr.link.sysid, role=role, mode="RTL")
+            except LfscanError as e:
+                errors[role] = str(e)
+
+        threads = [threading.Thread(target=rtl, args=(r, t), daemon=True) for r, t in self.tracks.items()]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        for role, why in errors.items():
+            self.events.log("rtl_failed", role=role, reason=why)
+            # RTL refused: LAND where it is is the next safest thing.
+            try:
+                self.tracks[role].link.set_mode("LAND", timeout_s=10.0)
+                self.events.log("mode", sysid=self.tracks[role].link.sysid, role=role, mode="LAND")
+            except LfscanError as e:
+                self.events.log("land_failed", role=role, reason=str(e))
+        deadline = time.monotonic() + cfg.land_timeout_s
+        landed: dict[str, bool] = {}
+        for role, tr in self.tracks.items():
+            try:
+                tr.link.wait_until(
+                    lambda s: s.on_ground and not s.armed,
+                    max(1.0, deadline - time.monotonic()),
+                    "landing and disarming",
+                )
+                landed[role] = True
+            except FlightError:
+                s = tr.link.state()
+                if s.on_ground and s.armed:
+                    try:
+                        tr.link.disarm()
+                        landed[role] = True
+                        continue
+                    except LfscanError:
+                        pass
+                landed[role] = False
+            self.events.log("landed" if landed[role] else "not_landed", sysid=tr.link.sysid, role=role)
+        result: dict[str, Any] = {}
+        for role, tr in self.tracks.items():
+            s = tr.link.state()
+            dist = float(np.linalg.norm(self._ned(s)[:2] - tr.home_ned[:2])) if s.has_position else math.nan
+            result[role] = {
+                "sysid": tr.link.sysid,
+                "landed": bool(landed.get(role, False) and s.on_ground),
+                "disarmed": not s.armed,
+                "mode": s.mode_name,
+                "distance_from_launch_m": dist,
+                "battery_frac": s.battery_frac,
+                "rtl_alt_m": tr.rtl_alt_m,
+            }
+        return result
+
+    # --- run ----------------------------------------------------------------------------------
+
+    def run(self) -> FlightResult:
+        """Fly the mission and return the summary; never leaves a vehicle in the air if the link holds."""
+        end = MissionEnd("max_steps", "step limit reached", 0)
+        self.events.log("flight_start", follower_mode=self.config.follower_mode, **self.info)
+        self._write_summary({"status": "flying"})
+        try:
+            self._preflight()
+            self._takeoff()
+            self._formation()
+            self.t_mission_start = time.time()
+            self.events.log("mission_start")
+            steps = min(self.config.max_steps, int(self.env_config.max_steps))
+            for k in range(steps):
+                self._step(k)
+        except MissionEnd as e:
+            end = e
+        except KeyboardInterrupt:
+            end = MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130)
+        except LfscanError as e:
+            end = MissionEnd("error", str(e), 1)
+        except Exception as e:  # noqa: BLE001 - any failure still brings both vehicles home
+            end = MissionEnd("error", f"{type(e).__name__}: {e}", 1)
+        finally:
+            self.t_mission_end = time.time()
+            self.events.log("mission_end", reason=end.reason, message=end.message)
+            try:
+                vehicles = self._return_both()
+            except BaseException as e:  # noqa: BLE001
+                vehicles = {"error": f"{type(e).__name__}: {e}"}
+                end = MissionEnd("error", f"return to launch failed: {e}", 1)
+        self._write_coverage()
+        summary = self._finish_summary(end, vehicles)
+        return FlightResult(summary, end.exit_code, end.message)
+
+    # --- outputs ------------------------------------------------------------------------------
+
+    def _tracks_arrays(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for role, tr in self.tracks.items():
+            samples = list(tr.link.track)
+            if samples:
+                a = np.array(
+                    [
+                        (p.t_unix_s, p.lat_deg, p.lon_deg, p.alt_m, p.vn_m_s, p.ve_m_s, p.vd_m_s)
+                        for p in samples
+                    ]
+                )
+                n, e, d = self.world.lla_to_ned(a[:, 1], a[:, 2], a[:, 3])
+                ned = np.stack([n, e, d], axis=1)
+            else:
+                a = np.zeros((0, 7))
+                ned = np.zeros((0, 3))
+            out[f"{role}_t_unix_s"] = a[:, 0]
+            out[f"{role}_lla"] = a[:, 1:4]
+            out[f"{role}_ned_m"] = ned
+            out[f"{role}_vel_ned_m_s"] = a[:, 4:7]
+            out[f"{role}_home_ned_m"] = tr.home_ned
+        return out
+
+    def _write_coverage(self) -> None:
+        buf = io.BytesIO()
+        steps = self.steps
+        np.savez_compressed(
+            buf,
+            measured=self.measured,
+            occupied=self.world.occupied,
+            voxel_m=np.float64(self.world.voxel_m),
+            origin_lla=np.asarray(self.origin, dtype=np.float64),
+            coverage=np.float64(self.coverage()),
+            home_vox=self.home_vox,
+            step_leader_vox=np.array(
+                [s.get("leader_vox", [-1, -1, -1]) for s in steps], dtype=np.int64
+            ).reshape(-1, 3),
+            step_follower_vox=np.array(
+                [s.get("follower_vox", [-1, -1, -1]) for s in steps], dtype=np.int64
+            ).reshape(-1, 3),
+            step_action=np.array([ACTION_NAMES.index(s["action"]) for s in steps], dtype=np.int64),
+            step_t_unix_s=np.array([s["t_unix_s"] for s in steps], dtype=np.float64),
+            **self._tracks_arrays(),
+        )
+        atomic_write_bytes(self.run_dir / "coverage.npz", buf.getvalue())
+
+    def _write_summary(self, summary: dict[str, Any]) -> None:
+        atomic_write_json(self.run_dir / "summary.json", {"run_dir": str(self.run_dir), **summary})
+
+    def _lag(self) -> dict[str, Any]:
+        """Follower lag over the mission steps (takeoff and return excluded) with the latency method."""
+        from lfscan_cli.analysis.latency import LatencyConfig, estimate_latency
+        from lfscan_cli.analysis.pair import load_pair
+
+        t0, t1 = self.t_mission_start, self.t_mission_end
+        if t0 is None or t1 is None or not self.steps:
+            return {"latency_s": None, "why": "no mission steps flown"}
+        try:
+            pair = load_pair(
+                [self.run_dir / "flight.tlog"],
+                leader_sysid=self.leader.sysid,
+                follower_sysid=self.follower.sysid,
+            )
+            cfg = LatencyConfig(min_compare_s=3.0, bootstrap_n=200)
+            sel = []
+            for v in (pair.leader, pair.follower):
+                m = (v.t_s >= t0) & (v.t_s <= t1)
+                sel.append((v.t_s[m], v.speed_m_s(cfg.horizontal_only)[m]))
+            res = estimate_latency(sel[0][0], sel[0][1], sel[1][0], sel[1][1], cfg)
+        except LfscanError as e:
+            return {"latency_s": None, "why": str(e)}
+        return {
+            "latency_s": float(res.latency_s),
+            "ci95_s": [float(x) for x in res.ci95_s],
+            "verdict": res.verdict,
+            "window_unix_s": [t0, t1],
+            "compared_s": float(res.compared_s),
+        }
+
+    def _finish_summary(self, end: MissionEnd, vehicles: dict[str, Any]) -> dict[str, Any]:
+        from lfscan_cli.flight.safety import audit_tlog
+
+        fl = self.follower_loop
+        landed = (
+            all(isinstance(v, dict) and v.get("landed") and v.get("disarmed") for v in vehicles.values())
+            and len(vehicles) == 2
+        )
+        try:
+            audit = audit_tlog(self.run_dir / "flight.tlog", self.shield).to_dict()
+        except LfscanError as e:
+            audit = {"error": str(e)}
+        lag = self._lag()
+        loop = fl.stats.summary(fl.latencies_s) if fl is not None else {"samples": 0}
+        if fl is not None and self.t_mission_start is not None and self.t_mission_end is not None:
+            span = max(1e-3, self.t_mission_end - self.t_mission_start)
+            loop["sends"] = fl.stats.sends
+            loop["rate_hz"] = fl.stats.sends / span
+            loop["refused"] = fl.stats.refused
+            loop["held"] = fl.stats.held
+        loop["paper_command_propagation_ms"] = PAPER_COMMAND_PROPAGATION_MS
+        summary = {
+            "status": "done",
+            "end_reason": end.reason,
+            "message": end.message,
+            "exit_code": end.exit_code,
+            "steps": len([s for s in self.steps if s["action"] != "return"]),
+            "coverage": self.coverage(),
+            "duration_s": time.time() - self.t_start,
+            "mission_s": (self.t_mission_end - self.t_mission_start)
+            if self.t_mission_start is not None and self.t_mission_end is not None
+            else 0.0,
+            "landed": landed,
+            "follower_mode": self.config.follower_mode,
+            "follower_lag_s": lag.get("latency_s"),
+            "lag": lag,
+            "loop_latency": loop,
+            "vehicles": vehicles,
+            "targets_audit": audit,
+            "shield": {"checked": self.shield.checked, "refused": self.shield.refused},
+            "policy_budget_left": self.budget.tolist(),
+            "flight_config": to_dict(self.config),
+            "safety_config": to_dict(self.safety),
+            **self.info,
+        }
+        self._write_summary(summary)
+        return {"run_dir": str(self.run_dir), **summary}
