@@ -23,21 +23,22 @@ from lfscan_cli.errors import EnvError, LfscanError
 from lfscan_cli.world.geometry import NUM_BEARINGS
 from lfscan_cli.world.grid import World, generate_world
 
-EPISODE_STAT_KEYS = (
-    "env_idx",
-    "world_idx",
-    "coverage",
-    "reward",
-    "steps",
-    "collisions",
-    "boundary_hits",
-    "battery_leader",
-    "battery_follower",
-    "depleted",
-    "returned_home",
-    "truncated",
-    "measured_vox",
-)
+_STAT_DTYPES = {
+    "env_idx": np.int64,
+    "world_idx": np.int64,
+    "coverage": np.float64,
+    "reward": np.float64,
+    "steps": np.int64,
+    "collisions": np.int64,
+    "boundary_hits": np.int64,
+    "battery_leader": np.float64,
+    "battery_follower": np.float64,
+    "depleted": np.bool_,
+    "returned_home": np.bool_,
+    "truncated": np.bool_,
+    "measured_vox": np.int64,
+}
+EPISODE_STAT_KEYS = tuple(_STAT_DTYPES)
 
 _WORLD_CACHE: dict[tuple, World] = {}
 _WORLD_CACHE_MAX = 4096
@@ -190,6 +191,8 @@ class BatchedScanEnv:
             world.origin_lla,
         ):
             return cfg
+        # Terrain parameters only matter for generation; clamp them so the replaced config validates.
+        base = min(wc.ground_base_vox, z - 2)
         try:
             new_world = dataclasses.replace(
                 wc,
@@ -197,9 +200,8 @@ class BatchedScanEnv:
                 size_e_vox=y,
                 size_u_vox=z,
                 voxel_m=world.voxel_m,
-                ground_base_vox=min(wc.ground_base_vox, max(z - 2, 1)),
-                clear_top_vox=min(wc.clear_top_vox, max(z - 2, 1) - min(wc.ground_base_vox, max(z - 2, 1)))
-                or 1,
+                ground_base_vox=base,
+                clear_top_vox=min(wc.clear_top_vox, z - 1 - base),
                 origin_lat_deg=world.origin_lla[0],
                 origin_lon_deg=world.origin_lla[1],
                 origin_alt_m=world.origin_lla[2],
@@ -497,7 +499,7 @@ class BatchedScanEnv:
         returned_home = ended by return to launch without depletion. Order: by finishing step, then env.
         """
         if not self._stats:
-            out = {k: np.zeros((0,), dtype=np.float64) for k in EPISODE_STAT_KEYS}
+            out = {k: np.zeros((0,), dtype=dt) for k, dt in _STAT_DTYPES.items()}
         else:
             out = {k: np.concatenate([s[k] for s in self._stats]) for k in EPISODE_STAT_KEYS}
         self._stats.clear()
@@ -517,6 +519,43 @@ class BatchedScanEnv:
             arc = self._arc_flat[self.bearing_idx, j] + lflat[:, None]
             mask[:, 6 + j] = ~occ[wbase[:, None] + arc].any(axis=1)
         return mask
+
+    def place(
+        self,
+        rows,
+        leader_vox,
+        bearing_idx,
+        *,
+        home_vox=None,
+        battery_frac=None,
+    ) -> dict[str, np.ndarray]:
+        """Put pairs `rows` at given voxels (scripted scenarios, tests); returns the updated obs buffers.
+
+        The leader and the follower voxel must be free and inside the grid. The beam measures from the
+        new place at once (counted for coverage, no reward), as at a reset. Measured voxels, step counts
+        and episode statistics are kept; `home_vox` and `battery_frac` (N_rows, 2) are optional.
+        """
+        rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        lv = np.asarray(leader_vox, dtype=np.int64).reshape(len(rows), 3)
+        b = np.asarray(bearing_idx, dtype=np.int64).reshape(len(rows)) % NUM_BEARINGS
+        fv = lv + self._tables.formation[b]
+        for name, v in (("leader", lv), ("follower", fv)):
+            inside = np.all((v >= 0) & (v < np.asarray(self._shape)), axis=1)
+            c = np.clip(v, 0, np.asarray(self._shape) - 1)
+            if not (inside & ~self._occ[rows, c[:, 0], c[:, 1], c[:, 2]]).all():
+                raise EnvError(f"cannot place: a {name} voxel is outside the grid or occupied")
+        self.leader_vox[rows] = lv
+        self.bearing_idx[rows] = b
+        self.follower_vox[rows] = fv
+        self._lflat[rows] = (lv + self._h) @ self._strides
+        if home_vox is not None:
+            self.home_vox[rows] = np.asarray(home_vox, dtype=np.int64).reshape(len(rows), 3)
+        if battery_frac is not None:
+            self.battery_frac[rows] = np.asarray(battery_frac, dtype=np.float32).reshape(len(rows), 2)
+        self._rtl[rows] = _rtl_cost(self.leader_vox[rows], self.home_vox[rows], self._tables.rates)
+        self._measure(rows, self.world_idx[rows] * self._psize)
+        self._write_obs(rows)
+        return self.obs
 
     # --- internals --------------------------------------------------------------------------------
 
