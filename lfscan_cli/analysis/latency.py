@@ -14,7 +14,7 @@ block bootstrap over time blocks of `bootstrap_block_s` (the MAE curve is recomp
 blocks and its minimum taken again), and two flags: `edge` when the minimum sits on the first or last
 shift of the sweep, and `flat` when the curve shows no following: the minimum is shallow relative to
 the curve (`depth < flat_depth_min`, depth = 1 - MAE_min / median MAE), the best match still
-differs about as much as the speeds vary (`nmae > flat_nmae_max`, nmae = MAE_min / mean |v_leader -
+differs more than the speeds vary (`nmae > flat_nmae_max`, nmae = MAE_min / mean |v_leader -
 mean(v_leader)|), or the minimum wanders under resampling (bootstrap interval wider than
 `flat_ci_width_max_s`). `following` is true only for a result that is neither flat nor on the edge. Spans where either vehicle has no sample for more than `max_gap_s` are left out.
 
@@ -64,7 +64,7 @@ class LatencyConfig:
     """Seed of the bootstrap's random generator (results are reproducible)."""
     flat_depth_min: float = 0.2
     """Flag 'flat' when 1 - MAE_min / median(MAE) is below this."""
-    flat_nmae_max: float = 0.5
+    flat_nmae_max: float = 1.0
     """Flag 'flat' when MAE_min / mean absolute deviation of the leader's speed is above this."""
     flat_ci_width_max_s: float = 0.5
     """Flag 'flat' when the bootstrap 95 % interval is wider than this (the minimum is not stable)."""

@@ -59,7 +59,7 @@ def latency(
     ] = 0.2,
     flat_nmae: Annotated[
         float, typer.Option("--flat-nmae", help="Flag flat above this MAE_min/MAD(leader).")
-    ] = 0.5,
+    ] = 1.0,
     flat_ci: Annotated[
         float, typer.Option("--flat-ci", help="Flag flat when the CI is wider than this, s.")
     ] = 0.5,
@@ -154,10 +154,10 @@ def latency(
                 u["message"],
                 u["clock"],
                 u["n"],
-                u["median_s"] * 1e3,
-                u["mean_s"] * 1e3,
-                u["p95_s"] * 1e3,
-                u["hz"],
+                _num(u["median_s"] * 1e3),
+                _num(u["mean_s"] * 1e3),
+                _num(u["p95_s"] * 1e3),
+                _num(u["hz"], 2),
             )
         )
     print_table(
@@ -184,11 +184,11 @@ def latency(
     if res.composition is not None:
         print_table(
             "lag composition",
-            ["part", "ms", "share"],
+            ["part", "time", "share"],
             [
                 (
                     c["part"],
-                    c["seconds"] * 1e3,
+                    _ms(c["seconds"]),
                     f"{c['share'] * 100:.0f} %" if math.isfinite(c["share"]) else "-",
                 )
                 for c in res.composition
@@ -196,6 +196,10 @@ def latency(
         )
     for w in res.warnings:
         info(f"warning: {w}")
+
+
+def _num(v: float, digits: int = 1) -> str:
+    return f"{v:.{digits}f}" if math.isfinite(v) else "-"
 
 
 def _ms(v: float) -> str:

@@ -125,8 +125,12 @@ def plot_latency(inputs: list[Path], out: Path | None, **options: Any) -> list[P
     speed_kind = "horizontal speed" if res.config.horizontal_only else "speed (3D)"
     ax.set_ylabel(f"{speed_kind} (m/s)")
     ax.grid(alpha=0.3)
+    top = float(np.nanmax(np.concatenate([lv, fv]))) if lv.size + fv.size else 1.0
+    ax.set_ylim(
+        min(0.0, float(np.nanmin(np.concatenate([lv, fv])))), top * 1.3 if top > 0 else 1.0
+    )  # room for the legend
     ax.set_title(title, fontsize=10)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8, ncol=3)
     fig.tight_layout()
     fig.savefig(speed_path)
     plt.close(fig)
