@@ -34,6 +34,7 @@ COMMAND_MODULES = [
     "lfscan_cli.cli.plot_cmd",
     "lfscan_cli.cli.logs_cmd",
     "lfscan_cli.cli.latency_cmd",
+    "lfscan_cli.cli.sim_cmd",
     "lfscan_cli.cli.world_cmd",
 ]
 

@@ -98,6 +98,10 @@ class SimConfig:
     """Horizontal acceleration limit (WPNAV_ACCEL), m/s^2."""
     accel_z_m_s2: float = 1.0
     """Vertical acceleration limit (WPNAV_ACCEL_Z), m/s^2."""
+    pos_gain_xy: float = 1.0
+    """Horizontal position controller P gain (PSC_POSXY_P), 1/s; higher converges faster."""
+    pos_gain_z: float = 1.0
+    """Vertical position controller P gain (PSC_POSZ_P), 1/s."""
     land_speed_m_s: float = 0.5
     """Final descent speed in LAND and RTL (LAND_SPEED), m/s."""
     land_alt_low_m: float = 10.0
@@ -164,6 +168,8 @@ class SimConfig:
             "accel_m_s2",
             "accel_z_m_s2",
             "land_speed_m_s",
+            "pos_gain_xy",
+            "pos_gain_z",
             "physics_rate_hz",
             "log_rate_hz",
             "battery_capacity_mah",

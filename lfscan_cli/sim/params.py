@@ -25,6 +25,8 @@ def default_params(config: SimConfig, sysid: int) -> dict[str, tuple[float, int]
         "WPNAV_ACCEL": (config.accel_m_s2 * 100.0, REAL32),
         "WPNAV_ACCEL_Z": (config.accel_z_m_s2 * 100.0, REAL32),
         "WPNAV_RADIUS": (200.0, REAL32),
+        "PSC_POSXY_P": (config.pos_gain_xy, REAL32),
+        "PSC_POSZ_P": (config.pos_gain_z, REAL32),
         "PILOT_SPEED_UP": (config.speed_up_m_s * 100.0, INT16),
         "PILOT_SPEED_DN": (config.speed_down_m_s * 100.0, INT16),
         "PILOT_TKOFF_ALT": (0.0, REAL32),

@@ -81,6 +81,8 @@ class Limits:
     speed_down_m_s: float
     accel_m_s2: float
     accel_z_m_s2: float
+    kp_xy: float = 1.0
+    kp_z: float = 1.0
 
 
 def sqrt_speed(dist_m: float, accel_m_s2: float, kp: float, vmax: float) -> float:
@@ -139,7 +141,7 @@ class Copter:
         `pos` alone: fly to it. `vel` alone: track it. Both: fly to pos with vel as feed-forward.
         `descend_m_s`: hold pos horizontally (if given) and descend at that speed. None of them: stop.
         """
-        kp_xy, kp_z = 1.0, 1.0
+        kp_xy, kp_z = lim.kp_xy, lim.kp_z
         # Desired velocity from the square-root position controller.
         if pos is not None:
             en, ee = pos[0] - self.n, pos[1] - self.e

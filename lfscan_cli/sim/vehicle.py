@@ -7,6 +7,7 @@ the origin at the first GPS fix). Global positions are WGS84 with altitudes AMSL
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import json
 import math
@@ -364,6 +365,8 @@ class SimVehicle:
             speed_down_m_s=max(p["WPNAV_SPEED_DN"], 10.0) / 100.0,
             accel_m_s2=max(p["WPNAV_ACCEL"], 50.0) / 100.0,
             accel_z_m_s2=max(p["WPNAV_ACCEL_Z"], 50.0) / 100.0,
+            kp_xy=max(p["PSC_POSXY_P"], 0.1),
+            kp_z=max(p["PSC_POSZ_P"], 0.1),
         )
         self.land_speed = max(p["LAND_SPEED"], 30.0) / 100.0
         self.land_speed_high = (
@@ -393,9 +396,11 @@ class SimVehicle:
         try:
             msgs = parser.parse_buffer(chunk) or []
         except Exception:  # noqa: BLE001 - garbage on the link must never stop the vehicle
-            parser.buf = bytearray()
-            parser.buf_index = 0
-            return
+            msgs = []
+            _reset_parser(parser)
+        if self.link.udp is not None:
+            # A UDP datagram holds whole frames: never let a broken one swallow the next datagram.
+            _reset_parser(parser)
         for m in msgs:
             if m is None or m.get_type() == "BAD_DATA":
                 continue
@@ -1038,9 +1043,7 @@ class SimVehicle:
         c = self.copter
         lim = self.lim
         if self.speed_override is not None and self.mode == GUIDED:
-            lim = Limits(
-                self.speed_override, lim.speed_up_m_s, lim.speed_down_m_s, lim.accel_m_s2, lim.accel_z_m_s2
-            )
+            lim = dataclasses.replace(lim, speed_m_s=self.speed_override)
         pos = vel = None
         descend = None
         yaw = self.yaw_target
@@ -1068,9 +1071,7 @@ class SimVehicle:
             descend = self._land_speed()
         elif self.mode == RTL:
             if self.rtl_speed is not None:
-                lim = Limits(
-                    self.rtl_speed, lim.speed_up_m_s, lim.speed_down_m_s, lim.accel_m_s2, lim.accel_z_m_s2
-                )
+                lim = dataclasses.replace(lim, speed_m_s=self.rtl_speed)
             pos, descend = self._rtl(now)
             yaw = None
         # No gusts right at the ground: they would bounce a copter that is lifting off or touching down.
@@ -1462,6 +1463,12 @@ class SimVehicle:
             gps_ok=self.gps_ok, collisions=self.collisions, commands=self.commands,
             target_ned_m=self.target,
         )  # fmt: skip
+
+
+def _reset_parser(parser: Any) -> None:
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mav.HEADER_LEN_V1 + 2
 
 
 def _pid(raw: Any) -> str:

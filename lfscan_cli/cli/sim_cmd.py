@@ -1,0 +1,244 @@
+"""`lfscan sim`: run simulated ArduCopters that speak MAVLink 2 until Ctrl-C (or --duration-s)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lfscan_cli.cli.common import JsonOpt, info, print_json, print_table
+from lfscan_cli.errors import ConfigError
+
+
+def _floats(text: str, n: int | None, what: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+    if n is not None and len(vals) != n:
+        raise ConfigError(f"{what}: expected {n} numbers, got {text!r}")
+    return vals
+
+
+def _per_vehicle(text: str | None, vehicles: int, what: str) -> list[float] | None:
+    """One value for all vehicles or one per vehicle (comma-separated)."""
+    if text is None:
+        return None
+    vals = _floats(text, None, what)
+    if len(vals) == 1:
+        return vals * vehicles
+    if len(vals) != vehicles:
+        raise ConfigError(f"{what}: give one value or {vehicles} (one per vehicle), got {text!r}")
+    return vals
+
+
+def _timed(
+    specs: list[str], vehicles: int, what: str, sizes: tuple[int, ...]
+) -> list[tuple[int, list[float]]]:
+    """Parse SYSID:A:B[:C] specs."""
+    out = []
+    for s in specs:
+        parts = s.split(":")
+        try:
+            k = int(parts[0])
+            vals = [float(x) for x in parts[1:]]
+        except (ValueError, IndexError):
+            raise ConfigError(f"{what}: expected SYSID:{':'.join(['X'] * sizes[0])}, got {s!r}") from None
+        if len(vals) not in sizes:
+            raise ConfigError(
+                f"{what}: expected SYSID followed by {' or '.join(map(str, sizes))} numbers, got {s!r}"
+            )
+        if not 1 <= k <= vehicles:
+            raise ConfigError(f"{what}: system id {k} is not one of the {vehicles} vehicles")
+        out.append((k, vals))
+    return out
+
+
+def sim(
+    vehicles: Annotated[
+        int, typer.Option("--vehicles", "-n", help="Number of copters (system ids 1..N).")
+    ] = 2,
+    tcp: Annotated[
+        bool, typer.Option("--tcp", help="TCP servers on 5760 + 10(k-1) like ArduPilot SITL instead of UDP.")
+    ] = False,
+    port_base: Annotated[
+        int | None, typer.Option(help="Port of vehicle 1 (UDP default 14540, TCP default 5760).")
+    ] = None,
+    host: Annotated[
+        str | None,
+        typer.Option(
+            help="UDP: address the vehicles send to; TCP: address to listen on (default 127.0.0.1)."
+        ),
+    ] = None,
+    world: Annotated[Path | None, typer.Option("--world", help="World .npz (terrain and obstacles).")] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", help="Generate a world from this seed (also seeds noise and gusts)."),
+    ] = None,
+    home: Annotated[
+        str | None,
+        typer.Option(help="Reference home LAT,LON,ALT (deg, deg, m AMSL); default CMAC or world centre."),
+    ] = None,
+    offset_m: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--offset-m", help="Home offset N,E in metres of vehicle 1, 2, ... (repeat per vehicle)."
+        ),
+    ] = None,
+    response_delay_s: Annotated[
+        float, typer.Option(help="Delay before motion commands take effect, seconds (follower lag studies).")
+    ] = 0.0,
+    speed_m_s: Annotated[float | None, typer.Option(help="Horizontal speed limit WPNAV_SPEED, m/s.")] = None,
+    gps_warmup_s: Annotated[float, typer.Option(help="Seconds until GPS/EKF are ready to arm.")] = 5.0,
+    wind_gust_m_s: Annotated[float, typer.Option(help="Std of the wind gust velocity, m/s.")] = 0.2,
+    loss_pct: Annotated[
+        str | None, typer.Option(help="Packet loss percent each way: one value or one per vehicle (0,20).")
+    ] = None,
+    latency_s: Annotated[
+        str | None, typer.Option(help="Extra one-way link latency, s: one value or one per vehicle.")
+    ] = None,
+    jitter_s: Annotated[
+        str | None, typer.Option(help="Random extra latency 0..J s: one value or per vehicle.")
+    ] = None,
+    outage: Annotated[
+        list[str] | None, typer.Option(help="Link outage SYSID:START_S:DURATION_S (repeatable).")
+    ] = None,
+    battery_failure: Annotated[
+        list[str] | None, typer.Option(help="Battery failure SYSID:AT_S:FRACTION_LEFT (repeatable).")
+    ] = None,
+    gps_loss: Annotated[
+        list[str] | None, typer.Option(help="GPS loss SYSID:AT_S[:DURATION_S] (repeatable).")
+    ] = None,
+    logs: Annotated[
+        Path, typer.Option("--logs", help="Folder for DataFlash .BIN and truth .jsonl logs.")
+    ] = Path("logs"),
+    no_logs: Annotated[bool, typer.Option("--no-logs", help="Write no logs.")] = False,
+    duration_s: Annotated[
+        float | None,
+        typer.Option(help="Stop after this many seconds (exit 0) instead of waiting for Ctrl-C."),
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Start simulated ArduCopters (MAVLink 2, GUIDED/RTL/LAND, telemetry, params, faults, logs).
+
+    Vehicle k has system id k. UDP (default): vehicle k sends to 127.0.0.1:14540+k-1 and answers
+    whoever talks to it, so a client listens with udpin://0.0.0.0:14540. --tcp: vehicle k is a TCP
+    server on 5760+10(k-1), like ArduPilot SITL. Runs until Ctrl-C (exit 130) or --duration-s.
+
+    \b
+    Examples:
+      lfscan sim --vehicles 2
+      lfscan sim --tcp --seed 3 --response-delay-s 1.0
+      lfscan sim --loss-pct 0,20 --outage 2:30:5 --duration-s 120 --json
+      mavproxy.py --master udpin:0.0.0.0:14540     # in another terminal
+    """
+    from lfscan_cli.sim import FaultConfig, SimConfig, Simulator
+
+    if world is not None and seed is not None:
+        raise ConfigError("give --world or --seed, not both")
+    if vehicles < 1:
+        raise ConfigError(f"--vehicles must be >= 1, got {vehicles}")
+    if duration_s is not None and not duration_s > 0:
+        raise ConfigError(f"--duration-s must be > 0, got {duration_s}")
+    w = None
+    if world is not None:
+        from lfscan_cli.world.grid import load_world
+
+        w = load_world(world)
+    elif seed is not None:
+        from lfscan_cli.world.grid import WorldConfig, generate_world
+
+        w = generate_world(WorldConfig(), seed)
+    kw: dict = {}
+    if home is not None:
+        lat, lon, alt = _floats(home, 3, "--home")
+        kw.update(home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
+    offsets = tuple(tuple(_floats(o, 2, "--offset-m")) for o in (offset_m or []))
+    faults = [FaultConfig() for _ in range(vehicles)]
+    for name, text in (("packet_loss_pct", loss_pct), ("extra_latency_s", latency_s), ("jitter_s", jitter_s)):
+        vals = _per_vehicle(text, vehicles, "--" + name.replace("_", "-"))
+        for f, v in zip(faults, vals or [], strict=False):
+            setattr(f, name, v)
+    for k, (start, dur) in _timed(outage or [], vehicles, "--outage", (2,)):
+        faults[k - 1].outage_start_s, faults[k - 1].outage_duration_s = start, dur
+    for k, (at, frac) in _timed(battery_failure or [], vehicles, "--battery-failure", (2,)):
+        faults[k - 1].battery_failure_at_s, faults[k - 1].capacity_after_frac = at, frac
+    for k, vals in _timed(gps_loss or [], vehicles, "--gps-loss", (1, 2)):
+        faults[k - 1].gps_loss_at_s = vals[0]
+        faults[k - 1].gps_loss_duration_s = vals[1] if len(vals) > 1 else None
+    if port_base is not None:
+        kw["tcp_port_base" if tcp else "udp_port_base"] = port_base
+    if host is not None:
+        kw["tcp_host" if tcp else "udp_host"] = host
+    if speed_m_s is not None:
+        kw["speed_m_s"] = speed_m_s
+    cfg = SimConfig(
+        vehicles=vehicles,
+        transport="tcp" if tcp else "udp",
+        offsets_m=offsets,  # type: ignore[arg-type]
+        response_delay_s=response_delay_s,
+        gps_warmup_s=gps_warmup_s,
+        wind_gust_m_s=wind_gust_m_s,
+        seed=seed or 0,
+        logs_dir=None if no_logs else str(logs),
+        world=w,
+        faults=tuple(faults),
+        **kw,
+    )
+    stop = threading.Event()
+    with Simulator(cfg) as s:
+        urls = s.connection_urls()
+        rows = []
+        for k in range(1, vehicles + 1):
+            lat, lon, alt = s.home_lla(k)
+            paths = s.log_paths(k)
+            rows.append(
+                {
+                    "sysid": k,
+                    "url": urls[k - 1],
+                    "home_lat_deg": round(lat, 7),
+                    "home_lon_deg": round(lon, 7),
+                    "home_alt_m": round(alt, 2),
+                    "log_bin": str(paths[0]) if paths else None,
+                    "log_truth": str(paths[1]) if paths else None,
+                }
+            )
+        if json_out:
+            print_json({"transport": cfg.transport, "vehicles": rows, "duration_s": duration_s})
+        else:
+            print_table(
+                "lfscan sim: simulated ArduCopters",
+                ["sysid", "connect with (MAVSDK URL)", "home lat", "home lon", "home alt m", "log"],
+                [
+                    (
+                        r["sysid"],
+                        r["url"],
+                        f"{r['home_lat_deg']:.7f}",
+                        f"{r['home_lon_deg']:.7f}",
+                        f"{r['home_alt_m']:.2f}",
+                        Path(r["log_bin"]).name if r["log_bin"] else "-",
+                    )
+                    for r in rows
+                ],
+            )
+        if s.log_dir is not None and not json_out:
+            info(f"logs in {s.log_dir}/")
+        info("running" + (f" for {duration_s:g} s" if duration_s else "; Ctrl-C to stop"))
+        # Wait in short slices so Ctrl-C is handled promptly; stop early if the simulator thread dies.
+        end = None if duration_s is None else time.monotonic() + duration_s
+        while end is None or time.monotonic() < end:
+            stop.wait(0.5 if end is None else max(0.0, min(0.5, end - time.monotonic())))
+            s.check_alive()
+        for k in range(1, vehicles + 1):
+            st = s.link_stats(k)
+            info(
+                f"vehicle {k}: sent {st.sent} packets, received {st.received}, "
+                f"dropped {st.dropped_out} out / {st.dropped_in} in"
+            )
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sim")(sim)
