@@ -82,6 +82,8 @@ class Link:
         self._pending: dict[socket.socket, bytearray] = {}
         self.udp_dest = (host, port)
         self.udp_peer: tuple[str, int] | None = None
+        self.new_peer = False
+        """Set when a new client appears (the vehicle greets it with a heartbeat at once)."""
 
     # -- set-up ---------------------------------------------------------------------------------
     def open(self) -> None:
@@ -155,6 +157,7 @@ class Link:
             c.setblocking(False)
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self.clients.append(c)
+            self.new_peer = True
             return chunks
         if sock is self.udp:
             for _ in range(64):
@@ -165,7 +168,10 @@ class Link:
                 except OSError:
                     # ICMP port unreachable from a client that went away, and the like.
                     break
-                self.udp_peer = (addr[0], addr[1])
+                peer = (addr[0], addr[1])
+                if peer != self.udp_peer:
+                    self.new_peer = True
+                self.udp_peer = peer
                 chunks.append(data)
             return chunks
         try:

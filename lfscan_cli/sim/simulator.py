@@ -183,6 +183,11 @@ class Simulator:
                     v._now = now
                     for chunk in v.link.read(s):
                         v.receive(now, chunk, s)
+                    if v.link.new_peer:
+                        # A heartbeat right away, so a new client knows the autopilot type before
+                        # any other message (MAVSDK treats a system as GENERIC until then).
+                        v.link.new_peer = False
+                        v._send_heartbeat(now)
                 for v in vehicles:
                     v._now = now
                     v.handle_due(now)

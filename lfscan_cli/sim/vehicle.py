@@ -1027,6 +1027,7 @@ class SimVehicle:
                 self.landed = False
                 self.touchdown_at = None
                 self.armed_ground_since = None
+                self._send_ext_sys_state(now)
                 return
         if self.mode in (LAND, RTL):
             if self.touchdown_at is None:
@@ -1113,6 +1114,7 @@ class SimVehicle:
             self.armed_ground_since = now
             self.statustext(mav.MAV_SEVERITY_INFO, "Landed")
             self._event(18)
+            self._send_ext_sys_state(now)  # the landed state as soon as it changes
 
     def _collision(self, now: float, prev: tuple[float, float, float]) -> None:
         c = self.copter

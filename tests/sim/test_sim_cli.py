@@ -1,0 +1,56 @@
+"""`lfscan sim` on the command line: scripted runs with --duration-s, JSON output, bad input."""
+
+from __future__ import annotations
+
+import socket
+
+from tests.sim.conftest import free_tcp_port, free_udp_base
+
+
+def test_sim_runs_for_duration_and_prints_connection_json(run_cli, tmp_path) -> None:
+    base = free_udp_base(2)
+    r = run_cli(
+        "sim", "--vehicles", "2", "--port-base", base, "--duration-s", "1.0", "--gps-warmup-s", "0.2",
+        "--logs", tmp_path / "logs", "--loss-pct", "0,10", "--outage", "2:0.5:0.2", "--json",
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    doc = r.json()
+    assert doc["transport"] == "udp"
+    assert [v["url"] for v in doc["vehicles"]] == [f"udpin://0.0.0.0:{base}", f"udpin://0.0.0.0:{base + 1}"]
+    assert all(v["log_bin"].endswith(f"-sys{v['sysid']}.BIN") for v in doc["vehicles"])
+    assert (tmp_path / "logs" / "00000001-sys2.BIN").stat().st_size > 1000
+    assert "vehicle 2: sent" in r.err
+
+
+def test_sim_table_output_tcp_no_logs(run_cli) -> None:
+    port = free_tcp_port()
+    r = run_cli("sim", "--tcp", "--vehicles", "1", "--port-base", port, "--duration-s", "0.3", "--no-logs")
+    assert r.code == 0, r.err
+    assert f"tcpout://127.0.0.1:{port}" in r.out
+
+
+def test_sim_bad_input_is_one_line_exit_1(run_cli, tmp_path) -> None:
+    for args in (
+        ("--world", tmp_path / "w.npz", "--seed", "1"),
+        ("--home", "1,2"),
+        ("--loss-pct", "1,2,3"),
+        ("--outage", "5:1:1"),
+        ("--offset-m", "x,y"),
+    ):
+        r = run_cli("sim", "--no-logs", "--duration-s", "0.1", *args)
+        assert r.code == 1, args
+        assert len(r.err.strip().splitlines()) == 1 and r.err.startswith("lfscan: error:"), r.err
+
+
+def test_sim_port_in_use_is_one_line_exit_1(run_cli) -> None:
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    blocker.bind(("127.0.0.1", 0))
+    blocker.listen(1)
+    port = blocker.getsockname()[1]
+    try:
+        r = run_cli(
+            "sim", "--tcp", "--vehicles", "1", "--port-base", port, "--duration-s", "0.2", "--no-logs"
+        )
+    finally:
+        blocker.close()
+    assert r.code == 1 and "already in use" in r.err and len(r.err.strip().splitlines()) == 1
