@@ -1,0 +1,86 @@
+"""`lfscan eval`: a policy or a baseline over N seeded held-out episodes -> coverage table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lfscan_cli.cli.common import JsonOpt, print_json, print_table, progress
+from lfscan_cli.errors import ConfigError
+
+ROWS = (
+    ("coverage", "coverage_mean", "coverage_ci95"),
+    ("reward", "reward_mean", "reward_ci95"),
+    ("steps", "steps_mean", "steps_ci95"),
+    ("collisions", "collisions_mean", "collisions_ci95"),
+    ("boundary hits", "boundary_hits_mean", "boundary_hits_ci95"),
+    ("depleted rate", "depleted_rate", "depleted_ci95"),
+    ("returned-home rate", "returned_rate", "returned_ci95"),
+)
+
+
+def eval_(
+    policy_dir: Annotated[
+        Path | None, typer.Argument(help="Policy folder (policy.json + policy.safetensors).")
+    ] = None,
+    baseline: Annotated[
+        str | None, typer.Option(help="Evaluate a baseline: random, lawnmower or greedy.")
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", "-c", help="Env config TOML for a baseline (default: built-in)."),
+    ] = None,
+    episodes: Annotated[int, typer.Option(help="Held-out episodes.")] = 100,
+    seed: Annotated[int, typer.Option(help="Evaluation seed (worlds never used in training).")] = 0,
+    world: Annotated[Path | None, typer.Option(help="Fly every episode on this world .npz.")] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Evaluate a policy or a baseline on held-out worlds.
+
+    Evaluation worlds come from the env seeded with 1e9 + SEED; training seeds stay below 1e9, so
+    evaluation never sees a training world. Every policy evaluated with the same --episodes and
+    --seed flies the same worlds, so tables are comparable. A baseline uses the env config of
+    --config, or the defaults.
+
+    \b
+    Examples:
+      lfscan eval policies/default --episodes 100
+      lfscan eval --baseline lawnmower --episodes 100 --json
+      lfscan eval runs/default/policy --world examples/worlds/hills.npz
+    """
+    from lfscan_cli.rl.evaluate import evaluate
+    from lfscan_cli.rl.policy import load_policy, make_baseline
+    from lfscan_cli.rl.run import load_train_config
+
+    if (policy_dir is None) == (baseline is None):
+        raise ConfigError("give a POLICY_DIR or --baseline NAME (one of them)")
+    if policy_dir is not None:
+        if config is not None:
+            raise ConfigError("--config is for baselines; a policy folder carries its own env config")
+        pol = load_policy(policy_dir)
+        env_config = pol.env_config
+    else:
+        env_config = load_train_config(config).env
+        pol = make_baseline(str(baseline), env_config, seed)
+    w = None
+    if world is not None:
+        from lfscan_cli.world import load_world
+
+        w = load_world(world)
+    with progress(f"eval {pol.name}", episodes, "episodes") as update:
+        result = evaluate(pol, env_config, episodes=episodes, seed=seed, world=w, on_progress=update)
+    s = result.summary()
+    if json_out:
+        print_json(s)
+        return
+    rows = []
+    for label, mk, ck in ROWS:
+        lo, hi = s[ck]
+        rows.append((label, s[mk], f"[{lo:.4g}, {hi:.4g}]"))
+    print_table(f"{pol.name}: {episodes} held-out episodes (seed {seed})", ["metric", "mean", "95% CI"], rows)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_)

@@ -1,0 +1,130 @@
+"""`lfscan sweep`: the paper's hyperparameter grid, on local processes or Ray Tune."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lfscan_cli.cli.common import JsonOpt, info, print_json, print_table, progress
+from lfscan_cli.errors import ConfigError
+
+
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--{name} must be comma-separated numbers, got {text!r}") from None
+
+
+def sweep(
+    backend: Annotated[str, typer.Option(help="local (process pool) or ray (Ray Tune).")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster to join (ray backend), e.g. auto.")] = None,
+    gammas: Annotated[str, typer.Option(help="Discount factors, comma-separated.")] = "0.9,0.95,0.99",
+    lrs: Annotated[str, typer.Option(help="Learning rates, comma-separated.")] = "1e-4,5e-4,1e-3",
+    depths: Annotated[str, typer.Option(help="Network depths, comma-separated.")] = "2,3,4",
+    budget_episodes: Annotated[int, typer.Option(help="Training episodes per grid point.")] = 300,
+    eval_episodes: Annotated[int, typer.Option(help="Held-out evaluation episodes per grid point.")] = 100,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Base train config TOML.")] = None,
+    seed: Annotated[int, typer.Option(help="Training and evaluation seed.")] = 0,
+    workers: Annotated[int, typer.Option(help="Grid points at once (processes or Ray CPUs).")] = 2,
+    csv_out: Annotated[
+        Path | None, typer.Option("--csv", help="Also write the table to this CSV file.")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train and evaluate every point of a hyperparameter grid; rank by mean evaluation reward.
+
+    The default grid is the paper's: discount {0.9, 0.95, 0.99} x learning rate {1e-4, 5e-4, 1e-3}
+    x depth {2, 3, 4} (27 points). The best configuration is marked with '*'.
+
+    \b
+    Examples:
+      lfscan sweep --budget-episodes 300 --eval-episodes 100 --csv sweep.csv
+      lfscan sweep --gammas 0.9,0.99 --lrs 1e-4 --depths 2 --budget-episodes 50 --json
+      lfscan sweep --backend ray --address auto
+    """
+    from lfscan_cli.config import load_toml
+    from lfscan_cli.rl.sweep import SweepConfig, run_sweep
+
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"--backend must be local or ray, got {backend!r}")
+    try:
+        depth_list = [int(x) for x in depths.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--depths must be comma-separated integers, got {depths!r}") from None
+    cfg = SweepConfig(
+        gammas=_floats(gammas, "gammas"),
+        lrs=_floats(lrs, "lrs"),
+        depths=depth_list,
+        budget_episodes=budget_episodes,
+        eval_episodes=eval_episodes,
+        seed=seed,
+        backend=backend,  # type: ignore[arg-type]
+        workers=workers,
+        address=address,
+        base=load_toml(config) if config is not None else {},
+    )
+    n = len(cfg.points())
+    with progress("sweep", n, "configs") as update:
+        done = [0]
+
+        def on_result(row) -> None:
+            done[0] += 1
+            update(done[0], status=f"gamma {row['gamma']} lr {row['lr']:g} depth {row['depth']}")
+
+        rows = run_sweep(cfg, on_result=on_result)
+    cols = [
+        "rank",
+        "best",
+        "gamma",
+        "lr",
+        "depth",
+        "reward_mean",
+        "reward_ci95",
+        "coverage_mean",
+        "coverage_ci95",
+        "returned_rate",
+        "train_episodes",
+        "train_s",
+    ]
+    if csv_out is not None:
+        from lfscan_cli.atomic import atomic_write_text
+
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(cols)
+        for r in rows:
+            w.writerow([r[c] if not isinstance(r[c], list) else f"{r[c][0]:.6g};{r[c][1]:.6g}" for c in cols])
+        atomic_write_text(csv_out, buf.getvalue())
+        if not json_out:
+            info(f"wrote {csv_out}")
+    if json_out:
+        print_json({"backend": backend, "points": n, "best": rows[0], "results": rows})
+        return
+    table = []
+    for r in rows:
+        table.append(
+            (
+                f"{r['rank']}{' *' if r['best'] else ''}",
+                r["gamma"],
+                f"{r['lr']:g}",
+                r["depth"],
+                f"{r['reward_mean']:.2f} [{r['reward_ci95'][0]:.2f}, {r['reward_ci95'][1]:.2f}]",
+                f"{r['coverage_mean']:.3f} [{r['coverage_ci95'][0]:.3f}, {r['coverage_ci95'][1]:.3f}]",
+                r["returned_rate"],
+                r["train_s"],
+            )
+        )
+    print_table(
+        f"Sweep ({backend}, {budget_episodes} training episodes, {eval_episodes} eval episodes each)",
+        ["rank", "gamma", "lr", "depth", "reward (95% CI)", "coverage (95% CI)", "returned", "train s"],
+        table,
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sweep")(sweep)

@@ -1,0 +1,97 @@
+"""The learning curve of a training run: episodic reward (raw and smoothed) and coverage."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfscan_cli.errors import ConfigError
+
+FORMATS = (".png", ".svg", ".pdf")
+
+
+def read_metrics(run: Path) -> dict[str, np.ndarray]:
+    """Columns of `run/metrics.csv` (or a metrics.csv given directly) as float arrays."""
+    path = run / "metrics.csv" if run.is_dir() else run
+    if not path.is_file():
+        raise ConfigError(f"{run} has no metrics.csv (is it a training run folder?)")
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ConfigError(f"{path} holds no finished episodes yet")
+    cols: dict[str, np.ndarray] = {}
+    for key in ("episode", "env_steps", "reward", "coverage"):
+        if key not in rows[0]:
+            raise ConfigError(f"{path} lacks the column '{key}'")
+        try:
+            cols[key] = np.array([float(r[key]) for r in rows])
+        except (TypeError, ValueError):
+            raise ConfigError(f"{path}: column '{key}' holds a non-number") from None
+    return cols
+
+
+def smooth(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average over up to `window` points (shorter at the start, same length as x)."""
+    window = max(1, int(window))
+    c = np.cumsum(np.insert(x.astype(np.float64), 0, 0.0))
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[Path]:
+    """Draw one learning curve per run (several runs overlay on one figure when `out` is a file).
+
+    Left axis: episodic reward per episode (faint) and its moving average over `smooth` episodes;
+    right axis: smoothed coverage (fraction of free voxels measured). Returns the files written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    window = int(options.get("smooth") or 50)
+    target = _target(inputs, out)
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
+    ax2 = ax.twinx()
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    handles = []
+    for i, run in enumerate(inputs):
+        m = read_metrics(run)
+        c = colors[i % len(colors)]
+        label = run.name if len(inputs) > 1 else "reward"
+        ax.plot(m["episode"], m["reward"], color=c, alpha=0.18, lw=0.7)
+        (h,) = ax.plot(
+            m["episode"], smooth(m["reward"], window), color=c, lw=2, label=f"{label} ({window}-ep mean)"
+        )
+        (h2,) = ax2.plot(
+            m["episode"], smooth(m["coverage"], window), color=c, lw=1.5, ls="--", label="coverage (smoothed)"
+        )
+        handles += [h, h2]
+    ax.set_xlabel("episode")
+    ax.set_ylabel("episodic reward")
+    ax2.set_ylabel("coverage (fraction of free voxels measured)")
+    ax2.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    title = inputs[0].name if len(inputs) == 1 else f"{len(inputs)} runs"
+    ax.set_title(f"Training: {title}")
+    ax.legend(handles=handles, loc="lower right", fontsize=8)
+    fig.tight_layout()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(target)
+    plt.close(fig)
+    return [target]
+
+
+def _target(inputs: list[Path], out: Path | None) -> Path:
+    if out is None:
+        base = inputs[0] if inputs[0].is_dir() else inputs[0].parent
+        return base / "training.png"
+    if out.suffix.lower() in FORMATS:
+        return out
+    if out.suffix:
+        raise ConfigError(f"unsupported figure format '{out.suffix}' (use {', '.join(FORMATS)})")
+    return out / "training.png"

@@ -1,0 +1,402 @@
+"""PPO (clipped surrogate, GAE, value loss, entropy bonus) on the batched scan environment.
+
+One readable algorithm in the manner of CleanRL's ppo.py: every setting lives in one dataclass with a
+one-line doc, rollout storage is preallocated as (steps, envs, ...) tensors, and `train` runs the
+loop top to bottom: collect `rollout_steps` steps in all environments, compute advantages, then
+`update_epochs` passes of minibatch updates. Invalid actions (moves into terrain or out of the grid)
+are masked out of the policy, so the agent samples only actions the environment would carry out.
+
+Exact resume: a checkpoint is written only between updates (never mid-rollout) and holds the
+network, the optimizer moments, torch's RNG, the environment's arrays and generator, and the
+current observation; continuing from it gives the same numbers as a run that never stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lfscan_cli.env import BatchedScanEnv, EnvConfig
+from lfscan_cli.errors import TrainError
+from lfscan_cli.rl.gae import compute_gae
+from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's best, discount 0.9, lr 1e-4, clip 0.2)."""
+
+    gamma: float = 0.9
+    """Discount factor per env step."""
+    gae_lambda: float = 0.95
+    """GAE lambda: 0 = one-step TD advantages, 1 = Monte Carlo."""
+    lr: float = 1e-4
+    """Adam learning rate."""
+    clip_coef: float = 0.2
+    """PPO ratio clip range (and value clip range when clip_vloss)."""
+    ent_coef: float = 0.01
+    """Weight of the entropy bonus."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    max_grad_norm: float = 0.5
+    """Global gradient norm clip."""
+    rollout_steps: int = 64
+    """Env steps per environment between updates."""
+    update_epochs: int = 4
+    """Passes over each rollout."""
+    minibatches: int = 4
+    """Minibatches per pass (batch = rollout_steps * num_envs)."""
+    norm_adv: bool = True
+    """Normalise advantages per minibatch."""
+    clip_vloss: bool = False
+    """Clip the value update like the policy update (off: returns here are tens of reward units)."""
+    reward_scale: float = 0.1
+    """Rewards are multiplied by this for learning (keeps value errors near 1, so the value loss does
+    not dominate the shared trunk's clipped gradient); metrics report unscaled rewards."""
+    adam_eps: float = 1e-5
+    """Adam epsilon."""
+
+
+@dataclass
+class TrainSettings:
+    """Budget, parallelism and bookkeeping of a training run."""
+
+    episodes: int = 3000
+    """Budget in finished episodes (ignored when env_steps is set)."""
+    env_steps: int | None = None
+    """Budget in env steps summed over all environments (overrides episodes)."""
+    num_envs: int = 32
+    """Environments stepped together in one batch."""
+    seed: int = 0
+    """Seed of the network init, the action sampling and the training worlds."""
+    torch_threads: int = 1
+    """torch intra-op threads (1 is robust on a shared 2-core machine)."""
+    checkpoint_every_s: float = 60.0
+    """Wall seconds between checkpoints (one is always written at the end)."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; stored in the run folder as config.json."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """The scan environment (with its world generator)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO hyperparameters."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Actor-critic architecture."""
+    train: TrainSettings = field(default_factory=TrainSettings)
+    """Budget and bookkeeping."""
+
+
+@dataclass
+class TrainResult:
+    """What a (possibly interrupted) run achieved."""
+
+    model: ActorCritic
+    episodes: int
+    env_steps: int
+    updates: int
+    wall_s: float
+    env_steps_per_s: float
+    final_reward_mean: float
+    final_coverage_mean: float
+    interrupted: bool
+    run_dir: Path | None = None
+
+
+METRIC_COLUMNS = ("episode", "env_steps", "reward", "coverage", "length", "collisions", "returned")
+
+
+@dataclass
+class Progress:
+    """A snapshot handed to the progress callback after each update."""
+
+    episodes: int
+    env_steps: int
+    reward_mean: float
+    coverage_mean: float
+    env_steps_per_s: float
+
+
+def budget_done(settings: TrainSettings, episodes: int, env_steps: int) -> bool:
+    if settings.env_steps is not None:
+        return env_steps >= settings.env_steps
+    return episodes >= settings.episodes
+
+
+def make_model(config: TrainConfig, envs: BatchedScanEnv) -> ActorCritic:
+    spaces = envs.observation_space
+    map_shape = tuple(spaces["map"].shape[1:])
+    vec_dim = int(spaces["vec"].shape[1])
+    return ActorCritic(map_shape, vec_dim, config.network)
+
+
+def _obs_tensors(obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.from_numpy(obs["map"]), torch.from_numpy(obs["vec"])
+
+
+def train(
+    config: TrainConfig,
+    envs: BatchedScanEnv,
+    *,
+    run_dir: Path | None = None,
+    resume: bool = False,
+    on_progress: Callable[[Progress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> TrainResult:
+    """Train an actor-critic with PPO on `envs` until the budget in `config.train` is spent.
+
+    With `run_dir`, per-episode metrics go to `run_dir/metrics.csv` and checkpoints to
+    `run_dir/checkpoint.safetensors` (atomically); `resume=True` continues from that checkpoint.
+    `should_stop` is polled between updates; when it returns True a checkpoint is written and the
+    result comes back with `interrupted=True`.
+    """
+    from lfscan_cli.rl import checkpoint as ckpt
+
+    ts, pc = config.train, config.ppo
+    torch.set_num_threads(max(1, ts.torch_threads))
+    n, t_steps = envs.num_envs, pc.rollout_steps
+    batch = n * t_steps
+    if batch % pc.minibatches:
+        raise TrainError(f"rollout_steps*num_envs ({batch}) must divide into {pc.minibatches} minibatches")
+    mb_size = batch // pc.minibatches
+
+    torch.manual_seed(ts.seed)
+    model = make_model(config, envs)
+    optimizer = torch.optim.Adam(model.parameters(), lr=pc.lr, eps=pc.adam_eps)
+
+    episodes = env_steps = updates = 0
+    recent_reward: deque[float] = deque(maxlen=100)
+    recent_cov: deque[float] = deque(maxlen=100)
+    wall_before = 0.0
+    metrics_path = run_dir / "metrics.csv" if run_dir is not None else None
+    if resume:
+        if run_dir is None:
+            raise TrainError("resume needs a run folder")
+        saved = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT_NAME, model, optimizer, envs)
+        episodes, env_steps, updates = saved["episodes"], saved["env_steps"], saved["updates"]
+        wall_before = saved["wall_s"]
+        recent_reward.extend(saved["recent_reward"])
+        recent_cov.extend(saved["recent_coverage"])
+        obs = saved["obs"]
+        if metrics_path is not None:
+            _truncate_metrics(metrics_path, episodes)
+    else:
+        obs = envs.reset(seed=ts.seed)
+        if metrics_path is not None:
+            metrics_path.parent.mkdir(parents=True, exist_ok=True)
+            metrics_path.write_text(",".join(METRIC_COLUMNS) + "\n")
+
+    map0, vec0 = _obs_tensors(obs)
+    store_map = torch.zeros((t_steps, *map0.shape), dtype=map0.dtype)
+    store_vec = torch.zeros((t_steps, *vec0.shape), dtype=torch.float32)
+    store_mask = torch.zeros((t_steps, n, 9), dtype=torch.bool)
+    store_act = torch.zeros((t_steps, n), dtype=torch.int64)
+    store_logp = torch.zeros((t_steps, n))
+    store_rew = torch.zeros((t_steps, n))
+    store_done = torch.zeros((t_steps, n))
+    store_val = torch.zeros((t_steps, n))
+
+    metrics_file = metrics_path.open("a", newline="") if metrics_path is not None else None
+    writer = csv.writer(metrics_file) if metrics_file is not None else None
+    t0 = time.perf_counter()
+    steps_at_start = env_steps
+    last_ckpt = t0
+    interrupted = False
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - t0
+
+    def save() -> None:
+        if run_dir is None:
+            return
+        if metrics_file is not None:
+            metrics_file.flush()
+        ckpt.save_checkpoint(
+            run_dir / ckpt.CHECKPOINT_NAME,
+            model,
+            optimizer,
+            envs,
+            obs,
+            dict(
+                episodes=episodes,
+                env_steps=env_steps,
+                updates=updates,
+                wall_s=wall(),
+                recent_reward=list(recent_reward),
+                recent_coverage=list(recent_cov),
+            ),
+        )
+
+    try:
+        while not budget_done(ts, episodes, env_steps):
+            if should_stop is not None and should_stop():
+                interrupted = True
+                break
+            # --- rollout -------------------------------------------------------------------
+            for t in range(t_steps):
+                m, v = _obs_tensors(obs)
+                store_map[t].copy_(m)
+                store_vec[t].copy_(v)
+                store_mask[t].copy_(torch.from_numpy(envs.action_masks()))
+                with torch.no_grad():
+                    logits, value = model(store_map[t].float(), store_vec[t])
+                    logp_all = torch.log_softmax(masked_logits(logits, store_mask[t]), dim=-1)
+                    action = torch.multinomial(logp_all.exp(), 1).squeeze(-1)
+                store_act[t] = action
+                store_logp[t] = logp_all.gather(1, action[:, None]).squeeze(-1)
+                store_val[t] = value
+                obs, reward, terminated, truncated = envs.step(action.numpy())
+                store_rew[t].copy_(torch.from_numpy(reward.astype(np.float32) * np.float32(pc.reward_scale)))
+                store_done[t].copy_(torch.from_numpy((terminated | truncated).astype(np.float32)))
+            env_steps += batch
+            stats = envs.pop_episode_stats()
+            k = len(stats["reward"])
+            for i in range(k):
+                episodes += 1
+                recent_reward.append(float(stats["reward"][i]))
+                recent_cov.append(float(stats["coverage"][i]))
+                if writer is not None:
+                    writer.writerow(
+                        [
+                            episodes,
+                            env_steps,
+                            f"{float(stats['reward'][i]):.6g}",
+                            f"{float(stats['coverage'][i]):.6g}",
+                            int(stats["steps"][i]),
+                            int(stats["collisions"][i]),
+                            int(bool(stats["returned_home"][i])),
+                        ]
+                    )
+            # --- advantages ----------------------------------------------------------------
+            with torch.no_grad():
+                m, v = _obs_tensors(obs)
+                _, last_val = model(m.float(), v.float())
+            adv, ret = compute_gae(store_rew, store_val, store_done, last_val, pc.gamma, pc.gae_lambda)
+            # --- update --------------------------------------------------------------------
+            b_map = store_map.reshape(batch, *store_map.shape[2:])
+            b_vec = store_vec.reshape(batch, -1)
+            b_mask = store_mask.reshape(batch, -1)
+            b_act, b_logp = store_act.reshape(-1), store_logp.reshape(-1)
+            b_adv, b_ret, b_val = adv.reshape(-1), ret.reshape(-1), store_val.reshape(-1)
+            for _ in range(pc.update_epochs):
+                perm = torch.randperm(batch)
+                for start in range(0, batch, mb_size):
+                    idx = perm[start : start + mb_size]
+                    loss, _ = ppo_loss(
+                        model,
+                        b_map[idx].float(),
+                        b_vec[idx],
+                        b_mask[idx],
+                        b_act[idx],
+                        b_logp[idx],
+                        b_adv[idx],
+                        b_ret[idx],
+                        b_val[idx],
+                        pc,
+                    )
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), pc.max_grad_norm)
+                    optimizer.step()
+            updates += 1
+            now = time.perf_counter()
+            if on_progress is not None:
+                on_progress(
+                    Progress(
+                        episodes=episodes,
+                        env_steps=env_steps,
+                        reward_mean=_mean(recent_reward),
+                        coverage_mean=_mean(recent_cov),
+                        env_steps_per_s=(env_steps - steps_at_start) / max(now - t0, 1e-9),
+                    )
+                )
+            if run_dir is not None and now - last_ckpt >= ts.checkpoint_every_s:
+                save()
+                last_ckpt = now
+        save()
+    finally:
+        if metrics_file is not None:
+            metrics_file.close()
+    elapsed = time.perf_counter() - t0
+    return TrainResult(
+        model=model,
+        episodes=episodes,
+        env_steps=env_steps,
+        updates=updates,
+        wall_s=wall(),
+        env_steps_per_s=(env_steps - steps_at_start) / max(elapsed, 1e-9),
+        final_reward_mean=_mean(recent_reward),
+        final_coverage_mean=_mean(recent_cov),
+        interrupted=interrupted,
+        run_dir=run_dir,
+    )
+
+
+def ppo_loss(
+    model: ActorCritic,
+    map_obs: torch.Tensor,
+    vec_obs: torch.Tensor,
+    mask: torch.Tensor,
+    actions: torch.Tensor,
+    old_logp: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor,
+    pc: PPOConfig,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The PPO objective on one minibatch: clipped surrogate + vf_coef * value loss - ent_coef * entropy."""
+    logits, values = model(map_obs, vec_obs)
+    logp_all = torch.log_softmax(masked_logits(logits, mask), dim=-1)
+    new_logp = logp_all.gather(1, actions[:, None]).squeeze(-1)
+    # Masked actions have probability ~0, so they add nothing to the entropy.
+    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+    if pc.norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pg = clipped_surrogate(new_logp, old_logp, advantages, pc.clip_coef)
+    vl = value_loss(values, old_values, returns, pc.clip_coef if pc.clip_vloss else None)
+    loss = pg + pc.vf_coef * vl - pc.ent_coef * entropy
+    return loss, {"policy_loss": pg.item(), "value_loss": vl.item(), "entropy": entropy.item()}
+
+
+def clipped_surrogate(
+    new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """The negated PPO-clip objective: mean of -min(r A, clip(r, 1-c, 1+c) A), r = pi/pi_old."""
+    ratio = (new_logp - old_logp).exp()
+    return torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip, 1 + clip)).mean()
+
+
+def value_loss(
+    values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, clip: float | None
+) -> torch.Tensor:
+    """0.5 * squared error to the returns; with `clip`, the pessimistic max of clipped/unclipped."""
+    unclipped = (values - returns) ** 2
+    if clip is None:
+        return 0.5 * unclipped.mean()
+    clipped = (old_values + (values - old_values).clamp(-clip, clip) - returns) ** 2
+    return 0.5 * torch.max(unclipped, clipped).mean()
+
+
+def _mean(xs: Any) -> float:
+    return float(np.mean(list(xs))) if len(xs) else float("nan")
+
+
+def _truncate_metrics(path: Path, episodes: int) -> None:
+    """Drop metric rows written after the checkpoint, so a resumed run appends where it stopped."""
+    if not path.exists():
+        raise TrainError(f"{path} is missing; cannot resume this run")
+    lines = path.read_text().splitlines(keepends=True)
+    buf = io.StringIO()
+    buf.writelines(lines[: episodes + 1])
+    path.write_text(buf.getvalue())

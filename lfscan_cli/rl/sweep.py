@@ -1,0 +1,192 @@
+"""The paper's hyperparameter sweep: train every grid point for a budget, evaluate it, rank by reward.
+
+Backends: `local` runs the grid points in a process pool on this machine; `ray` hands them to Ray
+Tune (a local Ray started for the sweep, or an existing cluster via `address`). Each grid point
+trains with the same seed and is evaluated on the same held-out worlds, so rows differ only by
+their hyperparameters.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from lfscan_cli.errors import ConfigError
+
+PAPER_GRID = {"gamma": (0.9, 0.95, 0.99), "lr": (1e-4, 5e-4, 1e-3), "depth": (2, 3, 4)}
+
+
+@dataclass
+class SweepConfig:
+    """A grid, its budget and where it runs."""
+
+    gammas: Sequence[float] = PAPER_GRID["gamma"]
+    """Discount factors to try."""
+    lrs: Sequence[float] = PAPER_GRID["lr"]
+    """Learning rates to try."""
+    depths: Sequence[int] = PAPER_GRID["depth"]
+    """Network depths (hidden layers after the encoder) to try."""
+    budget_episodes: int = 300
+    """Training budget per grid point, episodes."""
+    eval_episodes: int = 100
+    """Held-out evaluation episodes per grid point."""
+    seed: int = 0
+    """Training seed (the same for every grid point) and evaluation seed."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the grid points run."""
+    workers: int = 2
+    """Grid points trained at once (process-pool size, or CPUs of a local Ray)."""
+    address: str | None = None
+    """Ray cluster to join (e.g. ray://head:10001 or auto); None starts a local Ray."""
+    base: dict[str, Any] = field(default_factory=dict)
+    """The train config tables every grid point starts from (as from a TOML file)."""
+
+    def points(self) -> list[dict[str, Any]]:
+        return [
+            {"gamma": float(g), "lr": float(lr), "depth": int(d)}
+            for g, lr, d in itertools.product(self.gammas, self.lrs, self.depths)
+        ]
+
+
+def run_point(
+    base: dict[str, Any], point: dict[str, Any], budget_episodes: int, eval_episodes: int, seed: int
+) -> dict[str, Any]:
+    """Train one grid point (no run folder) and evaluate it; returns one result row."""
+    from lfscan_cli.env import BatchedScanEnv
+    from lfscan_cli.rl.evaluate import evaluate
+    from lfscan_cli.rl.policy import LearnedPolicy
+    from lfscan_cli.rl.ppo import train
+    from lfscan_cli.rl.run import train_config_from_dict, with_overrides
+
+    cfg = with_overrides(train_config_from_dict(base), episodes=budget_episodes, seed=seed, **point)
+    t0 = time.perf_counter()
+    envs = BatchedScanEnv(cfg.env, cfg.train.num_envs, cfg.train.seed)
+    result = train(cfg, envs)
+    train_s = time.perf_counter() - t0
+    pol = LearnedPolicy(result.model, cfg.env, cfg.network)
+    s = evaluate(pol, cfg.env, episodes=eval_episodes, seed=seed).summary()
+    return {
+        **point,
+        "train_episodes": result.episodes,
+        "train_s": round(train_s, 2),
+        "eval_episodes": eval_episodes,
+        "reward_mean": s["reward_mean"],
+        "reward_ci95": s["reward_ci95"],
+        "coverage_mean": s["coverage_mean"],
+        "coverage_ci95": s["coverage_ci95"],
+        "returned_rate": s["returned_rate"],
+    }
+
+
+def run_sweep(
+    config: SweepConfig, on_result: Callable[[dict[str, Any]], None] | None = None
+) -> list[dict[str, Any]]:
+    """All grid points, sorted by mean evaluation reward (best first, marked `best`)."""
+    pts = config.points()
+    if not pts:
+        raise ConfigError("the sweep grid is empty")
+    if config.budget_episodes < 1 or config.eval_episodes < 1:
+        raise ConfigError("--budget-episodes and --eval-episodes must be at least 1")
+    if config.backend == "local":
+        rows = _run_local(config, pts, on_result)
+    elif config.backend == "ray":
+        rows = _run_ray(config, pts, on_result)
+    else:
+        raise ConfigError(f"unknown sweep backend {config.backend!r} (local or ray)")
+    rows.sort(key=lambda r: r["reward_mean"], reverse=True)
+    for i, r in enumerate(rows):
+        r["rank"] = i + 1
+        r["best"] = i == 0
+    return rows
+
+
+def _run_local(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[dict[str, Any]]:
+    import multiprocessing as mp
+
+    args = (config.budget_episodes, config.eval_episodes, config.seed)
+    rows: list[dict[str, Any]] = []
+    if config.workers <= 1:
+        for p in pts:
+            rows.append(run_point(config.base, p, *args))
+            if on_result:
+                on_result(rows[-1])
+        return rows
+    # spawn: a forked child would inherit torch's thread pool state from the parent.
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx) as pool:
+        futs = [pool.submit(run_point, config.base, p, *args) for p in pts]
+        for f in as_completed(futs):
+            rows.append(f.result())
+            if on_result:
+                on_result(rows[-1])
+    return rows
+
+
+def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[dict[str, Any]]:
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise ConfigError("the ray backend needs Ray Tune: pip install 'lfscan_cli[ray]'") from None
+
+    base, budget, n_eval, seed = config.base, config.budget_episodes, config.eval_episodes, config.seed
+
+    def trainable(params: dict[str, Any]) -> dict[str, Any]:
+        row = run_point(base, dict(params), budget, n_eval, seed)
+        # Tune wants scalar metrics; the intervals travel as their ends.
+        return {
+            **{k: v for k, v in row.items() if not isinstance(v, list)},
+            "reward_ci95_lo": row["reward_ci95"][0],
+            "reward_ci95_hi": row["reward_ci95"][1],
+            "coverage_ci95_lo": row["coverage_ci95"][0],
+            "coverage_ci95_hi": row["coverage_ci95"][1],
+        }
+
+    started = False
+    if not ray.is_initialized():
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        if config.address:
+            ray.init(address=config.address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=max(1, config.workers), include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        space = {
+            "gamma": tune.grid_search(sorted({p["gamma"] for p in pts})),
+            "lr": tune.grid_search(sorted({p["lr"] for p in pts})),
+            "depth": tune.grid_search(sorted({p["depth"] for p in pts})),
+        }
+        storage = tempfile.mkdtemp(prefix="lfscan-sweep-")
+        tuner = tune.Tuner(
+            tune.with_resources(trainable, {"cpu": 1}),
+            param_space=space,
+            tune_config=tune.TuneConfig(metric="reward_mean", mode="max"),
+            run_config=tune.RunConfig(storage_path=storage, name="sweep", verbose=0),
+        )
+        grid = tuner.fit()
+        rows = []
+        for res in grid:
+            if res.error is not None:
+                raise ConfigError(f"a sweep trial failed: {str(res.error).splitlines()[0]}")
+            m = res.metrics
+            row = {k: m[k] for k in ("gamma", "lr", "depth", "train_episodes", "train_s", "eval_episodes")}
+            row.update(
+                reward_mean=m["reward_mean"],
+                reward_ci95=[m["reward_ci95_lo"], m["reward_ci95_hi"]],
+                coverage_mean=m["coverage_mean"],
+                coverage_ci95=[m["coverage_ci95_lo"], m["coverage_ci95_hi"]],
+                returned_rate=m["returned_rate"],
+            )
+            rows.append(row)
+            if on_result:
+                on_result(row)
+        return rows
+    finally:
+        if started:
+            ray.shutdown()
