@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from lfscan_cli.analysis.intervals import quantile
 from lfscan_cli.analysis.spline import NaturalCubicSpline
 from lfscan_cli.errors import AnalysisError, ConfigError
 
@@ -180,8 +181,8 @@ def _clean(t: np.ndarray, v: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarr
     order = np.argsort(t, kind="stable")
     t, v = t[order], v[order]
     # Equal stamps (bursty arrival) would break the spline: average them into one sample.
-    ut, inv = np.unique(t, return_inverse=True)
-    if ut.size != t.size:
+    if t.size and (np.diff(t) == 0).any():
+        ut, inv = np.unique(t, return_inverse=True)
         v = np.bincount(inv, weights=v) / np.bincount(inv)
         t = ut
     if t.size < 4:
@@ -303,13 +304,13 @@ def estimate_latency(
         mae = S_num.sum(axis=0) / den
     if not np.isfinite(mae).any():
         raise AnalysisError("no shift of the sweep has samples of both vehicles to compare")
-    j = int(np.nanargmin(mae))
+    j = int(np.argmin(np.where(np.isfinite(mae), mae, np.inf)))
     lat_grid = float(shifts[j])
     lat = lat_grid + (_parabola(mae, j) * step if cfg.refine else 0.0)
     mae_min = float(mae[j])
     j0 = int(np.argmin(np.abs(shifts)))
     finite = mae[np.isfinite(mae)]
-    median = float(np.median(finite))
+    median = quantile(finite, 0.5)
     depth = 1.0 - mae_min / median if median > 0 else 0.0
     lw = L[wl]
     mad = float(np.mean(np.abs(lw - lw.mean()))) if lw.size else 0.0
@@ -377,8 +378,7 @@ def _bootstrap(
         with np.errstate(invalid="ignore", divide="ignore"):
             off = np.where((d > 0) & np.isfinite(d), 0.5 * (a - c) / d, 0.0)
         est[rows] += np.clip(off, -0.5, 0.5) * step
-    lo, hi = np.percentile(est, [2.5, 97.5])
-    return float(lo), float(hi)
+    return quantile(est, 0.025), quantile(est, 0.975)
 
 
 def latency_from_logs(

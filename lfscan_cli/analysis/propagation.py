@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from lfscan_cli.analysis.intervals import quantile
 from lfscan_cli.analysis.series import VehicleSeries
 from lfscan_cli.errors import LogFormatError
 
@@ -80,9 +81,9 @@ def _stats(x: np.ndarray) -> dict[str, float]:
         nan = float("nan")
         return {"median_s": nan, "mean_s": nan, "p95_s": nan, "n": 0}
     return {
-        "median_s": float(np.median(x)),
+        "median_s": quantile(x, 0.5),
         "mean_s": float(np.mean(x)),
-        "p95_s": float(np.percentile(x, 95)),
+        "p95_s": quantile(x, 0.95),
         "n": int(x.size),
     }
 

@@ -49,23 +49,40 @@ class NaturalCubicSpline:
 
 
 def _solve_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Thomas algorithm for a diagonally dominant tridiagonal system (lower/upper of length n-1)."""
+    """Tridiagonal solve by cyclic reduction: O(log n) vectorised passes instead of a Python loop.
+
+    `lower`/`upper` have length n-1 (sub- and super-diagonal). Stable for the diagonally dominant
+    systems of spline fitting.
+    """
     n = diag.size
+    a = np.zeros(n)
+    c = np.zeros(n)
+    a[1:] = lower
+    c[:-1] = upper
+    return _cr(a, diag.astype(np.float64), c, rhs.astype(np.float64))
+
+
+def _cr(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    n = b.size
     if n == 1:
-        return rhs / diag
-    lo, up = lower.tolist(), upper.tolist()
-    c = [0.0] * (n - 1)
-    d = [0.0] * n
-    dg, r = diag.tolist(), rhs.tolist()
-    c[0] = up[0] / dg[0]
-    d[0] = r[0] / dg[0]
-    for k in range(1, n):
-        den = dg[k] - lo[k - 1] * c[k - 1]
-        if k < n - 1:
-            c[k] = up[k] / den
-        d[k] = (r[k] - lo[k - 1] * d[k - 1]) / den
-    out = [0.0] * n
-    out[-1] = d[-1]
-    for k in range(n - 2, -1, -1):
-        out[k] = d[k] - c[k] * out[k + 1]
-    return np.asarray(out)
+        return d / b
+    if n == 2:
+        det = b[0] * b[1] - c[0] * a[1]
+        return np.array([(d[0] * b[1] - c[0] * d[1]) / det, (b[0] * d[1] - a[1] * d[0]) / det])
+    # Eliminate the even unknowns from the odd equations; solve the half-size system; back-substitute.
+    i = np.arange(1, n, 2)
+    has_next = i + 1 < n
+    nxt = np.minimum(i + 1, n - 1)
+    alpha = -a[i] / b[i - 1]
+    gamma = np.where(has_next, -c[i] / b[nxt], 0.0)
+    a2 = alpha * a[i - 1]
+    b2 = b[i] + alpha * c[i - 1] + gamma * np.where(has_next, a[nxt], 0.0)
+    c2 = gamma * np.where(has_next, c[nxt], 0.0)
+    d2 = d[i] + alpha * d[i - 1] + gamma * np.where(has_next, d[nxt], 0.0)
+    x = np.empty(n)
+    x[i] = _cr(a2, b2, c2, d2)
+    e = np.arange(0, n, 2)
+    left = np.where(e > 0, x[np.maximum(e - 1, 0)], 0.0)
+    right = np.where(e + 1 < n, x[np.minimum(e + 1, n - 1)], 0.0)
+    x[e] = (d[e] - a[e] * left - c[e] * right) / b[e]
+    return x

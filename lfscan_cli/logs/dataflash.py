@@ -388,7 +388,10 @@ def _unix_offset(gps: dict[str, np.ndarray] | None) -> tuple[float | None, str]:
     if not ok.any():
         return None, "boot"
     unix = gps_to_unix_s(gps["GWk"][ok], gps["GMS"][ok])
-    return float(np.median(unix - gps["time_boot_s"][ok])), "gps"
+    off = np.sort(unix - gps["time_boot_s"][ok])
+    # middle element(s) by hand: np.median imports numpy.ma, a noticeable share of a CLI run
+    mid = off.size // 2
+    return float(off[mid] if off.size % 2 else 0.5 * (off[mid - 1] + off[mid])), "gps"
 
 
 def is_dataflash(path: str | Path) -> bool:

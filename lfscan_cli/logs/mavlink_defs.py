@@ -110,6 +110,14 @@ def _x25_table() -> np.ndarray:
 X25_TABLE = _x25_table()
 
 
+@cache
+def _x25_table16() -> np.ndarray:
+    """Two bytes per lookup: crc' = T16[crc ^ (b0 | b1 << 8)] (the 16-bit state absorbs both bytes)."""
+    x = np.arange(65536, dtype=np.uint32)
+    lo = X25_TABLE[x & 0xFF].astype(np.uint32)
+    return ((lo >> 8) ^ X25_TABLE[((x >> 8) ^ lo) & 0xFF]).astype(np.uint16)
+
+
 def x25_crc(data: bytes, crc: int = 0xFFFF) -> int:
     """X.25 / MCRF4XX checksum as MAVLink uses it (plain Python, for single frames)."""
     tab = X25_TABLE

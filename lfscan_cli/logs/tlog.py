@@ -23,9 +23,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from lfscan_cli.errors import LogError, LogFormatError
-from lfscan_cli.logs.mavlink_defs import X25_TABLE, crc_extra_table, ids_by_name, message_defs, x25_crc
+from lfscan_cli.logs.mavlink_defs import (
+    X25_TABLE,
+    _x25_table16,
+    crc_extra_table,
+    ids_by_name,
+    message_defs,
+    x25_crc,
+)
 
 # Stamps outside 2001..2100 are not UNIX microseconds; used only to judge resynchronisation points.
 _TS_MIN_US = 978_307_200_000_000
@@ -88,11 +96,22 @@ class TlogData:
 
 def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
     """(len(pos), width) bytes starting at each pos; positions past the end read as 0."""
-    idx = pos[:, None] + np.arange(width)[None, :]
-    ok = idx < buf.size
-    out = buf[np.minimum(idx, buf.size - 1)]
-    out[~ok] = 0
-    return out
+    pos = np.asarray(pos, dtype=np.int64)
+    if pos.size == 0:
+        return np.zeros((0, width), dtype=np.uint8)
+    if int(pos.max()) + width > buf.size:
+        # Rare (a short record at the very end): pad a copy instead of masking every gather.
+        buf = np.concatenate([buf, np.zeros(width, dtype=np.uint8)])
+    # Row gather from a strided window view: one contiguous copy per record, not one per byte.
+    return sliding_window_view(buf, width)[pos]
+
+
+def _distinct(a: np.ndarray) -> np.ndarray:
+    """Sorted distinct values (np.unique without return_* imports numpy.ma: ~90 ms at CLI start)."""
+    if a.size == 0:
+        return a
+    s = np.sort(a)
+    return s[np.concatenate(([True], s[1:] != s[:-1]))]
 
 
 def _stamps(buf: np.ndarray, magic_pos: np.ndarray) -> np.ndarray:
@@ -108,27 +127,76 @@ def _crc_ok(
     if n == 0:
         return np.zeros(0, dtype=bool)
     span = (hdr - 1 + plen).astype(np.int64)  # bytes covered before CRC_EXTRA
-    order = np.argsort(-span, kind="stable")
-    s_start = start[order] + 1
-    s_span = span[order]
+    tab, tab16 = X25_TABLE, _x25_table16()
     crc = np.full(n, 0xFFFF, dtype=np.uint16)
-    tab = X25_TABLE
-    # Sorted by span descending, the frames still active at step k (span > k) are a prefix.
-    max_span = int(s_span.max())
-    active = np.searchsorted(-s_span, -np.arange(max_span), side="left").tolist()
-    for k in range(max_span):
-        m = active[k]
-        c = crc[:m]
-        b = buf[s_start[:m] + k]
-        crc[:m] = (c >> 8) ^ tab[(c ^ b) & 0xFF]
-    e = extra[order].astype(np.uint16)
+    # An odd span: take its first byte alone, so every frame has whole 16-bit words left.
+    odd = (span & 1).astype(np.int64)
+    first = start + 1
+    oi = np.flatnonzero(odd)
+    crc[oi] = (crc[oi] >> 8) ^ tab[(crc[oi] ^ buf[first[oi]]) & 0xFF]
+    words = (span - odd) // 2
+    # Sorted by word count descending, the frames still active at word k are a prefix.
+    # words < 2**15: a stable sort of int16 keys is a radix sort, much faster than on int64.
+    order = np.argsort((-words).astype(np.int16), kind="stable")
+    max_words = int(words.max())
+    crc_s = crc[order]
+    if max_words:
+        w_sorted = words[order]
+        rows = _gather(buf, first[order] + odd[order], 2 * max_words)
+        # column k = the k-th 16-bit word of every frame, contiguous for the loop below
+        cols = np.ascontiguousarray(rows.view("<u2").T)
+        active = np.searchsorted(-w_sorted, -np.arange(max_words), side="left").tolist()
+        for k in range(max_words):
+            m = active[k]
+            crc_s[:m] = tab16[crc_s[:m] ^ cols[k, :m]]
+    crc = np.empty_like(crc_s)
+    crc[order] = crc_s
+    e = extra.astype(np.uint16)
     crc = (crc >> 8) ^ tab[(crc ^ e) & 0xFF]
-    pos = s_start + s_span
+    pos = start + 1 + span
     got = buf[pos].astype(np.uint16) | (buf[np.minimum(pos + 1, buf.size - 1)].astype(np.uint16) << 8)
-    ok_sorted = got == crc
-    ok = np.empty(n, dtype=bool)
-    ok[order] = ok_sorted
-    return ok
+    return got == crc
+
+
+class ChainJumps:
+    """Pointer-doubling tables over a 'next record' array, to list a record chain in a few numpy steps.
+
+    `nxt[i]` is the candidate that record i chains to when `link[i]`; walking it in Python costs about
+    as much as all the rest of the scan, doubling costs O(log n) vectorised gathers.
+    """
+
+    MAX_LEVEL = 12  # blocks of 4096 records: bounded memory on huge logs
+
+    def __init__(self, nxt: np.ndarray, link: np.ndarray) -> None:
+        n = int(nxt.size)
+        dt = np.int32 if n < 2**31 - 1 else np.int64
+        j = np.where(link, nxt, n).astype(dt)
+        self.sentinel = n
+        self.tables = [np.append(j, np.array([n], dtype=dt))]
+
+    def _table(self, k: int) -> np.ndarray:
+        while len(self.tables) <= k:
+            t = self.tables[-1]
+            self.tables.append(t[t])
+        return self.tables[k]
+
+    def path(self, start: int) -> np.ndarray:
+        """`start` and the records after it while links hold; the last one is the first without a link."""
+        parts = [np.array([start], dtype=self.tables[0].dtype)]
+        block = parts[0]
+        k = 0
+        while True:
+            q = self._table(k)[block]
+            stop = q == self.sentinel
+            if stop.any():
+                parts.append(q[: int(np.argmax(stop))])
+                return np.concatenate(parts).astype(np.int64)
+            parts.append(q)
+            if k < self.MAX_LEVEL:
+                block = np.concatenate(parts) if k < self.MAX_LEVEL else q
+                k += 1
+            else:
+                block = q
 
 
 class _Scanner:
@@ -154,13 +222,11 @@ class _Scanner:
         self.link = (j < cand.size) & (cand[jc] == nxt) if cand.size else np.zeros(0, bool)
         self.nxt = jc
         self.at_eof = end == n
-        self.ts = _stamps(buf, cand) if cand.size else np.zeros(0, np.int64)
-        self.ts_ok = (self.ts >= _TS_MIN_US) & (self.ts <= _TS_MAX_US)
         extra, known = crc_extra_table()
         self._extra, self._known = extra, known
-        self.msgid, self.sysid, self.compid, self.hdr = self._header_fields(cand, v2)
 
-    def _header_fields(self, s: np.ndarray, v2: np.ndarray):
+    def header_fields(self, s: np.ndarray, v2: np.ndarray):
+        """(msgid, sysid, compid, header length) of the frames whose magic is at positions s."""
         buf, n = self.buf, self.buf.size
 
         def at(off: int) -> np.ndarray:
@@ -180,7 +246,8 @@ class _Scanner:
 
     def _good_start(self, i: int) -> bool:
         """A resynchronisation point: plausible stamp, chains on twice (or ends the file), good CRC."""
-        if not self.ts_ok[i]:
+        s = int(self.cand[i])
+        if not _TS_MIN_US <= int.from_bytes(self.buf[s - 8 : s].tobytes(), "big") <= _TS_MAX_US:
             return False
         if not self.at_eof[i]:
             if not self.link[i]:
@@ -188,12 +255,13 @@ class _Scanner:
             k = self.nxt[i]
             if not (self.at_eof[k] or self.link[k]):
                 return False
-        mid = int(self.msgid[i])
+        b = self.buf
+        mid = (int(b[s + 7]) | int(b[s + 8]) << 8 | int(b[s + 9]) << 16) if self.v2[i] else int(b[s + 5])
+        hdr = 10 if self.v2[i] else 6
         extra, known = self.extra_of(np.array([mid]))
         if not known[0]:
             return bool(self.link[i])  # unknown id: trust the chain alone
-        s = int(self.cand[i])
-        stop = s + int(self.hdr[i]) + int(self.plen[i])
+        stop = s + hdr + int(self.plen[i])
         crc = x25_crc(bytes(self.buf[s + 1 : stop]))
         crc = (crc >> 8) ^ int(X25_TABLE[(crc ^ int(extra[0])) & 0xFF])
         got = int(self.buf[stop]) | (int(self.buf[stop + 1]) << 8)
@@ -212,29 +280,27 @@ class _Scanner:
         """Indices (into the candidate arrays) of the chained records, and the resync count."""
         if self.cand.size == 0:
             return np.zeros(0, dtype=np.int64), 0
-        link = self.link.tolist()
-        nxt = self.nxt.tolist()
-        end = self.end.tolist()
-        chain: list[int] = []
+        jumps = ChainJumps(self.nxt, self.link)
+        parts: list[np.ndarray] = []
         resyncs = 0
         i = 0 if self._good_start(0) else self._resync(0, 8)
         if i is not None and int(self.cand[i]) != 8:
             resyncs += 1
         while i is not None:
-            chain.append(i)
-            if link[i]:
-                i = nxt[i]
-                continue
-            if self.at_eof[i]:
+            path = jumps.path(i)
+            parts.append(path)
+            last = int(path[-1])
+            if self.at_eof[last]:
                 break
-            # Record i leads nowhere: either it or what follows is damaged. Search from just after its
-            # magic; if the next good record starts inside it, record i itself was bogus.
-            j = self._resync(i + 1, int(self.cand[i]) + 1)
+            # Record `last` leads nowhere: either it or what follows is damaged. Search from just after
+            # its magic; if the next good record starts inside it, record `last` itself was bogus.
+            j = self._resync(last + 1, int(self.cand[last]) + 1)
             if j is not None:
                 resyncs += 1
-                if int(self.cand[j]) - 8 < end[i]:
-                    chain.pop()
+                if int(self.cand[j]) - 8 < int(self.end[last]):
+                    parts[-1] = path[:-1]
             i = j
+        chain = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         return np.asarray(chain, dtype=np.int64), resyncs
 
 
@@ -287,8 +353,7 @@ def read_tlog(
     start = sc.cand[chain]
     v2 = sc.v2[chain]
     plen = sc.plen[chain]
-    msgid = sc.msgid[chain]
-    hdr = sc.hdr[chain]
+    msgid, sysid, compid, hdr = sc.header_fields(start, v2)
     extra, known = sc.extra_of(msgid)
     ok = np.ones(chain.size, dtype=bool)
     ok[known] = _crc_ok(buf, start[known], hdr[known], plen[known], extra[known])
@@ -305,10 +370,10 @@ def read_tlog(
     stats.damaged_bytes = int(buf.size - (sc.flen[chain][good] + 8).sum()) - stats.truncated_tail_bytes
 
     g_start = start[good]
-    g_ts = sc.ts[chain][good]
+    g_ts = _stamps(buf, g_start)
     g_msgid = msgid[good]
-    g_sys = sc.sysid[chain][good]
-    g_comp = sc.compid[chain][good]
+    g_sys = sysid[good]
+    g_comp = compid[good]
     g_plen = plen[good]
     g_hdr = hdr[good]
     t_s = g_ts.astype(np.float64) * 1e-6
@@ -316,16 +381,20 @@ def read_tlog(
     stats.time_jumps = int(((dts < 0) | (dts > time_jump_s)).sum())
 
     key = (g_sys << 24) | g_msgid
-    uniq, first_idx, inv = np.unique(key, return_index=True, return_inverse=True)
+    uniq = _distinct(key)
+    inv = np.searchsorted(uniq, key)
     cnt = np.bincount(inv, minlength=uniq.size)
-    last_idx = key.size - 1 - np.unique(key[::-1], return_index=True)[1]
+    t_lo = np.full(uniq.size, np.inf)
+    t_hi = np.full(uniq.size, -np.inf)
+    np.minimum.at(t_lo, inv, t_s)
+    np.maximum.at(t_hi, inv, t_s)
     counts: dict[tuple[int, str], int] = {}
     first_last: dict[tuple[int, str], tuple[float, float]] = {}
-    for k, c, fi, la in zip(uniq.tolist(), cnt.tolist(), first_idx.tolist(), last_idx.tolist(), strict=True):
+    for k, c, lo, hi in zip(uniq.tolist(), cnt.tolist(), t_lo.tolist(), t_hi.tolist(), strict=True):
         sid, mid = k >> 24, k & 0xFFFFFF
         name = defs[mid].name if mid in defs else f"MSGID_{mid}"
         counts[(sid, name)] = c
-        first_last[(sid, name)] = (float(t_s[fi]), float(t_s[la]))
+        first_last[(sid, name)] = (lo, hi)
 
     series: dict[tuple[int, str], dict[str, np.ndarray]] = {}
     units: dict[str, dict[str, str]] = {}
@@ -341,10 +410,14 @@ def read_tlog(
         pay = _gather(buf, g_start[rows] + g_hdr[rows], d.wire_len)
         # Zero-truncated MAVLink 2 payloads (and v1 frames without extensions) end early: pad with 0.
         short = np.minimum(g_plen[rows], d.wire_len)
-        pay[np.arange(d.wire_len)[None, :] >= short[:, None]] = 0
+        cut = np.flatnonzero(short < d.wire_len)
+        if cut.size:
+            pay[cut[:, None], np.arange(d.wire_len)[None, :]] *= (
+                np.arange(d.wire_len)[None, :] < short[cut, None]
+            )
         rec = np.ascontiguousarray(pay).view(d.dtype).reshape(-1)
         sys_rows = g_sys[rows]
-        for sid in np.unique(sys_rows).tolist():
+        for sid in _distinct(sys_rows).tolist():
             m = sys_rows == sid
             r = rec[m]
             cols: dict[str, np.ndarray] = {"time_unix_s": t_s[rows][m], "compid": g_comp[rows][m]}
