@@ -36,6 +36,10 @@ COMMAND_MODULES = [
     "lfscan_cli.cli.latency_cmd",
     "lfscan_cli.cli.sim_cmd",
     "lfscan_cli.cli.world_cmd",
+    "lfscan_cli.cli.train_cmd",
+    "lfscan_cli.cli.eval_cmd",
+    "lfscan_cli.cli.sweep_cmd",
+    "lfscan_cli.cli.fly_cmd",
 ]
 
 

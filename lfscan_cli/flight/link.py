@@ -253,6 +253,11 @@ class LinkHub:
         got = f" (heard system ids {sorted(seen)})" if seen else " (nothing received)"
         raise LinkError(f"{name}: no heartbeat from {what} on {url} within {timeout_s:g} s{got}")
 
+    @property
+    def links(self) -> list[VehicleLink]:
+        """The links opened so far, in connection order."""
+        return list(self._links)
+
     def close(self) -> None:
         """Unsubscribe, destroy MAVSDK, stop the relays. Idempotent."""
         if self._closed:

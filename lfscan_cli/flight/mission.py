@@ -144,8 +144,15 @@ def choose_launch(
                     cands.append((n, e, u, b))
     if not cands:
         raise SafetyError("the world has no launch spot where both vehicles can take off in formation")
+    # Prefer launch columns away from the edges and at similar ground height (not one on a roof).
+    dn_t = {b: tuple(int(x) for x in formation_offset_vox(b, spacing_vox)) for b in range(8)}
+
+    def level(c: tuple[int, int, int, int]) -> bool:
+        dn, de = dn_t[c[3]]
+        return abs(int(top[c[0], c[1]]) - int(top[c[0] + dn, c[1] + de])) <= 1
+
     inner = [c for c in cands if 2 <= c[0] < nx - 2 and 2 <= c[1] < ny - 2]
-    pool = inner or cands
+    pool = [c for c in inner if level(c)] or inner or cands
     n, e, u, b = pool[int(np.random.default_rng(seed).integers(len(pool)))]
     dn, de = (int(x) for x in formation_offset_vox(b, spacing_vox))
     return LaunchPlan(np.array([n, e, u], dtype=np.int64), b, np.array([n + dn, e + de, u], dtype=np.int64))

@@ -1,0 +1,286 @@
+"""One-off pair operations on flying vehicles: orbit the follower around the leader, RTL both.
+
+Both connect through the same recording relays and MAVSDK link as a mission and write a small run
+folder (flight.tlog, events.jsonl, summary.json) so what was sent can be checked afterwards.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfscan_cli.atomic import atomic_write_json
+from lfscan_cli.errors import FlightError, LfscanError, SafetyError
+from lfscan_cli.flight.link import DEFAULT_STREAM_HZ, LinkHub, VehicleLink, WaitCancelled
+from lfscan_cli.flight.runlog import EventLog, TlogWriter
+from lfscan_cli.flight.safety import SafetyConfig, Shield
+from lfscan_cli.world import World
+
+
+def _connect_pair(
+    hub: LinkHub,
+    leader_url: str,
+    follower_url: str,
+    leader_sysid: int | None,
+    follower_sysid: int | None,
+    timeout_s: float,
+) -> tuple[VehicleLink, VehicleLink]:
+    leader = hub.connect(leader_url, name="leader", sysid=leader_sysid, timeout_s=timeout_s)
+    follower = hub.connect(follower_url, name="follower", sysid=follower_sysid, timeout_s=timeout_s)
+    if leader.sysid == follower.sysid:
+        raise FlightError(f"leader and follower both report system id {leader.sysid}")
+    return leader, follower
+
+
+def _open(run_dir: Path) -> tuple[TlogWriter, EventLog]:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if (run_dir / "flight.tlog").exists():
+        raise FlightError(f"{run_dir} already holds a flight log; choose another --out")
+    return TlogWriter(run_dir / "flight.tlog"), EventLog(run_dir / "events.jsonl")
+
+
+def _local_shield(center_lla: tuple[float, float, float], radius_m: float, alt_m: float) -> Shield:
+    """A shield over an empty box around the leader (no world given): keeps the arc near the pair.
+
+    The box spans the orbit radius + 10 m horizontally and +-5 m around the orbit altitude; there is
+    no terrain in it, so only the geometry is checked.
+    """
+    import pymap3d
+
+    half = radius_m + 10.0
+    lat, lon, _ = pymap3d.ned2geodetic(-half, -half, 0.0, center_lla[0], center_lla[1], alt_m - 5.0)
+    size = int(math.ceil(2 * half))
+    world = World(
+        occupied=np.zeros((size, size, 10), dtype=bool),
+        voxel_m=1.0,
+        origin_lla=(float(lat), float(lon), alt_m - 5.0),
+    )
+    return Shield(world, SafetyConfig(geofence_margin_m=1.0, min_up_m=1.0, max_up_m=9.0))
+
+
+def orbit(
+    leader_url: str,
+    follower_url: str,
+    *,
+    direction: int,
+    steps: int,
+    run_dir: Path,
+    world: World | None = None,
+    safety: SafetyConfig | None = None,
+    leader_sysid: int | None = None,
+    follower_sysid: int | None = None,
+    connect_timeout_s: float = 15.0,
+    step_timeout_s: float = 60.0,
+    rate_hz: float = 10.0,
+    tolerance_m: float = 1.0,
+    stop: threading.Event | None = None,
+) -> dict[str, Any]:
+    """Fly the follower `steps` x 45 degrees around the hovering leader (+1 clockwise, -1 counter-clockwise).
+
+    The arc keeps the follower's current distance and altitude. With `world`, every arc target and
+    the path to it are checked on the world (occupied voxels, mission volume); without, only against
+    a box around the pair. Both must be armed, airborne and in GUIDED. The leader gets no command.
+    """
+    if direction not in (1, -1):
+        raise FlightError("orbit direction must be clockwise (+1) or counter-clockwise (-1)")
+    if not 1 <= steps <= 8:
+        raise FlightError(f"orbit steps must be 1..8 (x 45 degrees), got {steps}")
+    stop = stop or threading.Event()
+    tlog, events = _open(run_dir)
+    hub = LinkHub(tlog, events)
+    t0 = time.time()
+    try:
+        leader, follower = _connect_pair(
+            hub, leader_url, follower_url, leader_sysid, follower_sysid, connect_timeout_s
+        )
+        for link in (leader, follower):
+            link.request_streams(DEFAULT_STREAM_HZ)
+        ls = leader.wait_until(
+            lambda s: s.has_position and s.t_heartbeat_unix_s > 0, 10.0, "leader telemetry"
+        )
+        fs = follower.wait_until(
+            lambda s: s.has_position and s.t_heartbeat_unix_s > 0, 10.0, "follower telemetry"
+        )
+        for name, s in (("leader", ls), ("follower", fs)):
+            if not s.armed or s.on_ground or s.custom_mode != 4:
+                raise FlightError(
+                    f"the {name} must be flying in GUIDED (it is {s.mode_name}, armed {s.armed}, on ground {s.on_ground})"
+                )
+        if world is not None:
+            shield = Shield(world, safety or SafetyConfig())
+            origin = world.origin_lla
+        else:
+            import pymap3d
+
+            fn, fe, _ = pymap3d.geodetic2ned(
+                fs.lat_deg, fs.lon_deg, fs.alt_m, ls.lat_deg, ls.lon_deg, ls.alt_m
+            )
+            shield = _local_shield((ls.lat_deg, ls.lon_deg, ls.alt_m), math.hypot(fn, fe), fs.alt_m)
+            origin = shield.world.origin_lla
+        c = np.array(leader.ned(origin, ls))
+        f = np.array(follower.ned(origin, fs))
+        rel = f - c
+        radius = float(math.hypot(rel[0], rel[1]))
+        if radius < 1.0:
+            raise FlightError(f"the follower is {radius:.1f} m from the leader: too close to orbit")
+        th0 = math.atan2(rel[1], rel[0])  # bearing from north, clockwise positive (east)
+        bearing0 = math.degrees(th0) % 360.0
+        events.log("orbit_start", direction=direction, steps=steps, radius_m=radius, bearing_deg=bearing0)
+        period = 1.0 / rate_hz
+        sent = 0
+        for k in range(steps):
+            a0 = th0 + direction * k * math.pi / 4
+            wps = [
+                np.array([c[0] + radius * math.cos(a0 + direction * j * math.radians(5.0)),
+                          c[1] + radius * math.sin(a0 + direction * j * math.radians(5.0)), f[2]])
+                for j in range(1, 10)
+            ]  # fmt: skip
+            # Check the whole step before flying any of it.
+            prev = np.array(follower.ned(origin))
+            for w in wps:
+                why = shield.violation(tuple(w), tuple(prev))
+                if why is not None:
+                    raise SafetyError(f"orbit step {k + 1}: {why}")
+                prev = w
+            deadline = time.monotonic() + step_timeout_s
+            i = 0
+            while True:
+                if stop.is_set():
+                    raise KeyboardInterrupt
+                cur = np.array(follower.ned(origin))
+                while i < len(wps) - 1 and np.linalg.norm(cur - wps[i]) < max(tolerance_m, 2.0):
+                    i += 1
+                s = follower.state()
+                speed = math.sqrt(s.vn_m_s**2 + s.ve_m_s**2 + s.vd_m_s**2)
+                if i == len(wps) - 1 and np.linalg.norm(cur - wps[-1]) < tolerance_m and speed < 0.5:
+                    break
+                if time.monotonic() > deadline:
+                    raise FlightError(f"orbit step {k + 1} not completed within {step_timeout_s:g} s")
+                if s.custom_mode != 4:
+                    raise FlightError(f"the follower left GUIDED (now {s.mode_name})")
+                ct = shield.check(follower.sysid, tuple(wps[i]), tuple(cur))
+                t = follower.send_target(ct)
+                sent += 1
+                events.log("follower_target", t_unix_s=t, sysid=follower.sysid, mode="orbit", north_m=ct.north_m,
+                           east_m=ct.east_m, down_m=ct.down_m, lat_deg=ct.lat_deg, lon_deg=ct.lon_deg, alt_m=ct.alt_m)  # fmt: skip
+                follower.wait_update(period)
+            events.log(
+                "orbit_step", step=k + 1, bearing_deg=math.degrees(a0 + direction * math.pi / 4) % 360.0
+            )
+        fe_ = np.array(follower.ned(origin)) - np.array(leader.ned(origin))
+        result = {
+            "run_dir": str(run_dir),
+            "direction": "cw" if direction == 1 else "ccw",
+            "steps": steps,
+            "radius_m": radius,
+            "bearing_from_deg": bearing0,
+            "bearing_to_deg": math.degrees(math.atan2(fe_[1], fe_[0])) % 360.0,
+            "targets_sent": sent,
+            "world_checked": world is not None,
+            "duration_s": time.time() - t0,
+        }
+        atomic_write_json(run_dir / "summary.json", result)
+        return result
+    except KeyboardInterrupt:
+        _hold(hub.links[1] if len(hub.links) > 1 else None, events)
+        raise
+    finally:
+        hub.close()
+        events.close()
+        tlog.close()
+
+
+def _hold(link: VehicleLink | None, events: EventLog) -> None:
+    """Stop the follower where it is (BRAKE), after a stop request during an orbit."""
+    if link is None:
+        return
+    try:
+        link.set_mode("BRAKE", timeout_s=3.0)
+        events.log("mode", sysid=link.sysid, mode="BRAKE")
+    except LfscanError as e:
+        events.log("hold_failed", sysid=link.sysid, reason=str(e))
+
+
+def rtl(
+    leader_url: str,
+    follower_url: str,
+    *,
+    run_dir: Path,
+    leader_sysid: int | None = None,
+    follower_sysid: int | None = None,
+    connect_timeout_s: float = 15.0,
+    mode_timeout_s: float = 15.0,
+    wait_landed_s: float = 0.0,
+) -> dict[str, Any]:
+    """Switch both vehicles to RTL (in parallel) and confirm each by the mode its heartbeat reports.
+
+    Returns per vehicle the reported mode and whether RTL was confirmed; `ok` only when both are.
+    With `wait_landed_s` > 0 it also waits that long for both to land and disarm.
+    """
+    tlog, events = _open(run_dir)
+    hub = LinkHub(tlog, events)
+    t0 = time.time()
+    try:
+        links: dict[str, VehicleLink] = {}
+        errors: dict[str, str] = {}
+        for role, url, sid in (
+            ("leader", leader_url, leader_sysid),
+            ("follower", follower_url, follower_sysid),
+        ):
+            try:
+                links[role] = hub.connect(url, name=role, sysid=sid, timeout_s=connect_timeout_s)
+            except LfscanError as e:
+                errors[role] = str(e)
+        out: dict[str, Any] = {}
+        confirmed: dict[str, bool] = {}
+
+        def one(role: str, link: VehicleLink) -> None:
+            try:
+                link.wait_until(lambda s: s.t_heartbeat_unix_s > 0, 5.0, "heartbeat")
+                # set_mode returns only once the vehicle's heartbeat reports the mode.
+                link.set_mode("RTL", timeout_s=mode_timeout_s)
+                confirmed[role] = True
+                events.log("mode", sysid=link.sysid, role=role, mode="RTL")
+            except (LfscanError, WaitCancelled) as e:
+                errors[role] = str(e)
+
+        threads = [threading.Thread(target=one, args=(r, lk), daemon=True) for r, lk in links.items()]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        if wait_landed_s > 0:
+            for role, link in links.items():
+                if role in errors:
+                    continue
+                try:
+                    link.wait_until(lambda s: s.on_ground and not s.armed, wait_landed_s, "landing")
+                except FlightError as e:
+                    errors[role] = str(e)
+        for role in ("leader", "follower"):
+            link = links.get(role)
+            s = link.state() if link is not None else None
+            out[role] = {
+                "sysid": link.sysid if link is not None else None,
+                "mode": s.mode_name if s is not None else None,
+                "rtl_confirmed": confirmed.get(role, False),
+                "landed": bool(s is not None and s.on_ground and not s.armed),
+                "error": errors.get(role),
+            }
+        result = {
+            "run_dir": str(run_dir),
+            "ok": all(out[r]["rtl_confirmed"] and out[r]["error"] is None for r in out),
+            **out,
+            "duration_s": time.time() - t0,
+        }
+        atomic_write_json(run_dir / "summary.json", result)
+        return result
+    finally:
+        hub.close()
+        events.close()
+        tlog.close()
