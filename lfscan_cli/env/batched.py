@@ -42,6 +42,7 @@ EPISODE_STAT_KEYS = tuple(_STAT_DTYPES)
 
 _WORLD_CACHE: dict[tuple, World] = {}
 _WORLD_CACHE_MAX = 4096
+_POOL_CACHE: dict[str, dict] = {}
 
 
 def world_pool(config: EnvConfig) -> list[World]:
@@ -171,7 +172,9 @@ class BatchedScanEnv:
         self.worlds = pool
         self._procedural = cfg.procedural and len(pool) > 1
         self._tables = make_tables(cfg)
-        self._build_pool(pool)
+        self._build_pool(
+            pool, None if (world is not None or worlds is not None) else repr(dataclasses.astuple(cfg))
+        )
         self._alloc(n)
         self._make_spaces()
         self._seed = seed
@@ -210,7 +213,21 @@ class BatchedScanEnv:
         except ValueError as e:
             raise EnvError(f"the given world ({x} x {y} x {z}) does not fit the env config: {e}") from None
 
-    def _build_pool(self, pool: list[World]) -> None:
+    def _build_pool(self, pool: list[World], cache_key: str | None) -> None:
+        # Pool arrays are read-only, so envs with one config share them (a SyncVectorEnv of 1024
+        # single envs would otherwise hold 1024 copies of the pool).
+        hit = _POOL_CACHE.get(cache_key) if cache_key is not None else None
+        if hit is not None:
+            self.__dict__.update(hit)
+            return
+        before = set(self.__dict__)
+        self._build_pool_arrays(pool)
+        if cache_key is not None:
+            if len(_POOL_CACHE) >= 8:
+                _POOL_CACHE.clear()
+            _POOL_CACHE[cache_key] = {k: v for k, v in self.__dict__.items() if k not in before}
+
+    def _build_pool_arrays(self, pool: list[World]) -> None:
         cfg = self.config
         w = cfg.window_vox
         h = self._h = w // 2
@@ -236,6 +253,22 @@ class BatchedScanEnv:
         self._win_occ = np.lib.stride_tricks.as_strided(
             self._pool_occ_flat, shape=(m * p - span + 1, w, w, w), strides=(1, s0, s1, 1), writeable=False
         )
+        # The window gather is the hot spot: a byte gather of W x W rows from arrays that do not fit
+        # in the cache is slow. So each padded (n, e) column is also packed into one word (bit u set =
+        # occupied / measured); a window is then W x W words, shifted by the window's lowest u and
+        # expanded to bytes through a lookup table of all W-bit patterns (small, cache resident).
+        # int64 words: shifted words index the lookup table without a conversion.
+        self._bits_dtype = np.int64 if zp <= 63 else None
+        self._use_bits = self._bits_dtype is not None and w <= 13
+        if self._use_bits:
+            bd = self._bits_dtype
+            weights = np.ones(1, dtype=bd) << np.arange(zp, dtype=bd)
+            self._bit_of_u = weights
+            self._pool_bits = (occ_pad.astype(bd) * weights).sum(axis=3, dtype=bd).reshape(-1)
+            self._win_pool_bits = _column_windows(self._pool_bits, w, yp)
+            pat = np.arange(1 << w, dtype=np.int64)
+            self._bits_lut = ((pat[:, None] >> np.arange(w)[None, :]) & 1).astype(np.uint8)
+            self._bits_mask = bd((1 << w) - 1)
         # Coarse map: block id per padded flat offset (outside -> a dummy block nb).
         nb = self._nb = coarse_block_count(cfg)
         if nb:
@@ -303,6 +336,14 @@ class BatchedScanEnv:
             writeable=False,
         )
         self._env_base = np.arange(n, dtype=np.int64) * p
+        if self._use_bits:
+            xp, yp = self._pshape[0], self._pshape[1]
+            self._meas_bits = np.zeros((n, xp, yp), dtype=self._bits_dtype)
+            self._bits_flat = self._meas_bits.reshape(-1)
+            self._win_bits = _column_windows(self._bits_flat, w, yp)
+            self._bits_env_base = np.arange(n, dtype=np.int64) * (xp * yp)
+        else:
+            self._meas_bits = None
         self._rows = np.arange(n, dtype=np.int64)
         self.leader_vox = np.zeros((n, 3), dtype=np.int64)
         self.follower_vox = np.zeros((n, 3), dtype=np.int64)
@@ -582,7 +623,12 @@ class BatchedScanEnv:
             clear &= ~skip
         cells = self._env_base[rows, None] + line
         new = ~self._meas_flat[cells] & self._tables.line_valid[self.bearing_idx[rows]] & clear[:, None]
-        self._meas_flat[cells[new]] = True
+        hit = cells[new]
+        self._meas_flat[hit] = True
+        if self._meas_bits is not None:
+            # Beam lines are horizontal, so the new voxels of one pair lie in distinct columns.
+            col = hit // self._pshape[2]
+            self._bits_flat[col] |= self._bit_of_u[hit - col * self._pshape[2]]
         count = new.sum(axis=1)
         self._meas_count[rows] += count
         if self._nb:
@@ -616,6 +662,8 @@ class BatchedScanEnv:
         self._rtl[rows] = 0.0
         self._occ[rows] = self._pool_occ[widx]
         self._meas_pad[rows] = False
+        if self._meas_bits is not None:
+            self._meas_bits[rows] = 0
         self._meas_count[rows] = 0
         if self._nb:
             self._unmeasured[rows, : self._nb] = self._pool_block_free[widx]
@@ -650,21 +698,46 @@ class BatchedScanEnv:
         lay = self._lay
         vec = self.obs["vec"]
         if rows is None:
-            start = self._lflat - self._corner
-            self._map3[:, 0] = self._win_occ[self.world_idx * self._psize + start].reshape(self.num_envs, -1)
-            self._map3[:, 1] = self._win_meas[self._env_base + start].reshape(self.num_envs, -1)
+            m = self.obs["map"]
+            if self._use_bits:
+                self._windows(self._rows, self._lflat - self._corner, out=(m[:, 0], m[:, 1]))
+            else:
+                occ, meas = self._windows(self._rows, self._lflat - self._corner)
+                self._map3[:, 0] = occ.reshape(self.num_envs, -1)
+                self._map3[:, 1] = meas.reshape(self.num_envs, -1)
             self._map3[:, 2] = self._follower_templ[self.bearing_idx]
             self._write_vec(vec, slice(None))
             return
-        start = self._lflat[rows] - self._corner
         k = len(rows)
-        self._map3[rows, 0] = self._win_occ[self.world_idx[rows] * self._psize + start].reshape(k, -1)
-        self._map3[rows, 1] = self._win_meas[self._env_base[rows] + start].reshape(k, -1)
+        occ, meas = self._windows(rows, self._lflat[rows] - self._corner)
+        self._map3[rows, 0] = occ.reshape(k, -1)
+        self._map3[rows, 1] = meas.reshape(k, -1)
         self._map3[rows, 2] = self._follower_templ[self.bearing_idx[rows]]
         tmp = np.empty((k, vec.shape[1]), dtype=np.float32)
         self._write_vec(tmp, rows)
         vec[rows] = tmp
         del lay
+
+    def _windows(self, rows: np.ndarray, start: np.ndarray, out=None) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle and measured windows (len(rows), W, W, W) uint8 for window corners `start`.
+
+        `start` is the padded flat offset (within a pair's grid) of each window's min corner.
+        """
+        if not self._use_bits:
+            occ = self._win_occ[self.world_idx[rows] * self._psize + start]
+            return occ, self._win_meas[self._env_base[rows] + start]
+        zp = self._pshape[2]
+        col = start // zp  # padded column n * Yp + e of the window corner
+        u0 = (start - col * zp).astype(self._bits_dtype)[:, None, None]
+        ncol = self._pshape[0] * self._pshape[1]
+        occ_w = (self._win_pool_bits[self.world_idx[rows] * ncol + col] >> u0) & self._bits_mask
+        meas_w = (self._win_bits[self._bits_env_base[rows] + col] >> u0) & self._bits_mask
+        if out is None:
+            return np.take(self._bits_lut, occ_w, axis=0), np.take(self._bits_lut, meas_w, axis=0)
+        # Straight into the observation buffer (mode="clip" lets take write a strided `out` unbuffered).
+        np.take(self._bits_lut, occ_w, axis=0, out=out[0], mode="clip")
+        np.take(self._bits_lut, meas_w, axis=0, out=out[1], mode="clip")
+        return out
 
     def _write_vec(self, out: np.ndarray, rows) -> None:
         lay = self._lay
@@ -680,6 +753,14 @@ class BatchedScanEnv:
         out[:, lay["coverage"].start] = self._meas_count[rows] / self._pool_free[self.world_idx[rows]]
         if self._nb:
             out[:, lay["coarse_unmeasured"]] = self._unmeasured[rows, : self._nb] * self._block_inv_vol
+
+
+def _column_windows(words: np.ndarray, w: int, yp: int) -> np.ndarray:
+    """View of flat column words: element q is the (W, W) block of columns whose corner is column q."""
+    isz = words.itemsize
+    return np.lib.stride_tricks.as_strided(
+        words, shape=(words.size - (w - 1) * (yp + 1), w, w), strides=(isz, yp * isz, isz), writeable=False
+    )
 
 
 def _spawn_candidates(world: World, max_agl_vox: int, formation: np.ndarray) -> np.ndarray:

@@ -1,0 +1,100 @@
+"""Env steps/s of BatchedScanEnv against gymnasium's SyncVectorEnv of single envs, same work, one run.
+
+Actions are pre-sampled (uniform over the 8 movement/orbit actions, RETURN with probability 0.5%,
+so episodes end and auto-reset at a realistic rate). Each figure is the median of several repeats.
+Besides wall-clock steps/s it prints CPU-time steps/s (process time), which is what a core of its
+own would give when other jobs share the machine.
+
+    .venv/bin/python benchmarks/env_throughput.py [--sizes 1,64,256,1024] [--steps 200] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+
+from lfscan_cli.env import BatchedScanEnv, EnvConfig, LeaderFollowerScanEnv
+
+
+def sample_actions(n: int, steps: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, 8, size=(steps, n))
+    a[rng.random((steps, n)) < 0.005] = 8
+    return a
+
+
+def bench_batched(cfg: EnvConfig, n: int, steps: int, repeats: int) -> tuple[float, float]:
+    env = BatchedScanEnv(cfg, num_envs=n, seed=0)
+    env.reset()
+    acts = sample_actions(n, steps, 1)
+    for a in acts[: min(20, steps)]:  # warm-up
+        env.step(a)
+    rates, cpu_rates = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for a in acts:
+            env.step(a)
+        rates.append(n * steps / (time.perf_counter() - t0))
+        cpu_rates.append(n * steps / max(time.process_time() - c0, 1e-9))
+        env.pop_episode_stats()
+    return statistics.median(rates), statistics.median(cpu_rates)
+
+
+def bench_sync(cfg: EnvConfig, n: int, steps: int, repeats: int) -> tuple[float, float]:
+    venv = gym.vector.SyncVectorEnv(
+        [lambda: LeaderFollowerScanEnv(cfg) for _ in range(n)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        copy=False,
+    )
+    venv.reset(seed=0)
+    acts = sample_actions(n, steps, 1)
+    for a in acts[: min(5, steps)]:
+        venv.step(a)
+    rates, cpu_rates = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for a in acts:
+            venv.step(a)
+        rates.append(n * steps / (time.perf_counter() - t0))
+        cpu_rates.append(n * steps / max(time.process_time() - c0, 1e-9))
+    venv.close()
+    return statistics.median(rates), statistics.median(cpu_rates)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1,64,256,1024")
+    ap.add_argument("--steps", type=int, default=200, help="steps per repeat (batched)")
+    ap.add_argument("--sync-steps", type=int, default=20, help="steps per repeat (SyncVectorEnv)")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    cfg = EnvConfig()
+    print(f"config: world {cfg.world.shape}, window {cfg.window_vox}, pool {cfg.world_pool_size}")
+    print(f"load average before: {_load()}")
+    print(
+        f"{'N':>6} {'batched/s':>11} {'(cpu)':>11} {'SyncVectorEnv/s':>16} {'(cpu)':>9} {'ratio':>7} {'(cpu)':>7}"
+    )
+    for n in (int(x) for x in args.sizes.split(",")):
+        b, bc = bench_batched(cfg, n, args.steps, args.repeats)
+        s, sc = bench_sync(cfg, n, max(args.sync_steps, 200 // max(n, 1)), args.repeats)
+        print(
+            f"{n:>6} {b:>11,.0f} {bc:>11,.0f} {s:>16,.0f} {sc:>9,.0f} {b / s:>6.1f}x {bc / sc:>6.1f}x",
+            flush=True,
+        )
+    print(f"load average after: {_load()}")
+
+
+def _load() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "n/a"
+
+
+if __name__ == "__main__":
+    main()
