@@ -222,6 +222,10 @@ class BatchedScanEnv:
             return
         before = set(self.__dict__)
         self._build_pool_arrays(pool)
+        for k in set(self.__dict__) - before:
+            v = self.__dict__[k]
+            if isinstance(v, np.ndarray) and v.flags.writeable:
+                v.setflags(write=False)  # shared between envs: never written after the build
         if cache_key is not None:
             if len(_POOL_CACHE) >= 8:
                 _POOL_CACHE.clear()
@@ -257,8 +261,8 @@ class BatchedScanEnv:
         # in the cache is slow. So each padded (n, e) column is also packed into one word (bit u set =
         # occupied / measured); a window is then W x W words, shifted by the window's lowest u and
         # expanded to bytes through a lookup table of all W-bit patterns (small, cache resident).
-        # int64 words: shifted words index the lookup table without a conversion.
-        self._bits_dtype = np.int64 if zp <= 63 else None
+        # uint32 words while the padded column fits (half the memory traffic of int64).
+        self._bits_dtype = np.uint32 if zp <= 32 else (np.int64 if zp <= 63 else None)
         self._use_bits = self._bits_dtype is not None and w <= 13
         if self._use_bits:
             bd = self._bits_dtype

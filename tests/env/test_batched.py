@@ -354,3 +354,17 @@ def test_given_world_of_other_shape_adapts_config() -> None:
     assert env.config.world.shape == (10, 14, 8)
     obs = env.reset()
     assert env.observation_space.contains(obs)
+
+
+def test_byte_gather_fallback_matches_pure_function() -> None:
+    # window 15 > 13 disables the bit-packed window path; both paths must give the same observation.
+    cfg = small_config(window_vox=15)
+    env = BatchedScanEnv(cfg, num_envs=4, seed=6)
+    assert not env._use_bits
+    env.reset()
+    rng = np.random.default_rng(3)
+    for _ in range(15):
+        env.step(rng.integers(0, 9, size=4))
+        pure = build_observation(env.state, env.config)
+        np.testing.assert_array_equal(pure["map"], env.obs["map"])
+        np.testing.assert_allclose(pure["vec"], env.obs["vec"], atol=1e-6)
