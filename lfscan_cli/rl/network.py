@@ -37,6 +37,8 @@ class NetworkConfig:
     """Map encoder: two 3D convolutions, or the flattened window straight into the MLP."""
     conv_channels: tuple[int, int] = (8, 16)
     """Output channels of the two 3D convolutions."""
+    lookahead: bool = True
+    """Append the per-action one-step new-voxel counts to `vec` (see rl/features.py)."""
 
     def __post_init__(self) -> None:
         if self.depth < 1:

@@ -23,6 +23,7 @@ from lfscan_cli.env import EnvConfig, valid_action_mask
 from lfscan_cli.env.actions import NUM_ACTIONS
 from lfscan_cli.env.state import ScanState
 from lfscan_cli.errors import ConfigError, PolicyError
+from lfscan_cli.rl.features import extra_vec_size, policy_vec
 from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
 
 POLICY_FORMAT_VERSION = 1
@@ -69,11 +70,9 @@ class LearnedPolicy:
 
     def act(self, obs: dict[str, np.ndarray], state: ScanState) -> np.ndarray:
         mask = torch.from_numpy(valid_action_mask(state, self.env_config))
+        vec = policy_vec(obs["vec"], state, self.env_config, self.network_config.lookahead)
         with torch.no_grad():
-            logits, _ = self.model(
-                torch.from_numpy(np.asarray(obs["map"])).float(),
-                torch.from_numpy(np.asarray(obs["vec"])).float(),
-            )
+            logits, _ = self.model(torch.from_numpy(np.asarray(obs["map"])).float(), torch.from_numpy(vec))
             logits = masked_logits(logits, mask)
             if self.deterministic:
                 a = logits.argmax(dim=-1)
@@ -145,10 +144,11 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
     except (ConfigError, TypeError, ValueError, IndexError) as e:
         raise PolicyError(f"{meta_path} has an invalid config: {e}") from None
     expected = expected_obs_shapes(env_config)
-    if (map_shape, vec_dim) != (expected["map"], expected["vec"][0]):
+    expected_vec = expected["vec"][0] + extra_vec_size(net_config.lookahead)
+    if (map_shape, vec_dim) != (expected["map"], expected_vec):
         raise PolicyError(
             f"{meta_path}: observation shapes map {map_shape} vec {vec_dim} do not match its env config "
-            f"(map {expected['map']} vec {expected['vec'][0]})"
+            f"and network config (map {expected['map']} vec {expected_vec})"
         )
     try:
         tensors = load_file(str(weights_path))
@@ -187,7 +187,7 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
 
 
 def expected_obs_shapes(env_config: EnvConfig) -> dict[str, tuple[int, ...]]:
-    """Per-pair observation shapes an env with `env_config` produces."""
+    """Per-pair observation shapes an env with `env_config` produces (before policy-side features)."""
     from lfscan_cli.env import MAP_CHANNELS, vec_size
 
     w = env_config.window_vox

@@ -27,6 +27,7 @@ import torch
 
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
 from lfscan_cli.errors import TrainError
+from lfscan_cli.rl.features import extra_vec_size, policy_vec
 from lfscan_cli.rl.gae import compute_gae
 from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
 
@@ -126,6 +127,8 @@ class Progress:
     reward_mean: float
     coverage_mean: float
     env_steps_per_s: float
+    model: ActorCritic | None = None
+    """The live network (evaluate it in eval mode, hand it back in train mode)."""
 
 
 def budget_done(settings: TrainSettings, episodes: int, env_steps: int) -> bool:
@@ -137,12 +140,8 @@ def budget_done(settings: TrainSettings, episodes: int, env_steps: int) -> bool:
 def make_model(config: TrainConfig, envs: BatchedScanEnv) -> ActorCritic:
     spaces = envs.observation_space
     map_shape = tuple(spaces["map"].shape[1:])
-    vec_dim = int(spaces["vec"].shape[1])
+    vec_dim = int(spaces["vec"].shape[1]) + extra_vec_size(config.network.lookahead)
     return ActorCritic(map_shape, vec_dim, config.network)
-
-
-def _obs_tensors(obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.from_numpy(obs["map"]), torch.from_numpy(obs["vec"])
 
 
 def train(
@@ -197,7 +196,14 @@ def train(
             metrics_path.parent.mkdir(parents=True, exist_ok=True)
             metrics_path.write_text(",".join(METRIC_COLUMNS) + "\n")
 
-    map0, vec0 = _obs_tensors(obs)
+    lookahead = config.network.lookahead
+
+    def obs_tensors(o: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.from_numpy(o["map"]), torch.from_numpy(
+            policy_vec(o["vec"], envs.state, envs.config, lookahead)
+        )
+
+    map0, vec0 = obs_tensors(obs)
     store_map = torch.zeros((t_steps, *map0.shape), dtype=map0.dtype)
     store_vec = torch.zeros((t_steps, *vec0.shape), dtype=torch.float32)
     store_mask = torch.zeros((t_steps, n, 9), dtype=torch.bool)
@@ -245,7 +251,7 @@ def train(
                 break
             # --- rollout -------------------------------------------------------------------
             for t in range(t_steps):
-                m, v = _obs_tensors(obs)
+                m, v = obs_tensors(obs)
                 store_map[t].copy_(m)
                 store_vec[t].copy_(v)
                 store_mask[t].copy_(torch.from_numpy(envs.action_masks()))
@@ -280,7 +286,7 @@ def train(
                     )
             # --- advantages ----------------------------------------------------------------
             with torch.no_grad():
-                m, v = _obs_tensors(obs)
+                m, v = obs_tensors(obs)
                 _, last_val = model(m.float(), v.float())
             adv, ret = compute_gae(store_rew, store_val, store_done, last_val, pc.gamma, pc.gae_lambda)
             # --- update --------------------------------------------------------------------
@@ -319,6 +325,7 @@ def train(
                         reward_mean=_mean(recent_reward),
                         coverage_mean=_mean(recent_cov),
                         env_steps_per_s=(env_steps - steps_at_start) / max(now - t0, 1e-9),
+                        model=model,
                     )
                 )
             if run_dir is not None and now - last_ckpt >= ts.checkpoint_every_s:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from lfscan_cli.errors import PolicyError
+from lfscan_cli.rl.features import extra_vec_size
 from lfscan_cli.rl.network import ActorCritic, NetworkConfig
 from lfscan_cli.rl.policy import load_policy, save_policy
 from tests.rl.conftest import tiny_env_config
@@ -18,7 +19,8 @@ def _model(env_config, net=None):
     from lfscan_cli.rl.policy import expected_obs_shapes
 
     shapes = expected_obs_shapes(env_config)
-    return ActorCritic(shapes["map"], shapes["vec"][0], net or NetworkConfig(hidden=16))
+    net = net or NetworkConfig(hidden=16)
+    return ActorCritic(shapes["map"], shapes["vec"][0] + extra_vec_size(net.lookahead), net)
 
 
 @pytest.fixture
@@ -40,11 +42,16 @@ def test_round_trip_same_actions(policy_dir) -> None:
     obs = env.reset(seed=3)
     a = pol.act(obs, env.state)
     assert a.shape == (4,) and a.dtype == np.int64
+    from lfscan_cli.env import valid_action_mask
+    from lfscan_cli.rl.features import policy_vec
+
+    vec = policy_vec(obs["vec"], env.state, cfg, True)
     with torch.no_grad():
-        logits, _ = model(torch.from_numpy(obs["map"]).float(), torch.from_numpy(obs["vec"]).float())
+        logits, _ = model(torch.from_numpy(obs["map"]).float(), torch.from_numpy(vec))
+    logits[~torch.from_numpy(valid_action_mask(env.state, cfg))] = -torch.inf
+    np.testing.assert_array_equal(a, logits.argmax(-1).numpy())
     for k, v in model.state_dict().items():
         torch.testing.assert_close(pol.model.state_dict()[k], v)
-    assert (a >= 0).all() and (a < 9).all()
 
 
 def test_missing_files(policy_dir, tmp_path) -> None:
