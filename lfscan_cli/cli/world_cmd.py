@@ -91,11 +91,17 @@ def _write_png(world, png: Path) -> Path:
 def generate(
     seed: Annotated[int, typer.Option(help="World seed (same seed -> same world on any machine).")] = 0,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output .npz file.")] = Path("world.npz"),
-    size: Annotated[str, typer.Option(help="Grid size north x east x up, voxels.")] = "32x32x16",
-    voxel_m: Annotated[float, typer.Option("--voxel-m", help="Voxel edge, metres.")] = 4.0,
-    hill_height_vox: Annotated[float, typer.Option(help="Terrain relief, voxels.")] = 5.0,
-    tree_density: Annotated[float, typer.Option(help="Trees per ground column.")] = 0.02,
-    building_density: Annotated[float, typer.Option(help="Buildings per ground column.")] = 0.004,
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", help="TOML file whose [world] (or [env.world]) table sets the parameters."),
+    ] = None,
+    size: Annotated[str | None, typer.Option(help="Grid size north x east x up, voxels [32x32x16].")] = None,
+    voxel_m: Annotated[float | None, typer.Option("--voxel-m", help="Voxel edge, metres [4].")] = None,
+    hill_height_vox: Annotated[float | None, typer.Option(help="Terrain relief, voxels [5].")] = None,
+    tree_density: Annotated[float | None, typer.Option(help="Trees per ground column [0.02].")] = None,
+    building_density: Annotated[
+        float | None, typer.Option(help="Buildings per ground column [0.004].")
+    ] = None,
     origin: Annotated[
         str | None,
         typer.Option(help="LAT,LON,ALT of the grid's south-west-bottom corner (deg, deg, m AMSL)."),
@@ -104,24 +110,32 @@ def generate(
 ) -> None:
     """Generate a procedural world (terrain, trees, buildings) and save it as .npz.
 
+    Options override the --config file, which overrides the defaults.
+
     \b
     Example:
       lfscan world generate --seed 7 -o world.npz
       lfscan world generate --seed 3 --size 48x48x20 --voxel-m 2 -o big.npz --json
+      lfscan world generate --config examples/train.toml --seed 1 -o w1.npz
     """
-    from lfscan_cli.config import from_dict
+    from lfscan_cli.config import from_dict, load_toml
     from lfscan_cli.world.grid import WorldConfig, generate_world, save_world
 
-    sn, se, su = _parse_size(size)
-    table = {
-        "size_n_vox": sn,
-        "size_e_vox": se,
-        "size_u_vox": su,
-        "voxel_m": voxel_m,
-        "hill_height_vox": hill_height_vox,
-        "tree_density": tree_density,
-        "building_density": building_density,
-    }
+    table: dict = {}
+    if config is not None:
+        doc = load_toml(config)
+        table = dict(doc.get("world") or (doc.get("env") or {}).get("world") or {})
+    if size is not None:
+        sn, se, su = _parse_size(size)
+        table.update(size_n_vox=sn, size_e_vox=se, size_u_vox=su)
+    for key, val in (
+        ("voxel_m", voxel_m),
+        ("hill_height_vox", hill_height_vox),
+        ("tree_density", tree_density),
+        ("building_density", building_density),
+    ):
+        if val is not None:
+            table[key] = val
     if origin is not None:
         parts = origin.split(",")
         try:

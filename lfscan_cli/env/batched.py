@@ -734,8 +734,11 @@ class BatchedScanEnv:
         col = start // zp  # padded column n * Yp + e of the window corner
         u0 = (start - col * zp).astype(self._bits_dtype)[:, None, None]
         ncol = self._pshape[0] * self._pshape[1]
-        occ_w = (self._win_pool_bits[self.world_idx[rows] * ncol + col] >> u0) & self._bits_mask
-        meas_w = (self._win_bits[self._bits_env_base[rows] + col] >> u0) & self._bits_mask
+        occ_w = self._win_pool_bits[self.world_idx[rows] * ncol + col]
+        meas_w = self._win_bits[self._bits_env_base[rows] + col]
+        for words in (occ_w, meas_w):  # in place: these are fresh gathers
+            np.right_shift(words, u0, out=words)
+            np.bitwise_and(words, self._bits_mask, out=words)
         if out is None:
             return np.take(self._bits_lut, occ_w, axis=0), np.take(self._bits_lut, meas_w, axis=0)
         # Straight into the observation buffer (mode="clip" lets take write a strided `out` unbuffered).

@@ -368,3 +368,40 @@ def test_byte_gather_fallback_matches_pure_function() -> None:
         pure = build_observation(env.state, env.config)
         np.testing.assert_array_equal(pure["map"], env.obs["map"])
         np.testing.assert_allclose(pure["vec"], env.obs["vec"], atol=1e-6)
+
+
+def test_battery_accounting_over_a_random_flight() -> None:
+    """Rebuild both batteries from the observed motion alone and compare with the env's."""
+    from lfscan_cli.world.geometry import orbit_arc_length_vox
+
+    cfg = small_config(max_steps=1000)
+    env = BatchedScanEnv(cfg, num_envs=8, seed=2, world=flat_world())
+    env.reset()
+    want = np.ones((8, 2))
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        a = rng.integers(0, 8, size=8)
+        l0, b0 = env.leader_vox.copy(), env.bearing_idx.copy()
+        env.step(a)
+        assert not env.final_mask.any()
+        d = env.leader_vox - l0
+        for i in range(8):
+            lh, fh = cfg.leader_hover_frac_per_step, cfg.follower_hover_frac_per_step
+            if d[i, 2] > 0:
+                lh += cfg.leader_climb_frac_per_vox
+                fh += cfg.follower_climb_frac_per_vox
+            elif d[i, 2] < 0:
+                lh += cfg.leader_descend_frac_per_vox
+                fh += cfg.follower_descend_frac_per_vox
+            elif abs(d[i]).sum() == 1:
+                lh += cfg.leader_horizontal_frac_per_vox
+                fh += cfg.follower_horizontal_frac_per_vox
+            if env.bearing_idx[i] != b0[i]:
+                step = 1 if (env.bearing_idx[i] - b0[i]) % 8 == 1 else -1
+                fh += (
+                    orbit_arc_length_vox(int(b0[i]), step, cfg.spacing_vox)
+                    * cfg.follower_horizontal_frac_per_vox
+                )
+            want[i] -= (lh, fh)
+    np.testing.assert_allclose(env.battery_frac, want, atol=2e-5)
+    assert (want[:, 1] < want[:, 0]).all()  # the follower pays more on this pair

@@ -70,3 +70,14 @@ def test_example_world_is_the_seed_7_world(run_cli) -> None:
     r = run_cli("world", "info", REPO_ROOT / "examples" / "world.npz", "--json")
     assert r.code == 0
     assert r.json()["digest"].startswith("27c8f7057f6609b1")
+
+
+def test_generate_from_config_with_override(run_cli, tmp_path) -> None:
+    cfg = tmp_path / "w.toml"
+    cfg.write_text("[world]\nsize_n_vox = 10\nsize_e_vox = 12\nsize_u_vox = 8\nvoxel_m = 3.0\n")
+    r = run_cli("world", "generate", "--config", cfg, "--voxel-m", "5", "-o", tmp_path / "a.npz", "--json")
+    assert r.code == 0, r.err
+    assert r.json()["size_vox"] == [10, 12, 8] and r.json()["voxel_m"] == 5.0
+    cfg.write_text("[world]\nno_such = 1\n")
+    r = run_cli("world", "generate", "--config", cfg, "-o", tmp_path / "b.npz")
+    assert r.code == 1 and "no_such" in r.err
