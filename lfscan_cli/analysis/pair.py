@@ -37,7 +37,7 @@ def parse_source(source: str | None) -> tuple[str | None, str | None]:
         parts = parts * 2
     if len(parts) != 2:
         raise ConfigError(f"--source takes one source or LEADER,FOLLOWER, not {source!r}")
-    out = []
+    out: list[str | None] = []
     for p in parts:
         if p == "auto":
             out.append(None)
@@ -185,6 +185,7 @@ def load_pair(
                 raise AnalysisError(
                     f"{path.name}: no {role} sysid {sid} among the vehicles with velocity ({', '.join(map(str, vs))})"
                 )
+        assert leader_sysid is not None and follower_sysid is not None
         lead = from_tlog(data, int(leader_sysid), src)
         foll = from_tlog(data, int(follower_sysid), src)
     else:

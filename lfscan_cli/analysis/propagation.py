@@ -250,9 +250,10 @@ def propagation_from_events(
     # Step-like follower commands: the target jumps (orbit moves), so the onset is sharp.
     jumps: list[float] = []
     for i in range(1, len(fts)):
-        if f_pos[i] is None or f_pos[i - 1] is None:
+        here, before = f_pos[i], f_pos[i - 1]
+        if here is None or before is None:
             continue
-        d = f_pos[i] - f_pos[i - 1]
+        d = here - before
         if np.linalg.norm(d) < cfg.jump_m:
             continue
         on = _onset(follower, d / np.linalg.norm(d), float(f_t[i]), cfg)

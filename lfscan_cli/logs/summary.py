@@ -131,14 +131,14 @@ def summarize_log(path: str | Path) -> LogSummary:
         t1 = max(v[1] for v in fl.values()) + off
     else:
         t0 = t1 = float("nan")
-    s = b.stats
+    bs = b.stats
     damage = {
-        "damaged_bytes": s.damaged_bytes,
-        "truncated_tail_bytes": s.truncated_tail_bytes,
-        "damaged_records": s.damaged_records,
-        "unknown_types": s.unknown_types,
-        "time_jumps": s.time_jumps,
-        "records": s.records,
+        "damaged_bytes": bs.damaged_bytes,
+        "truncated_tail_bytes": bs.truncated_tail_bytes,
+        "damaged_records": bs.damaged_records,
+        "unknown_types": bs.unknown_types,
+        "time_jumps": bs.time_jumps,
+        "records": bs.records,
     }
     kind = None
     if b.vehicle:

@@ -421,7 +421,7 @@ def read_tlog(
             m = sys_rows == sid
             r = rec[m]
             cols: dict[str, np.ndarray] = {"time_unix_s": t_s[rows][m], "compid": g_comp[rows][m]}
-            for f in d.dtype.names:
+            for f in d.dtype.names or ():
                 cols[f] = np.ascontiguousarray(r[f])
             series[(sid, d.name)] = cols
         units[d.name] = {"time_unix_s": "s", "compid": "", **d.units}

@@ -104,6 +104,8 @@ def plot_latency(inputs: list[Path], out: Path | None, **options: Any) -> list[P
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(10, 4.5), dpi=120)
+    assert res.grid_t_s is not None and res.leader_t_s is not None and res.follower_t_s is not None
+    assert res.leader_speed is not None and res.follower_speed is not None
     t0 = float(res.grid_t_s[0])
     lt, lv = res.leader_t_s, res.leader_speed
     ft, fv = res.follower_t_s, res.follower_speed

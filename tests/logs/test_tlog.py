@@ -202,3 +202,13 @@ def test_real_tlog_golden_counts_and_values(real_logs: Path) -> None:
     g = d.get(1, "GLOBAL_POSITION_INT")
     assert g["vx"][:3].tolist() == [-188, -187, -185]
     assert g["lat"][0] == -353629904
+
+
+def test_time_jumps_are_counted(tmp_path: Path) -> None:
+    p = tmp_path / "jumps.tlog"
+    with TlogWriter(p) as w:
+        for t in [0.0, 0.1, 0.2, 30.0, 30.1, 29.0, 29.1]:
+            w.send(T0 + t, w.mav(1).heartbeat_encode(2, 3, 81, 4, 4), 1)
+    d = read_tlog(p)
+    assert d.stats.time_jumps == 2  # +29.8 s forward, -1.1 s backward
+    assert d.counts[(1, "HEARTBEAT")] == 7
