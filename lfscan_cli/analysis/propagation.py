@@ -120,6 +120,11 @@ def _ned(e: dict[str, Any]) -> np.ndarray | None:
         return None
 
 
+def _same_target(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    pa, pb = _ned(a), _ned(b)
+    return pa is not None and pb is not None and bool(np.allclose(pa, pb, atol=1e-6))
+
+
 def _onset(v: VehicleSeries, u: np.ndarray, t_from: float, cfg: PropagationConfig) -> float | None:
     """When the vehicle's velocity along unit vector u starts to rise after t_from (UNIX s), or None.
 
@@ -167,10 +172,16 @@ def propagation_from_events(
     cfg = config or PropagationConfig()
     events = read_events(events_path)
     warnings: list[str] = []
-    lts = sorted(
+    lts_all = sorted(
         (e for e in events if e.get("kind") == "leader_target" and "t_unix_s" in e),
         key=lambda e: e["t_unix_s"],
     )
+    # A mission re-sends a target the leader has not reached yet: only the first send is a step.
+    lts: list[dict[str, Any]] = []
+    for e in lts_all:
+        if lts and e.get("step") == lts[-1].get("step") and _same_target(e, lts[-1]):
+            continue
+        lts.append(e)
     fts = sorted(
         (e for e in events if e.get("kind") == "follower_target" and "t_unix_s" in e),
         key=lambda e: e["t_unix_s"],

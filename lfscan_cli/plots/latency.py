@@ -77,13 +77,15 @@ def plot_latency(inputs: list[Path], out: Path | None, **options: Any) -> list[P
         "o",
         color=FOLLOWER_COLOR,
         ms=7,
+        clip_on=False,  # a minimum on the sweep's edge stays visible
         label=f"minimum {res.latency_s:.3f} s",
     )
     ax.set_xlabel("follower shift (s)")
     ax.set_ylabel("mean absolute speed difference (m/s)")
     ax.set_xlim(res.shifts_s[0], res.shifts_s[-1])
     ymax = float(np.nanmax(res.mae))
-    ax.set_ylim(0, ymax * 1.08 if ymax > 0 else 1)
+    headroom = 1.08 if res.following else 1.25  # room for the verdict box
+    ax.set_ylim(0, ymax * headroom if ymax > 0 else 1)
     ax.grid(alpha=0.3)
     ax.set_title(title, fontsize=10)
     if not res.following:
@@ -119,7 +121,7 @@ def plot_latency(inputs: list[Path], out: Path | None, **options: Any) -> list[P
         color=FOLLOWER_COLOR,
         lw=1.2,
         ls="--",
-        label=f"follower shifted by -{res.latency_s:.3f} s",
+        label=f"follower {res.latency_s:.3f} s earlier",
     )
     t_end = float(res.grid_t_s[-1]) + res.shifts_s[-1] - t0
     ax.set_xlim(0, max(t_end, 1e-3))
@@ -157,4 +159,4 @@ def _title(res: Any) -> str:
         if res.following
         else f"best shift {res.latency_s:.3f} s (no confident lag)"
     )
-    return f"{head}  ({files}, {src})"
+    return f"{head}\n{files}, {src}"

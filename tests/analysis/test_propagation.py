@@ -69,3 +69,18 @@ def test_bad_events_line_is_a_log_format_error(tmp_path: Path) -> None:
     p.write_text(json.dumps({"t_unix_s": 1, "kind": "x"}) + "\n{not json\n")
     with pytest.raises(LogFormatError, match=":2:"):
         read_events(p)
+
+
+def test_resent_leader_targets_are_one_step(tmp_path: Path) -> None:
+    run = tmp_path / "fly-3"
+    write_run_folder(run, seed=4, steps=5)
+    ev = read_events(run / "events.jsonl")
+    resent = []
+    for e in ev:
+        resent.append(e)
+        if e["kind"] == "leader_target":
+            resent.append({**e, "t_unix_s": e["t_unix_s"] + 1.5})  # the mission's resend of a target
+    resent.sort(key=lambda e: e["t_unix_s"])
+    (run / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in resent))
+    r = latency_from_logs([run], config=FAST)
+    assert r.propagation["steps_total"] == 5
