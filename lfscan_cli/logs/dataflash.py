@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lfscan_cli.errors import LogFormatError
-from lfscan_cli.logs.tlog import _gather, _read_bytes
+from lfscan_cli.logs.tlog import ChainJumps, _gather, _read_bytes
 
 HEAD1, HEAD2, FMT_TYPE = 0xA3, 0x95, 0x80
 FMT_LEN = 89
@@ -239,30 +239,30 @@ class _Chain:
     def walk(self) -> tuple[np.ndarray, int]:
         if self.cand.size == 0:
             return np.zeros(0, np.int64), 0
-        link, nxt, end = self.link.tolist(), self.nxt.tolist(), self.end.tolist()
-        chain: list[int] = []
+        jumps = ChainJumps(self.nxt, self.link)
+        parts: list[np.ndarray] = []
         gaps = 0
         i = 0 if self._good(0) else self._resync(0, 0)
         if i is not None and int(self.cand[i]) != 0:
             gaps += 1
         while i is not None:
-            chain.append(i)
-            if link[i]:
-                i = nxt[i]
-                continue
-            if self.at_eof[i]:
+            path = jumps.path(i)
+            parts.append(path)
+            last = int(path[-1])
+            if self.at_eof[last]:
                 break
-            e = end[i]
+            e = int(self.end[last])
             if e + 2 < self.buf.size and self.buf[e] == HEAD1 and self.buf[e + 1] == HEAD2:
                 if self.lengths[self.buf[e + 2]] == 0:
                     self.unknown_types.add(int(self.buf[e + 2]))
-            j = self._resync(i + 1, int(self.cand[i]) + 1)
+            j = self._resync(last + 1, int(self.cand[last]) + 1)
             if j is not None:
                 gaps += 1
-                if int(self.cand[j]) < end[i]:
-                    chain.pop()  # the record that led nowhere overlaps a good one: it was the damaged one
+                if int(self.cand[j]) < e:
+                    parts[-1] = path[:-1]  # the record that led nowhere overlaps a good one: it was damaged
             i = j
-        return np.asarray(chain, np.int64), gaps
+        chain = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        return chain, gaps
 
 
 def _decode(buf: np.ndarray, starts: np.ndarray, f: DfFormat) -> dict[str, np.ndarray]:

@@ -305,8 +305,15 @@ class _Scanner:
 
 
 def _read_bytes(path: Path) -> np.ndarray:
+    """The file as a read-only uint8 array: memory-mapped (no copy of a large log), else read."""
+    path = Path(path)
     try:
-        raw = Path(path).read_bytes()
+        if path.is_file() and path.stat().st_size > 0:
+            try:
+                return np.asarray(np.memmap(path, dtype=np.uint8, mode="r"))
+            except (OSError, ValueError):
+                pass  # not mappable (e.g. a special file): read it instead
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise LogError(f"no such log: {path}") from None
     except IsADirectoryError:
