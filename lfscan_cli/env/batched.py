@@ -272,7 +272,7 @@ class BatchedScanEnv:
             self._win_pool_bits = _column_windows(self._pool_bits, w, yp)
             pat = np.arange(1 << w, dtype=np.int64)
             self._bits_lut = ((pat[:, None] >> np.arange(w)[None, :]) & 1).astype(np.uint8)
-            self._bits_mask = bd((1 << w) - 1)
+            self._bits_mask = np.array((1 << w) - 1, dtype=bd)
         # Coarse map: block id per padded flat offset (outside -> a dummy block nb).
         nb = self._nb = coarse_block_count(cfg)
         if nb:
@@ -342,7 +342,7 @@ class BatchedScanEnv:
         self._env_base = np.arange(n, dtype=np.int64) * p
         if self._use_bits:
             xp, yp = self._pshape[0], self._pshape[1]
-            self._meas_bits = np.zeros((n, xp, yp), dtype=self._bits_dtype)
+            self._meas_bits: np.ndarray | None = np.zeros((n, xp, yp), dtype=self._bits_dtype)
             self._bits_flat = self._meas_bits.reshape(-1)
             self._win_bits = _column_windows(self._bits_flat, w, yp)
             self._bits_env_base = np.arange(n, dtype=np.int64) * (xp * yp)
@@ -365,12 +365,15 @@ class BatchedScanEnv:
         self._ep_bound = np.zeros((n,), dtype=np.int64)
         self._keys = np.zeros((n,), dtype=np.uint64)
         self._episode = np.zeros((n,), dtype=np.uint64)
-        self.obs = {
+        self.obs: dict[str, np.ndarray] = {
             "map": np.zeros((n, c, w, w, w), dtype=np.uint8),
             "vec": np.zeros((n, f), dtype=np.float32),
         }
         self._map3 = self.obs["map"].reshape(n, c, w * w * w)
-        self.final_obs = {"map": np.zeros_like(self.obs["map"]), "vec": np.zeros_like(self.obs["vec"])}
+        self.final_obs: dict[str, np.ndarray] = {
+            "map": np.zeros_like(self.obs["map"]),
+            "vec": np.zeros_like(self.obs["vec"]),
+        }
         self.final_mask = np.zeros((n,), dtype=bool)
         self.reward = np.zeros((n,), dtype=np.float32)
         self.terminated = np.zeros((n,), dtype=bool)
@@ -431,7 +434,7 @@ class BatchedScanEnv:
         if seed is not None or not self._seeded:
             s = seed if seed is not None else self._seed
             if s is None:
-                s = int(np.random.SeedSequence().entropy % (1 << 63))
+                s = int(np.random.SeedSequence().entropy) % (1 << 63)  # type: ignore[arg-type]
             if not isinstance(s, int | np.integer) or isinstance(s, bool) or s < 0:
                 raise EnvError(f"seed must be a non-negative integer, got {s!r}")
             self._keys[:] = env_keys(int(s), self.num_envs)
@@ -544,7 +547,7 @@ class BatchedScanEnv:
         returned_home = ended by return to launch without depletion. Order: by finishing step, then env.
         """
         if not self._stats:
-            out = {k: np.zeros((0,), dtype=dt) for k, dt in _STAT_DTYPES.items()}
+            out: dict[str, np.ndarray] = {k: np.zeros((0,), dtype=dt) for k, dt in _STAT_DTYPES.items()}
         else:
             out = {k: np.concatenate([s[k] for s in self._stats]) for k in EPISODE_STAT_KEYS}
         self._stats.clear()
@@ -699,7 +702,6 @@ class BatchedScanEnv:
 
     def _write_obs(self, rows: np.ndarray | None) -> None:
         """Fill the observation buffers for `rows` (None = all) from the current state."""
-        lay = self._lay
         vec = self.obs["vec"]
         if rows is None:
             m = self.obs["map"]
@@ -720,7 +722,6 @@ class BatchedScanEnv:
         tmp = np.empty((k, vec.shape[1]), dtype=np.float32)
         self._write_vec(tmp, rows)
         vec[rows] = tmp
-        del lay
 
     def _windows(self, rows: np.ndarray, start: np.ndarray, out=None) -> tuple[np.ndarray, np.ndarray]:
         """Obstacle and measured windows (len(rows), W, W, W) uint8 for window corners `start`.

@@ -191,4 +191,4 @@ def measured_line_batch(occupied: np.ndarray, a: np.ndarray, b: np.ndarray) -> t
     is measured.
     """
     idx, _ = bresenham3d_batch(a, b)
-    return idx, _free_mask(occupied, idx).all(axis=1)
+    return idx, np.asarray(_free_mask(occupied, idx).all(axis=1))
