@@ -362,8 +362,11 @@ def read_tlog(
     plen = sc.plen[chain]
     msgid, sysid, compid, hdr = sc.header_fields(start, v2)
     extra, known = sc.extra_of(msgid)
-    ok = np.ones(chain.size, dtype=bool)
-    ok[known] = _crc_ok(buf, start[known], hdr[known], plen[known], extra[known])
+    if known.all():
+        ok = _crc_ok(buf, start, hdr, plen, extra)
+    else:
+        ok = np.ones(chain.size, dtype=bool)
+        ok[known] = _crc_ok(buf, start[known], hdr[known], plen[known], extra[known])
     stats.crc_errors = int((~ok).sum())
     stats.unknown_msgids = int((ok & ~known).sum())
     good = ok
@@ -376,13 +379,12 @@ def read_tlog(
     stats.truncated_tail_bytes = int(buf.size - sc.end[chain[-1]])
     stats.damaged_bytes = int(buf.size - (sc.flen[chain][good] + 8).sum()) - stats.truncated_tail_bytes
 
-    g_start = start[good]
+    if good.all():  # the usual case: no copies
+        g_start, g_msgid, g_sys, g_comp, g_plen, g_hdr = start, msgid, sysid, compid, plen, hdr
+    else:
+        g_start, g_msgid, g_sys = start[good], msgid[good], sysid[good]
+        g_comp, g_plen, g_hdr = compid[good], plen[good], hdr[good]
     g_ts = _stamps(buf, g_start)
-    g_msgid = msgid[good]
-    g_sys = sysid[good]
-    g_comp = compid[good]
-    g_plen = plen[good]
-    g_hdr = hdr[good]
     t_s = g_ts.astype(np.float64) * 1e-6
     dts = np.diff(t_s)
     stats.time_jumps = int(((dts < 0) | (dts > time_jump_s)).sum())
