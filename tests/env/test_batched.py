@@ -163,6 +163,11 @@ def test_blocked_moves_leave_the_pair_in_place() -> None:
     np.testing.assert_array_equal(env.follower_vox, before[1])
     dl, df = _drain(cfg, A.NORTH, moved=False)
     assert rew[0] == pytest.approx(-cfg.r_collision * 1 - cfg.r_energy * (dl + df), rel=1e-5)
+    # Only the follower (3 east of the leader) runs into the pillar: the pair still stays.
+    env.place(0, [5, 1, 2], 2)
+    _, rew, _, _ = env.step(np.array([A.NORTH]))
+    assert env.leader_vox[0].tolist() == [5, 1, 2] and env.follower_vox[0].tolist() == [5, 4, 2]
+    assert rew[0] == pytest.approx(-cfg.r_collision * 1 - cfg.r_energy * (dl + df), rel=1e-5)
     # North edge: leader and follower (east of it, same row) both leave -> 2 boundary hits.
     env.place(0, [11, 4, 2], 2)
     _, rew, _, _ = env.step(np.array([A.NORTH]))
@@ -180,7 +185,7 @@ def test_blocked_moves_leave_the_pair_in_place() -> None:
     stats = None
     env.step(np.array([A.RETURN]))
     stats = env.pop_episode_stats()
-    assert stats["collisions"][0] == 3 and stats["boundary_hits"][0] == 3
+    assert stats["collisions"][0] == 4 and stats["boundary_hits"][0] == 3
 
 
 def test_orbit_moves_the_follower_and_costs_its_arc() -> None:
