@@ -129,3 +129,11 @@ def test_example_train_toml_loads() -> None:
 
     cfg = env_config_from_toml(load_toml(REPO_ROOT / "examples" / "train.toml"))
     assert cfg.world.shape == (32, 32, 16) and cfg.window_vox == 11
+
+
+def test_env_config_round_trips_through_dict() -> None:
+    from lfscan_cli.config import to_dict
+
+    cfg = EnvConfig(window_vox=9, coarse_blocks=(2, 2, 1), battery_start_frac=(0.9, 0.8))
+    back = from_dict(EnvConfig, to_dict(cfg), where="env")
+    assert back == cfg
