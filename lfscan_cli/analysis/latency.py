@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -35,6 +35,9 @@ from numpy.lib.stride_tricks import sliding_window_view
 from lfscan_cli.analysis.intervals import quantile
 from lfscan_cli.analysis.spline import NaturalCubicSpline
 from lfscan_cli.errors import AnalysisError, ConfigError
+
+if TYPE_CHECKING:
+    from lfscan_cli.analysis.propagation import PropagationConfig
 
 
 @dataclass
@@ -389,7 +392,7 @@ def latency_from_logs(
     source: str | None = None,
     config: LatencyConfig | None = None,
     events: Path | None = None,
-    propagation_config: Any = None,
+    propagation_config: PropagationConfig | None = None,
 ) -> LatencyResult:
     """Follower lag from logs: one tlog with both vehicles, two logs (leader first) or a flight run folder.
 

@@ -157,3 +157,12 @@ def test_real_single_vehicle_logs_read_but_need_a_pair(real_logs: Path) -> None:
         latency_from_logs([real_logs / "uavlogviewer_vtol.tlog"])
     with pytest.raises(AnalysisError, match="one vehicle"):
         latency_from_logs([real_logs / "flightcoach_real_pilot_0004.BIN"])
+
+
+def test_negative_shifts_find_a_follower_ahead() -> None:
+    p = make_pair(9, -0.4, duration_s=60)  # the "follower" moves 0.4 s before the leader
+    cfg = LatencyConfig(min_shift_s=-1.0, max_shift_s=1.0, bootstrap_n=50)
+    r = estimate_latency(p.leader_t, _speed(p.leader_vel), p.follower_t, _speed(p.follower_vel), cfg)
+    assert abs(r.latency_s + 0.4) < 0.005 and not r.edge
+    r0 = estimate_latency(p.leader_t, _speed(p.leader_vel), p.follower_t, _speed(p.follower_vel), FAST)
+    assert r0.edge and r0.latency_grid_s == 0.0 and not r0.following

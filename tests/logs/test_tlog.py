@@ -212,3 +212,17 @@ def test_time_jumps_are_counted(tmp_path: Path) -> None:
     d = read_tlog(p)
     assert d.stats.time_jumps == 2  # +29.8 s forward, -1.1 s backward
     assert d.counts[(1, "HEARTBEAT")] == 7
+
+
+def test_signed_mavlink2_frames(tmp_path: Path) -> None:
+    p = tmp_path / "signed.tlog"
+    with TlogWriter(p) as w:
+        mav = w.mav(3)
+        mav.signing.secret_key = bytes(range(32))
+        mav.signing.link_id = 1
+        mav.signing.sign_outgoing = True
+        for i in range(20):
+            w.send(T0 + i * 0.1, mav.global_position_int_encode(i, 1, 2, 3, 4, i, 0, 0, 0), 3)
+    d = read_tlog(p, types={"GLOBAL_POSITION_INT"})
+    assert d.stats.signed_frames == 20 and d.stats.crc_errors == 0 and d.stats.damaged_bytes == 0
+    assert d.get(3, "GLOBAL_POSITION_INT")["vx"].tolist() == list(range(20))
