@@ -59,6 +59,7 @@ def plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[
     ax2 = ax.twinx()
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     handles = []
+    cov_max = 0.0
     for i, run in enumerate(inputs):
         m = read_metrics(run)
         c = colors[i % len(colors)]
@@ -67,14 +68,16 @@ def plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[
         (h,) = ax.plot(
             m["episode"], smooth(m["reward"], window), color=c, lw=2, label=f"{label} ({window}-ep mean)"
         )
-        (h2,) = ax2.plot(
-            m["episode"], smooth(m["coverage"], window), color=c, lw=1.5, ls="--", label="coverage (smoothed)"
-        )
+        cov = smooth(m["coverage"], window)
+        cov_max = max(cov_max, float(np.max(cov)))
+        # One run: coverage in its own colour; several: the run's colour, dashed.
+        c2 = colors[1] if len(inputs) == 1 else c
+        (h2,) = ax2.plot(m["episode"], cov, color=c2, lw=1.5, ls="--", label=f"coverage ({window}-ep mean)")
         handles += [h, h2]
     ax.set_xlabel("episode")
     ax.set_ylabel("episodic reward")
     ax2.set_ylabel("coverage (fraction of free voxels measured)")
-    ax2.set_ylim(0, 1)
+    ax2.set_ylim(0, max(cov_max * 1.15, 1e-3))
     ax.grid(alpha=0.3)
     title = inputs[0].name if len(inputs) == 1 else f"{len(inputs)} runs"
     ax.set_title(f"Training: {title}")

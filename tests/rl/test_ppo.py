@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -129,14 +127,17 @@ def test_checkpoint_is_atomic_and_validated(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_tiny_training_beats_random() -> None:
+def test_tiny_training_beats_random_and_its_own_init() -> None:
     from lfscan_cli.rl.evaluate import evaluate
     from lfscan_cli.rl.policy import LearnedPolicy, make_baseline
 
     cfg = tiny_train_config(env_steps=16 * 32 * 40, lr=1e-3)
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_envs=16))
+    torch.manual_seed(cfg.train.seed)
+    init = make_model(cfg, BatchedScanEnv(cfg.env, 16, cfg.train.seed))  # what train() starts from
     result = train(cfg, BatchedScanEnv(cfg.env, 16, cfg.train.seed))
     learned = evaluate(LearnedPolicy(result.model, cfg.env, cfg.network), cfg.env, episodes=50).summary()
+    before = evaluate(LearnedPolicy(init, cfg.env, cfg.network), cfg.env, episodes=50).summary()
     rand = evaluate(make_baseline("random", cfg.env, 0), cfg.env, episodes=50).summary()
     assert learned["coverage_ci95"][0] > rand["coverage_ci95"][1], (learned, rand)
-    assert learned["reward_mean"] > rand["reward_mean"]
+    assert learned["coverage_ci95"][0] > before["coverage_ci95"][1], (learned, before)
+    assert learned["reward_mean"] > max(rand["reward_mean"], before["reward_mean"])
