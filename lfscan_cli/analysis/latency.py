@@ -272,13 +272,18 @@ def estimate_latency(
         # Row k, column j = follower at grid[k] + shifts[j]: a strided view, no copy.
         FW = sliding_window_view(F, n_shift)[::r][:n]
         WW = sliding_window_view(wf, n_shift)[::r][:n]
+
+        def follower_rows(a: int, z: int) -> tuple[np.ndarray, np.ndarray]:
+            return FW[a:z], WW[a:z]
     else:
-        # Steps that do not divide the grid: evaluate each shift directly (slower, same result).
-        ft_all = grid[:, None] + shifts[None, :]
-        FW = sf(ft_all)
-        WW = _coverage(ft, ft_all.reshape(-1), cfg.max_gap_s).reshape(ft_all.shape) & np.isfinite(FW)
-        FW = np.where(WW, FW, 0.0).astype(np.float32)
-        full_f = bool(WW.all())
+        # Steps that do not divide the grid: evaluate each shift directly, block by block (slower).
+        full_f = False
+
+        def follower_rows(a: int, z: int) -> tuple[np.ndarray, np.ndarray]:
+            q = grid[a:z, None] + shifts[None, :]
+            f = sf(q)
+            w = _coverage(ft, q.reshape(-1), cfg.max_gap_s).reshape(q.shape) & np.isfinite(f)
+            return np.where(w, f, 0.0).astype(np.float32), w
 
     block_rows = max(1, int(round(cfg.bootstrap_block_s / dt)))
     n_blocks = int(np.ceil(n / block_rows))
@@ -290,13 +295,14 @@ def estimate_latency(
     for b0 in range(0, n_blocks, chunk_blocks):
         b1 = min(n_blocks, b0 + chunk_blocks)
         a, z = b0 * block_rows, min(n, b1 * block_rows)
-        d = np.abs(FW[a:z] - L32[a:z, None])
+        fw, ww = follower_rows(a, z)
+        d = np.abs(fw - L32[a:z, None])
         starts = np.arange(0, z - a, block_rows)
         if full:
             S_num[b0:b1] = np.add.reduceat(d, starts, axis=0, dtype=np.float64)
             S_den[b0:b1] = np.diff(np.append(starts, z - a))[:, None]
         else:
-            w = WW[a:z] & wl[a:z, None]
+            w = ww & wl[a:z, None]
             d *= w
             S_num[b0:b1] = np.add.reduceat(d, starts, axis=0, dtype=np.float64)
             S_den[b0:b1] = np.add.reduceat(w, starts, axis=0, dtype=np.float64)
