@@ -26,7 +26,10 @@ def sweep(
     gammas: Annotated[str, typer.Option(help="Discount factors, comma-separated.")] = "0.9,0.95,0.99",
     lrs: Annotated[str, typer.Option(help="Learning rates, comma-separated.")] = "1e-4,5e-4,1e-3",
     depths: Annotated[str, typer.Option(help="Network depths, comma-separated.")] = "2,3,4",
-    budget_episodes: Annotated[int, typer.Option(help="Training episodes per grid point.")] = 300,
+    budget_episodes: Annotated[int, typer.Option(help="Training episodes per grid point.")] = 3000,
+    budget_env_steps: Annotated[
+        int | None, typer.Option(help="Training env steps per grid point (instead of episodes).")
+    ] = None,
     eval_episodes: Annotated[int, typer.Option(help="Held-out evaluation episodes per grid point.")] = 100,
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Base train config TOML.")] = None,
     seed: Annotated[int, typer.Option(help="Training and evaluation seed.")] = 0,
@@ -43,7 +46,8 @@ def sweep(
 
     \b
     Examples:
-      lfscan sweep --budget-episodes 300 --eval-episodes 100 --csv sweep.csv
+      lfscan sweep --budget-episodes 3000 --eval-episodes 100 --csv sweep.csv
+      lfscan sweep --budget-env-steps 200000 --workers 2 --config policies/default/train.toml
       lfscan sweep --gammas 0.9,0.99 --lrs 1e-4 --depths 2 --budget-episodes 50 --json
       lfscan sweep --backend ray --address auto
     """
@@ -61,6 +65,7 @@ def sweep(
         lrs=_floats(lrs, "lrs"),
         depths=depth_list,
         budget_episodes=budget_episodes,
+        budget_env_steps=budget_env_steps,
         eval_episodes=eval_episodes,
         seed=seed,
         backend=backend,  # type: ignore[arg-type]
@@ -89,6 +94,7 @@ def sweep(
         "coverage_ci95",
         "returned_rate",
         "train_episodes",
+        "train_env_steps",
         "train_s",
     ]
     if csv_out is not None:
@@ -105,6 +111,11 @@ def sweep(
     if json_out:
         print_json({"backend": backend, "points": n, "best": rows[0], "results": rows})
         return
+    budget_text = (
+        f"{budget_env_steps} training env steps"
+        if budget_env_steps
+        else f"{budget_episodes} training episodes"
+    )
     table = []
     for r in rows:
         table.append(
@@ -120,7 +131,7 @@ def sweep(
             )
         )
     print_table(
-        f"Sweep ({backend}, {budget_episodes} training episodes, {eval_episodes} eval episodes each)",
+        f"Sweep ({backend}, {budget_text}, {eval_episodes} eval episodes each)",
         ["rank", "gamma", "lr", "depth", "reward (95% CI)", "coverage (95% CI)", "returned", "train s"],
         table,
     )

@@ -32,8 +32,10 @@ class SweepConfig:
     """Learning rates to try."""
     depths: Sequence[int] = PAPER_GRID["depth"]
     """Network depths (hidden layers after the encoder) to try."""
-    budget_episodes: int = 300
-    """Training budget per grid point, episodes."""
+    budget_episodes: int = 3000
+    """Training budget per grid point, episodes (the paper's 3000)."""
+    budget_env_steps: int | None = None
+    """Training budget per grid point in env steps (replaces budget_episodes when set)."""
     eval_episodes: int = 100
     """Held-out evaluation episodes per grid point."""
     seed: int = 0
@@ -55,7 +57,12 @@ class SweepConfig:
 
 
 def run_point(
-    base: dict[str, Any], point: dict[str, Any], budget_episodes: int, eval_episodes: int, seed: int
+    base: dict[str, Any],
+    point: dict[str, Any],
+    budget_episodes: int,
+    eval_episodes: int,
+    seed: int,
+    budget_env_steps: int | None = None,
 ) -> dict[str, Any]:
     """Train one grid point (no run folder) and evaluate it; returns one result row."""
     from lfscan_cli.env import BatchedScanEnv
@@ -64,7 +71,8 @@ def run_point(
     from lfscan_cli.rl.ppo import train
     from lfscan_cli.rl.run import train_config_from_dict, with_overrides
 
-    cfg = with_overrides(train_config_from_dict(base), episodes=budget_episodes, seed=seed, **point)
+    budget = {"env_steps": budget_env_steps} if budget_env_steps else {"episodes": budget_episodes}
+    cfg = with_overrides(train_config_from_dict(base), seed=seed, **budget, **point)
     t0 = time.perf_counter()
     envs = BatchedScanEnv(cfg.env, cfg.train.num_envs, cfg.train.seed)
     result = train(cfg, envs)
@@ -74,6 +82,7 @@ def run_point(
     return {
         **point,
         "train_episodes": result.episodes,
+        "train_env_steps": result.env_steps,
         "train_s": round(train_s, 2),
         "eval_episodes": eval_episodes,
         "reward_mean": s["reward_mean"],
@@ -93,6 +102,8 @@ def run_sweep(
         raise ConfigError("the sweep grid is empty")
     if config.budget_episodes < 1 or config.eval_episodes < 1:
         raise ConfigError("--budget-episodes and --eval-episodes must be at least 1")
+    if config.budget_env_steps is not None and config.budget_env_steps < 1:
+        raise ConfigError("--budget-env-steps must be at least 1")
     if config.backend == "local":
         rows = _run_local(config, pts, on_result)
     elif config.backend == "ray":
@@ -109,7 +120,7 @@ def run_sweep(
 def _run_local(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[dict[str, Any]]:
     import multiprocessing as mp
 
-    args = (config.budget_episodes, config.eval_episodes, config.seed)
+    args = (config.budget_episodes, config.eval_episodes, config.seed, config.budget_env_steps)
     rows: list[dict[str, Any]] = []
     if config.workers <= 1:
         for p in pts:
@@ -136,9 +147,10 @@ def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[
         raise ConfigError("the ray backend needs Ray Tune: pip install 'lfscan_cli[ray]'") from None
 
     base, budget, n_eval, seed = config.base, config.budget_episodes, config.eval_episodes, config.seed
+    budget_steps = config.budget_env_steps
 
     def trainable(params: dict[str, Any]) -> dict[str, Any]:
-        row = run_point(base, dict(params), budget, n_eval, seed)
+        row = run_point(base, dict(params), budget, n_eval, seed, budget_steps)
         # Tune wants scalar metrics; the intervals travel as their ends.
         return {
             **{k: v for k, v in row.items() if not isinstance(v, list)},
@@ -175,7 +187,8 @@ def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[
             if res.error is not None:
                 raise ConfigError(f"a sweep trial failed: {str(res.error).splitlines()[0]}")
             m = res.metrics
-            row = {k: m[k] for k in ("gamma", "lr", "depth", "train_episodes", "train_s", "eval_episodes")}
+            keys = ("gamma", "lr", "depth", "train_episodes", "train_env_steps", "train_s", "eval_episodes")
+            row = {k: m[k] for k in keys}
             row.update(
                 reward_mean=m["reward_mean"],
                 reward_ci95=[m["reward_ci95_lo"], m["reward_ci95_hi"]],
