@@ -192,13 +192,15 @@ def _silence_mavsdk_logging() -> None:
 class LinkHub:
     """The one MAVSDK instance of a flight, its relays and the shared tlog."""
 
-    def __init__(self, tlog: TlogWriter, events: EventLog | None = None) -> None:
-        from mavsdk import ComponentType, Configuration, Mavsdk
+    def __init__(self, tlog: TlogWriter, events: EventLog | None = None, *, gcs_sysid: int = 255) -> None:
+        from mavsdk import Configuration, Mavsdk
 
         _silence_mavsdk_logging()
         self.tlog = tlog
         self.events = events
-        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        # System id 255 / component 190 (MAV_COMP_ID_MISSIONPLANNER): ArduPilot's SYSID_MYGCS default,
+        # so the vehicle's GCS failsafe counts lfscan's heartbeats.
+        cfg = Configuration.create_manual(gcs_sysid, 190, True)
         self._sdk = Mavsdk(cfg)
         self._cfg = cfg
         self._relays: list[Relay] = []
@@ -492,12 +494,32 @@ class VehicleLink:
                 last = "unreadable ack"
         raise LinkError(f"{self.name}: command {command} got no acknowledgement ({last})")
 
-    def _command_ok(self, command: int, *params: float, what: str, attempts: int = 3) -> None:
+    def _command_ok(
+        self,
+        command: int,
+        *params: float,
+        what: str,
+        attempts: int = 3,
+        done: Callable[[VehicleState], bool] | None = None,
+    ) -> None:
+        """Send a command that must be accepted.
+
+        `done(state)` says whether the command's effect is already visible: on a lossy link the
+        ACCEPTED ack of a first try may be lost and a retry then be refused because the vehicle is
+        already doing it (armed, climbing); such a refusal counts as success.
+        """
         res = self.command_long(command, *params, attempts=attempts)
-        if res != 0:
-            raise FlightError(
-                f"{self.name}: {what} refused ({MAV_RESULT_NAMES.get(res, res)}){self._last_text()}"
-            )
+        if res == 0:
+            return
+        if done is not None:
+            try:
+                self.wait_until(done, 1.5, what)
+                return
+            except FlightError:
+                pass
+        raise FlightError(
+            f"{self.name}: {what} refused ({MAV_RESULT_NAMES.get(res, res)}){self._last_text()}"
+        )
 
     def _last_text(self) -> str:
         with self._cond:
@@ -561,17 +583,20 @@ class VehicleLink:
 
     def arm(self, *, timeout_s: float = 10.0) -> None:
         """Arm and wait for the heartbeat to say armed (pre-arm failures name the vehicle's reason)."""
-        self._command_ok(CMD_COMPONENT_ARM_DISARM, 1, what="arming")
+        self._command_ok(CMD_COMPONENT_ARM_DISARM, 1, what="arming", done=lambda s: s.armed)
         self.wait_until(lambda s: s.armed, timeout_s, "arming")
 
     def disarm(self, *, timeout_s: float = 5.0) -> None:
         """Disarm (only accepted on the ground) and wait for the heartbeat to say disarmed."""
-        self._command_ok(CMD_COMPONENT_ARM_DISARM, 0, what="disarming")
+        self._command_ok(CMD_COMPONENT_ARM_DISARM, 0, what="disarming", done=lambda s: not s.armed)
         self.wait_until(lambda s: not s.armed, timeout_s, "disarming")
 
     def takeoff(self, rel_alt_m: float) -> None:
         """MAV_CMD_NAV_TAKEOFF to `rel_alt_m` above home (GUIDED and armed first)."""
-        self._command_ok(CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float(rel_alt_m), what="takeoff")
+        self._command_ok(
+            CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float(rel_alt_m), what="takeoff",
+            done=lambda s: s.landed_state in (2, 3) or (s.vd_m_s < -0.2 and s.rel_alt_m > 0.1),
+        )  # fmt: skip
 
     def set_param(self, name: str, value: float, *, timeout_s: float = 5.0) -> None:
         """PARAM_SET and wait for the vehicle's PARAM_VALUE echo (ArduPilot encodes every type as a float)."""

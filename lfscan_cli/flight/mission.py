@@ -702,6 +702,82 @@ class Mission:
 
     # --- the way out ------------------------------------------------------------------------
 
+    def _column_clear(self, vox: np.ndarray, up_to_u: int) -> bool:
+        nz = self.world.shape[2]
+        n, e, u = (int(x) for x in vox)
+        top = min(up_to_u, nz - 1)
+        return u <= top and not bool(self.world.occupied[n, e, u : top + 1].any()) or u > top
+
+    def _escape_path(self, start: np.ndarray, up_to_u: int, max_nodes: int = 4000) -> list[np.ndarray] | None:
+        """Shortest 6-connected path of flyable voxels from `start` to one with a free column up to
+        `up_to_u` (RTL climbs straight up before it flies home); [] when `start` already has one."""
+        from collections import deque
+
+        start = np.asarray(start, dtype=np.int64)
+        if not bool(self.world.in_grid(start)) or self._column_clear(start, up_to_u):
+            return []
+        steps = [np.array(d) for d in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))]
+        prev: dict[tuple[int, ...], tuple[int, ...] | None] = {tuple(start.tolist()): None}
+        q = deque([start])
+        while q and len(prev) < max_nodes:
+            cur = q.popleft()
+            for d in steps:
+                nxt = cur + d
+                key = tuple(nxt.tolist())
+                if key in prev or not self.shield._flyable(nxt):
+                    continue
+                prev[key] = tuple(cur.tolist())
+                if self._column_clear(nxt, up_to_u):
+                    path = [nxt]
+                    k = prev[key]
+                    while k is not None and k != tuple(start.tolist()):
+                        path.append(np.array(k))
+                        k = prev[k]
+                    return path[::-1]
+                q.append(nxt)
+        return None
+
+    def _reposition_for_rtl(self, role: str, tr: _Track) -> None:
+        """Move a vehicle that has an obstacle above it (a tree crown, an overhang) to the nearest
+        voxel with open sky up to its return altitude, through shield-checked targets."""
+        s = tr.link.state()
+        if not (s.armed and not s.on_ground and s.custom_mode == 4 and s.has_position):
+            return
+        if s.age_s() > self.config.link_loss_s:
+            return
+        v = self.world.voxel_m
+        rtl_up = -tr.home_ned[2] + tr.rtl_alt_m
+        path = self._escape_path(self._vox(self._ned(s)), int(math.floor(rtl_up / v)))
+        if not path:
+            if path is None:
+                self.events.log("rtl_column_blocked", sysid=tr.link.sysid, role=role)
+            return
+        self.events.log("rtl_reposition", sysid=tr.link.sysid, role=role, path=[p.tolist() for p in path])
+        for vox in path:
+            target = self._center(vox)
+            deadline = time.monotonic() + self.config.step_timeout_s
+            while True:
+                cur = tr.link.state()
+                if self._arrived(cur, target):
+                    break
+                if time.monotonic() > deadline:
+                    raise FlightError(f"the {role} did not reach {vox.tolist()} on its way to open sky")
+                ct = self.shield.check(tr.link.sysid, tuple(target), tuple(self._ned(cur)))
+                tr.link.send_target(ct)
+                self.events.log(
+                    "rtl_reposition_target",
+                    sysid=tr.link.sysid,
+                    north_m=ct.north_m,
+                    east_m=ct.east_m,
+                    down_m=ct.down_m,
+                )
+                try:
+                    tr.link.wait_until(
+                        lambda st, t=target: self._arrived(st, t), self.config.resend_s, "reposition"
+                    )
+                except FlightError:
+                    pass
+
     def _return_both(self) -> dict[str, Any]:
         """RTL both (in parallel, retried through outages), wait until landed and disarmed."""
         cfg = self.config
@@ -716,6 +792,10 @@ class Mission:
                 if not s.armed and s.on_ground:
                     out[role] = "on_ground"
                     return
+                try:
+                    self._reposition_for_rtl(role, tr)
+                except LfscanError as e:
+                    self.events.log("rtl_reposition_failed", sysid=tr.link.sysid, role=role, reason=str(e))
                 tr.link.set_mode("RTL", timeout_s=cfg.link_timeout_s + 20.0)
                 out[role] = "rtl"
                 self.events.log("mode", sysid=tr.link.sysid, role=role, mode="RTL")
