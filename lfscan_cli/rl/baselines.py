@@ -45,11 +45,11 @@ def make_baseline(name: str, env_config: EnvConfig, seed: int = 0):
 
 def _return_needed(state: ScanState, config: EnvConfig) -> np.ndarray:
     """(N,) bool: the next step could leave a UAV without the battery to get home."""
-    t = make_tables(config)
+    from lfscan_cli.rl.features import worst_step_cost_frac
+
     margin = state.battery_frac - rtl_cost_frac(state.leader_vox, state.home_vox, config)
     # Worst case of one more step: its own cost, the hover, and the trip home growing by one voxel.
-    worst = t.move_cost_frac.max(axis=1) + t.hover_frac + t.rates.max(axis=1)
-    worst[1] = max(worst[1], float(t.arc_cost_frac.max()) + t.hover_frac[1] + t.rates[1].max())
+    worst = worst_step_cost_frac(config)
     return (margin - config.battery_reserve_frac <= 1.5 * worst[None, :]).any(axis=1)
 
 

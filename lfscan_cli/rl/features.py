@@ -6,6 +6,11 @@ step count the greedy baseline maximises; RETURN is 0). The window shows the mea
 around the leader; this tells the network directly what each move would gain, so it can spend its
 capacity on what the greedy rule cannot see: the battery, the way home and the coarse map of
 unmeasured volume. Computed from the state alone, so the flight loop's N = 1 ScanState works too.
+
+`battery_steps`: per UAV, the battery left after the trip home (minus the env's reserve) in units of
+the worst one-step cost, divided by 20 and clipped to [-1, 1]. The env's `vec` has this margin as a
+battery fraction, where the last few steps before depletion differ by ~0.003; here they differ by
+0.05, so the network can time the return to launch.
 """
 
 from __future__ import annotations
@@ -16,18 +21,44 @@ from lfscan_cli.env import EnvConfig
 from lfscan_cli.env.actions import NUM_ACTIONS
 from lfscan_cli.env.state import ScanState
 
+BATTERY_STEPS_SCALE = 20.0
+"""Steps of battery margin that map to 1.0 in the battery_steps feature."""
 
-def extra_vec_size(lookahead: bool) -> int:
+
+def extra_vec_size(lookahead: bool, battery_steps: bool = False) -> int:
     """Features added to `vec` by the policy."""
-    return NUM_ACTIONS if lookahead else 0
+    return (NUM_ACTIONS if lookahead else 0) + (2 if battery_steps else 0)
 
 
-def policy_vec(vec: np.ndarray, state: ScanState, env_config: EnvConfig, lookahead: bool) -> np.ndarray:
+def worst_step_cost_frac(env_config: EnvConfig) -> np.ndarray:
+    """(2,) leader/follower: the most battery one step can take, the trip home growing included."""
+    from lfscan_cli.env.observation import make_tables
+
+    t = make_tables(env_config)
+    worst = t.move_cost_frac.max(axis=1) + t.hover_frac + t.rates.max(axis=1)
+    worst[1] = max(worst[1], float(t.arc_cost_frac.max()) + t.hover_frac[1] + t.rates[1].max())
+    return worst
+
+
+def policy_vec(
+    vec: np.ndarray, state: ScanState, env_config: EnvConfig, lookahead: bool, battery_steps: bool = False
+) -> np.ndarray:
     """(N, F + extra) float32: the env's `vec` followed by the policy-side features."""
-    if not lookahead:
-        return np.asarray(vec, dtype=np.float32)
-    from lfscan_cli.rl.baselines import new_voxels_after
+    parts = [np.asarray(vec, dtype=np.float32)]
+    if lookahead:
+        from lfscan_cli.rl.baselines import new_voxels_after
 
-    gains = new_voxels_after(state, env_config).astype(np.float32)
-    gains = np.where(gains < 0, -1.0, gains / np.float32(env_config.spacing_vox + 1))
-    return np.concatenate([np.asarray(vec, dtype=np.float32), gains.astype(np.float32)], axis=1)
+        gains = new_voxels_after(state, env_config).astype(np.float32)
+        parts.append(
+            np.where(gains < 0, -1.0, gains / np.float32(env_config.spacing_vox + 1)).astype(np.float32)
+        )
+    if battery_steps:
+        from lfscan_cli.env import rtl_cost_frac
+
+        margin = state.battery_frac - rtl_cost_frac(state.leader_vox, state.home_vox, env_config)
+        margin = margin - env_config.battery_reserve_frac
+        steps = margin / (worst_step_cost_frac(env_config)[None, :] * BATTERY_STEPS_SCALE)
+        parts.append(np.clip(steps, -1.0, 1.0).astype(np.float32))
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate(parts, axis=1)

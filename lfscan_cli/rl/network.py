@@ -39,6 +39,8 @@ class NetworkConfig:
     """Output channels of the two 3D convolutions."""
     lookahead: bool = True
     """Append the per-action one-step new-voxel counts to `vec` (see rl/features.py)."""
+    battery_steps: bool = False
+    """Append the battery margin in steps of worst-case cost per UAV to `vec` (see rl/features.py)."""
 
     def __post_init__(self) -> None:
         if self.depth < 1:

@@ -70,7 +70,8 @@ class LearnedPolicy:
 
     def act(self, obs: dict[str, np.ndarray], state: ScanState) -> np.ndarray:
         mask = torch.from_numpy(valid_action_mask(state, self.env_config))
-        vec = policy_vec(obs["vec"], state, self.env_config, self.network_config.lookahead)
+        nc = self.network_config
+        vec = policy_vec(obs["vec"], state, self.env_config, nc.lookahead, nc.battery_steps)
         with torch.no_grad():
             logits, _ = self.model(torch.from_numpy(np.asarray(obs["map"])).float(), torch.from_numpy(vec))
             logits = masked_logits(logits, mask)
@@ -144,7 +145,7 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
     except (ConfigError, TypeError, ValueError, IndexError) as e:
         raise PolicyError(f"{meta_path} has an invalid config: {e}") from None
     expected = expected_obs_shapes(env_config)
-    expected_vec = expected["vec"][0] + extra_vec_size(net_config.lookahead)
+    expected_vec = expected["vec"][0] + extra_vec_size(net_config.lookahead, net_config.battery_steps)
     if (map_shape, vec_dim) != (expected["map"], expected_vec):
         raise PolicyError(
             f"{meta_path}: observation shapes map {map_shape} vec {vec_dim} do not match its env config "

@@ -140,7 +140,9 @@ def budget_done(settings: TrainSettings, episodes: int, env_steps: int) -> bool:
 def make_model(config: TrainConfig, envs: BatchedScanEnv) -> ActorCritic:
     spaces = envs.observation_space
     map_shape = tuple(spaces["map"].shape[1:])
-    vec_dim = int(spaces["vec"].shape[1]) + extra_vec_size(config.network.lookahead)
+    vec_dim = int(spaces["vec"].shape[1]) + extra_vec_size(
+        config.network.lookahead, config.network.battery_steps
+    )
     return ActorCritic(map_shape, vec_dim, config.network)
 
 
@@ -196,11 +198,11 @@ def train(
             metrics_path.parent.mkdir(parents=True, exist_ok=True)
             metrics_path.write_text(",".join(METRIC_COLUMNS) + "\n")
 
-    lookahead = config.network.lookahead
+    lookahead, battery_steps = config.network.lookahead, config.network.battery_steps
 
     def obs_tensors(o: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.from_numpy(o["map"]), torch.from_numpy(
-            policy_vec(o["vec"], envs.state, envs.config, lookahead)
+            policy_vec(o["vec"], envs.state, envs.config, lookahead, battery_steps)
         )
 
     map0, vec0 = obs_tensors(obs)
