@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 from pathlib import Path
@@ -135,7 +136,7 @@ def sim(
       lfscan sim --loss-pct 0,20 --outage 2:30:5 --duration-s 120 --json
       mavproxy.py --master udpin:0.0.0.0:14540     # in another terminal
     """
-    from lfscan_cli.sim import FaultConfig, SimConfig, Simulator
+    from lfscan_cli.sim import FaultConfig, SimConfig
 
     if world is not None and seed is not None:
         raise ConfigError("give --world or --seed, not both")
@@ -189,6 +190,28 @@ def sim(
         **kw,
     )
     stop = threading.Event()
+    restore = _stop_on_sigterm()
+    try:
+        _run(cfg, stop, vehicles, duration_s, json_out)
+    finally:
+        restore()
+
+
+def _stop_on_sigterm():
+    """SIGTERM (from a process manager or `kill`) stops as cleanly as Ctrl-C: logs closed, exit 130."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def on_term(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    return lambda: signal.signal(signal.SIGTERM, old)
+
+
+def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, json_out: bool) -> None:
+    from lfscan_cli.sim import Simulator
+
     with Simulator(cfg) as s:
         urls = s.connection_urls()
         rows = []

@@ -84,9 +84,14 @@ def test_bin_and_truth_logs_match(tmp_path, client_factory) -> None:
     assert [r["what"] for r in cmd_rows] == ["takeoff", "local_ned"]
     for r in cmd_rows:
         assert r["applied_delay_s"] == pytest.approx(0.4, abs=0.05)
-    assert cmd_rows[1]["target_north_m"] == pytest.approx(15.0) and cmd_rows[1][
-        "target_east_m"
-    ] == pytest.approx(-5.0)
+    assert cmd_rows[1]["target_north_m"] == pytest.approx(15.0)
+    assert cmd_rows[1]["target_east_m"] == pytest.approx(-5.0)
+    # Until the delay has passed the vehicle still holds the takeoff target; after it, the new one.
+    recv, applied = cmd_rows[1]["received_unix_s"], cmd_rows[1]["applied_unix_s"]
+    before = [r for r in states.values() if recv < r["time_unix_s"] < applied - 0.02]
+    after = [r for r in states.values() if r["time_unix_s"] > applied + 0.02]
+    assert before and all(r["target_north_m"] == pytest.approx(0.0, abs=1e-3) for r in before)
+    assert after and all(r["target_north_m"] == pytest.approx(15.0, abs=1e-3) for r in after)
 
 
 def test_log_numbers_increase_like_ardupilot(tmp_path) -> None:

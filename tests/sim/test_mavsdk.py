@@ -14,6 +14,7 @@ from tests.sim.conftest import fast_config
 mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.action import Action  # noqa: E402
+from mavsdk.plugins.param import Param  # noqa: E402
 from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -63,6 +64,9 @@ def test_mavsdk_flies_two_vehicles_takeoff_goto_rtl() -> None:
                     )
 
                 _until(ready, 10, f"vehicle {k} health")
+            # Parameters through MAVSDK's param client (ArduPilot encodings).
+            assert Param(systems[2]).get_param_int("SYSID_THISMAV") == 2
+            assert Param(systems[1]).get_param_float("WPNAV_SPEED") == pytest.approx(1200.0)
             homes = {k: tel[k].home() for k in systems}
             assert homes[2].longitude_deg > homes[1].longitude_deg  # vehicle 2 is 8 m east
             for k in systems:

@@ -42,9 +42,9 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
         )
         c.recv("GLOBAL_POSITION_INT", 15, lambda m: m.relative_alt > 9500)
 
-        # Go 30 m north, 20 m east of home at 12 m above home (relative-altitude frame).
+        # Go 25 m north, 15 m east of home at 12 m above home (relative-altitude frame).
         home = sim.home_lla(1)
-        lat, lon, _ = pymap3d.ned2geodetic(30.0, 20.0, 0.0, *home)
+        lat, lon, _ = pymap3d.ned2geodetic(25.0, 15.0, 0.0, *home)
         c.conn.mav.set_position_target_global_int_send(
             0, 1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, int(lat * 1e7), int(lon * 1e7), 12.0,
             0, 0, 0, 0, 0, 0, 0, 0,
@@ -54,11 +54,11 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
 
         def near_target(m) -> bool:
             n, e, d = pymap3d.geodetic2ned(m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0, *home)
-            return math.hypot(n - 30.0, e - 20.0) < 0.5 and abs(-d - 12.0) < 0.5
+            return math.hypot(n - 25.0, e - 15.0) < 0.5 and abs(-d - 12.0) < 0.5
 
         c.recv("GLOBAL_POSITION_INT", 20, near_target)
         truth = sim.vehicle(1)
-        assert math.hypot(truth.north_m - 30.0, truth.east_m - 20.0) < 0.6
+        assert math.hypot(truth.north_m - 25.0, truth.east_m - 15.0) < 0.6
 
         # Disarming in the air is refused.
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_FAILED

@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import signal
 import socket
+import subprocess
+import sys
 
+import pytest
+
+from tests.conftest import REPO_ROOT
 from tests.sim.conftest import free_tcp_port, free_udp_base
 
 
@@ -54,3 +60,29 @@ def test_sim_port_in_use_is_one_line_exit_1(run_cli) -> None:
     finally:
         blocker.close()
     assert r.code == 1 and "already in use" in r.err and len(r.err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sim_stops_cleanly_on_ctrl_c_and_sigterm(tmp_path, sig) -> None:
+    base = free_udp_base(1)
+    cmd = [sys.executable, "-m", "lfscan_cli", "sim", "--vehicles", "1", "--port-base", str(base)]
+    cmd += ["--gps-warmup-s", "0.1", "--logs", str(tmp_path)]
+    # Restore the default SIGINT action: a shell without job control starts children ignoring it.
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    try:
+        line = p.stderr.readline()  # "running; Ctrl-C to stop" once the simulator is up
+        assert "running" in line or "logs in" in line, line
+        p.send_signal(sig)
+        out, err = p.communicate(timeout=10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert "Traceback" not in err
+    assert "udpin://0.0.0.0:" in out
+    # The logs were closed properly: the truth file ends with a complete line.
+    truth = next(tmp_path.glob("*-sys1.truth.jsonl")).read_text()
+    assert truth.endswith("\n")
