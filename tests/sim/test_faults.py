@@ -94,7 +94,7 @@ def _fly_up(sim, c, height_m: float = 6.0) -> None:
 
 
 def test_battery_failure_triggers_rtl_and_gps_loss_lands(client_factory) -> None:
-    cfg = fast_config(vehicles=2, faults=(FaultConfig(), FaultConfig(gps_loss_at_s=60.0)))
+    cfg = fast_config(vehicles=2, rtl_alt_m=6.0, faults=(FaultConfig(), FaultConfig(gps_loss_at_s=60.0)))
     with Simulator(cfg) as sim:
         c = client_factory(cfg.udp_port_base)
         c.wait_link()

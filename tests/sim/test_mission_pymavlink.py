@@ -60,6 +60,65 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
         truth = sim.vehicle(1)
         assert math.hypot(truth.north_m - 25.0, truth.east_m - 15.0) < 0.6
 
+        # Other GUIDED target forms: an offset from where it is, body frame after a yaw, a velocity,
+        # and DO_REPOSITION as COMMAND_LONG (relative altitude).
+        ignore_all_but_pos = 0b110111111000
+        here = sim.vehicle(1)
+        c.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_OFFSET_NED, ignore_all_but_pos, 0, -5, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        v = sim.wait_vehicle(
+            1, lambda v: v.target_ned_m is not None and abs(v.target_ned_m[1] - (here.east_m - 5)) < 0.5, 3
+        )
+        assert v.target_ned_m[0] == pytest.approx(here.north_m, abs=0.5)
+        sim.wait_vehicle(
+            1, lambda v: math.hypot(v.north_m - v.target_ned_m[0], v.east_m - v.target_ned_m[1]) < 0.3, 10
+        )
+        yaw_only = 0b100111111111
+        c.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_NED, yaw_only, 0, 0, 0, 0, 0, 0, 0, 0, 0, math.pi / 2, 0
+        )
+        sim.wait_vehicle(1, lambda v: abs(v.yaw_deg - 90.0) < 1.0, 5)
+        here = sim.vehicle(1)
+        c.conn.mav.set_position_target_local_ned_send(
+            0,
+            1,
+            1,
+            mav.MAV_FRAME_BODY_OFFSET_NED,
+            ignore_all_but_pos | (1 << 10),
+            4,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        # 4 m forward while facing east is 4 m east.
+        sim.wait_vehicle(
+            1, lambda v: math.hypot(v.north_m - here.north_m, v.east_m - here.east_m - 4.0) < 0.3, 10
+        )
+        vel_only = 0b110111000111
+        c.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_NED, vel_only, 0, 0, 0, -3.0, 0, 0, 0, 0, 0, 0, 0
+        )
+        v = sim.wait_vehicle(1, lambda v: v.vn_m_s < -2.9, 5)
+        assert abs(v.ve_m_s) < 0.1 and v.target_ned_m is None
+        lat2, lon2, _ = pymap3d.ned2geodetic(15.0, 10.0, 0.0, *home)
+        assert (
+            c.command(mav.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat2, lon2, 10.0)
+            == mav.MAV_RESULT_ACCEPTED
+        )
+        sim.wait_vehicle(
+            1,
+            lambda v: math.hypot(v.north_m - 15.0, v.east_m - 10.0) < 0.3 and abs(v.height_m - 10) < 0.3,
+            10,
+        )
+
         # Disarming in the air is refused.
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_FAILED
 

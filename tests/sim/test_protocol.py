@@ -156,7 +156,7 @@ def _rate_hz(c: Client, msg_type: str, seconds: float) -> float:
 
 @pytest.mark.slow
 def test_global_position_int_at_14_hz(c1) -> None:
-    assert _rate_hz(c1, "GLOBAL_POSITION_INT", 4.0) == pytest.approx(14.0, abs=1.0)
+    assert _rate_hz(c1, "GLOBAL_POSITION_INT", 3.0) == pytest.approx(14.0, abs=1.0)
 
 
 @pytest.mark.slow
@@ -225,3 +225,26 @@ def test_garbage_and_malformed_packets_do_not_crash(sim2, c1) -> None:
     assert sim2.running
     assert c1.command(mav.MAV_CMD_DO_SET_MODE, 1, 0) == mav.MAV_RESULT_ACCEPTED
     c1.wait_heartbeat()
+
+
+def test_gps_is_noisy_and_the_ekf_position_is_steady(c2) -> None:
+    import statistics
+
+    assert (
+        c2.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GPS_RAW_INT, 20000)
+        == mav.MAV_RESULT_ACCEPTED
+    )
+    gps, ekf = [], []
+    end = time.monotonic() + 1.2
+    while time.monotonic() < end:
+        m = c2.conn.recv_match(type=["GPS_RAW_INT", "GLOBAL_POSITION_INT"], blocking=True, timeout=0.2)
+        if m is None:
+            continue
+        (gps if m.get_type() == "GPS_RAW_INT" else ekf).append(m.lat * 1e-7 * 111_320.0)  # metres north
+    assert (
+        c2.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GPS_RAW_INT, 0)
+        == mav.MAV_RESULT_ACCEPTED
+    )
+    assert len(gps) > 30 and len(ekf) > 8
+    assert statistics.pstdev(gps) == pytest.approx(0.3, abs=0.12)  # gps_noise_m
+    assert statistics.pstdev(ekf) < 0.06
