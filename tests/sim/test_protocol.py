@@ -230,6 +230,7 @@ def test_garbage_and_malformed_packets_do_not_crash(sim2, c1) -> None:
 def test_gps_is_noisy_and_the_ekf_position_is_steady(c2) -> None:
     import statistics
 
+    c2.recv("GPS_RAW_INT", 3, lambda m: m.fix_type >= 3)
     assert (
         c2.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GPS_RAW_INT, 20000)
         == mav.MAV_RESULT_ACCEPTED
