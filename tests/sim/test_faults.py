@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.errors import SimError
 from lfscan_cli.sim import FaultConfig, Simulator
-from tests.sim.conftest import GCS_SYSID, fast_config, free_tcp_port
+from tests.sim.conftest import GCS_SYSID, Client, fast_config, free_tcp_port
 
 pytestmark = pytest.mark.slow
 
@@ -94,7 +94,7 @@ def _fly_up(sim, c, height_m: float = 6.0) -> None:
 
 
 def test_battery_failure_triggers_rtl_and_gps_loss_lands(client_factory) -> None:
-    cfg = fast_config(vehicles=2, rtl_alt_m=6.0, faults=(FaultConfig(), FaultConfig(gps_loss_at_s=60.0)))
+    cfg = fast_config(vehicles=2, rtl_alt_m=6.0, faults=(FaultConfig(), FaultConfig(gps_loss_at_s=1.5)))
     with Simulator(cfg) as sim:
         c = client_factory(cfg.udp_port_base)
         c.wait_link()
@@ -109,7 +109,17 @@ def test_battery_failure_triggers_rtl_and_gps_loss_lands(client_factory) -> None
         c.command(mav.MAV_CMD_DO_SET_MODE, 1, 4)
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
 
-        c.target = 1
+        # Vehicle 2's GPS loss came from its FaultConfig, on the ground: no fix, no arming.
+        v2 = sim.vehicle(2)
+        assert v2.time_s > 1.5 and not v2.gps_ok
+        c2 = Client(cfg.udp_port_base + 1, target=2)
+        try:
+            c2.wait_link()
+            c2.command(mav.MAV_CMD_DO_SET_MODE, 1, 4)
+            assert c2.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
+            assert any("GPS" in t for t in c2.statustexts)
+        finally:
+            c2.close()
         sim.lose_gps(1, duration_s=None)
         c.recv("GPS_RAW_INT", 2, lambda m: m.fix_type < 2)
         st = c.recv("SYS_STATUS", 2)
@@ -166,3 +176,25 @@ def test_bad_fault_settings_are_rejected() -> None:
             sim.set_fault(1, no_such_fault=1.0)
         with pytest.raises(SimError, match="no vehicle"):
             sim.vehicle(7)
+
+
+def test_fence_breach_returns_to_launch(client_factory) -> None:
+    cfg = fast_config()
+    with Simulator(cfg) as sim:
+        c = client_factory(cfg.udp_port_base)
+        c.wait_link()
+        for name, value in (("FENCE_ALT_MAX", 4.0), ("FENCE_ENABLE", 1.0)):
+            c.conn.mav.param_set_send(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
+            c.recv("PARAM_VALUE", 3, lambda m, name=name: m.param_id == name)
+        _fly_up(sim, c, height_m=3.0)
+        assert (
+            c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 8) == mav.MAV_RESULT_FAILED
+        )  # flying already
+        c.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0b110111111000, 0, 0, -8, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        v = sim.wait_vehicle(1, lambda v: v.mode_name == "RTL", 5)
+        assert 4.0 < v.height_m < 5.0
+        assert any("Fence breach" in t for t in c.statustexts) or c.recv(
+            "STATUSTEXT", 2, lambda m: "Fence" in m.text
+        )
