@@ -89,7 +89,14 @@ def _policy_and_env(
             + (" (the shipped default)" if policy is None else "")
             + f"; pass --policy DIR or --baseline NAME ({', '.join(BASELINES)})"
         )
-    pol = load_policy(path)
+    try:
+        pol = load_policy(path)
+    except PolicyError as e:
+        if policy is not None:
+            raise
+        raise PolicyError(
+            f"the shipped policy cannot be used ({e}); pass --policy DIR or --baseline NAME"
+        ) from None
     return pol, pol.env_config, {"policy": str(path)}
 
 
@@ -383,6 +390,9 @@ def rtl(
     wait_landed_s: Annotated[
         float, typer.Option("--wait-landed-s", help="Also wait this long for both to land and disarm.")
     ] = 0.0,
+    connect_timeout_s: Annotated[
+        float, typer.Option("--connect-timeout-s", help="Time allowed to hear each vehicle, s.")
+    ] = 15.0,
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/rtl-...).")
     ] = None,
@@ -408,6 +418,7 @@ def rtl(
         leader_sysid=leader_sysid,
         follower_sysid=follower_sysid,
         wait_landed_s=wait_landed_s,
+        connect_timeout_s=connect_timeout_s,
     )
     if json_out:
         print_json(res)

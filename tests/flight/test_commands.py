@@ -1,0 +1,118 @@
+"""`lfscan orbit` and `lfscan rtl` against the embedded simulator with both copters hovering."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from lfscan_cli.flight.link import LinkHub
+from lfscan_cli.flight.runlog import TlogWriter
+from lfscan_cli.sim.config import SimConfig
+from lfscan_cli.sim.simulator import Simulator
+from tests.flight.conftest import FAST_SIM, free_udp_pair
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def hovering(tmp_path):
+    """Two simulated copters (follower 6 m east of the leader) hovering at 6 m in GUIDED."""
+    cfg = SimConfig(
+        logs_dir=None, udp_port_base=free_udp_pair(), offsets_m=((0.0, 0.0), (0.0, 6.0)), **FAST_SIM
+    )
+    with Simulator(cfg) as sim:
+        urls = sim.connection_urls()
+        tlog = TlogWriter(tmp_path / "setup.tlog")
+        hub = LinkHub(tlog)
+        try:
+            links = [hub.connect(u, name=f"v{k}", sysid=k, timeout_s=10) for k, u in enumerate(urls, start=1)]
+            for link in links:
+                link.request_streams()
+                link.wait_until(lambda s: s.gps_fix_type >= 3 and s.has_home, 10, "gps")
+                link.set_mode("GUIDED")
+            for link in links:
+                link.wait_until(lambda s: True, 1, "")
+                for _ in range(20):
+                    try:
+                        link.arm()
+                        break
+                    except Exception:  # noqa: BLE001 - pre-arm checks clear after the GPS warm-up
+                        link.wait_update(0.3)
+                link.takeoff(6.0)
+            for link in links:
+                link.wait_until(lambda s: s.rel_alt_m > 5.7 and abs(s.vd_m_s) < 0.3, 20, "takeoff")
+        finally:
+            hub.close()
+            tlog.close()
+        yield sim, urls
+
+
+def _bearing_deg(sim) -> float:
+    a, b = sim.vehicle(1), sim.vehicle(2)
+    return math.degrees(math.atan2(b.east_m - a.east_m, b.north_m - a.north_m)) % 360.0
+
+
+def test_orbit_then_rtl(run_cli, hovering, tmp_path) -> None:
+    sim, urls = hovering
+    assert abs(_bearing_deg(sim) - 90.0) < 10.0
+    lead0 = sim.vehicle(1)
+    r = run_cli("orbit", "--cw", "--steps", "2", "--leader", urls[0], "--follower", urls[1], "--yes",
+                "--out", tmp_path / "orbit", "--json")  # fmt: skip
+    assert r.code == 0, r.err
+    res = r.json()
+    assert res["steps"] == 2 and abs(res["radius_m"] - 6.0) < 1.0
+    # Clockwise seen from above: east (90) -> south-east -> south (180); the leader did not move.
+    assert abs(_bearing_deg(sim) - 180.0) < 12.0, _bearing_deg(sim)
+    lead1 = sim.vehicle(1)
+    assert math.hypot(lead1.north_m - lead0.north_m, lead1.east_m - lead0.east_m) < 1.0
+    dist = math.hypot(sim.vehicle(2).north_m - lead1.north_m, sim.vehicle(2).east_m - lead1.east_m)
+    assert abs(dist - 6.0) < 1.0
+    r = run_cli(
+        "orbit", "--ccw", "--leader", urls[0], "--follower", urls[1], "--yes", "--out", tmp_path / "orbit2"
+    )
+    assert r.code == 0, r.err
+    assert abs(_bearing_deg(sim) - 135.0) < 12.0
+
+    r = run_cli(
+        "rtl",
+        "--leader",
+        urls[0],
+        "--follower",
+        urls[1],
+        "--wait-landed-s",
+        "60",
+        "--out",
+        tmp_path / "rtl",
+        "--json",
+    )
+    assert r.code == 0, r.err
+    res = r.json()
+    assert res["ok"] and res["leader"]["rtl_confirmed"] and res["follower"]["rtl_confirmed"]
+    for k in (1, 2):
+        tr = sim.vehicle(k)
+        assert tr.landed and not tr.armed
+        assert math.hypot(tr.north_m - tr.home_north_m, tr.east_m - tr.home_east_m) < 2.0
+
+
+def test_orbit_refuses_vehicles_on_the_ground_and_rtl_names_the_missing_one(run_cli, tmp_path) -> None:
+    cfg = SimConfig(logs_dir=None, udp_port_base=free_udp_pair(), **FAST_SIM)
+    with Simulator(cfg) as sim:
+        urls = sim.connection_urls()
+        r = run_cli(
+            "orbit", "--cw", "--leader", urls[0], "--follower", urls[1], "--yes", "--out", tmp_path / "o"
+        )
+        assert r.code == 1 and "must be flying in GUIDED" in r.err
+        nobody = f"udpin://127.0.0.1:{free_udp_pair()}"
+        r = run_cli(
+            "rtl",
+            "--leader",
+            urls[0],
+            "--follower",
+            nobody,
+            "--connect-timeout-s",
+            "2",
+            "--out",
+            tmp_path / "r",
+        )
+        assert r.code == 1 and "follower" in r.err and len(r.err.strip().splitlines()) == 1

@@ -1,0 +1,53 @@
+"""Real ArduPilot SITL: the launcher's command line always; a flight when an arducopter binary exists."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lfscan_cli.flight.mission import LaunchPlan
+from lfscan_cli.flight.sitl import ArduCopterPair, sitl_command
+from lfscan_cli.world import World
+
+
+def test_sitl_command_and_homes(tmp_path) -> None:
+    cmd = sitl_command("/opt/arducopter", 1, "47.1,8.2,500.00,0", tmp_path / "p.parm")
+    assert cmd[:3] == ["/opt/arducopter", "--model", "quad"]
+    assert cmd[cmd.index("-I") + 1] == "1" and cmd[cmd.index("--sysid") + 1] == "2"
+    assert cmd[cmd.index("--home") + 1] == "47.1,8.2,500.00,0"
+    occ = np.zeros((8, 8, 6), dtype=bool)
+    occ[:, :, :2] = True
+    occ[4, 4, 2] = True  # under the follower: bearing 1 (north-east), spacing 2 -> offset (1, 1)
+    world = World(occupied=occ, voxel_m=2.0, origin_lla=(47.0, 8.0, 400.0))
+    fake = tmp_path / "arducopter"
+    fake.write_text("")
+    pair = ArduCopterPair(
+        str(fake), world, LaunchPlan(np.array([3, 3, 3]), 1, np.array([4, 4, 3])), 2, tmp_path
+    )
+    homes = [h.split(",") for h in pair.homes()]
+    assert float(homes[0][2]) == pytest.approx(404.0, abs=0.01)  # two ground layers of 2 m
+    assert float(homes[1][2]) == pytest.approx(406.0, abs=0.01)  # follower launches on the extra block
+    assert pair.connection_urls() == ["tcpout://127.0.0.1:5760", "tcpout://127.0.0.1:5770"]
+
+
+def _binary() -> str | None:
+    return os.environ.get("LFSCAN_ARDUCOPTER") or shutil.which("arducopter")
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.skipif(
+    _binary() is None, reason="no arducopter binary (set LFSCAN_ARDUCOPTER or put arducopter on PATH)"
+)
+def test_fly_two_arducopter_sitl_instances(run_cli, tmp_path) -> None:
+    out = tmp_path / "run"
+    os.chdir(tmp_path)
+    r = run_cli("fly", "--sitl", "--sitl-binary", str(Path(_binary())), "--baseline", "greedy", "--max-steps", "3",
+                "--out", out, "--json")  # fmt: skip
+    assert r.code == 0, r.err
+    s = r.json()
+    assert s["landed"] and s["steps"] == 3 and s["targets_audit"]["outside_volume"] == 0
