@@ -7,7 +7,7 @@ Generates (in a temporary folder, or DIR with --keep):
   1 Hz (MAVLink 2, receive-stamped), the follower's velocity the leader's 1.3 s later;
 - a DataFlash log: XKF1 25 Hz on two EKF cores, ATT 25 Hz, IMU 50 Hz, BARO 10 Hz, GPS 5 Hz.
 
-Times (median of --repeats):
+Times (median of --repeats; wall and process CPU time, the latter steadier on a busy machine):
 - tlog: lfscan `read_tlog(types={"GLOBAL_POSITION_INT"})` + vx/vy/vz arrays per vehicle, against
   pymavlink `mavutil.mavlink_connection(tlog)` with a `recv_match(type="GLOBAL_POSITION_INT")` loop;
 - bin: lfscan `read_bin(types={"XKF1"})` core-0 VN/VE/VD, against pymavlink `DFReader_binary` with a
@@ -160,13 +160,23 @@ def pymavlink_bin(path: Path) -> int:
     return len(out)
 
 
-def timed(fn, path: Path, repeats: int) -> tuple[float, int]:
-    times, n = [], 0
+def timed(fn, path: Path, repeats: int) -> tuple[float, float, int]:
+    """Median wall and CPU seconds over `repeats` calls (CPU time is steadier on a shared machine)."""
+    walls, cpus, n = [], [], 0
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         n = fn(path)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), n
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus), n
+
+
+def report(what: str, ours: tuple[float, float, int], peer: tuple[float, float, int]) -> None:
+    (lw, lc, _), (pw, pc, _) = ours, peer
+    print(
+        f"{what}: lfscan {lw * 1e3:.1f} ms wall / {lc * 1e3:.1f} ms CPU, pymavlink {pw * 1e3:.1f} ms wall / "
+        f"{pc * 1e3:.1f} ms CPU, ratio {pw / lw:.1f}x wall, {pc / lc:.1f}x CPU"
+    )
 
 
 def main() -> None:
@@ -193,18 +203,12 @@ def main() -> None:
         from pymavlink import mavutil  # noqa: F401
 
         rep_peer = max(1, min(3, args.repeats))
-        lt, ln = timed(lfscan_tlog, tlog, args.repeats)
-        pt, pn = timed(pymavlink_tlog, tlog, rep_peer)
-        assert ln == pn, (ln, pn)
-        print(
-            f"tlog GLOBAL_POSITION_INT x{ln}: lfscan {lt * 1e3:.1f} ms, pymavlink {pt * 1e3:.1f} ms, ratio {pt / lt:.1f}x"
-        )
-        lb, lbn = timed(lfscan_bin, binf, args.repeats)
-        pb, pbn = timed(pymavlink_bin, binf, rep_peer)
-        assert lbn == pbn, (lbn, pbn)
-        print(
-            f"bin  XKF1 core 0 x{lbn}: lfscan {lb * 1e3:.1f} ms, pymavlink {pb * 1e3:.1f} ms, ratio {pb / lb:.1f}x"
-        )
+        ours, peer = timed(lfscan_tlog, tlog, args.repeats), timed(pymavlink_tlog, tlog, rep_peer)
+        assert ours[2] == peer[2], (ours[2], peer[2])
+        report(f"tlog GLOBAL_POSITION_INT x{ours[2]}", ours, peer)
+        ours, peer = timed(lfscan_bin, binf, args.repeats), timed(pymavlink_bin, binf, rep_peer)
+        assert ours[2] == peer[2], (ours[2], peer[2])
+        report(f"bin  XKF1 core 0 x{ours[2]}", ours, peer)
 
         walls = []
         for _ in range(3):

@@ -84,7 +84,7 @@ def summarize_log(path: str | Path) -> LogSummary:
     fmt = log_format(path)
     size = path.stat().st_size
     if fmt == "tlog":
-        d = read_tlog(path, types={"HEARTBEAT", "STATUSTEXT"})
+        d = read_tlog(path, types={"HEARTBEAT", "STATUSTEXT"}, verify="all")
         msgs = [
             MessageCount(sid, name, n, _rate(n, *d.first_last_unix_s[(sid, name)]))
             for (sid, name), n in sorted(d.counts.items())

@@ -53,8 +53,10 @@ class TlogStats:
     """Bytes not part of any good record (garbage, text, damaged frames)."""
     truncated_tail_bytes: int = 0
     """Bytes of an incomplete last record (the logger stopped mid-write)."""
+    crc_checked: int = 0
+    """Frames whose CRC was checked (all known ones, or only the decoded types: see `verify`)."""
     crc_errors: int = 0
-    """Frames that chained correctly but failed the CRC check (skipped)."""
+    """Checked frames that chained correctly but failed the CRC (skipped)."""
     unknown_msgids: int = 0
     """Frames whose message id is not in the dialect (kept in counts, CRC not checkable)."""
     resyncs: int = 0
@@ -146,9 +148,11 @@ def _crc_ok(
         # column k = the k-th 16-bit word of every frame, contiguous for the loop below
         cols = np.ascontiguousarray(rows.view("<u2").T)
         active = np.searchsorted(-w_sorted, -np.arange(max_words), side="left").tolist()
+        tmp = np.empty_like(crc_s)
         for k in range(max_words):
             m = active[k]
-            crc_s[:m] = tab16[crc_s[:m] ^ cols[k, :m]]
+            np.bitwise_xor(crc_s[:m], cols[k, :m], out=tmp[:m])
+            np.take(tab16, tmp[:m], out=crc_s[:m])
     crc = np.empty_like(crc_s)
     crc[order] = crc_s
     e = extra.astype(np.uint16)
@@ -205,7 +209,7 @@ class _Scanner:
     def __init__(self, buf: np.ndarray) -> None:
         self.buf = buf
         n = buf.size
-        cand = np.flatnonzero((buf == 0xFE) | (buf == 0xFD))
+        cand = np.flatnonzero((buf - np.uint8(0xFD)) <= 1)  # 0xFD or 0xFE, in one pass (uint8 wraps)
         cand = cand[(cand >= 8) & (cand + 1 < n)]
         v2 = buf[cand] == 0xFD
         plen = buf[cand + 1].astype(np.int64)
@@ -329,11 +333,15 @@ def read_tlog(
     sysids: Iterable[int] | None = None,
     *,
     time_jump_s: float = 10.0,
+    verify: str | None = None,
 ) -> TlogData:
     """Read a tlog, decoding only the message `types` (names such as 'GLOBAL_POSITION_INT'; None = all).
 
     `sysids` limits decoded series to these system ids (counts still cover everything). Damaged frames
-    are skipped and counted in `stats`. Raises LogFormatError when the file holds no MAVLink frames.
+    are skipped and counted in `stats`. `verify` says whose CRC is checked: 'all' frames, or only the
+    'wanted' ones that are decoded (default when `types` is given: every value returned is checked,
+    and frames of other types are only counted, as the record chain found them).
+    Raises LogFormatError when the file holds no MAVLink frames.
     """
     path = Path(path)
     buf = _read_bytes(path)
@@ -362,11 +370,17 @@ def read_tlog(
     plen = sc.plen[chain]
     msgid, sysid, compid, hdr = sc.header_fields(start, v2)
     extra, known = sc.extra_of(msgid)
-    if known.all():
+    if verify is None:
+        verify = "all" if types is None else "wanted"
+    if verify not in ("all", "wanted"):
+        raise LogError(f"verify must be 'all' or 'wanted', not {verify!r}")
+    check = known if verify == "all" else known & np.isin(msgid, list(want_ids))
+    stats.crc_checked = int(check.sum())
+    if check.all():
         ok = _crc_ok(buf, start, hdr, plen, extra)
     else:
         ok = np.ones(chain.size, dtype=bool)
-        ok[known] = _crc_ok(buf, start[known], hdr[known], plen[known], extra[known])
+        ok[check] = _crc_ok(buf, start[check], hdr[check], plen[check], extra[check])
     stats.crc_errors = int((~ok).sum())
     stats.unknown_msgids = int((ok & ~known).sum())
     good = ok

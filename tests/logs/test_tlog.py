@@ -226,3 +226,19 @@ def test_signed_mavlink2_frames(tmp_path: Path) -> None:
     d = read_tlog(p, types={"GLOBAL_POSITION_INT"})
     assert d.stats.signed_frames == 20 and d.stats.crc_errors == 0 and d.stats.damaged_bytes == 0
     assert d.get(3, "GLOBAL_POSITION_INT")["vx"].tolist() == list(range(20))
+
+
+def test_verify_wanted_checks_only_decoded_types(tmp_path: Path) -> None:
+    p = tmp_path / "v.tlog"
+    with TlogWriter(p) as w:
+        for i in range(10):
+            w.send(T0 + i, w.mav(1).attitude_encode(i, 0.1, 0.2, 0.3, 0, 0, 0), 1)
+            w.send(T0 + i + 0.5, w.mav(1).global_position_int_encode(i, 1, 2, 3, 4, 5, 6, 7, 8), 1)
+    raw = bytearray(p.read_bytes())
+    raw[8 + 14] ^= 0xFF  # a payload byte of the first ATTITUDE frame
+    p.write_bytes(bytes(raw))
+    all_ = read_tlog(p, types={"GLOBAL_POSITION_INT"}, verify="all")
+    wanted = read_tlog(p, types={"GLOBAL_POSITION_INT"})
+    assert all_.stats.crc_errors == 1 and all_.counts[(1, "ATTITUDE")] == 9
+    assert wanted.stats.crc_errors == 0 and wanted.stats.crc_checked == 10
+    assert wanted.get(1, "GLOBAL_POSITION_INT")["vx"].tolist() == [5] * 10
