@@ -230,12 +230,17 @@ def test_signed_mavlink2_frames(tmp_path: Path) -> None:
 
 def test_verify_wanted_checks_only_decoded_types(tmp_path: Path) -> None:
     p = tmp_path / "v.tlog"
-    with TlogWriter(p) as w:
-        for i in range(10):
-            w.send(T0 + i, w.mav(1).attitude_encode(i, 0.1, 0.2, 0.3, 0, 0, 0), 1)
-            w.send(T0 + i + 0.5, w.mav(1).global_position_int_encode(i, 1, 2, 3, 4, 5, 6, 7, 8), 1)
+    f = open(p, "wb")  # noqa: SIM115
+    w = TlogWriter(f)
+    second_att = 0
+    for i in range(10):
+        if i == 1:
+            second_att = f.tell()
+        w.send(T0 + i, w.mav(1).attitude_encode(i, 0.1, 0.2, 0.3, 0, 0, 0), 1)
+        w.send(T0 + i + 0.5, w.mav(1).global_position_int_encode(i, 1, 2, 3, 4, 5, 6, 7, 8), 1)
+    f.close()
     raw = bytearray(p.read_bytes())
-    raw[8 + 14] ^= 0xFF  # a payload byte of the first ATTITUDE frame
+    raw[second_att + 8 + 14] ^= 0xFF  # a payload byte of the second ATTITUDE frame
     p.write_bytes(bytes(raw))
     all_ = read_tlog(p, types={"GLOBAL_POSITION_INT"}, verify="all")
     wanted = read_tlog(p, types={"GLOBAL_POSITION_INT"})
