@@ -98,6 +98,12 @@ def from_tlog(data: TlogData, sysid: int, source: str) -> VehicleSeries:
     s = data.get(sysid, msg)
     if s is None:
         raise AnalysisError(f"{data.path.name}: sysid {sysid} sends no {msg} messages")
+    comp = s["compid"]
+    if comp.size and (comp != comp[0]).any():
+        # Several components of one system send it (e.g. a companion computer relaying): keep the
+        # most frequent one, the autopilot, rather than interleaving two sources.
+        main = int(np.bincount(comp).argmax())
+        s = {k: v[comp == main] for k, v in s.items()}
     t = s["time_unix_s"]
     if source == "gpi":
         vel = np.stack([s["vx"], s["vy"], s["vz"]], axis=1).astype(np.float64) * 0.01

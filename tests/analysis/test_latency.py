@@ -166,3 +166,21 @@ def test_negative_shifts_find_a_follower_ahead() -> None:
     assert abs(r.latency_s + 0.4) < 0.005 and not r.edge
     r0 = estimate_latency(p.leader_t, _speed(p.leader_vel), p.follower_t, _speed(p.follower_vel), FAST)
     assert r0.edge and r0.latency_grid_s == 0.0 and not r0.following
+
+
+def test_second_component_of_a_vehicle_is_not_interleaved(tmp_path: Path) -> None:
+    from lfscan_cli.analysis.series import from_tlog
+    from lfscan_cli.logs.tlog import read_tlog
+    from lfscan_cli.logs.tlog_writer import TlogWriter
+
+    p = tmp_path / "two_comps.tlog"
+    with TlogWriter(p) as w:
+        for i in range(40):
+            t = T0_UNIX_S + i * 0.1
+            w.send(t, w.mav(1, 1).global_position_int_encode(i, 0, 0, 0, 0, 100, 0, 0, 0), 1, 1)
+            if i % 4 == 0:  # a companion relaying stale copies
+                w.send(
+                    t + 0.05, w.mav(1, 191).global_position_int_encode(i, 0, 0, 0, 0, -300, 0, 0, 0), 1, 191
+                )
+    v = from_tlog(read_tlog(p, types={"GLOBAL_POSITION_INT"}), 1, "gpi")
+    assert v.t_s.size == 40 and (v.vel_ned_m_s[:, 0] == 1.0).all()
