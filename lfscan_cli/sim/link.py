@@ -93,6 +93,8 @@ class Link:
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 loopback = self.host.startswith("127.") or self.host == "localhost"
                 s.bind(("127.0.0.1" if loopback else "0.0.0.0", 0))
+                # Room for bursts (a parameter upload, a GCS replaying) while the thread is busy.
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                 s.setblocking(False)
                 self.udp = s
             else:

@@ -78,14 +78,23 @@ class Client:
         )
         self.target = target
         self.statustexts: list[str] = []
+        self.last: dict[str, Any] = {}
 
     def close(self) -> None:
         self.conn.close()
 
-    def recv(self, types: str | list[str], timeout_s: float, cond=None) -> Any:
-        """The next message of `types` (satisfying cond) within timeout_s, else AssertionError."""
+    def recv(self, types: str | list[str], timeout_s: float, cond=None, *, latest: bool = False) -> Any:
+        """The next message of `types` (satisfying cond) within timeout_s, else AssertionError.
+
+        latest=True also accepts the last one already received (a state that holds, like a mode).
+        """
         end = time.monotonic() + timeout_s
         types_l = [types] if isinstance(types, str) else list(types)
+        if latest:
+            for t in types_l:
+                m = self.last.get(t)
+                if m is not None and (cond is None or cond(m)):
+                    return m
         while True:
             left = end - time.monotonic()
             if left <= 0:
@@ -93,6 +102,8 @@ class Client:
             m = self.conn.recv_match(blocking=True, timeout=min(left, 0.5))
             if m is None:
                 continue
+            if m.get_srcSystem() == self.target:
+                self.last[m.get_type()] = m
             if m.get_type() == "STATUSTEXT":
                 self.statustexts.append(m.text)
             if m.get_type() in types_l and (cond is None or cond(m)):

@@ -18,7 +18,8 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
     cfg = fast_config(vehicles=1, home_lat_deg=47.0, home_lon_deg=8.0, home_alt_m=400.0)
     with Simulator(cfg) as sim:
         c = client_factory(cfg.udp_port_base)
-        hb = c.wait_heartbeat()
+        c.wait_link()
+        hb = c.recv("HEARTBEAT", 3, latest=True)
         assert hb.type == mav.MAV_TYPE_QUADROTOR and hb.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
         assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and hb.custom_mode == 0
 
@@ -28,11 +29,11 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
         c.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)
         ack = c.recv("COMMAND_ACK", 3, lambda m: m.command == mav.MAVLINK_MSG_ID_SET_MODE)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
-        c.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 4)
+        c.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 4, latest=True)
 
         c.recv("GPS_RAW_INT", 5, lambda m: m.fix_type >= 3)
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
-        c.recv("HEARTBEAT", 3, lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        c.recv("HEARTBEAT", 3, lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, latest=True)
 
         assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == mav.MAV_RESULT_ACCEPTED
         c.recv(
@@ -123,10 +124,12 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_FAILED
 
         assert c.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mav.MAV_RESULT_ACCEPTED
-        c.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 6)
+        c.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 6, latest=True)
         c.recv("EXTENDED_SYS_STATE", 30, lambda m: m.landed_state == mav.MAV_LANDED_STATE_LANDING)
-        c.recv("HEARTBEAT", 30, lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-        c.recv("EXTENDED_SYS_STATE", 3, lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND)
+        c.recv("HEARTBEAT", 30, lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, latest=True)
+        c.recv(
+            "EXTENDED_SYS_STATE", 3, lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND, latest=True
+        )
         truth = sim.vehicle(1)
         assert not truth.armed and truth.landed
         assert math.hypot(truth.north_m - truth.home_north_m, truth.east_m - truth.home_east_m) < 0.5

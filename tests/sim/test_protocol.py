@@ -220,10 +220,17 @@ def test_garbage_and_malformed_packets_do_not_crash(sim2, c1) -> None:
         s.sendto(mav.MAVLink_param_set_message(1, 1, b"\xff\xfe", nan, 200).pack(enc), vehicle_addr)
     finally:
         s.close()
-    # Answered after the burst: the vehicle handled all of it and is still alive.
+    # Answered after the burst: the vehicle handled all of it and is still alive. The burst may
+    # overflow a socket buffer on a busy machine, so retry the command like a GCS does.
+    for attempt in range(3):
+        try:
+            assert c1.command(mav.MAV_CMD_DO_SET_MODE, 1, 0, timeout_s=2.0) == mav.MAV_RESULT_ACCEPTED
+            break
+        except AssertionError:
+            if attempt == 2:
+                raise
     sim2.check_alive()
     assert sim2.running
-    assert c1.command(mav.MAV_CMD_DO_SET_MODE, 1, 0) == mav.MAV_RESULT_ACCEPTED
     c1.wait_heartbeat()
 
 
