@@ -242,7 +242,7 @@ def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, js
                         f"{r['home_lat_deg']:.7f}",
                         f"{r['home_lon_deg']:.7f}",
                         f"{r['home_alt_m']:.2f}",
-                        Path(r["log_bin"]).name if r["log_bin"] else "-",
+                        Path(str(r["log_bin"])).name if r["log_bin"] else "-",
                     )
                     for r in rows
                 ],

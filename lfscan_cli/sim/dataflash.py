@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import struct
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 HEAD = b"\xa3\x95"
 FMT_TYPE = 0x80
@@ -84,7 +84,7 @@ class DataFlashWriter:
     def write(self, name: str, *values: float | int | str | bytes) -> None:
         """Write one record; values in the order of the labels, in physical units (scaling is applied)."""
         type_id, st, fmt = self._types[name]
-        packed = []
+        packed: list[Any] = []
         for c, v in zip(fmt, values, strict=True):
             if c in _SCALE:
                 packed.append(int(round(float(v) * _SCALE[c])))

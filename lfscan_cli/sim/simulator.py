@@ -162,6 +162,7 @@ class Simulator:
             for v in vehicles:
                 for s in v.link.sockets():
                     sock_owner[s] = v
+            assert self._wake_r is not None
             watch = [*sock_owner, self._wake_r]
             timeout = max(0.0, deadline - now)
             try:
@@ -177,9 +178,10 @@ class Simulator:
                         except OSError:
                             pass
                         continue
-                    v = sock_owner.get(s)
-                    if v is None:
+                    owner = sock_owner.get(s)
+                    if owner is None:
                         continue
+                    v = owner
                     v._now = now
                     for chunk in v.link.read(s):
                         v.receive(now, chunk, s)
