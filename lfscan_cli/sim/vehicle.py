@@ -765,12 +765,6 @@ class SimVehicle:
             self.yaw_target = yaw % (2 * math.pi)
         if speed is not None:
             self.speed_override = speed
-        if self.df is not None:
-            p = pos or (math.nan, math.nan, math.nan)
-            v = vel or (0.0, 0.0, 0.0)
-            self.df.write(
-                "GUIP", self.time_us(self._now), 0 if pos is not None else 1, *p, 0, *v, 0.0, 0.0, 0.0
-            )
 
     def _on_set_position_target_local_ned(self, now: float, m: Any) -> None:
         self.commands += 1
@@ -798,6 +792,7 @@ class SimVehicle:
             return
         if pos is not None and any(math.isnan(v) for v in pos):
             return
+        self._log_guided_target(now, pos, vel)
         self._defer(now, lambda: self._set_pos_target(pos, vel, yaw), "local_ned", pos)
 
     def _on_set_position_target_global_int(self, now: float, m: Any) -> None:
@@ -812,7 +807,20 @@ class SimVehicle:
                 return
         vel = None if mask & IGNORE_VEL == IGNORE_VEL else (m.vx, m.vy, m.vz)
         yaw = None if mask & IGNORE_YAW else m.yaw
+        self._log_guided_target(now, pos, vel)
         self._defer(now, lambda: self._set_pos_target(pos, vel, yaw), "global_int", pos)
+
+    def _log_guided_target(
+        self, now: float, pos: tuple[float, float, float] | None, vel: tuple[float, float, float] | None
+    ) -> None:
+        """GUIP when a GUIDED target is received: Type 0 position, 1 velocity, 2 both; NED m from home."""
+        if self.df is None:
+            return
+        h = self.home
+        p = (pos[0] - h[0], pos[1] - h[1], pos[2] - h[2]) if pos is not None else (math.nan,) * 3
+        v = vel or (0.0, 0.0, 0.0)
+        kind = 2 if pos is not None and vel is not None else (0 if pos is not None else 1)
+        self.df.write("GUIP", self.time_us(now), kind, *p, 0, *v, 0.0, 0.0, 0.0)
 
     def _on_set_mode(self, now: float, m: Any) -> None:
         self.commands += 1

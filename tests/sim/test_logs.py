@@ -92,6 +92,10 @@ def test_bin_and_truth_logs_match(tmp_path, client_factory) -> None:
     after = [r for r in states.values() if r["time_unix_s"] > applied + 0.02]
     assert before and all(r["target_north_m"] == pytest.approx(0.0, abs=1e-3) for r in before)
     assert after and all(r["target_north_m"] == pytest.approx(15.0, abs=1e-3) for r in after)
+    # The .BIN has the target when it was received (GUIP), the truth when it was applied.
+    guip = recs["GUIP"][-1]
+    assert (guip.pX, guip.pY, guip.pZ) == pytest.approx((15.0, -5.0, -6.0))
+    assert guip._timestamp == pytest.approx(recv, abs=0.01)
 
 
 def test_log_numbers_increase_like_ardupilot(tmp_path) -> None:
