@@ -62,3 +62,26 @@ def policy_vec(
     if len(parts) == 1:
         return parts[0]
     return np.concatenate(parts, axis=1)
+
+
+def return_shield(mask: np.ndarray, state: ScanState, env_config: EnvConfig, steps: float) -> np.ndarray:
+    """The action mask with only RETURN left where a UAV's battery margin is down to `steps` steps.
+
+    Margin = battery - cost of the trip home - the env's reserve, per UAV, in units of the worst
+    one-step cost. The pair then flies home instead of depleting a battery away from it (a rule,
+    like the flight safety's low-battery return, not something the network has to discover from
+    the rare steps where returning pays). `steps <= 0` turns it off. Returns a new array.
+    """
+    from lfscan_cli.env import rtl_cost_frac
+    from lfscan_cli.env.actions import RETURN
+
+    out = np.array(mask, dtype=bool, copy=True)
+    if steps <= 0:
+        return out
+    margin = state.battery_frac - rtl_cost_frac(state.leader_vox, state.home_vox, env_config)
+    low = (margin - env_config.battery_reserve_frac <= steps * worst_step_cost_frac(env_config)[None, :]).any(
+        axis=1
+    )
+    out[low] = False
+    out[low, RETURN] = True
+    return out

@@ -41,6 +41,9 @@ class NetworkConfig:
     """Append the per-action one-step new-voxel counts to `vec` (see rl/features.py)."""
     battery_steps: bool = False
     """Append the battery margin in steps of worst-case cost per UAV to `vec` (see rl/features.py)."""
+    return_shield_steps: float = 1.5
+    """Policy rule, not a layer: only RETURN is allowed once a battery margin is down to this many
+    worst-case steps (0 = off); applied in training and at evaluation (see rl/features.py)."""
 
     def __post_init__(self) -> None:
         if self.depth < 1:

@@ -23,7 +23,7 @@ from lfscan_cli.env import EnvConfig, valid_action_mask
 from lfscan_cli.env.actions import NUM_ACTIONS
 from lfscan_cli.env.state import ScanState
 from lfscan_cli.errors import ConfigError, PolicyError
-from lfscan_cli.rl.features import extra_vec_size, policy_vec
+from lfscan_cli.rl.features import extra_vec_size, policy_vec, return_shield
 from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
 
 POLICY_FORMAT_VERSION = 1
@@ -69,8 +69,9 @@ class LearnedPolicy:
         self._gen = torch.Generator().manual_seed(seed)
 
     def act(self, obs: dict[str, np.ndarray], state: ScanState) -> np.ndarray:
-        mask = torch.from_numpy(valid_action_mask(state, self.env_config))
         nc = self.network_config
+        mask_np = valid_action_mask(state, self.env_config)
+        mask = torch.from_numpy(return_shield(mask_np, state, self.env_config, nc.return_shield_steps))
         vec = policy_vec(obs["vec"], state, self.env_config, nc.lookahead, nc.battery_steps)
         with torch.no_grad():
             logits, _ = self.model(torch.from_numpy(np.asarray(obs["map"])).float(), torch.from_numpy(vec))

@@ -27,7 +27,7 @@ import torch
 
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
 from lfscan_cli.errors import TrainError
-from lfscan_cli.rl.features import extra_vec_size, policy_vec
+from lfscan_cli.rl.features import extra_vec_size, policy_vec, return_shield
 from lfscan_cli.rl.gae import compute_gae
 from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
 
@@ -199,6 +199,7 @@ def train(
             metrics_path.write_text(",".join(METRIC_COLUMNS) + "\n")
 
     lookahead, battery_steps = config.network.lookahead, config.network.battery_steps
+    shield_steps = config.network.return_shield_steps
 
     def obs_tensors(o: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.from_numpy(o["map"]), torch.from_numpy(
@@ -256,7 +257,10 @@ def train(
                 m, v = obs_tensors(obs)
                 store_map[t].copy_(m)
                 store_vec[t].copy_(v)
-                store_mask[t].copy_(torch.from_numpy(envs.action_masks()))
+                mask = envs.action_masks()
+                if shield_steps > 0:
+                    mask = return_shield(mask, envs.state, envs.config, shield_steps)
+                store_mask[t].copy_(torch.from_numpy(mask))
                 with torch.no_grad():
                     logits, value = model(store_map[t].float(), store_vec[t])
                     logp_all = torch.log_softmax(masked_logits(logits, store_mask[t]), dim=-1)
