@@ -592,7 +592,8 @@ class SimVehicle:
     def _cmd_reposition(self, now: float, c: Cmd) -> int:
         change_mode = int(c.p2) & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if self.mode != GUIDED:
-            if not change_mode and self.mode not in HOLD_MODES:
+            # As ArduCopter: outside GUIDED only with MAV_DO_REPOSITION_FLAGS_CHANGE_MODE set.
+            if not change_mode:
                 return DENIED
             if self.landed:
                 return DENIED
