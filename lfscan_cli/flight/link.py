@@ -538,6 +538,11 @@ class VehicleLink:
                 out[msg_id] = self.command_long(CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
             except LinkError:
                 out[msg_id] = -1
+        # The home position streams slowly; ask for it once now so pre-flight need not wait for it.
+        try:
+            self.command_long(CMD_REQUEST_MESSAGE, MSG_HOME_POSITION, attempts=1)
+        except LinkError:
+            pass
         if out.get(MSG_GLOBAL_POSITION_INT, 0) not in (0,):
             raise LinkError(
                 f"{self.name}: vehicle refused to stream GLOBAL_POSITION_INT (result {out[MSG_GLOBAL_POSITION_INT]})"

@@ -792,6 +792,15 @@ class Mission:
                 if not s.armed and s.on_ground:
                     out[role] = "on_ground"
                     return
+                if s.armed and s.on_ground and s.age_s() < cfg.link_loss_s:
+                    # Armed but never off the ground (takeoff refused, stopped early): just disarm.
+                    try:
+                        tr.link.disarm()
+                        out[role] = "disarmed_on_ground"
+                        self.events.log("disarmed", sysid=tr.link.sysid, role=role)
+                        return
+                    except LfscanError:
+                        pass
                 try:
                     self._reposition_for_rtl(role, tr)
                 except LfscanError as e:
@@ -960,6 +969,8 @@ class Mission:
             res = estimate_latency(sel[0][0], sel[0][1], sel[1][0], sel[1][1], cfg)
         except LfscanError as e:
             return {"latency_s": None, "why": str(e)}
+        except Exception as e:  # noqa: BLE001 - the summary must be written whatever the analysis does
+            return {"latency_s": None, "why": f"{type(e).__name__}: {e}"}
         return {
             "latency_s": float(res.latency_s),
             "ci95_s": [float(x) for x in res.ci95_s],
@@ -978,8 +989,8 @@ class Mission:
         )
         try:
             audit = audit_tlog(self.run_dir / "flight.tlog", self.shield).to_dict()
-        except LfscanError as e:
-            audit = {"error": str(e)}
+        except Exception as e:  # noqa: BLE001 - the summary must be written whatever the replay does
+            audit = {"error": f"{type(e).__name__}: {e}"}
         lag = self._lag()
         loop = fl.stats.summary(fl.latencies_s) if fl is not None else {"samples": 0}
         if fl is not None and self.t_mission_start is not None and self.t_mission_end is not None:

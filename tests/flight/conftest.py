@@ -43,6 +43,7 @@ land_alt_low_m = 2.0
 rtl_loiter_s = 0.0
 land_disarm_s = 0.3
 gps_warmup_s = 0.5
+wind_gust_m_s = 0.05
 """
 
 FAST_SIM = {
@@ -56,6 +57,8 @@ FAST_SIM = {
     "rtl_loiter_s": 0.0,
     "land_disarm_s": 0.3,
     "gps_warmup_s": 0.5,
+    # Calm air: RTL waits for the vehicle to be still over home before it descends.
+    "wind_gust_m_s": 0.05,
 }
 
 

@@ -1,0 +1,53 @@
+"""Flight figures from a synthetic run folder (no flight needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lfscan_cli.errors import ConfigError
+from lfscan_cli.plots.flight import plot_coverage, plot_trajectory
+
+
+@pytest.fixture
+def run(tmp_path):
+    occ = np.zeros((10, 12, 8), dtype=bool)
+    occ[:, :, :2] = True
+    occ[4:6, 4:6, 2:5] = True
+    meas = np.zeros_like(occ)
+    meas[2, 1:8, 3] = True
+    t = np.linspace(0, 30, 300)
+    lead = np.stack([5 + 10 * np.sin(t / 10), 3 + t, -(8 + np.sin(t))], axis=1)
+    foll = lead + np.array([6.0, 0.0, 0.0])
+    np.savez_compressed(
+        tmp_path / "coverage.npz", measured=meas, occupied=occ, voxel_m=np.float64(2.0),
+        origin_lla=np.array([47.0, 8.0, 400.0]), coverage=np.float64(meas.sum() / (~occ).sum()),
+        leader_ned_m=lead, follower_ned_m=foll, leader_t_unix_s=t, follower_t_unix_s=t,
+    )  # fmt: skip
+    (tmp_path / "flight.tlog").write_bytes(b"")
+    return tmp_path
+
+
+def test_trajectory_and_coverage_figures(run, tmp_path) -> None:
+    (p,) = plot_trajectory([run], None)
+    assert p == run / "trajectory.png" and p.stat().st_size > 20_000
+    (q,) = plot_trajectory([run], tmp_path / "t.svg", terrain=False)
+    assert q.suffix == ".svg" and b"<svg" in q.read_bytes()[:500]
+    (c,) = plot_coverage([run], tmp_path / "out")
+    assert c == tmp_path / "out" / "coverage.png" and c.stat().st_size > 20_000
+
+
+def test_figure_inputs_are_checked(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="coverage.npz"):
+        plot_trajectory([tmp_path], None)
+    (tmp_path / "coverage.npz").write_bytes(b"not a zip")
+    with pytest.raises(ConfigError):
+        plot_coverage([tmp_path], None)
+
+
+def test_plot_cli_draws_every_flight_figure_it_can(run_cli, run) -> None:
+    r = run_cli("plot", "trajectory", run, "--no-terrain", "--json")
+    assert r.code == 0, r.err
+    assert r.json()["written"] == [str(run / "trajectory.png")]
+    r = run_cli("plot", "coverage", run, "-o", run / "c.pdf")
+    assert r.code == 0 and (run / "c.pdf").read_bytes()[:4] == b"%PDF"
