@@ -108,6 +108,7 @@ def main() -> None:
     print(
         f"simulator thread: {thread_pct:.2f} % of a core = {thread_pct / n:.2f} % per vehicle (target < 5 %)"
     )
+    print(f"ratio to the 5 % per-vehicle budget: {thread_pct / n / 5.0:.2f}")
     print(f"whole process (simulator + this client): {proc_pct:.2f} % of a core")
 
 
