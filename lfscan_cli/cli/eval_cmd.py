@@ -79,7 +79,8 @@ def eval_(
     for label, mk, ck in ROWS:
         lo, hi = s[ck]
         rows.append((label, s[mk], f"[{lo:.4g}, {hi:.4g}]"))
-    print_table(f"{pol.name}: {episodes} held-out episodes (seed {seed})", ["metric", "mean", "95% CI"], rows)
+    where = f"on {world}" if world is not None else "held-out"
+    print_table(f"{pol.name}: {episodes} {where} episodes (seed {seed})", ["metric", "mean", "95% CI"], rows)
 
 
 def register(app: typer.Typer) -> None:

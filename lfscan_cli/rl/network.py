@@ -10,7 +10,8 @@ Why this shape (measured on one CPU thread, 4 x 9^3 window, minibatch 256, forwa
 Adam): stride-1 then stride-2 convolutions took 110 ms, stride 2 twice 22 ms, a 2D convolution with
 altitude as channels 25-30 ms, a flat MLP 7.5 ms. Stride 2 twice keeps the 3D weight sharing (small
 policy files, obstacle shapes recognised anywhere in the window) at a cost the PPO update can afford;
-`encoder = "flat"` is the fast alternative.
+`encoder = "flat"` is the fast alternative. On the shipped 3 x 11^3 window, per training sample:
+channels (16, 32) 147 us, (8, 16) 89 us (the default), flat 50 us.
 """
 
 from __future__ import annotations
