@@ -299,6 +299,16 @@ class Simulator:
             f.validate(f"fault of vehicle {sysid}")
             v.fault = f
             v.link.faults.fault = f
+            if (
+                "outage_start_s" in changes or "outage_duration_s" in changes
+            ) and f.outage_start_s is not None:
+                if f.outage_duration_s > 0:
+                    start = self.t0_mono + f.outage_start_s
+                    v.link.faults.outages.append((start, start + f.outage_duration_s))
+            if "battery_failure_at_s" in changes:
+                v.battery_failed = False  # a new failure time arms it again
+            if "gps_loss_at_s" in changes:
+                v.gps_lost_until = None if not v.gps_lost else v.gps_lost_until
             return f
 
     def start_outage(self, sysid: int, duration_s: float) -> None:

@@ -176,6 +176,14 @@ def test_bad_fault_settings_are_rejected() -> None:
             sim.set_fault(1, no_such_fault=1.0)
         with pytest.raises(SimError, match="no vehicle"):
             sim.vehicle(7)
+        # An outage window set at run time (times from the simulator start) cuts the link.
+        sim.set_fault(1, outage_start_s=0.0, outage_duration_s=600.0)
+        before = sim.link_stats(1)
+        deadline = time.monotonic() + 3.0
+        while sim.link_stats(1).dropped_out < before.dropped_out + 5:
+            assert time.monotonic() < deadline, "no packets dropped by the outage"
+            time.sleep(0.05)
+        assert sim.link_stats(1).sent == before.sent
 
 
 def test_fence_breach_returns_to_launch(client_factory) -> None:
