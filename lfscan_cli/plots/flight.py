@@ -53,7 +53,7 @@ def _enu(ned: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ned[:, 1], ned[:, 0], -ned[:, 2]
 
 
-def _terrain(ax: Any, d: dict[str, np.ndarray], alpha: float = 0.35) -> None:
+def _terrain(ax: Any, d: dict[str, np.ndarray], alpha: float = 0.3) -> None:
     occ = d["occupied"].astype(bool)
     v = float(d["voxel_m"])
     z = occ.shape[2]
@@ -104,6 +104,8 @@ def plot_trajectory(inputs: list[Path], out: Path | None, **options: Any) -> lis
         d = _load(Path(inp))
         fig = plt.figure(figsize=(8, 7))
         ax = fig.add_subplot(projection="3d")
+        # Draw in call order (terrain, then paths): mplot3d's depth sort would hide paths under the surface.
+        ax.computed_zorder = False
         xs, ys, zs = [], [], []
         if terrain:
             _terrain(ax, d)
@@ -116,13 +118,26 @@ def plot_trajectory(inputs: list[Path], out: Path | None, **options: Any) -> lis
                 continue
             e, n, u = _enu(ned)
             ax.plot(e, n, u, color=color, lw=1.6, label=role, zorder=5)
-            ax.scatter([e[0]], [n[0]], [u[0]], color=color, marker="o", s=50, edgecolors="k", zorder=6)
-            ax.scatter([e[-1]], [n[-1]], [u[-1]], color=color, marker="s", s=50, edgecolors="k", zorder=6)
+            # Start as a large ring, end as a small square: a flight that lands where it took off shows both.
+            ax.scatter(
+                [e[0]],
+                [n[0]],
+                [u[0]],
+                facecolors="none",
+                edgecolors=color,
+                marker="o",
+                s=160,
+                linewidths=2,
+                zorder=6,
+            )
+            ax.scatter([e[-1]], [n[-1]], [u[-1]], color=color, marker="s", s=30, edgecolors="k", zorder=7)
             xs.append(e)
             ys.append(n)
             zs.append(u)
-        ax.scatter([], [], [], color="grey", marker="o", edgecolors="k", label="start")
-        ax.scatter([], [], [], color="grey", marker="s", edgecolors="k", label="end")
+        ax.scatter(
+            [], [], [], facecolors="none", edgecolors="grey", marker="o", s=160, linewidths=2, label="start"
+        )
+        ax.scatter([], [], [], color="grey", marker="s", s=30, edgecolors="k", label="end")
         _equal(ax, xs, ys, zs)
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
