@@ -263,10 +263,10 @@ def rtl(
                 except FlightError as e:
                     errors[role] = str(e)
         for role in ("leader", "follower"):
-            link = links.get(role)
-            s = link.state() if link is not None else None
+            got = links.get(role)
+            s = got.state() if got is not None else None
             out[role] = {
-                "sysid": link.sysid if link is not None else None,
+                "sysid": got.sysid if got is not None else None,
                 "mode": s.mode_name if s is not None else None,
                 "rtl_confirmed": confirmed.get(role, False),
                 "landed": bool(s is not None and s.on_ground and not s.armed),

@@ -471,7 +471,7 @@ class VehicleLink:
 
         # JSON has no NaN: unused params go as 0, which ArduPilot reads as "not set" for these commands.
         p = [float(x) if math.isfinite(float(x)) else 0.0 for x in params] + [0.0] * (7 - len(params))
-        fields = {
+        fields: dict[str, float | int] = {
             "target_system": self.sysid,
             "target_component": 1,
             "command": int(command),

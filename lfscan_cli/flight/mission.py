@@ -771,10 +771,12 @@ class Mission:
                     east_m=ct.east_m,
                     down_m=ct.down_m,
                 )
+
+                def reached(st: VehicleState, t: np.ndarray = target) -> bool:
+                    return self._arrived(st, t)
+
                 try:
-                    tr.link.wait_until(
-                        lambda st, t=target: self._arrived(st, t), self.config.resend_s, "reposition"
-                    )
+                    tr.link.wait_until(reached, self.config.resend_s, "reposition")
                 except FlightError:
                     pass
 
@@ -924,8 +926,7 @@ class Mission:
     def _write_coverage(self) -> None:
         buf = io.BytesIO()
         steps = self.steps
-        np.savez_compressed(
-            buf,
+        arrays: dict[str, Any] = dict(
             measured=self.measured,
             occupied=self.world.occupied,
             voxel_m=np.float64(self.world.voxel_m),
@@ -942,6 +943,7 @@ class Mission:
             step_t_unix_s=np.array([s["t_unix_s"] for s in steps], dtype=np.float64),
             **self._tracks_arrays(),
         )
+        np.savez_compressed(buf, **arrays)
         atomic_write_bytes(self.run_dir / "coverage.npz", buf.getvalue())
 
     def _write_summary(self, summary: dict[str, Any]) -> None:

@@ -116,3 +116,18 @@ def test_orbit_refuses_vehicles_on_the_ground_and_rtl_names_the_missing_one(run_
             tmp_path / "r",
         )
         assert r.code == 1 and "follower" in r.err and len(r.err.strip().splitlines()) == 1
+
+
+def test_fly_refuses_a_world_far_from_the_vehicles_and_asks_for_confirmation(run_cli, tmp_path) -> None:
+    # Vehicles at ArduPilot's CMAC home (Australia); the generated world's origin is in Zurich.
+    cfg = SimConfig(logs_dir=None, udp_port_base=free_udp_pair(), **FAST_SIM)
+    with Simulator(cfg) as sim:
+        urls = sim.connection_urls()
+        args = ("fly", "--leader", urls[0], "--follower", urls[1], "--baseline", "greedy")
+        r = run_cli(*args, "--out", tmp_path / "a")
+        assert r.code == 1 and "pass --yes" in r.err and not (tmp_path / "a").exists()
+        r = run_cli(*args, "--yes", "--out", tmp_path / "b", "--json")
+        assert r.code == 1 and "outside the world" in r.err, r.err
+        assert r.json()["end_reason"] == "error" and r.json()["steps"] == 0
+        for k in (1, 2):
+            assert not sim.vehicle(k).armed and sim.vehicle(k).landed
