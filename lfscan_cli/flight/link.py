@@ -223,8 +223,10 @@ class LinkHub:
         from mavsdk import ConnectionResult
 
         seen: dict[int, float] = {}
+        traffic = threading.Event()
 
         def on_frame(frame: bytes, t: float) -> None:
+            traffic.set()
             # Heartbeat (msg id 0) from an autopilot component (1): note the sender's system id.
             if frame[0] == 0xFD and len(frame) >= 10 and frame[7] == 0 and frame[8] == 0 and frame[9] == 0:
                 if frame[6] == 1:
@@ -240,6 +242,7 @@ class LinkHub:
         if res != ConnectionResult.SUCCESS:
             raise LinkError(f"{name}: MAVSDK cannot open {relay.mavsdk_url}: {ConnectionResult(res).name}")
         want = sysid
+        # Woken by the vehicle's traffic through the relay (MAVSDK discovers the system from it).
         while time.monotonic() < deadline:
             if want is None and seen:
                 want = min(seen, key=seen.__getitem__)
@@ -250,7 +253,8 @@ class LinkHub:
                         self._links.append(link)
                         return link
                     system.destroy()
-            time.sleep(0.05)
+            traffic.clear()
+            traffic.wait(timeout=max(0.0, min(0.5, deadline - time.monotonic())))
         what = f"system id {sysid}" if sysid is not None else "an autopilot"
         got = f" (heard system ids {sorted(seen)})" if seen else " (nothing received)"
         raise LinkError(f"{name}: no heartbeat from {what} on {url} within {timeout_s:g} s{got}")

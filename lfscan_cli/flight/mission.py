@@ -288,6 +288,7 @@ class Mission:
                     self.events.log("link_lost", sysid=tr.link.sysid, role=role, silent_s=round(age, 3))
                     if fl is not None:
                         fl.hold()
+                    self._hold_others(role)
                 if now - tr.lost_since > self.config.link_timeout_s:
                     raise MissionEnd(
                         "link_lost",
@@ -309,6 +310,21 @@ class Mission:
                         f"the {role} left GUIDED (now {s.mode_name}): the vehicle or its pilot took over",
                         1,
                     )
+
+    def _hold_others(self, lost_role: str) -> None:
+        """The vehicles still heard stop where they are (a target at their own position)."""
+        for role, tr in self.tracks.items():
+            if role == lost_role or tr.lost_since is not None:
+                continue
+            s = tr.link.state()
+            if not (s.has_position and s.armed and not s.on_ground and s.custom_mode == 4):
+                continue
+            try:
+                here = self._ned(s)
+                tr.link.send_target(self.shield.check(tr.link.sysid, tuple(here), tuple(here)))
+                self.events.log("hold", sysid=tr.link.sysid, role=role, because=f"{lost_role} link lost")
+            except LfscanError as e:
+                self.events.log("hold_failed", sysid=tr.link.sysid, role=role, reason=str(e))
 
     def _check_battery(self, role: str, tr: _Track, s: VehicleState) -> None:
         if not math.isfinite(s.battery_frac):

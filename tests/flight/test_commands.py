@@ -74,6 +74,52 @@ def test_orbit_then_rtl(run_cli, hovering, tmp_path) -> None:
     assert r.code == 0, r.err
     assert abs(_bearing_deg(sim) - 135.0) < 12.0
 
+    # With a world: an obstacle on the clockwise arc (between the follower at 135 deg and 180 deg)
+    # refuses the whole step before anything is sent; the follower stays where it is.
+    import numpy as np
+    import pymap3d
+
+    from lfscan_cli.world import World, save_world
+
+    lat, lon, alt = sim.home_lla(1)
+    olat, olon, oalt = pymap3d.ned2geodetic(-20.0, -20.0, 0.0, lat, lon, alt)  # leader at N 20, E 20
+    occ = np.zeros((20, 20, 10), dtype=bool)
+    occ[:, :, 0] = True
+    occ[6:8, 10:12, 1:5] = True  # N 12..16 m, E 20..24 m: on the arc from 135 to 180 deg at 6 m radius
+    wpath = tmp_path / "w.npz"
+    save_world(World(occupied=occ, voxel_m=2.0, origin_lla=(olat, olon, oalt)), wpath)
+    b0 = _bearing_deg(sim)
+    r = run_cli(
+        "orbit",
+        "--cw",
+        "--leader",
+        urls[0],
+        "--follower",
+        urls[1],
+        "--world",
+        wpath,
+        "--yes",
+        "--out",
+        tmp_path / "o3",
+    )
+    assert r.code == 1 and "occupied" in r.err, r.err
+    assert abs(_bearing_deg(sim) - b0) < 5.0
+    r = run_cli(
+        "orbit",
+        "--ccw",
+        "--leader",
+        urls[0],
+        "--follower",
+        urls[1],
+        "--world",
+        wpath,
+        "--yes",
+        "--out",
+        tmp_path / "o4",
+    )
+    assert r.code == 0, r.err
+    assert abs(_bearing_deg(sim) - 90.0) < 12.0
+
     r = run_cli(
         "rtl",
         "--leader",

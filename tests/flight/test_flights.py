@@ -122,7 +122,7 @@ def test_follower_outage_5s_holds_then_resumes(small_inputs, tmp_path) -> None:
     res, sim, run = _fly(inputs, tmp_path, steps=3, step_hook=hook)
     assert res.exit_code == 0, res.message
     kinds = [e["kind"] for e in read_events(run / "events.jsonl")]
-    assert "link_lost" in kinds and "link_restored" in kinds
+    assert "link_lost" in kinds and "link_restored" in kinds and "hold" in kinds
     assert res.summary["steps"] == 3
     _assert_home_and_clean(sim, run, inputs)
 
