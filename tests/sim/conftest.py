@@ -9,6 +9,7 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.sim import SimConfig
 
@@ -115,6 +116,9 @@ class Client:
         while time.monotonic() < end:
             m = self.conn.recv_match(blocking=True, timeout=0.5)
             if m is not None and m.get_srcSystem() == self.target:
+                self.last[m.get_type()] = m
+                # A GCS heartbeat, as ground stations send: the vehicle greets a new peer with its own.
+                self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 return m
         raise AssertionError(f"nothing from system {self.target} within {timeout_s} s")
 

@@ -111,12 +111,12 @@ def test_guided_takeoff_goto_rtl_lands_disarmed_at_home(client_factory) -> None:
         assert abs(v.ve_m_s) < 0.1 and v.target_ned_m is None
         lat2, lon2, _ = pymap3d.ned2geodetic(15.0, 10.0, 0.0, *home)
         assert (
-            c.command(mav.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat2, lon2, 10.0)
+            c.command(mav.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat2, lon2, 12.0)
             == mav.MAV_RESULT_ACCEPTED
         )
         sim.wait_vehicle(
             1,
-            lambda v: math.hypot(v.north_m - 15.0, v.east_m - 10.0) < 0.3 and abs(v.height_m - 10) < 0.3,
+            lambda v: math.hypot(v.north_m - 15.0, v.east_m - 10.0) < 0.3 and abs(v.height_m - 12) < 0.3,
             10,
         )
 
