@@ -44,7 +44,8 @@ def main() -> None:
         socks.append(s)
     enc = [mav.MAVLink(None, srcSystem=250, srcComponent=190) for _ in range(n)]
     with Simulator(cfg) as sim:
-        tid = sim._thread.native_id  # type: ignore[union-attr]
+        tid = sim.thread_id
+        assert tid is not None
         peers: dict[int, tuple[str, int]] = {}
         received = [0] * n
 

@@ -74,6 +74,11 @@ class Simulator:
         self.stop()
 
     @property
+    def thread_id(self) -> int | None:
+        """Native id of the simulator thread (for CPU accounting), None when not running."""
+        return self._thread.native_id if self._thread is not None else None
+
+    @property
     def running(self) -> bool:
         """True while the simulator thread runs."""
         return self._thread is not None and self._thread.is_alive()

@@ -1130,7 +1130,7 @@ class SimVehicle:
         c.n, c.e, c.d = prev
         c.stop_dead()
         self.collisions += 1
-        cell = self.terrain.cell(c.n + c.vn * 0.0, c.e, c.d)
+        cell = self.terrain.cell(c.n, c.e, c.d)
         self.hold = (c.n, c.e, c.d)
         if self.mode == GUIDED:
             self.guidance = "pos"
