@@ -31,9 +31,21 @@ def _default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _finite(o: Any) -> Any:
+    """`o` with NaN and infinities as None: strict JSON (RFC 8259, jq, JavaScript) has no NaN."""
+    if isinstance(o, float):
+        return o if o == o and o not in (float("inf"), float("-inf")) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    return o
+
+
 def print_json(obj: Any) -> None:
-    """One JSON document on stdout."""
-    sys.stdout.write(json.dumps(obj, indent=2, default=_default, allow_nan=True) + "\n")
+    """One strict JSON document on stdout (NaN and infinities become null)."""
+    plain = json.loads(json.dumps(obj, default=_default, allow_nan=True))
+    sys.stdout.write(json.dumps(_finite(plain), indent=2, allow_nan=False) + "\n")
     sys.stdout.flush()
 
 

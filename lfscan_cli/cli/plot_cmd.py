@@ -34,7 +34,16 @@ def figures_for_run(run: Path) -> list[str]:
 
 def _load(name: str) -> Any:
     mod, fn = FIGURES[name].split(":")
-    return getattr(importlib.import_module(mod), fn)
+    draw = getattr(importlib.import_module(mod), fn)
+
+    def draw_checked(paths: list[Path], out: Path | None, **opts: Any) -> list[Path]:
+        try:
+            return draw(paths, out, **opts)
+        except OSError as e:  # an unwritable output path is the user's to fix, not a crash
+            where = f" {e.filename}" if e.filename else ""
+            raise ConfigError(f"cannot write the {name} figure{where}: {e.strerror or e}") from None
+
+    return draw_checked
 
 
 def plot(
