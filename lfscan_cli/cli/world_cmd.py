@@ -19,6 +19,7 @@ world_app = typer.Typer(
 )
 
 _HEIGHT_CHARS = "0123456789abcdefghijklmnopqrstuvwxyz"
+_FIGURE_FORMATS = (".png", ".svg", ".pdf")
 
 
 def _parse_size(text: str) -> tuple[int, int, int]:
@@ -63,6 +64,11 @@ def _write_png(world, png: Path) -> Path:
 
     from lfscan_cli.errors import WorldError
 
+    if png.suffix.lower() not in _FIGURE_FORMATS:
+        raise WorldError(
+            f"--png {png}: unsupported image format {png.suffix or '(no extension)'!r} "
+            f"(use {', '.join(_FIGURE_FORMATS)})"
+        )
     top = world.ground_top_vox()
     x, y, _ = world.shape
     fig, ax = plt.subplots(figsize=(5, 4.5))
@@ -156,7 +162,9 @@ def generate(
 @world_app.command("info")
 def info_cmd(
     path: Annotated[Path, typer.Argument(help="World .npz file.")],
-    png: Annotated[Path | None, typer.Option("--png", help="Also write a top-down height map image.")] = None,
+    png: Annotated[
+        Path | None, typer.Option("--png", help="Also write a top-down height map image (.png, .svg, .pdf).")
+    ] = None,
     preview: Annotated[
         bool, typer.Option("--preview/--no-preview", help="Print the text height map.")
     ] = True,

@@ -67,7 +67,20 @@ class WorldConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 4 or v > 1024:
                 raise ValueError(f"{name} must be an integer in 4..1024, got {v!r}")
-        if not (math.isfinite(self.voxel_m) and self.voxel_m > 0):
+        for name in (
+            "voxel_m",
+            "hill_height_vox",
+            "hill_scale_vox",
+            "tree_density",
+            "building_density",
+            "origin_lat_deg",
+            "origin_lon_deg",
+            "origin_alt_m",
+        ):
+            # NaN passes every comparison below unnoticed, and inf overflows the integer heights.
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
+        if not self.voxel_m > 0:
             raise ValueError(f"voxel_m must be > 0, got {self.voxel_m!r}")
         if self.ground_base_vox < 1:
             raise ValueError("ground_base_vox must be at least 1")
@@ -338,6 +351,11 @@ def load_world(path: str | Path) -> World:
         raise WorldError(f"world file not found: {p}")
     if p.is_dir():
         raise WorldError(f"world file {p} is a directory")
+    if not zipfile.is_zipfile(p):
+        # np.load would try a pickle on anything else and report "pickled (object) data".
+        raise WorldError(
+            f"world file {p} is not a readable .npz (not a zip archive: empty, truncated or another format)"
+        )
     try:
         with np.load(p, allow_pickle=False) as z:
             keys = set(z.files)

@@ -149,3 +149,20 @@ def test_invalid_config_and_world() -> None:
         generate_world(WorldConfig(), -1)
     with pytest.raises(WorldError):
         World(occupied=np.zeros((2, 2, 2), dtype=np.int8), voxel_m=1.0)
+
+
+@pytest.mark.parametrize(
+    "field", ["hill_height_vox", "hill_scale_vox", "tree_density", "voxel_m", "origin_alt_m"]
+)
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_config_numbers_are_refused(field, value) -> None:
+    with pytest.raises(ValueError, match=field):
+        WorldConfig(**{field: value})
+
+
+def test_random_bytes_are_not_a_npz_and_say_so(tmp_path) -> None:
+    p = tmp_path / "random.npz"
+    p.write_bytes(np.random.default_rng(0).bytes(3000))
+    with pytest.raises(WorldError, match="not a zip archive") as ei:
+        load_world(p)
+    assert "pickle" not in str(ei.value)

@@ -81,3 +81,20 @@ def test_generate_from_config_with_override(run_cli, tmp_path) -> None:
     cfg.write_text("[world]\nno_such = 1\n")
     r = run_cli("world", "generate", "--config", cfg, "-o", tmp_path / "b.npz")
     assert r.code == 1 and "no_such" in r.err
+
+
+def test_png_needs_a_figure_extension(run_cli, tmp_path) -> None:
+    world = tmp_path / "w.npz"
+    assert run_cli("world", "generate", "--seed", "1", "-o", world).code == 0
+    for name in ("map.jpgz", "map"):
+        r = run_cli("world", "info", world, "--png", tmp_path / name)
+        assert r.code == 1 and r.err.startswith("lfscan: error:") and "internal" not in r.err, r.err
+        assert len(r.err.strip().splitlines()) == 1
+    assert not list(tmp_path.glob("map*"))  # nothing written under another name
+    r = run_cli("world", "info", world, "--png", tmp_path / "map.svg", "--json")
+    assert r.code == 0 and r.json()["png"] == str(tmp_path / "map.svg") and (tmp_path / "map.svg").exists()
+
+
+def test_nan_option_is_refused(run_cli, tmp_path) -> None:
+    r = run_cli("world", "generate", "--hill-height-vox", "nan", "-o", tmp_path / "w.npz")
+    assert r.code == 1 and "finite" in r.err and not (tmp_path / "w.npz").exists()
