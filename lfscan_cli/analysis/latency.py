@@ -34,10 +34,15 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from lfscan_cli.analysis.intervals import quantile
 from lfscan_cli.analysis.spline import NaturalCubicSpline
-from lfscan_cli.errors import AnalysisError, ConfigError
+from lfscan_cli.errors import AnalysisError, ConfigError, LogError
 
 if TYPE_CHECKING:
     from lfscan_cli.analysis.propagation import PropagationConfig
+
+
+MAX_BOOTSTRAP = 100_000
+"""Upper bound of `LatencyConfig.bootstrap_n` (replicates are drawn in chunks; this bounds the time)."""
+_BOOTSTRAP_CHUNK = 500
 
 
 @dataclass
@@ -74,6 +79,10 @@ class LatencyConfig:
     """Flag 'flat' when the bootstrap 95 % interval is wider than this (the minimum is not stable)."""
 
     def validate(self) -> None:
+        for name, value in asdict(self).items():
+            # NaN slips through every comparison below, and reaches int() or a seed as a crash.
+            if isinstance(value, float) and not np.isfinite(value):
+                raise ConfigError(f"{name} must be a finite number, got {value!r}")
         if self.resample_dt_s <= 0 or self.shift_step_s <= 0:
             raise ConfigError("resample_dt_s and shift_step_s must be > 0")
         if self.max_shift_s <= self.min_shift_s:
@@ -82,6 +91,16 @@ class LatencyConfig:
             raise ConfigError("the shift sweep has more than 200000 steps; use a larger shift_step_s")
         if self.bootstrap_n < 0 or self.bootstrap_block_s <= 0:
             raise ConfigError("bootstrap_n must be >= 0 and bootstrap_block_s > 0")
+        if self.bootstrap_n > MAX_BOOTSTRAP:
+            raise ConfigError(f"bootstrap_n must be at most {MAX_BOOTSTRAP}, got {self.bootstrap_n}")
+        if self.bootstrap_seed < 0:
+            raise ConfigError(f"bootstrap_seed must be >= 0, got {self.bootstrap_seed}")
+        if self.resample_dt_s > self.min_compare_s / 10:
+            # Fewer than ten samples over the least compared span is no speed curve to match.
+            raise ConfigError(
+                f"resample_dt_s {self.resample_dt_s:g} s is too coarse: at most min_compare_s / 10 "
+                f"= {self.min_compare_s / 10:g} s"
+            )
         if self.max_gap_s <= 0 or self.min_compare_s <= 0:
             raise ConfigError("max_gap_s and min_compare_s must be > 0")
 
@@ -366,11 +385,18 @@ def _bootstrap(
     if n_blocks < 2:
         return float("nan"), float("nan")
     rng = np.random.default_rng(cfg.bootstrap_seed)
-    counts = rng.multinomial(n_blocks, np.full(n_blocks, 1.0 / n_blocks), size=cfg.bootstrap_n).astype(
-        np.float64
-    )
-    num = counts @ S_num
-    den = counts @ S_den
+    p = np.full(n_blocks, 1.0 / n_blocks)
+    est = np.empty(cfg.bootstrap_n)
+    # In chunks, so that memory stays (chunk x shifts) whatever the number of replicates.
+    for r0 in range(0, cfg.bootstrap_n, _BOOTSTRAP_CHUNK):
+        r1 = min(cfg.bootstrap_n, r0 + _BOOTSTRAP_CHUNK)
+        counts = rng.multinomial(n_blocks, p, size=r1 - r0).astype(np.float64)
+        est[r0:r1] = _bootstrap_minima(counts @ S_num, counts @ S_den, shifts, cfg)
+    return quantile(est, 0.025), quantile(est, 0.975)
+
+
+def _bootstrap_minima(num: np.ndarray, den: np.ndarray, shifts: np.ndarray, cfg: LatencyConfig) -> np.ndarray:
+    """The (refined) shift of the MAE minimum of each bootstrap replicate (rows of num / den)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         m = num / den
     m = np.where(np.isfinite(m), m, np.inf)
@@ -387,7 +413,7 @@ def _bootstrap(
         with np.errstate(invalid="ignore", divide="ignore"):
             off = np.where((d > 0) & np.isfinite(d), 0.5 * (a - c) / d, 0.0)
         est[rows] += np.clip(off, -0.5, 0.5) * step
-    return quantile(est, 0.025), quantile(est, 0.975)
+    return est
 
 
 def latency_from_logs(
@@ -409,6 +435,11 @@ def latency_from_logs(
     from lfscan_cli.analysis.pair import load_pair
 
     cfg = config or LatencyConfig()
+    cfg.validate()
+    if propagation_config is not None:
+        propagation_config.validate()
+    if events is not None and not Path(events).is_file():
+        raise LogError(f"events file not found: {events}")
     pair = load_pair(
         [Path(p) for p in paths], leader_sysid=leader_sysid, follower_sysid=follower_sysid, source=source
     )

@@ -15,8 +15,8 @@ from lfscan_cli.analysis.series import (
     log_format,
     tlog_vehicles,
 )
-from lfscan_cli.errors import AnalysisError, ConfigError, LogError
-from lfscan_cli.logs.dataflash import read_bin
+from lfscan_cli.errors import AnalysisError, ConfigError, LogError, LogFormatError
+from lfscan_cli.logs.dataflash import is_dataflash, read_bin
 from lfscan_cli.logs.tlog import read_tlog
 
 
@@ -135,6 +135,8 @@ def load_pair(
     if len(paths) == 1:
         path = paths[0]
         if log_format(path) == "bin":
+            if not is_dataflash(path):  # a .bin by its name only
+                raise LogFormatError(f"{path.name} is neither a MAVLink tlog nor a DataFlash .bin log")
             raise AnalysisError(
                 f"{path.name} is a DataFlash log of one vehicle: give the leader's and the follower's logs"
             )
@@ -171,6 +173,12 @@ def load_pair(
             )
         elif leader_sysid is None or follower_sysid is None:
             known = leader_sysid if leader_sysid is not None else follower_sysid
+            if known not in vs:
+                role = "leader" if leader_sysid is not None else "follower"
+                raise AnalysisError(
+                    f"{path.name}: no {role} sysid {known} among the vehicles with velocity "
+                    f"({', '.join(map(str, vs))})"
+                )
             others = [s for s in vs if s != known]
             if len(others) != 1:
                 raise AnalysisError(f"{path.name} holds vehicles {', '.join(map(str, vs))}: pass both sysids")

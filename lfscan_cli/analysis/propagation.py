@@ -35,7 +35,7 @@ import numpy as np
 
 from lfscan_cli.analysis.intervals import quantile
 from lfscan_cli.analysis.series import VehicleSeries
-from lfscan_cli.errors import LogFormatError
+from lfscan_cli.errors import ConfigError, LogFormatError
 
 
 @dataclass
@@ -52,6 +52,11 @@ class PropagationConfig:
     """Window before the command over which the follower's baseline velocity is averaged."""
     max_react_s: float = 2.0
     """A follower that has not acted this long after the command is not counted for that step."""
+
+    def validate(self) -> None:
+        for name, value in asdict(self).items():
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive number, got {value!r}")
 
 
 def read_events(path: Path) -> list[dict[str, Any]]:
@@ -170,6 +175,7 @@ def propagation_from_events(
 ) -> PropagationResult:
     """Propagation delays of a flight run from its events and the two vehicles' velocity series."""
     cfg = config or PropagationConfig()
+    cfg.validate()
     events = read_events(events_path)
     warnings: list[str] = []
     lts_all = sorted(

@@ -344,10 +344,13 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
 
     warnings: list[str] = []
     params: dict[str, float] = {}
-    if "PARM" in series:
-        for nm, val in zip(series["PARM"]["Name"].tolist(), series["PARM"]["Value"].tolist(), strict=True):
+    # A damaged FMT record can describe PARM or MSG without their usual columns: then there are none.
+    parm = series.get("PARM", {})
+    if "Name" in parm and "Value" in parm:
+        for nm, val in zip(parm["Name"].tolist(), parm["Value"].tolist(), strict=True):
             params[_text(nm)] = float(val)
-    messages = [_text(m) for m in series["MSG"]["Message"].tolist()] if "MSG" in series else []
+    msg = series.get("MSG", {})
+    messages = [_text(m) for m in msg["Message"].tolist()] if "Message" in msg else []
 
     offset, source = _unix_offset(series.get("GPS"))
     if offset is None:

@@ -21,7 +21,8 @@ class MessageCount:
     name: str
     count: int
     rate_hz: float
-    """count / (last - first) seconds of that type; NaN for a single message."""
+    """(count - 1) / (last - first) seconds of that type; NaN for a single message or a burst
+    (all of them within `MIN_RATE_SPAN_S`, e.g. FMT/UNIT records at start-up: no rate to speak of)."""
 
 
 @dataclass
@@ -65,8 +66,12 @@ def _iso(t: float) -> str | None:
         return None
 
 
+MIN_RATE_SPAN_S = 1.0
+"""A message type seen over less time than this gets no rate (NaN): a start-up burst, not a stream."""
+
+
 def _rate(n: int, t0: float, t1: float) -> float:
-    return float((n - 1) / (t1 - t0)) if n > 1 and t1 > t0 else float("nan")
+    return float((n - 1) / (t1 - t0)) if n > 1 and t1 - t0 >= MIN_RATE_SPAN_S else float("nan")
 
 
 def _banner(texts: list[str]) -> str | None:

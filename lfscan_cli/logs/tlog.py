@@ -62,7 +62,7 @@ class TlogStats:
     resyncs: int = 0
     """Times the scanner lost the record chain and searched for the next frame."""
     time_jumps: int = 0
-    """Consecutive record stamps going backwards or forward by more than `time_jump_s`."""
+    """Consecutive record stamps going forward by more than `time_jump_s` or back by more than `time_back_s`."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -333,6 +333,7 @@ def read_tlog(
     sysids: Iterable[int] | None = None,
     *,
     time_jump_s: float = 10.0,
+    time_back_s: float = 0.5,
     verify: str | None = None,
 ) -> TlogData:
     """Read a tlog, decoding only the message `types` (names such as 'GLOBAL_POSITION_INT'; None = all).
@@ -341,6 +342,8 @@ def read_tlog(
     are skipped and counted in `stats`. `verify` says whose CRC is checked: 'all' frames, or only the
     'wanted' ones that are decoded (default when `types` is given: every value returned is checked,
     and frames of other types are only counted, as the record chain found them).
+    A stamp going back by less than `time_back_s` is records written out of order by a logger's
+    threads (lfscan's own flight logs do it by a fraction of a millisecond), not a clock jump.
     Raises LogFormatError when the file holds no MAVLink frames.
     """
     path = Path(path)
@@ -401,7 +404,7 @@ def read_tlog(
     g_ts = _stamps(buf, g_start)
     t_s = g_ts.astype(np.float64) * 1e-6
     dts = np.diff(t_s)
-    stats.time_jumps = int(((dts < 0) | (dts > time_jump_s)).sum())
+    stats.time_jumps = int(((dts < -time_back_s) | (dts > time_jump_s)).sum())
 
     key = (g_sys << 24) | g_msgid
     uniq = _distinct(key)

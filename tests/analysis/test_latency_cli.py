@@ -123,3 +123,46 @@ def test_cli_defaults_are_the_library_defaults(run_cli, pair_tlog: Path) -> None
 
     d = run_cli("latency", pair_tlog, "--json").json()
     assert d["config"] == asdict(LatencyConfig())
+
+
+def test_logs_rates_of_real_logs_are_physical(run_cli, real_logs: Path) -> None:
+    # FMT/FMTU/UNIT/MULT records come in a burst at start-up: no 70 kHz "rate" for them.
+    d = run_cli("logs", real_logs / "flightcoach_real_pilot_0004.BIN", "--json")
+    assert d.code == 0, d.err
+    rates = {m["name"]: m["rate_hz"] for m in d.json()["logs"][0]["messages"]}
+    assert rates["MULT"] is None and rates["UNIT"] is None and rates["FMTU"] is None
+    assert rates["XKF1"] == pytest.approx(23.9, abs=0.2)  # 25 Hz nominal, as the README of the logs says
+    assert all(r is None or r < 1000 for r in rates.values())
+
+
+def test_latency_option_errors_are_one_line(run_cli, pair_tlog: Path, tmp_path: Path) -> None:
+    for opts in (
+        ("--resample-dt", "nan"),
+        ("--resample-dt", "1e9"),
+        ("--flat-depth", "nan"),
+        ("--seed", "-1"),
+        ("--bootstrap", "100000000"),
+        ("--target-change", "-1"),
+        ("--events", str(tmp_path / "missing.jsonl")),
+    ):
+        r = run_cli("latency", pair_tlog, *opts)
+        assert r.code == 1, opts
+        assert r.err.startswith("lfscan: error:") and "internal" not in r.err, (opts, r.err)
+        assert len(r.err.strip().splitlines()) == 1, opts
+
+
+def test_many_bootstrap_replicates_run_in_chunks(pair_tlog: Path) -> None:
+    from lfscan_cli.analysis.latency import LatencyConfig, latency_from_logs
+
+    res = latency_from_logs([pair_tlog], config=LatencyConfig(bootstrap_n=1200))
+    lo, hi = res.ci95_s
+    assert lo <= res.latency_s <= hi and hi - lo < 0.05
+
+
+def test_pair_messages_name_the_real_problem(run_cli, pair_tlog: Path, tmp_path: Path) -> None:
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(np.random.default_rng(1).bytes(4000))
+    r = run_cli("latency", junk)
+    assert r.code == 1 and "neither a MAVLink tlog nor a DataFlash" in r.err, r.err
+    r = run_cli("latency", pair_tlog, "--leader-sysid", "9")
+    assert r.code == 1 and "sysid 9" in r.err, r.err

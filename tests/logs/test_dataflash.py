@@ -179,3 +179,18 @@ def test_real_bin_golden_counts(real_logs: Path) -> None:
     assert d.counts["XKF1"] == 1058 and d.counts["GPS"] == 264
     assert d.vehicle == "ArduCopter V4.5.7 (2a3dc4b7)"
     assert d.unix_offset_s == pytest.approx(1741119508.94, abs=0.05)
+
+
+def test_damaged_parm_format_is_read_without_its_columns(tmp_path: Path) -> None:
+    # Found by the fuzz test: shifting the bytes of the first FMT records gives a PARM format whose
+    # columns are not Name/Value; the reader must go on (no KeyError), without those parameters.
+    raw = bytearray(_bin(tmp_path, n_s=4.0).read_bytes())
+    raw[0:0] = b"\x00"
+    del raw[86 : 86 + 7]
+    raw[97063 % len(raw) : 97063 % len(raw)] = b"\x00"
+    p = tmp_path / "m.bin"
+    p.write_bytes(bytes(raw))
+    try:
+        read_bin(p, types={"XKF1", "GPS"})
+    except LfscanError:
+        pass

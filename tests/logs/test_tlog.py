@@ -247,3 +247,13 @@ def test_verify_wanted_checks_only_decoded_types(tmp_path: Path) -> None:
     assert all_.stats.crc_errors == 1 and all_.counts[(1, "ATTITUDE")] == 9
     assert wanted.stats.crc_errors == 0 and wanted.stats.crc_checked == 10
     assert wanted.get(1, "GLOBAL_POSITION_INT")["vx"].tolist() == [5] * 10
+
+
+def test_records_slightly_out_of_order_are_no_time_jump(tmp_path: Path) -> None:
+    # Two threads of a logger stamp and write in a race: a stamp 0.2 ms behind its predecessor.
+    p = tmp_path / "race.tlog"
+    with TlogWriter(p) as w:
+        for t in [0.0, 0.1, 0.2002, 0.2, 0.3, 0.4]:
+            w.send(T0 + t, w.mav(1).heartbeat_encode(2, 3, 81, 4, 4), 1)
+    d = read_tlog(p)
+    assert d.stats.time_jumps == 0 and not any("time jump" in x for x in d.warnings)
