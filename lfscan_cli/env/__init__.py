@@ -5,7 +5,7 @@ Importing this package registers `lfscan/LeaderFollowerScan-v0` with gymnasium.
 
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS
 from lfscan_cli.env.batched import EPISODE_STAT_KEYS, BatchedScanEnv, world_pool
-from lfscan_cli.env.config import ENV_VERSION, EnvConfig, env_config_from_toml
+from lfscan_cli.env.config import ENV_VERSION, EnvConfig, config_for_world, env_config_from_toml
 from lfscan_cli.env.gym_env import (
     ENV_ID,
     LeaderFollowerScanEnv,
@@ -37,6 +37,7 @@ __all__ = [
     "LeaderFollowerScanVectorEnv",
     "ScanState",
     "build_observation",
+    "config_for_world",
     "env_config_from_toml",
     "register",
     "rtl_cost_frac",

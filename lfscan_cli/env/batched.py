@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from lfscan_cli.env.actions import ACTION_BEARING_STEP, ACTION_DELTA_VOX, NUM_ACTIONS, RETURN
-from lfscan_cli.env.config import ENV_VERSION, EnvConfig
+from lfscan_cli.env.config import ENV_VERSION, EnvConfig, config_for_world
 from lfscan_cli.env.observation import (
     MAP_CHANNELS,
     _rtl_cost,
@@ -161,7 +161,7 @@ class BatchedScanEnv:
             shapes = {w.shape for w in pool}
             if len(shapes) != 1:
                 raise EnvError(f"all worlds must have one shape, got {sorted(shapes)}")
-            cfg = self._config_for_world(cfg, pool[0])
+            cfg = config_for_world(cfg, pool[0])
         else:
             try:
                 pool = world_pool(cfg)
@@ -181,37 +181,6 @@ class BatchedScanEnv:
         self._seeded = False
 
     # --- construction -----------------------------------------------------------------------------
-
-    @staticmethod
-    def _config_for_world(cfg: EnvConfig, world: World) -> EnvConfig:
-        x, y, z = world.shape
-        wc = cfg.world
-        if (wc.size_n_vox, wc.size_e_vox, wc.size_u_vox, wc.voxel_m, wc.origin_lla) == (
-            x,
-            y,
-            z,
-            world.voxel_m,
-            world.origin_lla,
-        ):
-            return cfg
-        # Terrain parameters only matter for generation; clamp them so the replaced config validates.
-        base = min(wc.ground_base_vox, z - 2)
-        try:
-            new_world = dataclasses.replace(
-                wc,
-                size_n_vox=x,
-                size_e_vox=y,
-                size_u_vox=z,
-                voxel_m=world.voxel_m,
-                ground_base_vox=base,
-                clear_top_vox=min(wc.clear_top_vox, z - 1 - base),
-                origin_lat_deg=world.origin_lla[0],
-                origin_lon_deg=world.origin_lla[1],
-                origin_alt_m=world.origin_lla[2],
-            )
-            return dataclasses.replace(cfg, world=new_world)
-        except ValueError as e:
-            raise EnvError(f"the given world ({x} x {y} x {z}) does not fit the env config: {e}") from None
 
     def _build_pool(self, pool: list[World], cache_key: str | None) -> None:
         # Pool arrays are read-only, so envs with one config share them (a SyncVectorEnv of 1024

@@ -7,10 +7,12 @@ does) loads it with `env_config_from_toml(toml)`, which accepts either layout (n
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from lfscan_cli.world.grid import WorldConfig
+from lfscan_cli.errors import EnvError
+from lfscan_cli.world.grid import World, WorldConfig
 
 ENV_VERSION = 0
 """Bumped whenever dynamics, rewards or the observation layout change (the `-v0` of the gym id)."""
@@ -130,3 +132,39 @@ def env_config_from_toml(doc: dict[str, Any]) -> EnvConfig:
             raise ConfigError("give the world either as [world] or as [env.world], not both")
         env_table["world"] = doc["world"]
     return from_dict(EnvConfig, env_table, where="env")
+
+
+def config_for_world(cfg: EnvConfig, world: World) -> EnvConfig:
+    """`cfg` with its world size, voxel edge and origin replaced by those of a given `world`.
+
+    The env, evaluation on a fixed map and the flight mission all need the config that matches the
+    world they run on. Terrain parameters only matter for generation; they are clamped so that the
+    replaced config validates. Raises EnvError when the world cannot fit (e.g. fewer than 3 layers).
+    """
+    x, y, z = world.shape
+    wc = cfg.world
+    if (wc.size_n_vox, wc.size_e_vox, wc.size_u_vox, wc.voxel_m, wc.origin_lla) == (
+        x,
+        y,
+        z,
+        world.voxel_m,
+        world.origin_lla,
+    ):
+        return cfg
+    base = min(wc.ground_base_vox, z - 2)
+    try:
+        new_world = dataclasses.replace(
+            wc,
+            size_n_vox=x,
+            size_e_vox=y,
+            size_u_vox=z,
+            voxel_m=world.voxel_m,
+            ground_base_vox=base,
+            clear_top_vox=min(wc.clear_top_vox, z - 1 - base),
+            origin_lat_deg=world.origin_lla[0],
+            origin_lon_deg=world.origin_lla[1],
+            origin_alt_m=world.origin_lla[2],
+        )
+        return dataclasses.replace(cfg, world=new_world)
+    except ValueError as e:
+        raise EnvError(f"the given world ({x} x {y} x {z}) does not fit the env config: {e}") from None
