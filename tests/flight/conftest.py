@@ -34,11 +34,11 @@ clear_top_vox = 3
 [sim]
 udp_port_base = {port}
 speed_m_s = 8.0
-speed_up_m_s = 4.0
-speed_down_m_s = 4.0
+speed_up_m_s = 6.0
+speed_down_m_s = 6.0
 accel_m_s2 = 6.0
-accel_z_m_s2 = 4.0
-land_speed_m_s = 2.0
+accel_z_m_s2 = 6.0
+land_speed_m_s = 3.0
 land_alt_low_m = 2.0
 rtl_loiter_s = 0.0
 land_disarm_s = 0.3
@@ -48,11 +48,11 @@ wind_gust_m_s = 0.05
 
 FAST_SIM = {
     "speed_m_s": 8.0,
-    "speed_up_m_s": 4.0,
-    "speed_down_m_s": 4.0,
+    "speed_up_m_s": 6.0,
+    "speed_down_m_s": 6.0,
     "accel_m_s2": 6.0,
-    "accel_z_m_s2": 4.0,
-    "land_speed_m_s": 2.0,
+    "accel_z_m_s2": 6.0,
+    "land_speed_m_s": 3.0,
     "land_alt_low_m": 2.0,
     "rtl_loiter_s": 0.0,
     "land_disarm_s": 0.3,
