@@ -21,6 +21,8 @@ import numpy as np
 from lfscan_cli.errors import WorldError
 
 WORLD_FORMAT_VERSION = 1
+MAX_VOXELS = 1 << 26
+"""Largest generated world, voxels (64 Mi: 64 MB of occupancy, e.g. 1024 x 1024 x 64)."""
 
 
 @dataclass
@@ -67,6 +69,13 @@ class WorldConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 4 or v > 1024:
                 raise ValueError(f"{name} must be an integer in 4..1024, got {v!r}")
+        n_vox = self.size_n_vox * self.size_e_vox * self.size_u_vox
+        if n_vox > MAX_VOXELS:
+            # 1024^3 would need gigabytes per world (and the env holds a pool of them).
+            raise ValueError(
+                f"{self.size_n_vox} x {self.size_e_vox} x {self.size_u_vox} = {n_vox:,} voxels is more "
+                f"than {MAX_VOXELS:,}; use fewer or larger voxels"
+            )
         for name in (
             "voxel_m",
             "hill_height_vox",

@@ -166,3 +166,9 @@ def test_random_bytes_are_not_a_npz_and_say_so(tmp_path) -> None:
     with pytest.raises(WorldError, match="not a zip archive") as ei:
         load_world(p)
     assert "pickle" not in str(ei.value)
+
+
+def test_a_world_too_large_to_hold_is_refused_before_allocating() -> None:
+    with pytest.raises(ValueError, match="voxels is more than"):
+        WorldConfig(size_n_vox=1024, size_e_vox=1024, size_u_vox=1024)
+    WorldConfig(size_n_vox=1024, size_e_vox=1024, size_u_vox=64)  # the largest that fits
