@@ -177,3 +177,32 @@ def test_fly_refuses_a_world_far_from_the_vehicles_and_asks_for_confirmation(run
         assert r.json()["end_reason"] == "error" and r.json()["steps"] == 0
         for k in (1, 2):
             assert not sim.vehicle(k).armed and sim.vehicle(k).landed
+
+
+def test_fly_running_vehicles_with_a_world_around_them(run_cli, small_toml, tmp_path) -> None:
+    """`lfscan fly --leader --follower`: start over the leader's home, follower into formation, home again."""
+    import numpy as np
+    import pymap3d
+
+    from lfscan_cli.world import World, save_world
+
+    cfg = SimConfig(logs_dir=None, udp_port_base=free_udp_pair(), **FAST_SIM)
+    with Simulator(cfg) as sim:
+        lat, lon, alt = sim.home_lla(1)
+        olat, olon, _ = pymap3d.ned2geodetic(-24.0, -24.0, 0.0, lat, lon, alt)
+        occ = np.zeros((16, 16, 8), dtype=bool)
+        occ[:, :, 0] = True  # the ground layer: its top is the simulator's flat ground at home
+        occ[4, 4, 1:3] = True
+        wpath = tmp_path / "site.npz"
+        save_world(World(occupied=occ, voxel_m=3.0, origin_lla=(olat, olon, alt - 3.0)), wpath)
+        urls = sim.connection_urls()
+        r = run_cli("fly", "--leader", urls[0], "--follower", urls[1], "--world", wpath, "--baseline", "greedy",
+                    "--config", small_toml(steps=2), "--yes", "--out", tmp_path / "run", "--json")  # fmt: skip
+        assert r.code == 0, r.err
+        s = r.json()
+        assert s["landed"] and s["steps"] == 2 and s["targets_audit"]["outside_volume"] == 0
+        assert s["leader"]["sysid"] == 1 and s["follower"]["sysid"] == 2
+        for k in (1, 2):
+            tr = sim.vehicle(k)
+            assert tr.landed and not tr.armed
+            assert math.hypot(tr.north_m - tr.home_north_m, tr.east_m - tr.home_east_m) < 2.0
