@@ -1,19 +1,17 @@
 """Evaluate a policy (learned or baseline) over seeded held-out episodes.
 
-Held-out worlds: the env draws each episode's world from a pool `generate_world(world, world_seed
-+ k)`, k < world_pool_size. Training uses the config's own range (by default world seeds 0..63);
-evaluation replaces it with `EVAL_WORLD_SEED + seed * EVAL_SEED_STRIDE + k`, k < episodes, and
-training configs are refused if their range reaches EVAL_WORLD_SEED, so evaluation never flies a
-training world. Each of the `episodes` environments (env seed `seed`) runs its first episode only,
-so every policy evaluated with the same `episodes` and `seed` flies exactly the same worlds from
-the same spawn points, and the numbers of two policies are directly comparable. Worlds are drawn
-from the held-out pool with replacement (about 63 distinct worlds per 100 episodes); the result
-reports how many were distinct.
+Held-out worlds: training envs draw their worlds from the pool `generate_world(world, world_seed +
+k)`, k < world_pool_size (the config's own range, below EVAL_WORLD_SEED; `lfscan train` refuses a
+range that reaches it). Evaluation episode k (k < episodes) flies its own world, world seed
+`EVAL_WORLD_SEED + seed * EVAL_SEED_STRIDE + k`, from the spawn of env seed `seed * EVAL_SEED_STRIDE
++ k`, and only its first episode counts. So 100 episodes are 100 distinct worlds no training run has
+seen, and every policy evaluated with the same `episodes` and `seed` flies exactly the same worlds
+from the same spawn points: the numbers of two policies are directly comparable. With a fixed
+`world` every episode flies that world (spawns still differ).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,14 +29,10 @@ EVAL_SEED_STRIDE = 1_000_000
 """World seeds reserved per evaluation seed (so --seed 0 and --seed 1 use disjoint pools)."""
 
 
-def eval_env_config(env_config: EnvConfig, episodes: int, seed: int) -> EnvConfig:
-    """The env config with its world pool moved to the held-out range for `seed`."""
-    return dataclasses.replace(
-        env_config,
-        procedural=True,
-        world_seed=EVAL_WORLD_SEED + seed * EVAL_SEED_STRIDE,
-        world_pool_size=max(1, min(episodes, EVAL_SEED_STRIDE)),
-    )
+def eval_world_seeds(episodes: int, seed: int) -> range:
+    """World seeds of the held-out episodes for evaluation seed `seed`."""
+    start = EVAL_WORLD_SEED + seed * EVAL_SEED_STRIDE
+    return range(start, start + episodes)
 
 
 METRICS = (
@@ -115,24 +109,31 @@ def evaluate(
     batch: int = 100,
     on_progress: Callable[[int], None] | None = None,
 ) -> EvalResult:
-    """Run `episodes` held-out episodes (the first episode of each environment) and collect metrics.
+    """Run `episodes` held-out episodes (one world each, first episode only) and collect metrics.
 
-    `world` (a World) fixes the map for every episode; otherwise worlds come from the held-out pool
-    (see the module docstring). Episodes run in batches of `batch` environments.
+    `world` (a World) fixes the map for every episode; otherwise each episode gets its own held-out
+    world (see the module docstring). Episodes run `batch` at a time, stepped together.
     """
     if episodes < 1:
         raise ConfigError("--episodes must be at least 1")
+    if episodes > EVAL_SEED_STRIDE:
+        raise ConfigError(f"--episodes must be at most {EVAL_SEED_STRIDE}")
     if not 0 <= seed < 1000:
         raise ConfigError("--seed must be in 0..999")
-    cfg = env_config if world is not None else eval_env_config(env_config, episodes, seed)
     collected: dict[str, list[np.ndarray]] = {}
+    seeds = eval_world_seeds(episodes, seed)
     done_total = 0
     while done_total < episodes:
         n = min(batch, episodes - done_total)
-        # Env i of a batch seeded s behaves like a single env seeded s + i: chunks continue the seeds.
         env_seed = seed * EVAL_SEED_STRIDE + done_total
-        env = BatchedScanEnv(cfg, n, env_seed, world=world)
+        if world is not None:
+            # Env i of a batch seeded s behaves like a single env seeded s + i.
+            env: BatchedScanEnv | _WorldBatch = BatchedScanEnv(env_config, n, env_seed, world=world)
+        else:
+            env = _WorldBatch(env_config, seeds[done_total : done_total + n], env_seed)
         part = _run_first_episodes(policy, env, env_seed)
+        if world is None:
+            part["world_idx"] = np.asarray(seeds[done_total : done_total + n], dtype=np.int64)
         for k, v in part.items():
             collected.setdefault(k, []).append(v)
         done_total += n
@@ -142,7 +143,86 @@ def evaluate(
     return EvalResult(policy=policy.name, episodes=episodes, seed=seed, per_episode=per_episode)
 
 
-def _run_first_episodes(policy: Policy, env: BatchedScanEnv, seed: int) -> dict[str, np.ndarray]:
+class _WorldBatch:
+    """N one-pair envs, each on its own world, stepped together behind the BatchedScanEnv interface.
+
+    A BatchedScanEnv draws each pair's world from its pool at random; evaluation wants pair k on
+    world k, so each pair gets an env of its own (world k, env seed `seed + k`, the stream pair k of
+    a batch seeded `seed` would have) and this class stacks their observations and states so a
+    policy still sees one (N, ...) batch.
+    """
+
+    def __init__(self, env_config: EnvConfig, world_seeds: range, seed: int) -> None:
+        from lfscan_cli.env.state import ScanState
+        from lfscan_cli.world import generate_world
+
+        self.envs = [
+            BatchedScanEnv(env_config, 1, seed + k, world=generate_world(env_config.world, ws))
+            for k, ws in enumerate(world_seeds)
+        ]
+        self.num_envs = n = len(self.envs)
+        self.seed = seed
+        first = self.envs[0]
+        self.obs = {k: np.zeros((n, *v.shape[1:]), dtype=v.dtype) for k, v in first.obs.items()}
+        st = first.state
+        self.state = ScanState(
+            occupied=np.zeros((n, *st.occupied.shape[1:]), dtype=bool),
+            measured=np.zeros((n, *st.measured.shape[1:]), dtype=bool),
+            leader_vox=np.zeros((n, 3), dtype=np.int64),
+            follower_vox=np.zeros((n, 3), dtype=np.int64),
+            bearing_idx=np.zeros(n, dtype=np.int64),
+            home_vox=np.zeros((n, 3), dtype=np.int64),
+            battery_frac=np.zeros((n, 2), dtype=np.float32),
+            step_idx=np.zeros(n, dtype=np.int64),
+            spacing_vox=st.spacing_vox,
+        )
+        self.reward = np.zeros(n, dtype=np.float32)
+        self.terminated = np.zeros(n, dtype=bool)
+        self.truncated = np.zeros(n, dtype=bool)
+
+    def _gather(self) -> None:
+        s = self.state
+        for k, e in enumerate(self.envs):
+            for name, v in e.obs.items():
+                self.obs[name][k] = v[0]
+            es = e.state
+            s.occupied[k] = es.occupied[0]
+            s.measured[k] = es.measured[0]
+            s.leader_vox[k] = es.leader_vox[0]
+            s.follower_vox[k] = es.follower_vox[0]
+            s.bearing_idx[k] = es.bearing_idx[0]
+            s.home_vox[k] = es.home_vox[0]
+            s.battery_frac[k] = es.battery_frac[0]
+            s.step_idx[k] = es.step_idx[0]
+
+    def reset(self, *, seed: int | None = None) -> dict[str, np.ndarray]:
+        base = self.seed if seed is None else seed
+        for k, e in enumerate(self.envs):
+            e.reset(seed=base + k)
+        self._gather()
+        return self.obs
+
+    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        a = np.asarray(actions)
+        for k, e in enumerate(self.envs):
+            _, r, term, trunc = e.step(a[k : k + 1])
+            self.reward[k], self.terminated[k], self.truncated[k] = r[0], term[0], trunc[0]
+        self._gather()
+        return self.obs, self.reward, self.terminated, self.truncated
+
+    def pop_episode_stats(self) -> dict[str, np.ndarray]:
+        parts = []
+        for k, e in enumerate(self.envs):
+            st = e.pop_episode_stats()
+            if len(st["env_idx"]):
+                st["env_idx"] = np.full(len(st["env_idx"]), k, dtype=np.int64)
+                parts.append(st)
+        if not parts:
+            return {}
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def _run_first_episodes(policy: Policy, env, seed: int) -> dict[str, np.ndarray]:
     n = env.num_envs
     obs = env.reset(seed=seed)
     policy.reset(np.ones(n, dtype=bool))

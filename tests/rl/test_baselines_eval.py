@@ -9,7 +9,7 @@ from lfscan_cli.env import BatchedScanEnv, valid_action_mask
 from lfscan_cli.env.actions import RETURN
 from lfscan_cli.errors import ConfigError
 from lfscan_cli.rl.baselines import BASELINES, new_voxels_after
-from lfscan_cli.rl.evaluate import EVAL_WORLD_SEED, eval_env_config, evaluate, mean_ci95, wilson_ci95
+from lfscan_cli.rl.evaluate import EVAL_WORLD_SEED, eval_world_seeds, evaluate, mean_ci95, wilson_ci95
 from lfscan_cli.rl.policy import Policy, make_baseline
 from tests.rl.conftest import tiny_env_config
 
@@ -71,13 +71,16 @@ def test_baselines_rank_as_expected_on_default_worlds() -> None:
 
 def test_eval_is_held_out_and_reproducible() -> None:
     cfg = tiny_env_config()
-    ec = eval_env_config(cfg, 30, 3)
-    assert ec.world_seed >= EVAL_WORLD_SEED and ec.world_pool_size == 30
+    seeds = eval_world_seeds(30, 3)
+    assert min(seeds) >= EVAL_WORLD_SEED and len(set(seeds)) == 30
+    assert not set(seeds) & set(eval_world_seeds(30, 4))
     # The deterministic lawnmower gives the same episodes however they are batched.
     a = evaluate(make_baseline("lawnmower", cfg, 0), cfg, episodes=30, seed=3, batch=7)
     b = evaluate(make_baseline("lawnmower", cfg, 0), cfg, episodes=30, seed=3)
     for k in ("coverage", "reward", "steps", "world_idx"):
         np.testing.assert_array_equal(a.per_episode[k], b.per_episode[k])
+    assert b.summary()["distinct_worlds"] == 30
+    np.testing.assert_array_equal(b.per_episode["world_idx"], np.asarray(seeds))
     c = evaluate(make_baseline("lawnmower", cfg, 0), cfg, episodes=30, seed=4)
     assert not np.array_equal(b.per_episode["coverage"], c.per_episode["coverage"])
     g1 = evaluate(make_baseline("greedy", cfg, 0), cfg, episodes=30, seed=3)
