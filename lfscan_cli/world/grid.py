@@ -96,7 +96,10 @@ class WorldConfig:
         if self.clear_top_vox < 1:
             raise ValueError("clear_top_vox must be at least 1")
         if self.ground_base_vox + self.clear_top_vox >= self.size_u_vox:
-            raise ValueError("ground_base_vox + clear_top_vox must leave free layers below the top")
+            raise ValueError(
+                f"ground_base_vox ({self.ground_base_vox}) + clear_top_vox ({self.clear_top_vox}) must be "
+                f"less than size_u_vox ({self.size_u_vox}) to leave layers for terrain and flight"
+            )
         if self.hill_height_vox < 0 or self.hill_scale_vox <= 0:
             raise ValueError("hill_height_vox must be >= 0 and hill_scale_vox > 0")
         for name in ("tree_density", "building_density"):

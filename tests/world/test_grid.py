@@ -172,3 +172,8 @@ def test_a_world_too_large_to_hold_is_refused_before_allocating() -> None:
     with pytest.raises(ValueError, match="voxels is more than"):
         WorldConfig(size_n_vox=1024, size_e_vox=1024, size_u_vox=1024)
     WorldConfig(size_n_vox=1024, size_e_vox=1024, size_u_vox=64)  # the largest that fits
+
+
+def test_too_few_layers_message_gives_the_numbers() -> None:
+    with pytest.raises(ValueError, match=r"ground_base_vox \(1\) \+ clear_top_vox \(3\).*size_u_vox \(4\)"):
+        WorldConfig(size_u_vox=4)
