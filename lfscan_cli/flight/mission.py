@@ -159,27 +159,10 @@ def choose_launch(
 
 
 def env_config_for_world(env_config: Any, world: World) -> Any:
-    """The policy's EnvConfig with its world size, voxel and origin replaced by `world`'s."""
-    x, y, z = world.shape
-    wc = env_config.world
-    if (wc.size_n_vox, wc.size_e_vox, wc.size_u_vox, wc.voxel_m) == (x, y, z, world.voxel_m):
-        return env_config
-    try:
-        new_world = dataclasses.replace(
-            wc,
-            size_n_vox=x,
-            size_e_vox=y,
-            size_u_vox=z,
-            voxel_m=world.voxel_m,
-            ground_base_vox=min(wc.ground_base_vox, max(z - 2, 1)),
-            clear_top_vox=min(wc.clear_top_vox, max(1, z - 1 - min(wc.ground_base_vox, max(z - 2, 1)))),
-            origin_lat_deg=world.origin_lla[0],
-            origin_lon_deg=world.origin_lla[1],
-            origin_alt_m=world.origin_lla[2],
-        )
-        return dataclasses.replace(env_config, world=new_world)
-    except ValueError as e:
-        raise FlightError(f"the world ({x} x {y} x {z}) does not fit the policy's environment: {e}") from None
+    """The policy's EnvConfig with its world size, voxel and origin replaced by `world`'s (EnvError if it cannot fit)."""
+    from lfscan_cli.env.config import config_for_world
+
+    return config_for_world(env_config, world)
 
 
 @dataclass
