@@ -140,6 +140,8 @@ class LatencyResult:
     """Per vehicle ('leader', 'follower'): message, clock, n, median_s, mean_s, p95_s, max_s, hz."""
     propagation: dict[str, Any] | None = None
     composition: list[dict[str, Any]] | None = None
+    window_unix_s: tuple[float, float] | None = None
+    """The compared time window (a flight run's mission), UNIX s; None when the whole logs were used."""
     warnings: list[str] = field(default_factory=list)
     # The resampled speeds, kept for the figures (not in to_dict).
     grid_t_s: np.ndarray | None = None
@@ -183,6 +185,7 @@ class LatencyResult:
             "update_interval_s": self.update_interval_s,
             "propagation": self.propagation,
             "composition": self.composition,
+            "window_unix_s": list(self.window_unix_s) if self.window_unix_s is not None else None,
             "warnings": self.warnings,
             "config": asdict(self.config),
             "shifts_s": np.round(self.shifts_s, 9).tolist(),
@@ -425,11 +428,14 @@ def latency_from_logs(
     config: LatencyConfig | None = None,
     events: Path | None = None,
     propagation_config: PropagationConfig | None = None,
+    mission_only: bool = True,
 ) -> LatencyResult:
     """Follower lag from logs: one tlog with both vehicles, two logs (leader first) or a flight run folder.
 
     A run folder (holding flight.tlog) also yields the command propagation and the lag composition
-    from its events.jsonl. `source` is 'gpi', 'lpn' or 'xkf1' (or 'LEADER,FOLLOWER', e.g. 'xkf1,gpi');
+    from its events.jsonl. With `mission_only` (default) and `mission_start` / `mission_end` events,
+    only the mission is compared, as `lfscan fly` does for its summary: take-off, the staggered
+    return and the landing are not formation flight and would blur the estimate. `source` is 'gpi', 'lpn' or 'xkf1' (or 'LEADER,FOLLOWER', e.g. 'xkf1,gpi');
     None picks per log: xkf1 for .bin, gpi for tlogs (lpn when a tlog has no GLOBAL_POSITION_INT).
     """
     from lfscan_cli.analysis.pair import load_pair
@@ -446,6 +452,9 @@ def latency_from_logs(
     if events is None and pair.events_path is not None:
         events = pair.events_path
     lead, foll = pair.leader, pair.follower
+    window = mission_window(events) if (mission_only and events is not None) else None
+    if window is not None:
+        lead, foll = _in_window(lead, window), _in_window(foll, window)
     res = estimate_latency(
         lead.t_s,
         lead.speed_m_s(cfg.horizontal_only),
@@ -468,6 +477,7 @@ def latency_from_logs(
         }
         getattr(res, key).update(info)
         res.update_interval_s[key] = v.interval.to_dict()
+    res.window_unix_s = window
     res.warnings = list(dict.fromkeys(pair.warnings + res.warnings))
     if events is not None and Path(events).exists():
         from lfscan_cli.analysis.propagation import compose, propagation_from_events
@@ -477,3 +487,32 @@ def latency_from_logs(
         res.composition = compose(res.latency_s, prop.propagation_s, lead.interval.median_s)
         res.warnings += prop.warnings
     return res
+
+
+def mission_window(events: Path) -> tuple[float, float] | None:
+    """(first mission_start, last mission_end) UNIX s of a flight's events.jsonl, or None without both."""
+    from lfscan_cli.analysis.propagation import read_events
+
+    t0 = t1 = None
+    for e in read_events(Path(events)):
+        t = e.get("t_unix_s")
+        if not isinstance(t, int | float):
+            continue
+        if e.get("kind") == "mission_start" and t0 is None:
+            t0 = float(t)
+        elif e.get("kind") == "mission_end":
+            t1 = float(t)
+    return (t0, t1) if t0 is not None and t1 is not None and t1 > t0 else None
+
+
+def _in_window(v: Any, window: tuple[float, float]) -> Any:
+    """A VehicleSeries cut to the samples inside `window` (its update-interval stats stay whole-log)."""
+    import dataclasses
+
+    m = (v.t_s >= window[0]) & (v.t_s <= window[1])
+    return dataclasses.replace(
+        v,
+        t_s=v.t_s[m],
+        vel_ned_m_s=v.vel_ned_m_s[m],
+        pos_lla=v.pos_lla[m] if v.pos_lla is not None else None,
+    )

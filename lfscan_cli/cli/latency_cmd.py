@@ -72,6 +72,12 @@ def latency(
     act_speed: Annotated[
         float, typer.Option("--act-speed", help="Propagation: follower acts at this velocity rise, m/s.")
     ] = 0.15,
+    whole_flight: Annotated[
+        bool,
+        typer.Option(
+            "--whole-flight", help="Run folder: compare take-off and landing too, not only the mission."
+        ),
+    ] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Measure how far the follower lags behind the leader (the paper's speed-shift method).
@@ -117,6 +123,7 @@ def latency(
         config=cfg,
         events=events,
         propagation_config=pcfg,
+        mission_only=not whole_flight,
     )
     if json_out:
         print_json(res.to_dict())
@@ -134,7 +141,11 @@ def latency(
             ("MAE at minimum", f"{res.mae_at_min:.4f} m/s"),
             ("MAE at zero shift", f"{res.mae_at_zero:.4f} m/s"),
             ("depth / nmae", f"{res.depth:.3f} / {res.nmae:.3f}"),
-            ("overlap", f"{res.overlap_s:.1f} s (compared {res.compared_s:.1f} s)"),
+            (
+                "overlap",
+                f"{res.overlap_s:.1f} s (compared {res.compared_s:.1f} s)"
+                + (" of the mission" if res.window_unix_s is not None else ""),
+            ),
             (
                 "leader",
                 f"sysid {res.leader_sysid} {res.leader.get('message')} ({Path(res.leader['path']).name})",

@@ -166,3 +166,22 @@ def test_pair_messages_name_the_real_problem(run_cli, pair_tlog: Path, tmp_path:
     assert r.code == 1 and "neither a MAVLink tlog nor a DataFlash" in r.err, r.err
     r = run_cli("latency", pair_tlog, "--leader-sysid", "9")
     assert r.code == 1 and "sysid 9" in r.err, r.err
+
+
+def test_run_folder_compares_the_mission_only(run_cli, tmp_path: Path) -> None:
+    # lfscan fly's summary measures the lag over mission_start..mission_end; lfscan latency on the
+    # same folder must compare the same window (take-off and landing are not formation flight).
+    import json
+
+    run = tmp_path / "fly"
+    write_run_folder(run, seed=3, steps=10)
+    with (run / "events.jsonl").open("a") as f:
+        f.write(json.dumps({"t_unix_s": T0_UNIX_S + 6.0, "kind": "mission_start"}) + "\n")
+        f.write(
+            json.dumps({"t_unix_s": T0_UNIX_S + 40.0, "kind": "mission_end", "reason": "max_steps"}) + "\n"
+        )
+    d = run_cli("latency", run, "--json", "--bootstrap", "50").json()
+    assert d["window_unix_s"] == [T0_UNIX_S + 6.0, T0_UNIX_S + 40.0]
+    assert d["overlap_s"] <= 34.0 + 0.1
+    w = run_cli("latency", run, "--json", "--bootstrap", "50", "--whole-flight").json()
+    assert w["window_unix_s"] is None and w["overlap_s"] > 45.0
