@@ -12,7 +12,7 @@ import numpy as np
 from lfscan_cli.logs.dataflash import read_bin
 from lfscan_cli.logs.tlog import read_tlog
 
-_AUTOPILOTS = {0: "generic", 3: "ArduPilot", 8: "invalid (GCS/companion)", 12: "PX4", 18: "Paparazzi"}
+_AUTOPILOTS = {0: "generic", 3: "ArduPilot", 8: "no autopilot", 12: "PX4", 18: "Paparazzi"}
 
 
 @dataclass

@@ -185,3 +185,15 @@ def test_run_folder_compares_the_mission_only(run_cli, tmp_path: Path) -> None:
     assert d["overlap_s"] <= 34.0 + 0.1
     w = run_cli("latency", run, "--json", "--bootstrap", "50", "--whole-flight").json()
     assert w["window_unix_s"] is None and w["overlap_s"] > 45.0
+
+
+def test_logs_names_a_ground_station_plainly(run_cli, tmp_path: Path) -> None:
+    from lfscan_cli.logs.tlog_writer import TlogWriter
+
+    p = tmp_path / "gcs.tlog"
+    with TlogWriter(p) as w:
+        for k in range(3):
+            w.send(T0_UNIX_S + k, w.mav(255, 190).heartbeat_encode(6, 8, 0, 0, 4), 255, 190)
+    r = run_cli("logs", p)
+    assert r.code == 0, r.err
+    assert "sysid 255 GCS (no autopilot)" in r.out and "invalid" not in r.out
