@@ -133,7 +133,11 @@ def test_all_format_chars_roundtrip(tmp_path: Path) -> None:
     )
 )
 def test_fuzz_mutated_bins_raise_only_lfscan_errors(tmp_path_factory, edits) -> None:
-    base = tmp_path_factory.mktemp("b")
+    _read_mutated(tmp_path_factory.mktemp("b"), edits)
+
+
+def _read_mutated(base: Path, edits) -> None:
+    """Apply byte edits to a small log and read it: anything but an LfscanError fails the test."""
     raw = bytearray(_bin(base, n_s=4.0).read_bytes())
     for op, pos, data in edits:
         if not raw:
@@ -184,13 +188,7 @@ def test_real_bin_golden_counts(real_logs: Path) -> None:
 def test_damaged_parm_format_is_read_without_its_columns(tmp_path: Path) -> None:
     # Found by the fuzz test: shifting the bytes of the first FMT records gives a PARM format whose
     # columns are not Name/Value; the reader must go on (no KeyError), without those parameters.
-    raw = bytearray(_bin(tmp_path, n_s=4.0).read_bytes())
-    raw[0:0] = b"\x00"
-    del raw[86 : 86 + 7]
-    raw[97063 % len(raw) : 97063 % len(raw)] = b"\x00"
-    p = tmp_path / "m.bin"
-    p.write_bytes(bytes(raw))
-    try:
-        read_bin(p, types={"XKF1", "GPS"})
-    except LfscanError:
-        pass
+    _read_mutated(
+        tmp_path,
+        [("insert", 0, b"\x00"), ("delete", 86, b"\x00" * 6), ("insert", 97063, b"\x00")],
+    )
