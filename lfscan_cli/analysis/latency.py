@@ -215,6 +215,21 @@ def _clean(t: np.ndarray, v: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarr
     return t, v
 
 
+def _span(t0: float, t1: float) -> str:
+    """A time span for a message: UTC for UNIX times, seconds for boot clocks."""
+    if t0 > 1e8:
+        from datetime import UTC, datetime
+
+        a = datetime.fromtimestamp(t0, tz=UTC)
+        b = datetime.fromtimestamp(t1, tz=UTC)
+        return (
+            f"{a:%Y-%m-%d %H:%M:%S}..{b:%H:%M:%S} UTC"
+            if a.date() == b.date()
+            else f"{a:%Y-%m-%d %H:%M:%S}..{b:%Y-%m-%d %H:%M:%S} UTC"
+        )
+    return f"{t0:.3f}..{t1:.3f} s"
+
+
 def _spline(t: np.ndarray, v: np.ndarray) -> NaturalCubicSpline:
     return NaturalCubicSpline(t, v)
 
@@ -260,8 +275,7 @@ def estimate_latency(
     overlap = t1 - t0
     if overlap <= 0:
         raise AnalysisError(
-            f"the leader ({lt[0]:.3f}..{lt[-1]:.3f} s) and the follower ({ft[0]:.3f}..{ft[-1]:.3f} s) "
-            "do not overlap in time"
+            f"the leader ({_span(lt[0], lt[-1])}) and the follower ({_span(ft[0], ft[-1])}) do not overlap in time"
         )
     dt, step = cfg.resample_dt_s, cfg.shift_step_s
     n_shift = int(round((cfg.max_shift_s - cfg.min_shift_s) / step)) + 1

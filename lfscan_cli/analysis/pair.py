@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lfscan_cli.analysis.series import (
+    _TLOG_MSG,
     BIN_SOURCES,
     SOURCES,
     TLOG_SOURCES,
@@ -154,9 +155,10 @@ def load_pair(
         if chosen is None:
             vs_any = sorted({s for src in srcs for s in tlog_vehicles(data, src)})
             if not vs_any:
-                raise AnalysisError(
-                    f"{path.name} has no velocity messages (GLOBAL_POSITION_INT / LOCAL_POSITION_NED)"
-                )
+                wanted = " / ".join(_TLOG_MSG[s] for s in srcs)
+                others = [s for s in TLOG_SOURCES if s not in srcs and tlog_vehicles(data, s)]
+                hint = f"; it has {_TLOG_MSG[others[0]]}: use --source {others[0]}" if others else ""
+                raise AnalysisError(f"{path.name} has no velocity messages ({wanted}){hint}")
             raise AnalysisError(
                 f"{path.name} holds only one vehicle with velocity (sysid {', '.join(map(str, vs_any))}): "
                 "latency needs the leader and the follower (give a second log)"

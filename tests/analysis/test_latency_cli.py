@@ -197,3 +197,12 @@ def test_logs_names_a_ground_station_plainly(run_cli, tmp_path: Path) -> None:
     r = run_cli("logs", p)
     assert r.code == 0, r.err
     assert "sysid 255 GCS (no autopilot)" in r.out and "invalid" not in r.out
+
+
+def test_wrong_source_and_no_overlap_messages_help(run_cli, pair_tlog: Path, real_logs: Path) -> None:
+    r = run_cli("latency", pair_tlog, "--source", "lpn")
+    assert r.code == 1 and "use --source gpi" in r.err, r.err
+    r = run_cli(
+        "latency", real_logs / "uavlogviewer_vtol.tlog", real_logs / "macs_uavcybersim_s1_00000020.BIN"
+    )
+    assert r.code == 1 and "2018-08-08 14:06:01" in r.err and "2025-03-04" in r.err, r.err
