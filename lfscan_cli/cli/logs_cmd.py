@@ -53,10 +53,20 @@ def logs(
                 *[(k.replace("_", " "), v) for k, v in s.damage.items()],
             ],
         )
+        multi = any(m.instances > 1 for m in s.messages)
         print_table(
             None,
-            ["sysid", "message", "count", "rate Hz"],
-            [(m.sysid, m.name, m.count, m.rate_hz) for m in s.messages],
+            ["sysid", "message", "count", "rate Hz", *(["instances", "Hz each"] if multi else [])],
+            [
+                (
+                    m.sysid,
+                    m.name,
+                    m.count,
+                    m.rate_hz,
+                    *([m.instances, m.rate_hz / m.instances if m.instances > 1 else None] if multi else []),
+                )
+                for m in s.messages
+            ],
         )
         for w in s.warnings:
             info(f"warning: {w}")

@@ -23,6 +23,9 @@ class MessageCount:
     rate_hz: float
     """(count - 1) / (last - first) seconds of that type; NaN for a single message or a burst
     (all of them within `MIN_RATE_SPAN_S`, e.g. FMT/UNIT records at start-up: no rate to speak of)."""
+    instances: int = 1
+    """DataFlash: distinct values of the instance column (C of XKF*, I of GPS/IMU/BARO...); the rate
+    of each instance is rate_hz / instances (XKF1 of two EKF cores at 10 Hz each logs 20 Hz)."""
 
 
 @dataclass
@@ -72,6 +75,17 @@ MIN_RATE_SPAN_S = 1.0
 
 def _rate(n: int, t0: float, t1: float) -> float:
     return float((n - 1) / (t1 - t0)) if n > 1 and t1 - t0 >= MIN_RATE_SPAN_S else float("nan")
+
+
+def _instances(cols: dict[str, np.ndarray] | None) -> int:
+    """Distinct instance numbers of a DataFlash series (its C or I column), 1 without one."""
+    if not cols:
+        return 1
+    for key in ("C", "I"):
+        v = cols.get(key)
+        if v is not None and v.dtype.kind in "iu" and v.size:
+            return max(1, int(np.unique(v).size))
+    return 1
 
 
 def _banner(texts: list[str]) -> str | None:
@@ -129,7 +143,7 @@ def summarize_log(path: str | Path) -> LogSummary:
     msgs = []
     for name, n in sorted(b.counts.items()):
         rate = _rate(n, *fl[name]) if name in fl else float("nan")
-        msgs.append(MessageCount(b.sysid, name, n, rate))
+        msgs.append(MessageCount(b.sysid, name, n, rate, _instances(b.series.get(name))))
     off = b.unix_offset_s or 0.0
     if fl:
         t0 = min(v[0] for v in fl.values()) + off

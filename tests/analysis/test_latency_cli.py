@@ -206,3 +206,14 @@ def test_wrong_source_and_no_overlap_messages_help(run_cli, pair_tlog: Path, rea
         "latency", real_logs / "uavlogviewer_vtol.tlog", real_logs / "macs_uavcybersim_s1_00000020.BIN"
     )
     assert r.code == 1 and "2018-08-08 14:06:01" in r.err and "2025-03-04" in r.err, r.err
+
+
+def test_logs_counts_ekf_cores_as_instances(run_cli, tmp_path: Path) -> None:
+    p = make_pair(5, 0.5, duration_s=20, rate_hz=10.0)
+    b = write_bin(tmp_path / "two_cores.bin", p.leader_t, p.leader_vel, sysid=1, boot_unix_s=T0_UNIX_S - 50)
+    d = run_cli("logs", b, "--json")
+    assert d.code == 0, d.err
+    x = {m["name"]: m for m in d.json()["logs"][0]["messages"]}["XKF1"]
+    assert x["instances"] == 2 and x["rate_hz"] / 2 == pytest.approx(10.0, rel=0.05)
+    r = run_cli("logs", b)
+    assert "instances" in r.out and "Hz each" in r.out
