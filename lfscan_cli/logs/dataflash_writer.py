@@ -35,6 +35,7 @@ _STRUCT = {
     "e": "i",
     "E": "I",
     "L": "i",
+    # ArduPilot logs a flight mode as uint8_t; pymavlink unpacks it as int8, the same byte for modes 0..127.
     "M": "B",
     "q": "q",
     "Q": "Q",
@@ -138,6 +139,21 @@ class DataFlashWriter:
             else:
                 out.append(int(v))
         self._f.write(bytes((0xA3, 0x95, type_id)) + st.pack(*out))
+
+    def write_row(self, name: str, *values: Any) -> None:
+        """Write one record from values in column order (all columns); see `write`."""
+        if name not in self._formats and name in ARDUCOPTER_FORMATS:
+            self.add_format(name, *ARDUCOPTER_FORMATS[name])
+        if name not in self._formats:
+            raise LogError(f"DataFlash type {name!r} has no format; call add_format first")
+        cols = self._formats[name][2]
+        if len(values) != len(cols):
+            raise LogError(f"DataFlash type {name}: {len(values)} values for {len(cols)} columns")
+        self.write(name, **dict(zip(cols, values, strict=True)))
+
+    def flush(self) -> None:
+        """Push buffered records to the file (a reader, or a killed process, then sees them)."""
+        self._f.flush()
 
     def write_param(self, name: str, value: float, time_us: int = 0) -> None:
         self.write("PARM", TimeUS=time_us, Name=name, Value=value, Default=value)

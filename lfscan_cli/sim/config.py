@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import ipaddress
+import math
+import re
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from lfscan_cli.errors import SimError
@@ -53,10 +56,19 @@ class FaultConfig:
 
     def validate(self, where: str = "fault") -> None:
         """Raise SimError on out-of-range values."""
+        _check_finite(self, where + ": ")
         if not 0.0 <= self.packet_loss_pct <= 100.0:
             raise SimError(f"{where}: packet_loss_pct must be in 0..100, got {self.packet_loss_pct}")
-        for name in ("extra_latency_s", "jitter_s", "outage_duration_s"):
-            if getattr(self, name) < 0:
+        for name in (
+            "extra_latency_s",
+            "jitter_s",
+            "outage_start_s",
+            "outage_duration_s",
+            "battery_failure_at_s",
+            "gps_loss_at_s",
+            "gps_loss_duration_s",
+        ):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise SimError(f"{where}: {name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.capacity_after_frac <= 1.0:
             raise SimError(f"{where}: capacity_after_frac must be in 0..1, got {self.capacity_after_frac}")
@@ -155,6 +167,26 @@ class SimConfig:
         """Raise SimError on inconsistent settings."""
         if not 1 <= self.vehicles <= 250:
             raise SimError(f"vehicles must be in 1..250, got {self.vehicles}")
+        _check_finite(self, "")
+        if self.home_lat_deg is not None and not -90.0 <= self.home_lat_deg <= 90.0:
+            raise SimError(f"home latitude must be in -90..90 degrees, got {self.home_lat_deg}")
+        if self.home_lon_deg is not None and not -180.0 <= self.home_lon_deg <= 180.0:
+            raise SimError(f"home longitude must be in -180..180 degrees, got {self.home_lon_deg}")
+        if (self.home_lat_deg is None) != (self.home_lon_deg is None):
+            raise SimError("give both home latitude and longitude, or neither")
+        if self.home_alt_m is not None and not -500.0 <= self.home_alt_m <= 10000.0:
+            raise SimError(f"home altitude must be in -500..10000 m AMSL, got {self.home_alt_m}")
+        for k, off in enumerate(self.offsets_m, start=1):
+            if len(off) != 2 or not all(math.isfinite(float(x)) for x in off):
+                raise SimError(
+                    f"offset of vehicle {k} must be two finite numbers (north_m, east_m), got {off}"
+                )
+        for name in ("udp_host", "tcp_host"):
+            _check_host(getattr(self, name), name)
+        if not 1 <= self.tcp_port_step <= 1000:
+            raise SimError(f"tcp_port_step must be in 1..1000, got {self.tcp_port_step}")
+        if self.battery_cells < 1:
+            raise SimError(f"battery_cells must be >= 1, got {self.battery_cells}")
         if self.transport not in ("udp", "tcp"):
             raise SimError(f"transport must be udp or tcp, got {self.transport!r}")
         if len(self.offsets_m) > self.vehicles:
@@ -176,16 +208,35 @@ class SimConfig:
         ):
             if not getattr(self, name) > 0:
                 raise SimError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("response_delay_s", "gps_warmup_s", "gps_noise_m", "position_noise_m", "wind_gust_m_s"):
+        for name in (
+            "response_delay_s",
+            "gps_warmup_s",
+            "gps_noise_m",
+            "position_noise_m",
+            "wind_gust_m_s",
+            "land_alt_low_m",
+            "rtl_alt_m",
+            "rtl_loiter_s",
+            "disarm_delay_s",
+            "land_disarm_s",
+            "hover_current_a",
+        ):
             if getattr(self, name) < 0:
                 raise SimError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.wind_tau_s > 0:
+            raise SimError(f"wind_tau_s must be > 0, got {self.wind_tau_s}")
+        if not 0.0 <= self.battery_critical_frac <= self.battery_low_frac <= 1.0:
+            raise SimError(
+                "battery fractions must satisfy 0 <= battery_critical_frac <= battery_low_frac <= 1, "
+                f"got {self.battery_critical_frac} and {self.battery_low_frac}"
+            )
         for name, rate in self.rates_hz.items():
             if name not in DEFAULT_RATES_HZ:
                 raise SimError(
                     f"unknown telemetry message {name!r} in rates_hz (known: {', '.join(DEFAULT_RATES_HZ)})"
                 )
-            if rate < 0:
-                raise SimError(f"rate of {name} must be >= 0, got {rate}")
+            if not (isinstance(rate, int | float) and math.isfinite(rate) and rate >= 0):
+                raise SimError(f"rate of {name} must be a finite number >= 0, got {rate}")
         top = self.udp_port_base if self.transport == "udp" else self.tcp_port_base
         step = 1 if self.transport == "udp" else self.tcp_port_step
         if not (1 <= top and top + step * (self.vehicles - 1) <= 65535):
@@ -219,3 +270,28 @@ class SimConfig:
         if self.transport == "udp":
             return self.udp_port_base + sysid - 1
         return self.tcp_port_base + self.tcp_port_step * (sysid - 1)
+
+
+_HOSTNAME = re.compile(
+    r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$"
+)
+
+
+def _check_finite(obj: Any, prefix: str) -> None:
+    """Raise SimError when a float field is NaN or infinite (comparisons with NaN pass silently)."""
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise SimError(f"{prefix}{f.name} must be a finite number, got {v}")
+
+
+def _check_host(host: str, name: str) -> None:
+    """An IPv4/IPv6 address or a syntactically valid host name; '999.1.1.1' is neither."""
+    try:
+        ipaddress.ip_address(host)
+        return
+    except ValueError:
+        pass
+    # All-numeric labels would be a (bad) dotted address, not a host name.
+    if not isinstance(host, str) or not _HOSTNAME.match(host) or re.fullmatch(r"[0-9.]+", host):
+        raise SimError(f"{name}: {host!r} is not a valid IP address or host name")

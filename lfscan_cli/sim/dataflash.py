@@ -1,42 +1,15 @@
-"""A DataFlash (.bin) log writer in ArduPilot's format, readable by pymavlink's DFReader.
+"""The simulator's DataFlash (.BIN) log: lfscan's DataFlash writer with the records ArduCopter 4.5 logs.
 
-Each record is 0xA3 0x95, a one-byte type and a little-endian payload packed by the FMT of that type.
-The FMT records are written before the first record of each type, as ArduPilot does.
+The writer itself is `lfscan_cli.logs.dataflash_writer.DataFlashWriter` (one implementation of the
+format for fixtures, benchmarks and the simulator); this module only declares the record types the
+simulator writes and the firmware banner ArduPilot writes first, so `lfscan logs` names the vehicle.
 """
 
 from __future__ import annotations
 
-import struct
 from pathlib import Path
-from typing import Any, BinaryIO
 
-HEAD = b"\xa3\x95"
-FMT_TYPE = 0x80
-
-_STRUCT = {
-    "a": "64s",
-    "b": "b",
-    "B": "B",
-    "h": "h",
-    "H": "H",
-    "i": "i",
-    "I": "I",
-    "f": "f",
-    "d": "d",
-    "n": "4s",
-    "N": "16s",
-    "Z": "64s",
-    "c": "h",
-    "C": "H",
-    "e": "i",
-    "E": "I",
-    "L": "i",
-    "M": "b",
-    "q": "q",
-    "Q": "Q",
-}
-# Scaled integer formats: the value written is round(value * factor).
-_SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
+from lfscan_cli.logs.dataflash_writer import DataFlashWriter
 
 # The records the simulator writes, as in ArduCopter 4.5 (name, format, labels).
 FORMATS: list[tuple[str, str, str]] = [
@@ -54,59 +27,21 @@ FORMATS: list[tuple[str, str, str]] = [
     ("ERR", "QBB", "TimeUS,Subsys,ECode"),
 ]
 
+FIRMWARE_BANNER = "ArduCopter V4.5.7 (lfscan-sim)"
+"""The first MSG of the log, as ArduPilot writes its firmware string (version as AUTOPILOT_VERSION)."""
 
-class DataFlashWriter:
-    """Append records to a .bin file; flush() makes them durable for a reader or a killed process."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: BinaryIO | None = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._types: dict[str, tuple[int, struct.Struct, str]] = {}
-        fmt_struct = struct.Struct("<BB4s16s64s")
-        self._fmt_struct = fmt_struct
-        # FMT describes itself first, as ArduPilot's logs start.
-        self._write_fmt(FMT_TYPE, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns")
-        for i, (name, fmt, labels) in enumerate(FORMATS):
-            self.define(name, fmt, labels, type_id=0x81 + i)
+def open_sim_log(path: str | Path, sysid: int, frame: str = "QUAD/X") -> DataFlashWriter:
+    """Create `path` (and its folder) with every FMT declared and ArduPilot's start-of-log MSG banner."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    w = DataFlashWriter(path)
+    for i, (name, fmt, labels) in enumerate(FORMATS):
+        w.add_format(name, fmt, labels, type_id=0x81 + i)
+    # ArduPilot's banner at log start: firmware, board, frame (what GCS and log tools show).
+    for text in (FIRMWARE_BANNER, f"SITL sysid {sysid}: lfscan embedded simulator", f"Frame: {frame}"):
+        w.write_row("MSG", 0, text)
+    return w
 
-    def define(self, name: str, fmt: str, labels: str, type_id: int) -> None:
-        """Declare a record type (written to the file at once)."""
-        st = struct.Struct("<" + "".join(_STRUCT[c] for c in fmt))
-        self._types[name] = (type_id, st, fmt)
-        self._write_fmt(type_id, name, fmt, labels)
 
-    def _write_fmt(self, type_id: int, name: str, fmt: str, labels: str) -> None:
-        length = 3 + struct.calcsize("<" + "".join(_STRUCT[c] for c in fmt))
-        body = self._fmt_struct.pack(type_id, length, name.encode(), fmt.encode(), labels.encode())
-        self._write(HEAD + bytes([FMT_TYPE]) + body)
-
-    def write(self, name: str, *values: float | int | str | bytes) -> None:
-        """Write one record; values in the order of the labels, in physical units (scaling is applied)."""
-        type_id, st, fmt = self._types[name]
-        packed: list[Any] = []
-        for c, v in zip(fmt, values, strict=True):
-            if c in _SCALE:
-                packed.append(int(round(float(v) * _SCALE[c])))
-            elif c in "nNZa":
-                packed.append(v.encode() if isinstance(v, str) else v)
-            elif c in "fd":
-                packed.append(float(v))
-            else:
-                packed.append(int(v))
-        self._write(HEAD + bytes([type_id]) + st.pack(*packed))
-
-    def _write(self, data: bytes) -> None:
-        if self._f is not None:
-            self._f.write(data)
-
-    def flush(self) -> None:
-        """Push buffered records to the file."""
-        if self._f is not None:
-            self._f.flush()
-
-    def close(self) -> None:
-        """Flush and close; later writes are ignored."""
-        if self._f is not None:
-            self._f.close()
-            self._f = None
+__all__ = ["FIRMWARE_BANNER", "FORMATS", "DataFlashWriter", "open_sim_log"]

@@ -21,7 +21,7 @@ import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.sim.config import FaultConfig, SimConfig
-from lfscan_cli.sim.dataflash import DataFlashWriter
+from lfscan_cli.sim.dataflash import DataFlashWriter, open_sim_log
 from lfscan_cli.sim.link import Link, LinkFaults
 from lfscan_cli.sim.params import default_params
 from lfscan_cli.sim.physics import Battery, Copter, Limits, Terrain
@@ -293,13 +293,13 @@ class SimVehicle:
         if log_stem is not None:
             bin_path = log_stem.with_suffix(".BIN")
             truth_path = log_stem.with_suffix(".truth.jsonl")
-            self.df = DataFlashWriter(bin_path)
+            self.df = open_sim_log(bin_path, self.sysid)
             self.truth_f = open(truth_path, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
             self.log_paths = (bin_path, truth_path)
             for name in self.param_names:
                 v, _t = self.params[name]
-                self.df.write("PARM", 0, name, v, v)
-            self.df.write("MODE", 0, self.mode, self.mode, 0)
+                self.df.write_row("PARM", 0, name, v, v)
+            self.df.write_row("MODE", 0, self.mode, self.mode, 0)
         self._next_log = t0_mono
         self._next_flush = t0_mono + 1.0
 
@@ -355,7 +355,7 @@ class SimVehicle:
         """Send STATUSTEXT (and log it as MSG)."""
         self.mav.statustext_send(severity, text[:50].encode("ascii", "replace"))
         if self.df is not None:
-            self.df.write("MSG", self.time_us(self._now), text[:64])
+            self.df.write_row("MSG", self.time_us(self._now), text[:64])
 
     def _apply_params(self) -> None:
         p = {k: v for k, (v, _t) in self.params.items()}
@@ -453,7 +453,7 @@ class SimVehicle:
         if self.df is not None:
             xi = int(round(c.x * 1e7)) if c.is_int else 0
             yi = int(round(c.y * 1e7)) if c.is_int else 0
-            self.df.write(
+            self.df.write_row(
                 "MAVC", self.time_us(now), c.target[0], c.target[1], c.src[0], c.src[1], c.frame,
                 c.command, c.p1, c.p2, c.p3, c.p4, xi, yi, c.z, result, 0 if c.is_int else 1,
             )  # fmt: skip
@@ -514,7 +514,7 @@ class SimVehicle:
 
     def _event(self, ev_id: int) -> None:
         if self.df is not None:
-            self.df.write("EV", self.time_us(self._now), ev_id)
+            self.df.write_row("EV", self.time_us(self._now), ev_id)
 
     def _cmd_set_mode(self, now: float, c: Cmd) -> int:
         if not int(c.p1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -547,7 +547,7 @@ class SimVehicle:
         if mode != GUIDED:
             self.guidance = "idle"
         if self.df is not None:
-            self.df.write("MODE", self.time_us(now), mode, mode, rsn)
+            self.df.write_row("MODE", self.time_us(now), mode, mode, rsn)
         self._send_heartbeat(now)
         return ACCEPTED
 
@@ -821,7 +821,7 @@ class SimVehicle:
         p = (pos[0] - h[0], pos[1] - h[1], pos[2] - h[2]) if pos is not None else (math.nan,) * 3
         v = vel or (0.0, 0.0, 0.0)
         kind = 2 if pos is not None and vel is not None else (0 if pos is not None else 1)
-        self.df.write("GUIP", self.time_us(now), kind, *p, 0, *v, 0.0, 0.0, 0.0)
+        self.df.write_row("GUIP", self.time_us(now), kind, *p, 0, *v, 0.0, 0.0, 0.0)
 
     def _on_set_mode(self, now: float, m: Any) -> None:
         self.commands += 1
@@ -865,7 +865,7 @@ class SimVehicle:
         self._apply_params()
         self._send_param(name)
         if self.df is not None:
-            self.df.write("PARM", self.time_us(now), name, value, value)
+            self.df.write_row("PARM", self.time_us(now), name, value, value)
 
     # -- missions (stored, not flown) -------------------------------------------------------------------
     def _on_mission_request_list(self, now: float, m: Any) -> None:
@@ -1027,7 +1027,7 @@ class SimVehicle:
 
     def _err(self, subsys: int, code: int) -> None:
         if self.df is not None:
-            self.df.write("ERR", self.time_us(self._now), subsys, code)
+            self.df.write_row("ERR", self.time_us(self._now), subsys, code)
 
     def _on_ground_armed(self, now: float) -> None:
         c = self.copter
@@ -1365,18 +1365,18 @@ class SimVehicle:
             yaw = math.degrees(c.yaw_rad) % 360.0
             en, ee, ed = self._est_position()
             # Core 0 is the primary (matches the truth); core 1 is a second, noisier EKF core.
-            df.write(
+            df.write_row(
                 "XKF1", tus, 0, roll, pitch, yaw, vn, ve, vd, vd, en - h[0], ee - h[1], ed - h[2], 0, 0, 0, 0
             )
             g = self.rng.gauss
-            df.write(
+            df.write_row(
                 "XKF1", tus, 1, roll, pitch, yaw, vn + g(0, 0.05), ve + g(0, 0.05), vd + g(0, 0.05), vd,
                 en - h[0] + g(0, 0.2), ee - h[1] + g(0, 0.2), ed - h[2] + g(0, 0.3), 0, 0, 0, 0,
             )  # fmt: skip
             lat, lon, alt = pymap3d.ned2geodetic(en, ee, ed, *self.origin)
-            df.write("POS", tus, lat, lon, alt, h[2] - ed, h[2] - ed)
+            df.write_row("POS", tus, lat, lon, alt, h[2] - ed, h[2] - ed)
             b = self.battery
-            df.write(
+            df.write_row(
                 "BAT",
                 tus,
                 0,
@@ -1389,7 +1389,7 @@ class SimVehicle:
                 0.01,
                 round(b.remaining_frac * 100),
             )
-            df.write("ATT", tus, roll, roll, pitch, pitch, yaw, yaw, 0.0, 0.0, 0)
+            df.write_row("ATT", tus, roll, roll, pitch, pitch, yaw, yaw, 0.0, 0.0, 0)
             gps_s = unix - GPS_EPOCH_UNIX_S + GPS_LEAP_S
             week = int(gps_s // 604800)
             gms = int(round((gps_s - week * 604800) * 1000.0))
@@ -1398,9 +1398,9 @@ class SimVehicle:
                 glat, glon, galt = pymap3d.ned2geodetic(gn, ge, gd, *self.origin)
                 speed = math.hypot(vn, ve)
                 crs = math.degrees(math.atan2(ve, vn)) % 360.0 if speed > 0.2 else 0.0
-                df.write("GPS", tus, 0, 3, gms, week, 12, 0.8, glat, glon, galt, speed, crs, vd, 0.0, 1)
+                df.write_row("GPS", tus, 0, 3, gms, week, 12, 0.8, glat, glon, galt, speed, crs, vd, 0.0, 1)
             else:
-                df.write("GPS", tus, 0, 1, gms, week, 0, 99.99, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+                df.write_row("GPS", tus, 0, 1, gms, week, 0, 99.99, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
         if self.truth_f is not None:
             row = {
                 "type": "state",

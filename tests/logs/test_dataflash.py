@@ -192,3 +192,16 @@ def test_damaged_parm_format_is_read_without_its_columns(tmp_path: Path) -> None
         tmp_path,
         [("insert", 0, b"\x00"), ("delete", 86, b"\x00" * 6), ("insert", 97063, b"\x00")],
     )
+
+
+def test_mode_char_m_is_one_unsigned_byte_like_ardupilot(tmp_path) -> None:
+    """ArduPilot logs a flight mode (format char M) as uint8; pymavlink reads the same single byte."""
+    from pymavlink import DFReader
+
+    path = tmp_path / "m.bin"
+    with DataFlashWriter(path) as w:
+        w.write_row("MODE", 1_000_000, 17, 17, 2)
+    log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+    m = log.recv_match(type="MODE")
+    assert (m.Mode, m.ModeNum, m.Rsn) == (17, 17, 2)
+    assert log.formats[log.name_to_id["MODE"]].len == 3 + 8 + 3

@@ -104,3 +104,18 @@ def test_log_numbers_increase_like_ardupilot(tmp_path) -> None:
             bin_path, _ = sim.log_paths(1)
         assert bin_path.name == f"{expected:08d}-sys1.BIN"
     assert (tmp_path / "LASTLOG.TXT").read_text().strip() == "2"
+
+
+def test_bin_starts_with_firmware_banner_and_names_the_vehicle(tmp_path) -> None:
+    from lfscan_cli.logs.summary import summarize_log
+
+    with Simulator(fast_config(logs_dir=str(tmp_path))) as sim:
+        bin_path, _ = sim.log_paths(1)
+    recs = _read_bin(bin_path)
+    texts = [m.Message for m in recs["MSG"]]
+    assert texts[0] == "ArduCopter V4.5.7 (lfscan-sim)"
+    assert "Frame: QUAD/X" in texts
+    # MODE's Mode column (format char M, ArduPilot's uint8 flight mode) reads back as the mode number.
+    assert [m.Mode for m in recs["MODE"]][0] == recs["MODE"][0].ModeNum
+    v = summarize_log(bin_path).vehicles[0]
+    assert (v.type, v.firmware) == ("copter", "ArduCopter V4.5.7 (lfscan-sim)")

@@ -10,7 +10,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from lfscan_cli.sim import Simulator
+from lfscan_cli.errors import SimError
+from lfscan_cli.sim import FaultConfig, SimConfig, Simulator
 from tests.sim.conftest import Client, fast_config
 
 
@@ -256,3 +257,33 @@ def test_gps_is_noisy_and_the_ekf_position_is_steady(c2) -> None:
     assert len(gps) > 30 and len(ekf) > 8
     assert statistics.pstdev(gps) == pytest.approx(0.3, abs=0.12)  # gps_noise_m
     assert statistics.pstdev(ekf) < 0.06
+
+
+@pytest.mark.parametrize(
+    "field_value",
+    [
+        {"home_lat_deg": 91.0, "home_lon_deg": 0.0},
+        {"home_lat_deg": 0.0, "home_lon_deg": 180.5},
+        {"home_lat_deg": float("nan"), "home_lon_deg": 0.0},
+        {"home_alt_m": float("inf")},
+        {"speed_m_s": float("nan")},
+        {"speed_up_m_s": -1.0},
+        {"physics_rate_hz": 0.0},
+        {"rtl_alt_m": -5.0},
+        {"wind_tau_s": 0.0},
+        {"battery_low_frac": 1.5},
+        {"rates_hz": {"GLOBAL_POSITION_INT": float("nan")}},
+        {"udp_host": "999.1.1.1"},
+        {"tcp_host": "bad host"},
+        {"faults": (FaultConfig(outage_start_s=-1.0),)},
+        {"faults": (FaultConfig(jitter_s=float("inf")),)},
+    ],
+)
+def test_simconfig_rejects_invalid_values(field_value) -> None:
+    with pytest.raises(SimError):
+        SimConfig(**field_value).validate()
+
+
+def test_simconfig_accepts_valid_hosts() -> None:
+    for host in ("127.0.0.1", "::1", "localhost", "gcs-1.example.org"):
+        SimConfig(udp_host=host, tcp_host=host).validate()

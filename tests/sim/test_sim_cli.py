@@ -42,6 +42,12 @@ def test_sim_bad_input_is_one_line_exit_1(run_cli, tmp_path) -> None:
         ("--loss-pct", "1,2,3"),
         ("--outage", "5:1:1"),
         ("--offset-m", "x,y"),
+        ("--home", "91,0,0"),
+        ("--home", "0,-181,0"),
+        ("--home", "nan,0,0"),
+        ("--host", "999.1.1.1"),
+        ("--speed-m-s", "-1"),
+        ("--response-delay-s", "inf"),
     ):
         r = run_cli("sim", "--no-logs", "--duration-s", "0.1", *args)
         assert r.code == 1, args
