@@ -8,8 +8,10 @@ their hyperparameters.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -163,6 +165,7 @@ def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[
     started = False
     if not ray.is_initialized():
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
         if config.address:
             ray.init(address=config.address, log_to_driver=False)
         else:
@@ -181,7 +184,9 @@ def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[
             tune_config=tune.TuneConfig(metric="reward_mean", mode="max"),
             run_config=tune.RunConfig(storage_path=storage, name="sweep", verbose=0),
         )
-        grid = tuner.fit()
+        # Tune reports progress on stdout; keep stdout for our table / JSON document.
+        with contextlib.redirect_stdout(sys.stderr):
+            grid = tuner.fit()
         rows = []
         for res in grid:
             if res.error is not None:

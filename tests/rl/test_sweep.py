@@ -84,22 +84,33 @@ def test_sweep_local_cli(run_cli, tiny_toml, tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_sweep_ray_backend(tiny_toml) -> None:
+def test_sweep_ray_backend(run_cli, tiny_toml) -> None:
     pytest.importorskip("ray.tune")
-    from lfscan_cli.config import load_toml
-    from lfscan_cli.rl.sweep import SweepConfig, run_sweep
-
-    cfg = SweepConfig(
-        gammas=(0.9, 0.99),
-        lrs=(1e-3,),
-        depths=(1,),
-        budget_episodes=20,
-        eval_episodes=5,
-        backend="ray",
-        workers=2,
-        base=load_toml(tiny_toml),
+    r = run_cli(
+        "sweep",
+        "--backend",
+        "ray",
+        "--config",
+        str(tiny_toml),
+        "--gammas",
+        "0.9,0.99",
+        "--lrs",
+        "1e-3",
+        "--depths",
+        "1",
+        "--budget-episodes",
+        "20",
+        "--eval-episodes",
+        "5",
+        "--workers",
+        "2",
+        "--json",
     )
-    _check(run_sweep(cfg), 2)
+    assert r.code == 0, r.err
+    # Ray Tune's progress output must not leak into the JSON document on stdout.
+    d = r.json()
+    assert d["backend"] == "ray"
+    _check(d["results"], 2)
 
 
 def test_sweep_errors(run_cli) -> None:
