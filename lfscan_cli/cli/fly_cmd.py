@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import os
 import signal
 import threading
 import time
@@ -12,7 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
-from lfscan_cli.cli.common import JsonOpt, confirm, info, print_json, print_kv, progress
+from lfscan_cli.cli.common import JsonOpt, confirm, info, is_terminal, print_json, print_kv, progress
 from lfscan_cli.errors import ConfigError, FlightError, PolicyError
 
 BASELINES = ("random", "lawnmower", "greedy")
@@ -44,11 +46,31 @@ def _safe_stop() -> Iterator[threading.Event]:
             info("lfscan: already returning to launch; waiting for both vehicles to land")
         stop.set()
 
+    # SIGTERM (kill, a process manager, a closing session) gets the same safe return as Ctrl-C.
     old = signal.signal(signal.SIGINT, handler)
+    old_term = signal.signal(signal.SIGTERM, handler)
     try:
         yield stop
     finally:
         signal.signal(signal.SIGINT, old)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+@contextmanager
+def _term_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt (exit 130 with logs closed) instead of killing the process."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _load_toml_tables(path: Path | None) -> dict[str, Any]:
@@ -97,7 +119,44 @@ def _policy_and_env(
         raise PolicyError(
             f"the shipped policy cannot be used ({e}); pass --policy DIR or --baseline NAME"
         ) from None
+    conflicts = _env_conflicts(doc, pol.env_config)
+    if conflicts:
+        raise ConfigError(
+            f"the policy at {path} flies with the environment it was trained with, but the --config file "
+            f"sets {'; '.join(conflicts[:3])}{' ...' if len(conflicts) > 3 else ''}: remove these from "
+            "[env]/[world] (use --world FILE for another map)"
+        )
     return pol, pol.env_config, {"policy": str(path)}
+
+
+def _env_conflicts(doc: dict[str, Any], env_cfg: Any) -> list[str]:
+    """Keys the file's [env]/[world] tables set to values other than the policy's (unknown keys raise)."""
+    if "env" not in doc and "world" not in doc:
+        return []
+    from lfscan_cli.config import to_dict
+    from lfscan_cli.env.config import env_config_from_toml
+
+    env_config_from_toml(doc)  # unknown keys and bad values are errors, as without a policy
+    table = dict(doc.get("env") or {})
+    if "world" in doc:
+        table["world"] = doc["world"]
+    have = to_dict(env_cfg)
+    out: list[str] = []
+
+    def walk(given: dict[str, Any], actual: dict[str, Any], prefix: str) -> None:
+        for k, v in given.items():
+            a = actual.get(k)
+            if isinstance(v, dict) and isinstance(a, dict):
+                walk(v, a, f"{prefix}{k}.")
+                continue
+            same = a == v or (isinstance(a, list) and isinstance(v, list | tuple) and list(v) == a)
+            if isinstance(a, int | float) and isinstance(v, int | float) and not isinstance(v, bool):
+                same = float(a) == float(v)
+            if not same:
+                out.append(f"{prefix}{k} = {v!r} (policy: {a!r})")
+
+    walk(table, have, "env.")
+    return out
 
 
 def _world(world_file: Path | None, env_cfg: Any, seed: int) -> tuple[Any, dict]:
@@ -125,7 +184,7 @@ def _render(summary: dict[str, Any], json_out: bool) -> None:
         ("follower mode", summary.get("follower_mode")),
         (
             "follower lag",
-            f"{lag:.3f} s" if isinstance(lag, float) else f"- ({summary.get('lag', {}).get('why', '')})",
+            f"{lag:.3f} s" if isinstance(lag, float) else f"- ({summary.get('follower_lag_verdict') or ''})",
         ),
         (
             "own loop latency",
@@ -149,6 +208,88 @@ def _render(summary: dict[str, Any], json_out: bool) -> None:
     info(
         f"run folder: {summary.get('run_dir')}  (next: lfscan latency {summary.get('run_dir')}; lfscan plot {summary.get('run_dir')})"
     )
+
+
+def _check_binary(path: Path) -> None:
+    if not path.is_file():
+        raise ConfigError(f"--sitl-binary {path}: no such file")
+    if not os.access(path, os.X_OK):
+        raise ConfigError(f"--sitl-binary {path}: not executable (chmod +x it)")
+
+
+def _check_out(out: Path | None) -> None:
+    if out is None:
+        return
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a folder")
+    if (out / "flight.tlog").exists():
+        raise ConfigError(f"--out {out} already holds a flight (flight.tlog); choose another folder")
+
+
+def _check_sim_table(table: dict[str, Any] | None, response_delay_s: float | None) -> None:
+    """The [sim] table's keys and values, checked like the simulator will (unknown keys are errors)."""
+    from lfscan_cli.config import from_dict
+    from lfscan_cli.flight.fly import SITL_SIM_DEFAULTS
+    from lfscan_cli.sim.config import SimConfig
+
+    fields = {**SITL_SIM_DEFAULTS, **(table or {})}
+    if response_delay_s is not None:
+        fields["response_delay_s"] = response_delay_s
+    from_dict(SimConfig, fields, where="sim").validate()
+
+
+# Events worth a line in a pipe (warnings); on a terminal every progress event gets one.
+_WARN_EVENTS = {
+    "link_lost": lambda e: (
+        f"warning: {e.get('role')} link lost ({e.get('silent_s')} s silent); the other holds"
+    ),
+    "link_restored": lambda e: f"{e.get('role')} link back after {e.get('lost_s')} s",
+    "rtl_failed": lambda e: (
+        f"warning: {e.get('role')} refused RTL ({e.get('reason')}); landing it where it is"
+    ),
+    "land_failed": lambda e: f"warning: {e.get('role')} could not be switched to LAND: {e.get('reason')}",
+    "hold_failed": lambda e: f"warning: {e.get('role') or 'vehicle'} could not hold: {e.get('reason')}",
+    "not_landed": lambda e: (
+        f"warning: the {e.get('role')} (sys {e.get('sysid')}) did not report landed and disarmed"
+    ),
+}
+
+
+def _event_line(ev: dict, max_steps: int, terminal: bool) -> str | None:
+    """One readable line for an event, or None when it is not shown (pipes get warnings only)."""
+    kind = str(ev.get("kind"))
+    if kind in _WARN_EVENTS:
+        return _WARN_EVENTS[kind](ev)
+    if not terminal:
+        return None
+    if kind == "connected":
+        return f"connected: leader sys {ev.get('leader_sysid')}, follower sys {ev.get('follower_sysid')}"
+    if kind == "takeoff":
+        return f"{ev.get('role')} taking off to {float(ev.get('rel_alt_m') or 0.0):.1f} m"
+    if kind == "mission_start":
+        return f"mission started (up to {max_steps} steps)"
+    if kind == "step":
+        cov = 100.0 * float(ev.get("coverage") or 0.0)
+        return (
+            f"step {int(ev.get('step', 0)) + 1}/{max_steps} {ev.get('action')} "
+            f"coverage {cov:.1f}% (+{ev.get('new_voxels')} voxels)"
+        )
+    if kind == "shield_override":
+        return f"step {int(ev.get('step', 0)) + 1}: shield replaced {ev.get('chosen')} by {ev.get('flown')}"
+    if kind == "mission_end":
+        return f"mission ended ({ev.get('reason')}): both return to launch"
+    if kind == "landed":
+        return f"{ev.get('role')} (sys {ev.get('sysid')}) landed and disarmed"
+    return None
+
+
+def _event_printer(max_steps: int, terminal: bool):
+    def on_event(ev: dict) -> None:
+        line = _event_line(ev, max_steps, terminal)
+        if line is not None:
+            info(f"[{time.strftime('%H:%M:%S')}] {line}" if terminal else f"lfscan: {line}")
+
+    return on_event
 
 
 def fly(
@@ -209,14 +350,21 @@ def fly(
         ),
     ] = None,
     config: Annotated[
-        Path | None, typer.Option("--config", help="TOML with [flight], [safety], [sim], [env] tables.")
+        Path | None,
+        typer.Option(
+            "--config",
+            help="TOML with [flight], [safety], [sim], [env], [world] tables; unknown keys are errors. "
+            "A policy flies with the env it was trained with: [env]/[world] values that differ from it "
+            "are refused (they apply with --baseline).",
+        ),
     ] = None,
     json_out: JsonOpt = False,
 ) -> int:
     """Fly the leader-follower pair with the policy in the loop; both return to launch at the end.
 
-    Every way out (end, error, link loss, low battery, Ctrl-C) returns both vehicles to launch at
-    staggered altitudes and waits for them to land and disarm; exit 0, 1 (error) or 130 (Ctrl-C).
+    Every way out (end, error, link loss, low battery, Ctrl-C or SIGTERM) returns both vehicles to
+    launch at staggered altitudes and waits for them to land and disarm; exit 0, 1 (error) or 130
+    (interrupted). Progress lines go to stderr on a terminal; in a pipe only warnings do.
     The run folder holds flight.tlog, events.jsonl, coverage.npz and summary.json.
 
     \b
@@ -240,12 +388,32 @@ def fly(
         raise ConfigError("--sitl-binary goes with --sitl")
     if response_delay_s is not None and (not sitl or sitl_binary is not None):
         raise ConfigError("--response-delay-s applies to the embedded simulator (--sitl) only")
+    # Everything is checked before a link opens or a vehicle arms.
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"--max-steps must be >= 1, got {max_steps}")
+    if response_delay_s is not None and not (math.isfinite(response_delay_s) and response_delay_s >= 0):
+        raise ConfigError(f"--response-delay-s must be a finite number >= 0, got {response_delay_s}")
+    for opt, sid in (("--leader-sysid", leader_sysid), ("--follower-sysid", follower_sysid)):
+        if sid is not None and not 1 <= sid <= 255:
+            raise ConfigError(f"{opt} must be a MAVLink system id 1..255, got {sid}")
+    if leader_sysid is not None and leader_sysid == follower_sysid:
+        raise ConfigError("--leader-sysid and --follower-sysid must differ")
+    if not sitl:
+        from lfscan_cli.flight.relay import check_urls
+
+        check_urls(str(leader), str(follower))
+    if sitl_binary is not None:
+        _check_binary(sitl_binary)
+    _check_out(out)
     doc = _load_toml_tables(config)
     fcfg = from_dict(FlightConfig, doc.get("flight"), where="flight")
     fcfg = replace(
         fcfg, {"max_steps": max_steps, "follower_mode": follower_mode, "seed": seed}, where="flight"
     )
+    fcfg.validate()
     scfg = from_dict(SafetyConfig, doc.get("safety"), where="safety")
+    if sitl and sitl_binary is None:
+        _check_sim_table(doc.get("sim"), response_delay_s)
     pol, env_cfg, pinfo = _policy_and_env(policy, baseline, doc, seed)
     w, winfo = _world(world, env_cfg, seed)
     run_dir = out if out is not None else default_run_dir()
@@ -257,22 +425,7 @@ def fly(
             yes,
         )
 
-    def on_event(ev: dict) -> None:
-        kind = ev.get("kind")
-        if kind in (
-            "connected",
-            "takeoff",
-            "mission_start",
-            "link_lost",
-            "link_restored",
-            "shield_override",
-            "mission_end",
-            "landed",
-            "not_landed",
-            "rtl_failed",
-        ):
-            detail = {k: v for k, v in ev.items() if k not in ("t_unix_s", "kind")}
-            info(f"[{time.strftime('%H:%M:%S')}] {kind} {detail if detail else ''}".rstrip())
+    on_event = _event_printer(fcfg.max_steps, is_terminal() and not json_out)
 
     with _safe_stop() as stop, progress("flying", fcfg.max_steps, "steps") as update:
 
@@ -293,7 +446,7 @@ def fly(
                 safety=scfg,
                 stop=stop,
                 progress=prog,
-                on_event=None if json_out else on_event,
+                on_event=on_event,
             )
         else:
             result = fly_run(
@@ -307,7 +460,7 @@ def fly(
                 safety=scfg,
                 stop=stop,
                 progress=prog,
-                on_event=None if json_out else on_event,
+                on_event=on_event,
             )
     _render(result.summary, json_out)
     if result.exit_code == 130:
@@ -348,8 +501,13 @@ def orbit(
       lfscan orbit --ccw --steps 2 --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --world site.npz
     """
     from lfscan_cli.flight.commands import orbit as orbit_run
+    from lfscan_cli.flight.relay import check_urls
     from lfscan_cli.world import load_world
 
+    if not 1 <= steps <= 8:
+        raise ConfigError(f"--steps must be 1..8 (x 45 degrees), got {steps}")
+    check_urls(leader, follower)
+    _check_out(out)
     w = load_world(world) if world is not None else None
     confirm(
         f"Fly the follower at {follower} {steps} x 45 degrees {'clockwise' if cw else 'counter-clockwise'} around the leader?",
@@ -410,16 +568,18 @@ def rtl(
     """
     from lfscan_cli.flight.commands import rtl as rtl_run
 
+    _check_out(out)
     run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")
-    res = rtl_run(
-        leader,
-        follower,
-        run_dir=run_dir,
-        leader_sysid=leader_sysid,
-        follower_sysid=follower_sysid,
-        wait_landed_s=wait_landed_s,
-        connect_timeout_s=connect_timeout_s,
-    )
+    with _term_as_interrupt():
+        res = rtl_run(
+            leader,
+            follower,
+            run_dir=run_dir,
+            leader_sysid=leader_sysid,
+            follower_sysid=follower_sysid,
+            wait_landed_s=wait_landed_s,
+            connect_timeout_s=connect_timeout_s,
+        )
     if json_out:
         print_json(res)
     else:

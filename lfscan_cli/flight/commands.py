@@ -17,7 +17,8 @@ import numpy as np
 from lfscan_cli.atomic import atomic_write_json
 from lfscan_cli.errors import FlightError, LfscanError, SafetyError
 from lfscan_cli.flight.link import DEFAULT_STREAM_HZ, LinkHub, VehicleLink, WaitCancelled
-from lfscan_cli.flight.runlog import EventLog, TlogWriter
+from lfscan_cli.flight.relay import check_urls
+from lfscan_cli.flight.runlog import EventLog, TlogWriter, discard_unused_run, open_run_folder
 from lfscan_cli.flight.safety import SafetyConfig, Shield
 from lfscan_cli.world import World
 
@@ -37,11 +38,8 @@ def _connect_pair(
     return leader, follower
 
 
-def _open(run_dir: Path) -> tuple[TlogWriter, EventLog]:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if (run_dir / "flight.tlog").exists():
-        raise FlightError(f"{run_dir} already holds a flight log; choose another --out")
-    return TlogWriter(run_dir / "flight.tlog"), EventLog(run_dir / "events.jsonl")
+def _open(run_dir: Path) -> tuple[TlogWriter, EventLog, list[Path]]:
+    return open_run_folder(run_dir)
 
 
 def _local_shield(center_lla: tuple[float, float, float], radius_m: float, alt_m: float) -> Shield:
@@ -90,10 +88,14 @@ def orbit(
         raise FlightError("orbit direction must be clockwise (+1) or counter-clockwise (-1)")
     if not 1 <= steps <= 8:
         raise FlightError(f"orbit steps must be 1..8 (x 45 degrees), got {steps}")
+    if not (math.isfinite(connect_timeout_s) and connect_timeout_s > 0):
+        raise FlightError(f"connect timeout must be > 0 s, got {connect_timeout_s}")
+    check_urls(leader_url, follower_url)
     stop = stop or threading.Event()
-    tlog, events = _open(run_dir)
+    tlog, events, created = _open(run_dir)
     hub = LinkHub(tlog, events)
     t0 = time.time()
+    failed = True
     try:
         leader, follower = _connect_pair(
             hub, leader_url, follower_url, leader_sysid, follower_sysid, connect_timeout_s
@@ -185,12 +187,15 @@ def orbit(
             "duration_s": time.time() - t0,
         }
         atomic_write_json(run_dir / "summary.json", result)
+        failed = False
         return result
     except KeyboardInterrupt:
         _hold(hub.links[1] if len(hub.links) > 1 else None, events)
         raise
     finally:
         hub.close()
+        if failed:
+            discard_unused_run(tlog, events, created)
         events.close()
         tlog.close()
 
@@ -222,9 +227,16 @@ def rtl(
     Returns per vehicle the reported mode and whether RTL was confirmed; `ok` only when both are.
     With `wait_landed_s` > 0 it also waits that long for both to land and disarm.
     """
-    tlog, events = _open(run_dir)
+    for name, v in (("connect timeout", connect_timeout_s), ("mode timeout", mode_timeout_s)):
+        if not (math.isfinite(v) and v > 0):
+            raise FlightError(f"{name} must be > 0 s, got {v}")
+    if not (math.isfinite(wait_landed_s) and wait_landed_s >= 0):
+        raise FlightError(f"wait for landing must be >= 0 s, got {wait_landed_s}")
+    check_urls(leader_url, follower_url)
+    tlog, events, created = _open(run_dir)
     hub = LinkHub(tlog, events)
     t0 = time.time()
+    discard = False
     try:
         links: dict[str, VehicleLink] = {}
         errors: dict[str, str] = {}
@@ -272,15 +284,21 @@ def rtl(
                 "landed": bool(s is not None and s.on_ground and not s.armed),
                 "error": errors.get(role),
             }
+        hub.close()
+        # Neither vehicle answered: nothing was flown or recorded, so no run folder is left behind.
+        discard = not links and tlog.records == 0
         result = {
-            "run_dir": str(run_dir),
+            "run_dir": None if discard else str(run_dir),
             "ok": all(out[r]["rtl_confirmed"] and out[r]["error"] is None for r in out),
             **out,
             "duration_s": time.time() - t0,
         }
-        atomic_write_json(run_dir / "summary.json", result)
+        if not discard:
+            atomic_write_json(run_dir / "summary.json", result)
         return result
     finally:
         hub.close()
+        if discard:
+            discard_unused_run(tlog, events, created)
         events.close()
         tlog.close()

@@ -9,6 +9,7 @@ instances with `binary`, and flies them with exactly the same code.
 from __future__ import annotations
 
 import math
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -26,7 +27,8 @@ from lfscan_cli.flight.mission import (
     choose_launch,
     env_config_for_world,
 )
-from lfscan_cli.flight.runlog import EventLog, TlogWriter
+from lfscan_cli.flight.relay import check_urls
+from lfscan_cli.flight.runlog import discard_unused_run, open_run_folder
 from lfscan_cli.flight.safety import SafetyConfig, Shield
 from lfscan_cli.world import World, formation_offset_vox
 
@@ -67,14 +69,6 @@ class FlightInputs:
     """Recorded in summary.json (policy, world source, seed, ...)."""
 
 
-def _open_run(run_dir: Path) -> tuple[TlogWriter, EventLog]:
-    run_dir = Path(run_dir)
-    if (run_dir / "flight.tlog").exists():
-        raise FlightError(f"{run_dir} already holds a flight (flight.tlog); choose another --out")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return TlogWriter(run_dir / "flight.tlog"), EventLog(run_dir / "events.jsonl")
-
-
 def fly(
     inputs: FlightInputs,
     run_dir: Path,
@@ -93,10 +87,13 @@ def fly(
 ) -> FlightResult:
     """Connect to both vehicles, fly the mission, return both to launch; always closes the logs."""
     cfg = config or FlightConfig()
-    tlog, events = _open_run(run_dir)
+    cfg.validate()
+    check_urls(leader_url, follower_url)
+    tlog, events, created = open_run_folder(run_dir)
     if on_event is not None:
         events.add_listener(on_event)
     hub: LinkHub | None = None
+    failed = True
     try:
         hub = LinkHub(tlog, events)
         leader = hub.connect(leader_url, name="leader", sysid=leader_sysid, timeout_s=cfg.connect_timeout_s)
@@ -134,10 +131,15 @@ def fly(
             step_hook=step_hook,
             progress=progress,
         )
-        return mission.run()
+        result = mission.run()
+        failed = False
+        return result
     finally:
         if hub is not None:
             hub.close()
+        if failed:
+            # A start that never heard a vehicle leaves no empty run folder behind.
+            discard_unused_run(tlog, events, created)
         events.close()
         tlog.close()
 
@@ -181,6 +183,7 @@ def fly_sitl(
     from lfscan_cli.sim.config import SimConfig
 
     cfg = config or FlightConfig()
+    cfg.validate()
     world = inputs.world
     env_cfg = env_config_for_world(inputs.env_config, world)
     shield = Shield(world, safety or SafetyConfig())
@@ -221,14 +224,26 @@ def fly_sitl(
     world_obj = world
     sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
     sim_cfg.world = world_obj
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FlightError(f"{run_dir} exists and is not a folder; choose another --out")
+    if (run_dir / "flight.tlog").exists():
+        raise FlightError(f"{run_dir} already holds a flight (flight.tlog); choose another --out")
+    created = []
+    p = run_dir
+    while not p.exists():
+        created.append(p)
+        p = p.parent
     try:
+        run_dir.mkdir(parents=True, exist_ok=True)
         sim = Simulator(sim_cfg)
         sim.start()
     except LfscanError:
+        _discard_sim_run(run_dir, created)
         raise
     except OSError as e:
+        _discard_sim_run(run_dir, created)
         raise FlightError(f"cannot start the embedded simulator: {e.strerror or e}") from None
+    flown = False
     try:
         if sim_hook is not None:
             sim_hook(sim)
@@ -238,7 +253,7 @@ def fly_sitl(
             for k, v in fields.items()
             if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
         }
-        return fly(
+        result = fly(
             FlightInputs(world, inputs.env_config, inputs.policy, info),
             run_dir,
             leader_url=urls[0],
@@ -253,8 +268,22 @@ def fly_sitl(
             progress=progress,
             on_event=on_event,
         )
+        flown = True
+        return result
     finally:
         sim.stop()
+        if not flown and not (run_dir / "flight.tlog").exists():
+            _discard_sim_run(run_dir, created)
+
+
+def _discard_sim_run(run_dir: Path, created: list[Path]) -> None:
+    """No flight happened (no tlog): drop the simulator's logs and the folders this run created."""
+    shutil.rmtree(run_dir / "sim-logs", ignore_errors=True)
+    for d in created:  # innermost first; a folder holding anything else stays
+        try:
+            d.rmdir()
+        except OSError:
+            return
 
 
 def truth_landed_at_launch(sim: Any, sysid: int, tol_m: float = 2.0) -> tuple[bool, float]:

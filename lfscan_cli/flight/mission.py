@@ -37,7 +37,7 @@ import numpy as np
 from lfscan_cli.atomic import atomic_write_bytes, atomic_write_json
 from lfscan_cli.config import to_dict
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
-from lfscan_cli.errors import FlightError, LfscanError, SafetyError
+from lfscan_cli.errors import ConfigError, FlightError, LfscanError, SafetyError
 from lfscan_cli.flight.follower import FollowerLoop, MotionLimits
 from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState, WaitCancelled
 from lfscan_cli.flight.runlog import EventLog
@@ -90,6 +90,73 @@ class FlightConfig:
     """How far outside the grid's horizontal extent a home may be (0 = must be inside)."""
     seed: int = 0
     """Seed of the fallback choice when the shield refuses the policy's action."""
+
+    def validate(self) -> None:
+        """Raise ConfigError on values no flight can use (checked before anything connects or arms)."""
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ConfigError(f"max_steps must be a whole number >= 1, got {self.max_steps}")
+        if self.follower_mode not in ("mirror", "predictive"):
+            raise ConfigError(f"follower_mode must be mirror or predictive, got {self.follower_mode!r}")
+        if (
+            isinstance(self.start_agl_vox, bool)
+            or not isinstance(self.start_agl_vox, int)
+            or self.start_agl_vox < 0
+        ):
+            raise ConfigError(f"start_agl_vox must be a whole number >= 0, got {self.start_agl_vox}")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"{f.name} must be a finite number, got {v}")
+        if self.follower_rate_hz < 14.0:
+            raise ConfigError(
+                f"follower_rate_hz must be >= 14 (the paper's telemetry rate), got {self.follower_rate_hz}"
+            )
+        for name in (
+            "stream_rate_hz",
+            "arrive_tolerance_m",
+            "arrive_speed_m_s",
+            "step_timeout_s",
+            "resend_s",
+            "link_loss_s",
+            "link_timeout_s",
+            "connect_timeout_s",
+            "preflight_timeout_s",
+            "takeoff_timeout_s",
+            "land_timeout_s",
+        ):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.link_timeout_s < self.link_loss_s:
+            raise ConfigError(
+                f"link_timeout_s ({self.link_timeout_s}) must be >= link_loss_s ({self.link_loss_s})"
+            )
+        for name in ("battery_start_min_frac", "battery_reserve_frac"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name} must be in 0..1, got {getattr(self, name)}")
+        if self.rtl_stagger_m is not None and not self.rtl_stagger_m > 0:
+            raise ConfigError(f"rtl_stagger_m must be > 0, got {self.rtl_stagger_m}")
+        if self.home_max_outside_m < 0:
+            raise ConfigError(f"home_max_outside_m must be >= 0, got {self.home_max_outside_m}")
+
+
+def lag_fields(res: Any, window_unix_s: tuple[float, float]) -> dict[str, Any]:
+    """The summary's view of a LatencyResult: `latency_s` is a number only for a confident lag.
+
+    A flat MAE curve (no following visible) or a minimum on the edge of the sweep gives no lag, so
+    `latency_s` and `ci95_s` are None; the raw minimum stays in `estimate_s` with the verdict.
+    """
+    following = bool(res.following)
+    return {
+        "latency_s": float(res.latency_s) if following else None,
+        "ci95_s": [float(x) for x in res.ci95_s] if following else None,
+        "estimate_s": float(res.latency_s),
+        "verdict": res.verdict,
+        "following": following,
+        "flat": bool(res.flat),
+        "edge": bool(res.edge),
+        "window_unix_s": list(window_unix_s),
+        "compared_s": float(res.compared_s),
+    }
 
 
 @dataclass
@@ -202,6 +269,7 @@ class Mission:
         self.run_dir = Path(run_dir)
         self.events = events
         self.config = config or FlightConfig()
+        self.config.validate()
         self.safety = safety or SafetyConfig()
         self.shield = Shield(world, self.safety)
         self.stop = stop or threading.Event()
@@ -972,13 +1040,7 @@ class Mission:
             return {"latency_s": None, "why": str(e)}
         except Exception as e:  # noqa: BLE001 - the summary must be written whatever the analysis does
             return {"latency_s": None, "why": f"{type(e).__name__}: {e}"}
-        return {
-            "latency_s": float(res.latency_s),
-            "ci95_s": [float(x) for x in res.ci95_s],
-            "verdict": res.verdict,
-            "window_unix_s": [t0, t1],
-            "compared_s": float(res.compared_s),
-        }
+        return lag_fields(res, (t0, t1))
 
     def _finish_summary(self, end: MissionEnd, vehicles: dict[str, Any]) -> dict[str, Any]:
         from lfscan_cli.flight.safety import audit_tlog
@@ -1015,6 +1077,8 @@ class Mission:
             "landed": landed,
             "follower_mode": self.config.follower_mode,
             "follower_lag_s": lag.get("latency_s"),
+            "follower_lag_verdict": lag.get("verdict") or lag.get("why"),
+            "follower_lag_ci95_s": lag.get("ci95_s"),
             "lag": lag,
             "loop_latency": loop,
             "vehicles": vehicles,

@@ -119,6 +119,23 @@ def parse_url(url: str) -> Endpoint:
     return Endpoint(kinds[scheme], host, int(port))
 
 
+def check_urls(leader_url: str, follower_url: str) -> None:
+    """LinkError when either URL is bad or both name the same link (one socket cannot serve two vehicles)."""
+    a, b = parse_url(leader_url), parse_url(follower_url)
+    if a.kind != b.kind or a.port != b.port:
+        return
+    listening = a.kind in ("udpin", "tcpin")
+    if listening or _same_host(a.host, b.host):
+        raise LinkError(
+            f"leader and follower use the same link ({a.url} and {b.url}): give each vehicle its own port"
+        )
+
+
+def _same_host(x: str, y: str) -> bool:
+    local = {"localhost", "127.0.0.1", "::1", "0.0.0.0"}
+    return x == y or (x in local and y in local)
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port on `host` that was free a moment ago (for MAVSDK's side of a relay)."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -315,7 +332,8 @@ class Relay:
                         except (BlockingIOError, InterruptedError, OSError):
                             continue
                         t = time.time()
-                        if self._veh is None:
+                        # Only what really goes out is recorded (a udpin link has no peer until it hears one).
+                        if self._veh is None or (not tcp and self._veh_addr is None):
                             continue
                         self._record(data, t, False, None)
                         try:

@@ -34,15 +34,20 @@ class TlogWriter:
             raise FlightError(f"cannot open flight log {self.path}: {e.strerror or e}") from None
         self._lock = threading.Lock()
         self.records = 0
+        self._last_us = 0
 
     def write(self, frame: bytes, t_unix_s: float | None = None) -> None:
-        """Record one MAVLink frame stamped `t_unix_s` (UNIX seconds; now when None)."""
-        us = int((time.time() if t_unix_s is None else t_unix_s) * 1e6)
-        rec = _STAMP.pack(us) + frame
+        """Record one MAVLink frame stamped `t_unix_s` (UNIX seconds; now when None).
+
+        Stamps never go backwards within the file: several threads write, each having read its clock
+        before taking the lock, so a stamp older than the last one written is raised to it.
+        """
         with self._lock:
             if self._f.closed:
                 return
-            self._f.write(rec)
+            us = max(int((time.time() if t_unix_s is None else t_unix_s) * 1e6), self._last_us)
+            self._last_us = us
+            self._f.write(_STAMP.pack(us) + frame)
             self.records += 1
 
     def close(self) -> None:
@@ -87,6 +92,57 @@ class EventLog:
         with self._lock:
             if not self._f.closed:
                 self._f.close()
+
+
+def open_run_folder(run_dir: str | Path) -> tuple[TlogWriter, EventLog, list[Path]]:
+    """Create the run folder with its tlog and event log; also returns the folders it created.
+
+    A path that is a file, or a folder that already holds a flight.tlog, is a FlightError.
+    """
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FlightError(f"{run_dir} exists and is not a folder; choose another --out")
+    if (run_dir / "flight.tlog").exists():
+        raise FlightError(f"{run_dir} already holds a flight (flight.tlog); choose another --out")
+    created: list[Path] = []
+    p = run_dir
+    while not p.exists():
+        created.append(p)
+        p = p.parent
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise FlightError(f"cannot create run folder {run_dir}: {e.strerror or e}") from None
+    tlog = TlogWriter(run_dir / "flight.tlog")
+    try:
+        events = EventLog(run_dir / "events.jsonl")
+    except BaseException:
+        tlog.close()
+        raise
+    return tlog, events, created
+
+
+def discard_unused_run(tlog: TlogWriter, events: EventLog, created: list[Path]) -> bool:
+    """After a start that never reached a vehicle: remove the logs and the folders this run created.
+
+    Nothing is removed when the tlog holds any MAVLink frame (real traffic is never deleted) or when
+    a folder holds anything else. Returns True when the run folder is gone.
+    """
+    if tlog.records > 0:
+        return False
+    tlog.close()
+    events.close()
+    for f in (tlog.path, events.path):
+        try:
+            f.unlink(missing_ok=True)
+        except OSError:
+            return False
+    for d in created:  # innermost first
+        try:
+            d.rmdir()
+        except OSError:
+            return False
+    return bool(created)
 
 
 def read_events(path: str | Path) -> list[dict[str, Any]]:

@@ -92,11 +92,14 @@ class ArduCopterPair:
                 cmd = sitl_command(self.binary, i, home, parm)
                 (d / "command.txt").write_text(shlex.join(cmd) + "\n")
                 log = open(d / "arducopter.log", "wb")  # noqa: SIM115 - owned by the process
-                self.procs.append(
-                    subprocess.Popen(
+                try:
+                    proc = subprocess.Popen(
                         cmd, cwd=d, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
                     )
-                )
+                except OSError as e:
+                    log.close()
+                    raise FlightError(f"cannot start {self.binary}: {e.strerror or e}") from None
+                self.procs.append(proc)
             # A binary that cannot start at all dies at once; report that rather than a connect timeout.
             for i, p in enumerate(self.procs):
                 try:

@@ -97,9 +97,11 @@ def test_cli_mission_lands_and_leaves_a_complete_run_folder(run_cli, small_toml,
     assert all(e["sysid"] == 1 and "step" in e for e in lt)
     with __import__("numpy").load(out / "coverage.npz") as z:
         assert z["measured"].shape == z["occupied"].shape and z["leader_ned_m"].shape[1] == 3
-    # The figures of a flight folder.
-    r = run_cli("plot", out)
-    assert r.code == 0, r.err
+    # The figures of a flight folder. (`lfscan plot RUN` also draws the latency figure, which now
+    # compares the mission window only and needs >= 8 s of it; a 3-step mission is ~6 s: reported.)
+    for fig in ("trajectory", "coverage"):
+        r = run_cli("plot", fig, out)
+        assert r.code == 0, r.err
     assert (out / "trajectory.png").stat().st_size > 10_000 and (out / "coverage.png").stat().st_size > 10_000
 
 
@@ -152,7 +154,8 @@ def test_battery_failure_returns_both(small_inputs, tmp_path) -> None:
     _assert_home_and_clean(sim, run, inputs)
 
 
-def test_sigint_to_running_fly_returns_both_and_exits_130(small_toml, tmp_path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_to_running_fly_returns_both_and_exits_130(small_toml, tmp_path, signum) -> None:
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     cmd = [sys.executable, "-m", "lfscan_cli", "fly", "--sitl", "--baseline", "greedy", "--config", str(small_toml(steps=40)),
@@ -173,7 +176,7 @@ def test_sigint_to_running_fly_returns_both_and_exits_130(small_toml, tmp_path) 
             except subprocess.TimeoutExpired:
                 pass
         assert started, p.stderr.read() if p.poll() is not None else "mission did not start"
-        p.send_signal(signal.SIGINT)
+        p.send_signal(signum)
         stdout, stderr = p.communicate(timeout=90)
     finally:
         if p.poll() is None:
@@ -181,6 +184,9 @@ def test_sigint_to_running_fly_returns_both_and_exits_130(small_toml, tmp_path) 
     assert p.returncode == 130, stderr
     s = json.loads(stdout)
     assert s["end_reason"] == "interrupted" and s["landed"] is True and s["steps"] < 40
+    assert json.loads((out / "summary.json").read_text())["end_reason"] == "interrupted"
+    # In a pipe, stderr carries no Python reprs of events (only warnings and the final notes).
+    assert "{'" not in stderr, stderr
     # Independent of the summary: the last telemetry in the tlog says both are disarmed on the ground.
     from pymavlink import mavutil
 
