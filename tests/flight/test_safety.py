@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from lfscan_cli.env.actions import NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
@@ -110,6 +110,8 @@ def _independent_ok(world: World, shield: Shield, target, current) -> bool:
 
 
 @settings(max_examples=400, deadline=None)
+# Found by hypothesis: a path along the face between two voxel columns (the shield refuses it).
+@example(seed=23, target=(14.0, 5.0, -3.0), current=(14.0, 1.0, -1.0))
 @given(
     st.integers(0, 50),
     st.tuples(st.floats(-3, 19), st.floats(-3, 17), st.floats(-14, 2)),
@@ -136,11 +138,15 @@ def test_check_agrees_with_dense_reference(seed, target, current) -> None:
 
 
 def _near_miss(world, target, current) -> bool:
-    """The segment only grazes, or crosses for less than a sampling step, some voxel."""
+    """The segment only grazes, or crosses for less than a sampling step, some voxel.
+
+    Grazing includes running along a voxel face or edge: the shield counts the voxels on both sides
+    (conservative), floor-based dense sampling only one, so the voxel's interior is what matters.
+    """
     c = np.array([current[0], current[1], -current[2]]) / world.voxel_m
     t = np.array([target[0], target[1], -target[2]]) / world.voxel_m
     path = segment_voxels(c, t)
-    return any(_slab_length(c, t, v) < 2e-3 for v in path)
+    return any(_slab_length(c, t, v, grow=-1e-6) < 2e-3 for v in path)
 
 
 @pytest.mark.parametrize(
