@@ -9,7 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, info, print_json
-from lfscan_cli.errors import ConfigError
+from lfscan_cli.errors import ConfigError, LfscanError
 
 # Figure name -> "module:function". Each function has the signature
 #   fn(inputs: list[Path], out: Path | None, **options) -> list[Path]
@@ -86,6 +86,7 @@ def plot(
         smooth=smooth,
     )
     written: list[Path] = []
+    skipped: list[dict[str, str]] = []
     if inputs[0] in FIGURES:
         name, paths = inputs[0], [Path(p) for p in inputs[1:]]
         if not paths:
@@ -99,13 +100,28 @@ def plot(
             if not p.is_dir():
                 raise ConfigError(f"'{p}' is not a figure name ({', '.join(FIGURES)}) nor a run folder")
             folder_out = out if out is not None else p
+            drawn_here = 0
+            first_error: LfscanError | None = None
             for name in figures_for_run(p):
-                written += _load(name)([p], folder_out, **opts)
+                # A run supports a figure only if its data allows it (a 3-step flight has too
+                # little overlap for the latency sweep): draw the rest and say what was left out.
+                try:
+                    paths_written = _load(name)([p], folder_out, **opts)
+                except LfscanError as e:
+                    first_error = first_error or e
+                    skipped.append({"run": str(p), "figure": name, "reason": " ".join(str(e).split())})
+                    continue
+                written += paths_written
+                drawn_here += len(paths_written)
+            if drawn_here == 0 and first_error is not None:
+                raise first_error
     if json_out:
-        print_json({"written": [str(w) for w in written]})
+        print_json({"written": [str(w) for w in written], "skipped": skipped})
     else:
         for w in written:
             info(f"wrote {w}")
+        for sk in skipped:
+            info(f"skipped the {sk['figure']} figure of {sk['run']}: {sk['reason']}")
 
 
 def register(app: typer.Typer) -> None:

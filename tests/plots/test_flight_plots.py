@@ -51,3 +51,20 @@ def test_plot_cli_draws_every_flight_figure_it_can(run_cli, run) -> None:
     assert r.json()["written"] == [str(run / "trajectory.png")]
     r = run_cli("plot", "coverage", run, "-o", run / "c.pdf")
     assert r.code == 0 and (run / "c.pdf").read_bytes()[:4] == b"%PDF"
+
+
+def test_plot_run_draws_what_it_can_and_names_what_it_skips(run_cli, run) -> None:
+    # The synthetic run has an empty tlog: no latency figure, but trajectory and coverage are drawn.
+    r = run_cli("plot", run, "--json")
+    assert r.code == 0, r.err
+    doc = r.json()
+    assert sorted(map(str, doc["written"])) == sorted(
+        [str(run / "coverage.png"), str(run / "trajectory.png")]
+    )
+    assert [s["figure"] for s in doc["skipped"]] == ["latency"] and doc["skipped"][0]["reason"]
+
+
+def test_plot_run_with_nothing_drawable_is_one_line_error(run_cli, tmp_path) -> None:
+    (tmp_path / "flight.tlog").write_bytes(b"")
+    r = run_cli("plot", tmp_path)
+    assert r.code == 1 and len(r.err.strip().splitlines()) == 1 and "Traceback" not in r.err
