@@ -50,12 +50,13 @@ def eval_(
       lfscan eval --baseline lawnmower --episodes 100 --json
       lfscan eval runs/default/policy --world examples/worlds/hills.npz
     """
-    from lfscan_cli.rl.evaluate import evaluate
+    from lfscan_cli.rl.evaluate import check_eval_args, evaluate
     from lfscan_cli.rl.policy import load_policy, make_baseline
     from lfscan_cli.rl.run import load_train_config
 
     if (policy_dir is None) == (baseline is None):
         raise ConfigError("give a POLICY_DIR or --baseline NAME (one of them)")
+    check_eval_args(episodes, seed)
     if policy_dir is not None:
         if config is not None:
             raise ConfigError("--config is for baselines; a policy folder carries its own env config")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -18,6 +19,18 @@ def _floats(text: str, name: str) -> list[float]:
         return [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise ConfigError(f"--{name} must be comma-separated numbers, got {text!r}") from None
+
+
+def _check_csv_target(path: Path) -> None:
+    # Checked before the grid trains: a sweep can take hours, its table must have somewhere to go.
+    if path.is_dir():
+        raise ConfigError(f"--csv {path} is a folder; give a file path such as {path / 'sweep.csv'}")
+    # Missing folders are created when the CSV is written; the nearest existing one must allow it.
+    parent = next(p for p in path.absolute().parents if p.exists())
+    if not parent.is_dir():
+        raise ConfigError(f"--csv {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"--csv {path}: folder {parent} is not writable")
 
 
 def sweep(
@@ -52,7 +65,7 @@ def sweep(
       lfscan sweep --backend ray --address auto
     """
     from lfscan_cli.config import load_toml
-    from lfscan_cli.rl.sweep import SweepConfig, run_sweep
+    from lfscan_cli.rl.sweep import SweepConfig, run_sweep, validate_sweep
 
     if backend not in ("local", "ray"):
         raise ConfigError(f"--backend must be local or ray, got {backend!r}")
@@ -73,7 +86,9 @@ def sweep(
         address=address,
         base=load_toml(config) if config is not None else {},
     )
-    n = len(cfg.points())
+    if csv_out is not None:
+        _check_csv_target(csv_out)
+    n = len(validate_sweep(cfg))
     with progress("sweep", n, "configs") as update:
         done = [0]
 

@@ -53,7 +53,10 @@ def plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    window = int(options.get("smooth") or 50)
+    window = options.get("smooth")
+    window = 50 if window is None else int(window)
+    if window < 1:
+        raise ConfigError(f"--smooth must be at least 1 episode, got {window}")
     target = _target(inputs, out)
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
     ax2 = ax.twinx()

@@ -34,6 +34,8 @@ BASELINES = ("random", "lawnmower", "greedy")
 
 def make_baseline(name: str, env_config: EnvConfig, seed: int = 0):
     """A baseline policy by name (random, lawnmower, greedy)."""
+    if seed < 0:
+        raise ConfigError(f"a baseline seed must be >= 0, got {seed}")
     if name == "random":
         return RandomPolicy(env_config, seed)
     if name == "lawnmower":

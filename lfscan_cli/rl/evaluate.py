@@ -45,6 +45,10 @@ METRICS = (
     ("returned_home", "rate"),
 )
 
+BOUNDS = {"coverage": (0.0, 1.0), "steps": (0.0, math.inf), "collisions": (0.0, math.inf)}
+BOUNDS["boundary_hits"] = BOUNDS["collisions"]
+"""Range each mean metric can take; its interval is clipped into it."""
+
 
 @dataclass
 class EvalResult:
@@ -72,8 +76,10 @@ class EvalResult:
                 out[f"{key}_ci95"] = [lo, hi]
             else:
                 m, lo, hi = mean_ci95(x)
+                lo_b, hi_b = BOUNDS.get(name, (-math.inf, math.inf))
                 out[f"{key}_mean"] = m
-                out[f"{key}_ci95"] = [lo, hi]
+                # A t interval can reach past what the metric can be (coverage < 0, collisions < 0).
+                out[f"{key}_ci95"] = [min(max(lo, lo_b), hi_b), min(max(hi, lo_b), hi_b)]
         return out
 
 
@@ -96,7 +102,20 @@ def wilson_ci95(k: int, n: int) -> tuple[float, float]:
     den = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # At k = 0 (k = n) the lower (upper) end is exactly 0 (1); computed, it is off by round-off.
+    lo = 0.0 if k == 0 else min(1.0, max(0.0, centre - half))
+    hi = 1.0 if k == n else min(1.0, max(0.0, centre + half))
+    return lo, hi
+
+
+def check_eval_args(episodes: int, seed: int) -> None:
+    """Refuse an episode count or evaluation seed outside what the held-out namespace holds."""
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {episodes}")
+    if episodes > EVAL_SEED_STRIDE:
+        raise ConfigError(f"--episodes must be at most {EVAL_SEED_STRIDE}, got {episodes}")
+    if not 0 <= seed < 1000:
+        raise ConfigError(f"--seed must be in 0..999, got {seed}")
 
 
 def evaluate(
@@ -114,12 +133,7 @@ def evaluate(
     `world` (a World) fixes the map for every episode; otherwise each episode gets its own held-out
     world (see the module docstring). Episodes run `batch` at a time, stepped together.
     """
-    if episodes < 1:
-        raise ConfigError("--episodes must be at least 1")
-    if episodes > EVAL_SEED_STRIDE:
-        raise ConfigError(f"--episodes must be at most {EVAL_SEED_STRIDE}")
-    if not 0 <= seed < 1000:
-        raise ConfigError("--seed must be in 0..999")
+    check_eval_args(episodes, seed)
     collected: dict[str, list[np.ndarray]] = {}
     seeds = eval_world_seeds(episodes, seed)
     done_total = 0

@@ -116,11 +116,18 @@ def save_policy(
 
 def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) -> LearnedPolicy:
     """Load and validate a policy folder (or its policy.json / policy.safetensors)."""
-    folder = Path(path)
-    if folder.is_file():
-        folder = folder.parent
+    given = Path(path)
+    folder = given
+    if given.is_file():
+        if given.name not in (META_NAME, WEIGHTS_NAME):
+            hint = f" (to fly a fixed world, give it as --world {given})" if given.suffix == ".npz" else ""
+            raise PolicyError(f"{given} is a file, not a policy folder{hint}")
+        folder = given.parent
     if not folder.exists():
-        raise PolicyError(f"policy folder not found: {folder}")
+        hint = f" (a world file goes to --world {given})" if given.suffix == ".npz" else ""
+        raise PolicyError(f"policy folder not found: {given}{hint}")
+    if not folder.is_dir():
+        raise PolicyError(f"{given} is not a policy folder")
     meta_path, weights_path = folder / META_NAME, folder / WEIGHTS_NAME
     for p in (meta_path, weights_path):
         if not p.is_file():

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,30 +17,45 @@ from typing import Any
 
 from lfscan_cli.atomic import atomic_write_json
 from lfscan_cli.config import from_dict, load_toml, replace, to_dict
+from lfscan_cli.env import EnvConfig
+from lfscan_cli.env.config import WorldConfig
 from lfscan_cli.errors import ConfigError, TrainError
 from lfscan_cli.rl.checkpoint import CHECKPOINT_NAME
 from lfscan_cli.rl.evaluate import EVAL_WORLD_SEED
+from lfscan_cli.rl.network import NetworkConfig
 from lfscan_cli.rl.policy import save_policy
-from lfscan_cli.rl.ppo import Progress, TrainConfig, TrainResult, train
+from lfscan_cli.rl.ppo import PPOConfig, Progress, TrainConfig, TrainResult, TrainSettings, train
 
 TABLES = ("world", "env", "ppo", "network", "train")
 
 
 def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """TrainConfig from the tables [world], [env], [ppo], [network], [train] (all optional)."""
+    """TrainConfig from the tables [world], [env], [ppo], [network], [train] (all optional).
+
+    Each table is read under its own name, so an error names the table the user wrote ([world],
+    not the nested [env.world] it ends up in).
+    """
     unknown = sorted(set(data) - set(TABLES))
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(unknown)} (known: {', '.join(TABLES)})")
-    env = dict(data.get("env", {}))
+    env_table = data.get("env", {})
+    if not isinstance(env_table, dict):
+        raise ConfigError("[env] must be a table")
     if "world" in data:
-        if "world" in env:
+        if "world" in env_table:
             raise ConfigError("give the world either as [world] or as [env.world], not both")
-        env["world"] = data["world"]
-    return from_dict(
-        TrainConfig,
-        {"env": env, **{k: data[k] for k in ("ppo", "network", "train") if k in data}},
-        where="config",
-    )
+        if not isinstance(data["world"], dict):
+            raise ConfigError("[world] must be a table")
+        from_dict(WorldConfig, data["world"], where="world")  # errors name [world], as written
+        env_table = {**env_table, "world": data["world"]}
+    env = from_dict(EnvConfig, env_table, where="env")
+    tables: dict[str, Any] = {}
+    for name, cls in (("ppo", PPOConfig), ("network", NetworkConfig), ("train", TrainSettings)):
+        table = data.get(name, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{name}] must be a table")
+        tables[name] = from_dict(cls, table, where=name)
+    return TrainConfig(env=env, **tables)
 
 
 def load_train_config(path: str | Path | None) -> TrainConfig:
@@ -77,24 +93,63 @@ def with_overrides(config: TrainConfig, **overrides: Any) -> TrainConfig:
     return out
 
 
+def _finite(name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number, got {value!r}")
+    return value
+
+
 def validate(config: TrainConfig) -> None:
-    ts = config.train
-    if ts.seed < 0:
-        raise ConfigError("train.seed must be >= 0")
+    """Check every PPO, network and training setting; a ConfigError names the first bad one.
+
+    Runs before a run folder is made, so bad settings never leave a half-made run behind.
+    """
+    ts, ppo, net = config.train, config.ppo, config.network
+    check_seed(ts.seed, "train.seed")
     if config.env.world_seed + config.env.world_pool_size > EVAL_WORLD_SEED:
         raise ConfigError(
             f"env.world_seed + env.world_pool_size must stay below {EVAL_WORLD_SEED} (evaluation worlds start there)"
         )
-    if ts.num_envs < 1:
-        raise ConfigError("train.num_envs must be at least 1")
+    for name in ("num_envs", "torch_threads"):
+        if getattr(ts, name) < 1:
+            raise ConfigError(f"train.{name} must be at least 1, got {getattr(ts, name)}")
     if ts.episodes < 1 and ts.env_steps is None:
-        raise ConfigError("train.episodes must be at least 1")
+        raise ConfigError(f"train.episodes must be at least 1, got {ts.episodes}")
     if ts.env_steps is not None and ts.env_steps < 1:
-        raise ConfigError("train.env_steps must be at least 1")
-    if not 0.0 <= config.ppo.gamma <= 1.0:
-        raise ConfigError("ppo.gamma must be in [0, 1]")
-    if config.ppo.lr <= 0:
-        raise ConfigError("ppo.lr must be > 0")
+        raise ConfigError(f"train.env_steps must be at least 1, got {ts.env_steps}")
+    if not _finite("train.checkpoint_every_s", ts.checkpoint_every_s) > 0:
+        raise ConfigError(f"train.checkpoint_every_s must be > 0, got {ts.checkpoint_every_s}")
+    if not 0.0 < _finite("ppo.gamma", ppo.gamma) <= 1.0:
+        raise ConfigError(f"ppo.gamma must be in (0, 1], got {ppo.gamma}")
+    if not 0.0 <= _finite("ppo.gae_lambda", ppo.gae_lambda) <= 1.0:
+        raise ConfigError(f"ppo.gae_lambda must be in [0, 1], got {ppo.gae_lambda}")
+    for name in ("lr", "clip_coef", "max_grad_norm", "reward_scale", "adam_eps"):
+        value = getattr(ppo, name)
+        if not _finite(f"ppo.{name}", value) > 0:
+            raise ConfigError(f"ppo.{name} must be > 0, got {value}")
+    for name in ("ent_coef", "vf_coef"):
+        value = getattr(ppo, name)
+        if not _finite(f"ppo.{name}", value) >= 0:
+            raise ConfigError(f"ppo.{name} must be >= 0, got {value}")
+    for name in ("rollout_steps", "update_epochs", "minibatches"):
+        if getattr(ppo, name) < 1:
+            raise ConfigError(f"ppo.{name} must be at least 1, got {getattr(ppo, name)}")
+    if ppo.minibatches > ppo.rollout_steps * ts.num_envs:
+        raise ConfigError(
+            f"ppo.minibatches ({ppo.minibatches}) must be at most rollout_steps * num_envs "
+            f"({ppo.rollout_steps * ts.num_envs})"
+        )
+    if min(net.conv_channels) < 1:
+        raise ConfigError(f"network.conv_channels must be positive, got {list(net.conv_channels)}")
+    if not _finite("network.return_shield_steps", net.return_shield_steps) >= 0:
+        raise ConfigError(f"network.return_shield_steps must be >= 0, got {net.return_shield_steps}")
+
+
+def check_seed(seed: int, name: str = "--seed") -> int:
+    """`seed` if it is a non-negative integer (numpy and torch refuse negative seeds)."""
+    if seed < 0:
+        raise ConfigError(f"{name} must be >= 0, got {seed}")
+    return seed
 
 
 def new_run_dir(out: Path | None, root: Path = Path("runs")) -> Path:
@@ -106,10 +161,25 @@ def new_run_dir(out: Path | None, root: Path = Path("runs")) -> Path:
         while out.exists():
             i += 1
             out = root / f"train-{stamp}-{i}"
-    if out.exists() and any(out.iterdir()):
-        raise TrainError(f"run folder {out} exists and is not empty (use --resume {out} to continue it)")
-    out.mkdir(parents=True, exist_ok=True)
+    check_run_dir(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"cannot create run folder {out}: {e.strerror}") from None
     return out
+
+
+def check_run_dir(out: Path) -> None:
+    """Refuse `out` as a new run folder if it is a file, a non-empty folder, or under a file."""
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"run folder {out} exists and is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        raise TrainError(f"run folder {out} exists and is not empty (use --resume {out} to continue it)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise TrainError(f"cannot create run folder {out}: {parent} is a file")
+            break
 
 
 def read_run_config(run_dir: Path) -> TrainConfig:

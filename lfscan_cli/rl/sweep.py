@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import logging
 import os
 import sys
 import tempfile
@@ -99,13 +100,7 @@ def run_sweep(
     config: SweepConfig, on_result: Callable[[dict[str, Any]], None] | None = None
 ) -> list[dict[str, Any]]:
     """All grid points, sorted by mean evaluation reward (best first, marked `best`)."""
-    pts = config.points()
-    if not pts:
-        raise ConfigError("the sweep grid is empty")
-    if config.budget_episodes < 1 or config.eval_episodes < 1:
-        raise ConfigError("--budget-episodes and --eval-episodes must be at least 1")
-    if config.budget_env_steps is not None and config.budget_env_steps < 1:
-        raise ConfigError("--budget-env-steps must be at least 1")
+    pts = validate_sweep(config)
     if config.backend == "local":
         rows = _run_local(config, pts, on_result)
     elif config.backend == "ray":
@@ -117,6 +112,79 @@ def run_sweep(
         r["rank"] = i + 1
         r["best"] = i == 0
     return rows
+
+
+def validate_sweep(config: SweepConfig) -> list[dict[str, Any]]:
+    """The grid points, after checking the budget, seed, backend options and every point's config.
+
+    Every point's full train config is built and validated here, so a bad grid value fails in
+    milliseconds rather than after the points before it have trained.
+    """
+    from lfscan_cli.rl.evaluate import check_eval_args
+    from lfscan_cli.rl.run import check_seed, train_config_from_dict, with_overrides
+
+    pts = config.points()
+    if not pts:
+        raise ConfigError("the sweep grid is empty")
+    if config.budget_episodes < 1:
+        raise ConfigError(f"--budget-episodes must be at least 1, got {config.budget_episodes}")
+    if config.budget_env_steps is not None and config.budget_env_steps < 1:
+        raise ConfigError(f"--budget-env-steps must be at least 1, got {config.budget_env_steps}")
+    if config.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {config.workers}")
+    check_seed(config.seed)
+    check_eval_args(config.eval_episodes, config.seed)
+    if config.backend == "ray" and config.address is not None:
+        ray_address_endpoint(config.address)
+    base = train_config_from_dict(config.base)
+    budget = (
+        {"env_steps": config.budget_env_steps}
+        if config.budget_env_steps
+        else {"episodes": config.budget_episodes}
+    )
+    for p in pts:
+        try:
+            with_overrides(base, seed=config.seed, **budget, **p)
+        except ConfigError as e:
+            raise ConfigError(
+                f"grid point gamma={p['gamma']} lr={p['lr']:g} depth={p['depth']}: {e}"
+            ) from None
+    return pts
+
+
+def ray_address_endpoint(address: str) -> tuple[str, int] | None:
+    """(host, port) of a Ray `--address` (HOST:PORT or ray://HOST:PORT); None for auto/local.
+
+    Raises ConfigError for any other form.
+    """
+    if address in ("auto", "local"):
+        return None
+    rest = address.removeprefix("ray://")
+    host, sep, port_text = rest.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise ConfigError(f"--address must be auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+    return host, int(port_text)
+
+
+RAY_CONNECT_TIMEOUT_S = 3.0
+"""How long a TCP probe of a Ray head may take before the cluster counts as unreachable."""
+
+
+def _probe_ray_head(address: str) -> None:
+    # Ray retries an unreachable head for minutes and logs every attempt; a plain TCP connect with
+    # a timeout tells "nothing listens there" in seconds.
+    import socket
+
+    endpoint = ray_address_endpoint(address)
+    if endpoint is None:
+        return
+    try:
+        with socket.create_connection(endpoint, timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as e:
+        why = e.strerror or str(e) or type(e).__name__
+        raise ConfigError(f"cannot reach the Ray cluster at {address}: {why}") from None
 
 
 def _run_local(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[dict[str, Any]]:
@@ -142,11 +210,16 @@ def _run_local(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> lis
 
 
 def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[dict[str, Any]]:
+    if config.address:
+        _probe_ray_head(config.address)  # before importing Ray, which alone takes seconds
     try:
         import ray
         from ray import tune
     except ImportError:
-        raise ConfigError("the ray backend needs Ray Tune: pip install 'lfscan_cli[ray]'") from None
+        raise ConfigError(
+            "the ray backend needs Ray Tune, an optional extra: pip install 'lfscan_cli[ray]' "
+            "(or pip install 'ray[tune]')"
+        ) from None
 
     base, budget, n_eval, seed = config.base, config.budget_episodes, config.eval_episodes, config.seed
     budget_steps = config.budget_env_steps
@@ -166,10 +239,21 @@ def _run_ray(config: SweepConfig, pts: list[dict[str, Any]], on_result) -> list[
     if not ray.is_initialized():
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
-        if config.address:
-            ray.init(address=config.address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=max(1, config.workers), include_dashboard=False, log_to_driver=False)
+        quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
+        try:
+            # Ray's own messages must not reach stdout (the table or the --json document lives there).
+            with contextlib.redirect_stdout(sys.stderr):
+                if config.address:
+                    os.environ.setdefault(
+                        "RAY_gcs_rpc_server_connect_timeout_s", str(int(RAY_CONNECT_TIMEOUT_S))
+                    )
+                    ray.init(address=config.address, **quiet)
+                else:
+                    ray.init(num_cpus=max(1, config.workers), include_dashboard=False, **quiet)
+        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as e:
+            where = f"the Ray cluster at {config.address}" if config.address else "a local Ray"
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ConfigError(f"cannot start or join {where}: {first}") from None
         started = True
     try:
         space = {

@@ -54,3 +54,11 @@ def test_missing_or_empty_metrics_are_errors(tmp_path) -> None:
     (tmp_path / "metrics.csv").write_text("episode,env_steps,reward,coverage\n")
     with pytest.raises(ConfigError, match="no finished episodes"):
         read_metrics(tmp_path)
+
+
+@pytest.mark.parametrize("window", ["0", "-5"])
+def test_plot_training_refuses_smooth_below_one(run_cli, tmp_path, window) -> None:
+    run = _write_run(tmp_path / "run", n=20)
+    r = run_cli("plot", "training", run, "--smooth", window)
+    assert r.code == 1 and "--smooth" in r.err and "internal error" not in r.err
+    assert not (run / "training.png").exists()
