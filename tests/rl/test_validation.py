@@ -224,3 +224,11 @@ def test_eval_table_prints_no_round_off(run_cli) -> None:
     r = run_cli("eval", "--baseline", "random", "--episodes", "3")
     assert r.code == 0, r.err
     assert "e-1" not in r.out and "e-0" not in r.out
+
+
+def test_sweep_ray_backend_without_ray_says_how_to_install(run_cli, monkeypatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError, as when not installed
+    err = _one_line_error(run_cli("sweep", "--backend", "ray", *SWEEP_TINY))
+    assert "pip install 'lfscan_cli[ray]'" in err
