@@ -261,7 +261,8 @@ def train(
                 if shield_steps > 0:
                     mask = return_shield(mask, envs.state, envs.config, shield_steps)
                 store_mask[t].copy_(torch.from_numpy(mask))
-                with torch.no_grad():
+                # inference_mode skips autograd's version counters too (~20% of a rollout forward).
+                with torch.inference_mode():
                     logits, value = model(store_map[t].float(), store_vec[t])
                     logp_all = torch.log_softmax(masked_logits(logits, store_mask[t]), dim=-1)
                     action = torch.multinomial(logp_all.exp(), 1).squeeze(-1)
@@ -291,12 +292,13 @@ def train(
                         ]
                     )
             # --- advantages ----------------------------------------------------------------
-            with torch.no_grad():
+            with torch.inference_mode():
                 m, v = obs_tensors(obs)
                 _, last_val = model(m.float(), v.float())
             adv, ret = compute_gae(store_rew, store_val, store_done, last_val, pc.gamma, pc.gae_lambda)
             # --- update --------------------------------------------------------------------
-            b_map = store_map.reshape(batch, *store_map.shape[2:])
+            # One uint8 -> float32 conversion per rollout rather than one per minibatch and epoch.
+            b_map = store_map.reshape(batch, *store_map.shape[2:]).float()
             b_vec = store_vec.reshape(batch, -1)
             b_mask = store_mask.reshape(batch, -1)
             b_act, b_logp = store_act.reshape(-1), store_logp.reshape(-1)
@@ -307,7 +309,7 @@ def train(
                     idx = perm[start : start + mb_size]
                     loss, _ = ppo_loss(
                         model,
-                        b_map[idx].float(),
+                        b_map[idx],
                         b_vec[idx],
                         b_mask[idx],
                         b_act[idx],
