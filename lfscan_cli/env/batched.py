@@ -43,6 +43,8 @@ EPISODE_STAT_KEYS = tuple(_STAT_DTYPES)
 _WORLD_CACHE: dict[tuple, World] = {}
 _WORLD_CACHE_MAX = 4096
 _POOL_CACHE: dict[str, dict] = {}
+_WIN_CHUNK = 128  # pairs per chunk of the window build (see _alloc)
+_V16 = np.dtype((np.void, 16))  # alignment 1, so it may sit at any byte offset of the map buffer
 
 
 def world_pool(config: EnvConfig) -> list[World]:
@@ -232,7 +234,8 @@ class BatchedScanEnv:
         # expanded to bytes through a lookup table of all W-bit patterns (small, cache resident).
         # uint32 words while the padded column fits (half the memory traffic of int64).
         self._bits_dtype = np.uint32 if zp <= 32 else (np.int64 if zp <= 63 else None)
-        self._use_bits = self._bits_dtype is not None and w <= 13
+        # w <= 13 keeps the lookup table small; 16 - w <= w^3 is what _write_obs's 16-byte rows need.
+        self._use_bits = self._bits_dtype is not None and w <= 13 and 16 - w <= w**3
         if self._use_bits:
             bd = self._bits_dtype
             weights = np.ones(1, dtype=bd) << np.arange(zp, dtype=bd)
@@ -240,7 +243,11 @@ class BatchedScanEnv:
             self._pool_bits = (occ_pad.astype(bd) * weights).sum(axis=3, dtype=bd).reshape(-1)
             self._win_pool_bits = _column_windows(self._pool_bits, w, yp)
             pat = np.arange(1 << w, dtype=np.int64)
-            self._bits_lut = ((pat[:, None] >> np.arange(w)[None, :]) & 1).astype(np.uint8)
+            # Row of the table = the W bytes of a W-bit pattern plus zero padding to 16 bytes: np.take
+            # copies 16-byte items with a fixed-size copy, W-byte items with a memmove each (2-3x slower).
+            lut16 = np.zeros((1 << w, 16), dtype=np.uint8)
+            lut16[:, :w] = (pat[:, None] >> np.arange(w)[None, :]) & 1
+            self._bits_lut16 = lut16.view(_V16).reshape(-1)
             self._bits_mask = np.array((1 << w) - 1, dtype=bd)
         # Coarse map: block id per padded flat offset (outside -> a dummy block nb).
         nb = self._nb = coarse_block_count(cfg)
@@ -277,11 +284,9 @@ class BatchedScanEnv:
         self._form_flat = t.formation @ st
         self._line_flat = t.line_offsets @ st
         self._arc_flat = t.arc_offsets @ st
-        templ = np.zeros((NUM_BEARINGS, w, w, w), dtype=np.uint8)
-        for b in range(NUM_BEARINGS):
-            f = t.formation[b] + h
-            templ[b, f[0], f[1], f[2]] = 1
-        self._follower_templ = templ.reshape(NUM_BEARINGS, -1)
+        f = t.formation + h
+        # Flat offset of the follower's voxel within the follower channel, per bearing.
+        self._follower_pos = ((f[:, 0] * w + f[:, 1]) * w + f[:, 2]).astype(np.int64)
         self._eye8 = np.eye(NUM_BEARINGS, dtype=np.float32)
         shp = np.asarray(self._shape, dtype=np.float64)
         self._inv_shape = 1.0 / shp
@@ -339,6 +344,27 @@ class BatchedScanEnv:
             "vec": np.zeros((n, f), dtype=np.float32),
         }
         self._map3 = self.obs["map"].reshape(n, c, w * w * w)
+        self._map_flat = self.obs["map"].reshape(-1)
+        # Flat offset in obs["map"] of each pair's follower channel.
+        self._follower_base = np.arange(n, dtype=np.int64) * (c * w**3) + 2 * w**3
+        if self._use_bits:
+            # The window is built in chunks of pairs so that its temporaries stay in the core's cache
+            # (for all 1024 pairs at once they are 6 MB, and step time grows with the traffic).
+            self._win_chunk = c = min(n, _WIN_CHUNK)
+            self._win_idx = np.empty((c, 2, w * w), dtype=np.int64)
+            self._win_rows16 = np.empty((c, 2 * w * w), dtype=_V16)
+            # The obstacle and measured channels of a pair are 2 W^2 rows of W bytes, row r at byte
+            # r * W of the pair. Seen as 16-byte items at stride W, each row written carries 16 - W
+            # zero bytes into the next row, which the copy (in row order) overwrites next; the last
+            # row's spill lands in the follower channel, which _write_obs rewrites afterwards (and
+            # 16 - W <= W^3 keeps the last pair's spill inside the buffer; np.ndarray checks that).
+            self._win_dst = np.ndarray(
+                shape=(n, 2 * w * w),
+                dtype=_V16,
+                buffer=self.obs["map"],
+                offset=0,
+                strides=(self.obs["map"].strides[0], w),
+            )
         self.final_obs: dict[str, np.ndarray] = {
             "map": np.zeros_like(self.obs["map"]),
             "vec": np.zeros_like(self.obs["vec"]),
@@ -672,48 +698,78 @@ class BatchedScanEnv:
     def _write_obs(self, rows: np.ndarray | None) -> None:
         """Fill the observation buffers for `rows` (None = all) from the current state."""
         vec = self.obs["vec"]
+        n = self.num_envs
         if rows is None:
-            m = self.obs["map"]
+            start = self._lflat - self._corner
             if self._use_bits:
-                self._windows(self._rows, self._lflat - self._corner, out=(m[:, 0], m[:, 1]))
+                gi_occ, gi_meas, u0 = self._window_words(self._rows, start)
+                c = self._win_chunk
+                for s in range(0, n, c):
+                    e = min(s + c, n)
+                    idx = self._window_index(gi_occ[s:e], gi_meas[s:e], u0[s:e], self._win_idx[: e - s])
+                    # Into a contiguous buffer (np.take writes a strided `out` through a temporary
+                    # anyway), then one strided copy in row order onto the overlapping 16-byte rows.
+                    rows16 = self._win_rows16[: e - s]
+                    np.take(self._bits_lut16, idx.reshape(e - s, -1), out=rows16, mode="clip")
+                    np.copyto(self._win_dst[s:e], rows16)
             else:
-                occ, meas = self._windows(self._rows, self._lflat - self._corner)
-                self._map3[:, 0] = occ.reshape(self.num_envs, -1)
-                self._map3[:, 1] = meas.reshape(self.num_envs, -1)
-            self._map3[:, 2] = self._follower_templ[self.bearing_idx]
+                occ, meas = self._windows(self._rows, start)
+                self._map3[:, 0] = occ.reshape(n, -1)
+                self._map3[:, 1] = meas.reshape(n, -1)
+            self._map3[:, 2] = 0
+            self._map_flat[self._follower_base + self._follower_pos[self.bearing_idx]] = 1
             self._write_vec(vec, slice(None))
             return
         k = len(rows)
-        occ, meas = self._windows(rows, self._lflat[rows] - self._corner)
-        self._map3[rows, 0] = occ.reshape(k, -1)
-        self._map3[rows, 1] = meas.reshape(k, -1)
-        self._map3[rows, 2] = self._follower_templ[self.bearing_idx[rows]]
+        start = self._lflat[rows] - self._corner
+        if self._use_bits:
+            idx = self._window_index(
+                *self._window_words(rows, start), np.empty((k, 2, self._win_idx.shape[2]), dtype=np.int64)
+            )
+            w = self.config.window_vox
+            rows16 = np.take(self._bits_lut16, idx.reshape(k, -1), mode="clip")
+            self._map3[rows, :2] = rows16.view(np.uint8).reshape(k, 2, w * w, 16)[..., :w].reshape(k, 2, -1)
+        else:
+            occ, meas = self._windows(rows, start)
+            self._map3[rows, 0] = occ.reshape(k, -1)
+            self._map3[rows, 1] = meas.reshape(k, -1)
+        self._map3[rows, 2] = 0
+        self._map_flat[self._follower_base[rows] + self._follower_pos[self.bearing_idx[rows]]] = 1
         tmp = np.empty((k, vec.shape[1]), dtype=np.float32)
         self._write_vec(tmp, rows)
         vec[rows] = tmp
 
-    def _windows(self, rows: np.ndarray, start: np.ndarray, out=None) -> tuple[np.ndarray, np.ndarray]:
-        """Obstacle and measured windows (len(rows), W, W, W) uint8 for window corners `start`.
+    def _windows(self, rows: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle and measured windows (len(rows), W, W, W) uint8 by byte gather (no bit words).
 
         `start` is the padded flat offset (within a pair's grid) of each window's min corner.
         """
-        if not self._use_bits:
-            occ = self._win_occ[self.world_idx[rows] * self._psize + start]
-            return occ, self._win_meas[self._env_base[rows] + start]
+        occ = self._win_occ[self.world_idx[rows] * self._psize + start]
+        return occ, self._win_meas[self._env_base[rows] + start]
+
+    def _window_words(self, rows: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Corner column of each window in the obstacle and measured word views, and its lowest u.
+
+        `start` as in `_windows`. Row (i, j) of a window is bits u0..u0+W-1 of the word of column
+        (corner + i, corner + j).
+        """
         zp = self._pshape[2]
         col = start // zp  # padded column n * Yp + e of the window corner
-        u0 = (start - col * zp).astype(self._bits_dtype)[:, None, None]
+        u0 = (start - col * zp).astype(self._bits_dtype)[:, None]
         ncol = self._pshape[0] * self._pshape[1]
-        occ_w = self._win_pool_bits[self.world_idx[rows] * ncol + col]
-        meas_w = self._win_bits[self._bits_env_base[rows] + col]
-        for words in (occ_w, meas_w):  # in place: these are fresh gathers
+        return self.world_idx[rows] * ncol + col, self._bits_env_base[rows] + col, u0
+
+    def _window_index(self, gi_occ, gi_meas, u0, out: np.ndarray) -> np.ndarray:
+        """Into `out` (k, 2, W^2) int64: the W-bit pattern of each window row, obstacle then measured.
+
+        int64, so np.take uses the patterns as they are instead of converting them first.
+        """
+        k = len(gi_occ)
+        occ_w = self._win_pool_bits[gi_occ].reshape(k, -1)
+        meas_w = self._win_bits[gi_meas].reshape(k, -1)
+        for c, words in enumerate((occ_w, meas_w)):  # in place: these are fresh gathers
             np.right_shift(words, u0, out=words)
-            np.bitwise_and(words, self._bits_mask, out=words)
-        if out is None:
-            return np.take(self._bits_lut, occ_w, axis=0), np.take(self._bits_lut, meas_w, axis=0)
-        # Straight into the observation buffer (mode="clip" lets take write a strided `out` unbuffered).
-        np.take(self._bits_lut, occ_w, axis=0, out=out[0], mode="clip")
-        np.take(self._bits_lut, meas_w, axis=0, out=out[1], mode="clip")
+            np.bitwise_and(words, self._bits_mask, out=out[:, c])
         return out
 
     def _write_vec(self, out: np.ndarray, rows) -> None:
