@@ -41,14 +41,22 @@ def worst_step_cost_frac(env_config: EnvConfig) -> np.ndarray:
 
 
 def policy_vec(
-    vec: np.ndarray, state: ScanState, env_config: EnvConfig, lookahead: bool, battery_steps: bool = False
+    vec: np.ndarray,
+    state: ScanState,
+    env_config: EnvConfig,
+    lookahead: bool,
+    battery_steps: bool = False,
+    mask: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(N, F + extra) float32: the env's `vec` followed by the policy-side features."""
+    """(N, F + extra) float32: the env's `vec` followed by the policy-side features.
+
+    `mask` is the valid-action mask of `state` if the caller has it (saves recomputing it).
+    """
     parts = [np.asarray(vec, dtype=np.float32)]
     if lookahead:
         from lfscan_cli.rl.baselines import new_voxels_after
 
-        gains = new_voxels_after(state, env_config).astype(np.float32)
+        gains = new_voxels_after(state, env_config, mask).astype(np.float32)
         parts.append(
             np.where(gains < 0, -1.0, gains / np.float32(env_config.spacing_vox + 1)).astype(np.float32)
         )

@@ -34,8 +34,10 @@ class NetworkConfig:
     """Fully connected hidden layers after the map encoder (the paper's network depth)."""
     hidden: int = 128
     """Width of each hidden layer."""
-    encoder: Literal["conv3d", "flat"] = "conv3d"
-    """Map encoder: two 3D convolutions, or the flattened window straight into the MLP."""
+    encoder: Literal["conv3d", "flat", "pool"] = "conv3d"
+    """Map encoder: two 3D convolutions, the flattened window straight into the MLP, or the window
+    average-pooled (3 x 3 x 3 blocks, stride 2: the fraction of each block that is obstacle /
+    measured / follower) into the MLP."""
     conv_channels: tuple[int, int] = (8, 16)
     """Output channels of the two 3D convolutions."""
     lookahead: bool = True
@@ -51,6 +53,12 @@ class NetworkConfig:
             raise ValueError("network depth must be >= 1")
         if self.hidden < 1:
             raise ValueError("network hidden width must be >= 1")
+
+
+POOL_KERNEL_VOX = 3
+"""Edge of the blocks the `pool` encoder averages (voxels)."""
+POOL_STRIDE_VOX = 2
+"""Step between those blocks (voxels): an 11^3 window becomes 5^3 overlapping blocks."""
 
 
 def _layer_init(layer: nn.Module, std: float = float(np.sqrt(2)), bias: float = 0.0) -> nn.Module:
@@ -81,6 +89,9 @@ class ActorCritic(nn.Module):
             )
             with torch.no_grad():
                 enc_dim = int(self.encoder(torch.zeros((1, *self.map_shape))).shape[1])
+        elif config.encoder == "pool":
+            self.encoder = nn.Flatten()
+            enc_dim = int(np.prod(self.encode_input(torch.zeros((1, *self.map_shape))).shape[1:]))
         else:
             self.encoder = nn.Flatten()
             enc_dim = int(np.prod(self.map_shape))
@@ -93,13 +104,32 @@ class ActorCritic(nn.Module):
         self.policy_head = _layer_init(nn.Linear(width, NUM_ACTIONS), std=0.01)
         self.value_head = _layer_init(nn.Linear(width, 1), std=1.0)
 
+    def encode_input(self, map_obs: torch.Tensor) -> torch.Tensor:
+        """The weight-free part of the encoder: `map` (B, C, W, W, W) any dtype -> float32 input of the
+        learned layers. PPO computes it once per sample in the rollout, not once per update epoch."""
+        x = map_obs.float()
+        if self.config.encoder == "pool":
+            with torch.no_grad():
+                x = nn.functional.avg_pool3d(x, kernel_size=POOL_KERNEL_VOX, stride=POOL_STRIDE_VOX)
+        return x
+
+    def features_encoded(self, enc_in: torch.Tensor, vec_obs: torch.Tensor) -> torch.Tensor:
+        """Last hidden layer (B, hidden) from `encode_input(map)` and `vec`."""
+        return self.trunk(torch.cat([self.encoder(enc_in), vec_obs], dim=1))
+
     def features(self, map_obs: torch.Tensor, vec_obs: torch.Tensor) -> torch.Tensor:
-        return self.trunk(torch.cat([self.encoder(map_obs), vec_obs], dim=1))
+        return self.features_encoded(self.encode_input(map_obs), vec_obs)
+
+    def forward_encoded(
+        self, enc_in: torch.Tensor, vec_obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits (B, 9) and values (B,) from `encode_input(map)` and `vec`."""
+        h = self.features_encoded(enc_in, vec_obs)
+        return self.policy_head(h), self.value_head(h).squeeze(-1)
 
     def forward(self, map_obs: torch.Tensor, vec_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Logits (B, 9) and values (B,)."""
-        h = self.features(map_obs, vec_obs)
-        return self.policy_head(h), self.value_head(h).squeeze(-1)
+        return self.forward_encoded(self.encode_input(map_obs), vec_obs)
 
 
 def masked_logits(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

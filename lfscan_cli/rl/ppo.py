@@ -201,13 +201,15 @@ def train(
     lookahead, battery_steps = config.network.lookahead, config.network.battery_steps
     shield_steps = config.network.return_shield_steps
 
-    def obs_tensors(o: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.from_numpy(o["map"]), torch.from_numpy(
-            policy_vec(o["vec"], envs.state, envs.config, lookahead, battery_steps)
+    def obs_tensors(o: dict[str, np.ndarray], mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        # The map goes through the encoder's weight-free part here, once per sample, so the update
+        # epochs start from its output (for `pool`, the pooled window; otherwise the float map).
+        return model.encode_input(torch.from_numpy(o["map"])), torch.from_numpy(
+            policy_vec(o["vec"], envs.state, envs.config, lookahead, battery_steps, mask)
         )
 
-    map0, vec0 = obs_tensors(obs)
-    store_map = torch.zeros((t_steps, *map0.shape), dtype=map0.dtype)
+    enc0, vec0 = obs_tensors(obs, envs.action_masks())
+    store_enc = torch.zeros((t_steps, *enc0.shape), dtype=torch.float32)
     store_vec = torch.zeros((t_steps, *vec0.shape), dtype=torch.float32)
     store_mask = torch.zeros((t_steps, n, 9), dtype=torch.bool)
     store_act = torch.zeros((t_steps, n), dtype=torch.int64)
@@ -254,16 +256,16 @@ def train(
                 break
             # --- rollout -------------------------------------------------------------------
             for t in range(t_steps):
-                m, v = obs_tensors(obs)
-                store_map[t].copy_(m)
-                store_vec[t].copy_(v)
                 mask = envs.action_masks()
+                e, v = obs_tensors(obs, mask)
+                store_enc[t].copy_(e)
+                store_vec[t].copy_(v)
                 if shield_steps > 0:
                     mask = return_shield(mask, envs.state, envs.config, shield_steps)
                 store_mask[t].copy_(torch.from_numpy(mask))
                 # inference_mode skips autograd's version counters too (~20% of a rollout forward).
                 with torch.inference_mode():
-                    logits, value = model(store_map[t].float(), store_vec[t])
+                    logits, value = model.forward_encoded(store_enc[t], store_vec[t])
                     logp_all = torch.log_softmax(masked_logits(logits, store_mask[t]), dim=-1)
                     action = torch.multinomial(logp_all.exp(), 1).squeeze(-1)
                 store_act[t] = action
@@ -293,12 +295,11 @@ def train(
                     )
             # --- advantages ----------------------------------------------------------------
             with torch.inference_mode():
-                m, v = obs_tensors(obs)
-                _, last_val = model(m.float(), v.float())
+                e, v = obs_tensors(obs, envs.action_masks())
+                _, last_val = model.forward_encoded(e, v)
             adv, ret = compute_gae(store_rew, store_val, store_done, last_val, pc.gamma, pc.gae_lambda)
             # --- update --------------------------------------------------------------------
-            # One uint8 -> float32 conversion per rollout rather than one per minibatch and epoch.
-            b_map = store_map.reshape(batch, *store_map.shape[2:]).float()
+            b_enc = store_enc.reshape(batch, *store_enc.shape[2:])
             b_vec = store_vec.reshape(batch, -1)
             b_mask = store_mask.reshape(batch, -1)
             b_act, b_logp = store_act.reshape(-1), store_logp.reshape(-1)
@@ -309,7 +310,7 @@ def train(
                     idx = perm[start : start + mb_size]
                     loss, _ = ppo_loss(
                         model,
-                        b_map[idx],
+                        b_enc[idx],
                         b_vec[idx],
                         b_mask[idx],
                         b_act[idx],
@@ -360,7 +361,7 @@ def train(
 
 def ppo_loss(
     model: ActorCritic,
-    map_obs: torch.Tensor,
+    enc_in: torch.Tensor,
     vec_obs: torch.Tensor,
     mask: torch.Tensor,
     actions: torch.Tensor,
@@ -370,8 +371,11 @@ def ppo_loss(
     old_values: torch.Tensor,
     pc: PPOConfig,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The PPO objective on one minibatch: clipped surrogate + vf_coef * value loss - ent_coef * entropy."""
-    logits, values = model(map_obs, vec_obs)
+    """The PPO objective on one minibatch: clipped surrogate + vf_coef * value loss - ent_coef * entropy.
+
+    `enc_in` is `model.encode_input(map)` of the minibatch's observations.
+    """
+    logits, values = model.forward_encoded(enc_in, vec_obs)
     logp_all = torch.log_softmax(masked_logits(logits, mask), dim=-1)
     new_logp = logp_all.gather(1, actions[:, None]).squeeze(-1)
     # Masked actions have probability ~0, so they add nothing to the entropy.

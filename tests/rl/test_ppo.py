@@ -66,7 +66,16 @@ def test_ppo_loss_parts_and_entropy_bounds() -> None:
     act = torch.randint(0, 9, (b,))
     old_logp = logp.gather(1, act[:, None]).squeeze(-1)
     loss, parts = ppo_loss(
-        model, m, v, mask, act, old_logp, torch.randn(b), torch.randn(b), values, PPOConfig()
+        model,
+        model.encode_input(m),
+        v,
+        mask,
+        act,
+        old_logp,
+        torch.randn(b),
+        torch.randn(b),
+        values,
+        PPOConfig(),
     )
     # Fresh orthogonal init with std 0.01 on the policy head: near-uniform, entropy ~ ln 9.
     assert parts["entropy"] == pytest.approx(np.log(9), abs=0.01)
