@@ -37,7 +37,9 @@ def env_snapshot(env: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     n = int(env.num_envs)
     for name, val in vars(env).items():
         if isinstance(val, np.ndarray):
-            if val.ndim >= 1 and val.shape[0] == n and val.base is None and val.flags.writeable:
+            # Raw-byte (void) arrays are scratch space of the window builder, never state.
+            owned = val.base is None and val.flags.writeable and val.dtype.kind != "V"
+            if val.ndim >= 1 and val.shape[0] == n and owned:
                 arrays[name] = val
         elif isinstance(val, bool | int | float | str) and not isinstance(val, np.ndarray):
             meta[name] = {"scalar": val}
