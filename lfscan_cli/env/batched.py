@@ -282,8 +282,26 @@ class BatchedScanEnv:
         st = self._strides
         self._delta_flat = ACTION_DELTA_VOX @ st
         self._form_flat = t.formation @ st
-        self._line_flat = t.line_offsets @ st
         self._arc_flat = t.arc_offsets @ st
+        # Beam lines padded to 1, 2, 4 or 8 entries (repeats of the end point, marked invalid), so that
+        # a pair's row of beam flags is one word: counting them is then a multiply, not a reduction.
+        line = t.line_offsets @ st
+        k = line.shape[1]
+        kp = next(q for q in (1, 2, 4, 8, k) if q >= k)
+        self._line_flat = np.concatenate([line, np.repeat(line[:, -1:], kp - k, axis=1)], axis=1)
+        self._line_valid = np.concatenate(
+            [t.line_valid, np.zeros((NUM_BEARINGS, kp - k), dtype=bool)], axis=1
+        )
+        # Whether the beam is clear depends on the world only: bit b of _beam_ok[world * P + q] is set
+        # when every beam voxel from padded flat offset q at bearing b is inside the grid and free.
+        occ2 = occ_pad.reshape(m, p).astype(bool)
+        beam_ok = np.zeros((m, p), dtype=np.uint8)
+        for b in range(NUM_BEARINGS):
+            good = np.ones((m, p), dtype=bool)
+            for off in np.unique(line[b]):
+                good &= ~_shifted(occ2, int(off))
+            beam_ok |= good.astype(np.uint8) << np.uint8(b)
+        self._beam_ok = beam_ok.reshape(-1)
         f = t.formation + h
         # Flat offset of the follower's voxel within the follower channel, per bearing.
         self._follower_pos = ((f[:, 0] * w + f[:, 1]) * w + f[:, 2]).astype(np.int64)
@@ -347,6 +365,8 @@ class BatchedScanEnv:
         self._map_flat = self.obs["map"].reshape(-1)
         # Flat offset in obs["map"] of each pair's follower channel.
         self._follower_base = np.arange(n, dtype=np.int64) * (c * w**3) + 2 * w**3
+        # Where in obs["map"] the follower voxel of each pair was last set (step clears just that).
+        self._follower_at = self._follower_base.copy()
         if self._use_bits:
             # The window is built in chunks of pairs so that its temporaries stay in the core's cache
             # (for all 1024 pairs at once they are 6 MB, and step time grows with the traffic).
@@ -524,7 +544,7 @@ class BatchedScanEnv:
         self._ep_bound += boundary
 
         done = self.terminated | self.truncated
-        self._write_obs(None)
+        self._write_obs(None, step=True)
         self.final_mask[:] = done
         if done.any():
             rows = np.flatnonzero(done)
@@ -619,24 +639,35 @@ class BatchedScanEnv:
 
     def _measure(self, rows: np.ndarray, wbase: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
         """Mark the beam voxels of `rows` measured where the line is clear; returns new voxels per row."""
-        line = self._line_flat[self.bearing_idx[rows]] + self._lflat[rows, None]
-        clear = ~self._pool_occ_flat[wbase[:, None] + line].any(axis=1)
+        b = self.bearing_idx[rows]
+        lf = self._lflat[rows]
+        clear = (self._beam_ok[wbase + lf] >> b.astype(np.uint8)) & np.uint8(1)
         if skip is not None:
-            clear &= ~skip
+            clear[skip] = 0
+        line = self._line_flat[b] + lf[:, None]
         cells = self._env_base[rows, None] + line
-        new = ~self._meas_flat[cells] & self._tables.line_valid[self.bearing_idx[rows]] & clear[:, None]
-        hit = cells[new]
+        new = np.greater(self._line_valid[b], self._meas_flat[cells])  # valid and not yet measured
+        new &= clear.view(bool)[:, None]
+        fi = np.flatnonzero(new)
+        hit = cells.reshape(-1)[fi]
         self._meas_flat[hit] = True
         if self._meas_bits is not None:
             # Beam lines are horizontal, so the new voxels of one pair lie in distinct columns.
             col = hit // self._pshape[2]
             self._bits_flat[col] |= self._bit_of_u[hit - col * self._pshape[2]]
-        count = new.sum(axis=1)
+        count = _row_counts(new)
         self._meas_count[rows] += count
         if self._nb:
             nb1 = self._nb + 1
-            ids = (np.arange(len(rows), dtype=np.int64)[:, None] * nb1 + self._block_flat[line])[new]
-            self._unmeasured[rows] -= np.bincount(ids, minlength=len(rows) * nb1).reshape(len(rows), nb1)
+            kp = new.shape[1]
+            blk = self._block_flat[line.reshape(-1)[fi]]
+            if rows is self._rows:
+                # Every pair once: subtract each new voxel from its block in place.
+                np.subtract.at(self._unmeasured.reshape(-1), (fi // kp) * nb1 + blk, 1.0)
+            else:  # `rows` may repeat (place): one update per listed row, as a fancy assignment does
+                ids = (fi // kp) * nb1 + blk
+                k = len(rows)
+                self._unmeasured[rows] -= np.bincount(ids, minlength=k * nb1).reshape(k, nb1)
         return count
 
     def _reset_rows(self, rows: np.ndarray) -> None:
@@ -695,11 +726,19 @@ class BatchedScanEnv:
             }
         )
 
-    def _write_obs(self, rows: np.ndarray | None) -> None:
-        """Fill the observation buffers for `rows` (None = all) from the current state."""
+    def _write_obs(self, rows: np.ndarray | None, *, step: bool = False) -> None:
+        """Fill the observation buffers for `rows` (None = all) from the current state.
+
+        `step`: the buffers hold the previous step's observation, so the follower channel only needs
+        its old voxel cleared (instead of rewriting all W^3 bytes of every pair).
+        """
         vec = self.obs["vec"]
         n = self.num_envs
         if rows is None:
+            if step:
+                self._map_flat[self._follower_at] = 0
+            else:
+                self._map3[:, 2] = 0
             start = self._lflat - self._corner
             if self._use_bits:
                 gi_occ, gi_meas, u0 = self._window_words(self._rows, start)
@@ -716,8 +755,9 @@ class BatchedScanEnv:
                 occ, meas = self._windows(self._rows, start)
                 self._map3[:, 0] = occ.reshape(n, -1)
                 self._map3[:, 1] = meas.reshape(n, -1)
-            self._map3[:, 2] = 0
-            self._map_flat[self._follower_base + self._follower_pos[self.bearing_idx]] = 1
+            # After the windows: the last window row's 16-byte item zeroed the channel's first bytes.
+            np.add(self._follower_base, self._follower_pos[self.bearing_idx], out=self._follower_at)
+            self._map_flat[self._follower_at] = 1
             self._write_vec(vec, slice(None))
             return
         k = len(rows)
@@ -734,7 +774,9 @@ class BatchedScanEnv:
             self._map3[rows, 0] = occ.reshape(k, -1)
             self._map3[rows, 1] = meas.reshape(k, -1)
         self._map3[rows, 2] = 0
-        self._map_flat[self._follower_base[rows] + self._follower_pos[self.bearing_idx[rows]]] = 1
+        at = self._follower_base[rows] + self._follower_pos[self.bearing_idx[rows]]
+        self._follower_at[rows] = at
+        self._map_flat[at] = 1
         tmp = np.empty((k, vec.shape[1]), dtype=np.float32)
         self._write_vec(tmp, rows)
         vec[rows] = tmp
@@ -786,6 +828,28 @@ class BatchedScanEnv:
         out[:, lay["coverage"].start] = self._meas_count[rows] / self._pool_free[self.world_idx[rows]]
         if self._nb:
             out[:, lay["coarse_unmeasured"]] = self._unmeasured[rows, : self._nb] * self._block_inv_vol
+
+
+def _shifted(a: np.ndarray, off: int) -> np.ndarray:
+    """(M, P) bool `a` shifted along axis 1: out[:, q] = a[:, q + off], True where q + off is outside."""
+    p = a.shape[1]
+    out = np.ones_like(a)
+    if off >= 0:
+        out[:, : p - off] = a[:, off:]
+    else:
+        out[:, -off:] = a[:, : p + off]
+    return out
+
+
+def _row_counts(flags: np.ndarray) -> np.ndarray:
+    """(K, L) bool C-contiguous -> (K,) int64 number of True per row."""
+    dt = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}.get(flags.shape[1])
+    if dt is None:
+        return flags.sum(axis=1)
+    # Each byte of a row's word is 0 or 1; the multiply adds them all into the top byte.
+    words = flags.view(dt).reshape(-1)
+    shift = 8 * (flags.shape[1] - 1)
+    return ((words * dt(0x0101010101010101 & np.iinfo(dt).max)) >> dt(shift)).astype(np.int64)
 
 
 def _column_windows(words: np.ndarray, w: int, yp: int) -> np.ndarray:
