@@ -292,6 +292,10 @@ class BatchedScanEnv:
         self._line_valid = np.concatenate(
             [t.line_valid, np.zeros((NUM_BEARINGS, kp - k), dtype=bool)], axis=1
         )
+        # Offset in a pair's obs["map"] of each beam voxel (measured channel; the beam is in the window).
+        lo = t.line_offsets + h
+        lo = (lo[..., 0] * w + lo[..., 1]) * w + lo[..., 2] + w**3
+        self._line_obs = np.concatenate([lo, np.repeat(lo[:, -1:], kp - k, axis=1)], axis=1)
         # Whether the beam is clear depends on the world only: bit b of _beam_ok[world * P + q] is set
         # when every beam voxel from padded flat offset q at bearing b is inside the grid and free.
         occ2 = occ_pad.reshape(m, p).astype(bool)
@@ -367,6 +371,10 @@ class BatchedScanEnv:
         self._follower_base = np.arange(n, dtype=np.int64) * (c * w**3) + 2 * w**3
         # Where in obs["map"] the follower voxel of each pair was last set (step clears just that).
         self._follower_at = self._follower_base.copy()
+        # Window corner (leader's padded flat offset) each pair's obs windows were last built for.
+        self._obs_lflat = np.full((n,), -1, dtype=np.int64)
+        self._hit_obs = np.zeros((0,), dtype=np.int64)
+        self._map_base = np.arange(n, dtype=np.int64) * (c * w**3)
         if self._use_bits:
             # The window is built in chunks of pairs so that its temporaries stay in the core's cache
             # (for all 1024 pairs at once they are 6 MB, and step time grows with the traffic).
@@ -657,13 +665,17 @@ class BatchedScanEnv:
             self._bits_flat[col] |= self._bit_of_u[hit - col * self._pshape[2]]
         count = _row_counts(new)
         self._meas_count[rows] += count
+        kp = new.shape[1]
+        if rows is self._rows:
+            hit_row = fi // kp
+            if self._use_bits:  # for _write_obs(step=True): where the new voxels are in obs["map"]
+                self._hit_obs = self._line_obs[b].reshape(-1)[fi] + self._map_base[hit_row]
         if self._nb:
             nb1 = self._nb + 1
-            kp = new.shape[1]
             blk = self._block_flat[line.reshape(-1)[fi]]
             if rows is self._rows:
                 # Every pair once: subtract each new voxel from its block in place.
-                np.subtract.at(self._unmeasured.reshape(-1), (fi // kp) * nb1 + blk, 1.0)
+                np.subtract.at(self._unmeasured.reshape(-1), hit_row * nb1 + blk, 1.0)
             else:  # `rows` may repeat (place): one update per listed row, as a fancy assignment does
                 ids = (fi // kp) * nb1 + blk
                 k = len(rows)
@@ -729,8 +741,10 @@ class BatchedScanEnv:
     def _write_obs(self, rows: np.ndarray | None, *, step: bool = False) -> None:
         """Fill the observation buffers for `rows` (None = all) from the current state.
 
-        `step`: the buffers hold the previous step's observation, so the follower channel only needs
-        its old voxel cleared (instead of rewriting all W^3 bytes of every pair).
+        `step`: the buffers hold the previous step's observation and the last `_measure` was the
+        step's, so the follower channel only needs its old voxel cleared (instead of rewriting all
+        W^3 bytes of every pair), and a pair whose window did not move (orbit, blocked move) keeps its
+        windows and gets just the step's new beam voxels (world and measured bits change nowhere else).
         """
         vec = self.obs["vec"]
         n = self.num_envs
@@ -739,20 +753,15 @@ class BatchedScanEnv:
                 self._map_flat[self._follower_at] = 0
             else:
                 self._map3[:, 2] = 0
-            start = self._lflat - self._corner
             if self._use_bits:
-                gi_occ, gi_meas, u0 = self._window_words(self._rows, start)
-                c = self._win_chunk
-                for s in range(0, n, c):
-                    e = min(s + c, n)
-                    idx = self._window_index(gi_occ[s:e], gi_meas[s:e], u0[s:e], self._win_idx[: e - s])
-                    # Into a contiguous buffer (np.take writes a strided `out` through a temporary
-                    # anyway), then one strided copy in row order onto the overlapping 16-byte rows.
-                    rows16 = self._win_rows16[: e - s]
-                    np.take(self._bits_lut16, idx.reshape(e - s, -1), out=rows16, mode="clip")
-                    np.copyto(self._win_dst[s:e], rows16)
+                if step:
+                    moved = np.flatnonzero(self._lflat != self._obs_lflat)
+                    self._build_windows(None if len(moved) == n else moved)
+                    self._map_flat[self._hit_obs] = 1  # rebuilt windows have them already
+                else:
+                    self._build_windows(None)
             else:
-                occ, meas = self._windows(self._rows, start)
+                occ, meas = self._windows(self._rows, self._lflat - self._corner)
                 self._map3[:, 0] = occ.reshape(n, -1)
                 self._map3[:, 1] = meas.reshape(n, -1)
             # After the windows: the last window row's 16-byte item zeroed the channel's first bytes.
@@ -769,6 +778,7 @@ class BatchedScanEnv:
             w = self.config.window_vox
             rows16 = np.take(self._bits_lut16, idx.reshape(k, -1), mode="clip")
             self._map3[rows, :2] = rows16.view(np.uint8).reshape(k, 2, w * w, 16)[..., :w].reshape(k, 2, -1)
+            self._obs_lflat[rows] = self._lflat[rows]
         else:
             occ, meas = self._windows(rows, start)
             self._map3[rows, 0] = occ.reshape(k, -1)
@@ -780,6 +790,27 @@ class BatchedScanEnv:
         tmp = np.empty((k, vec.shape[1]), dtype=np.float32)
         self._write_vec(tmp, rows)
         vec[rows] = tmp
+
+    def _build_windows(self, rows: np.ndarray | None) -> None:
+        """Write the obstacle and measured channels of `rows` (None = all pairs) into obs["map"]."""
+        full = rows is None
+        if full:
+            rows = self._rows
+        k = len(rows)
+        gi_occ, gi_meas, u0 = self._window_words(rows, self._lflat[rows] - self._corner)
+        c = self._win_chunk
+        for s in range(0, k, c):
+            e = min(s + c, k)
+            idx = self._window_index(gi_occ[s:e], gi_meas[s:e], u0[s:e], self._win_idx[: e - s])
+            # Into a contiguous buffer (np.take writes a strided `out` through a temporary anyway),
+            # then one strided copy in row order onto the overlapping 16-byte rows of each pair.
+            rows16 = self._win_rows16[: e - s]
+            np.take(self._bits_lut16, idx.reshape(e - s, -1), out=rows16, mode="clip")
+            if full:
+                np.copyto(self._win_dst[s:e], rows16)
+            else:
+                self._win_dst[rows[s:e]] = rows16
+        self._obs_lflat[rows] = self._lflat[rows]
 
     def _windows(self, rows: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Obstacle and measured windows (len(rows), W, W, W) uint8 by byte gather (no bit words).

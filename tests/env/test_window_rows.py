@@ -107,3 +107,22 @@ def test_follower_channel_has_one_voxel_even_where_the_spill_lands() -> None:
         assert (f.sum(axis=1) == 1).all()
         seen.update(np.flatnonzero(f.reshape(-1)) % 27)
     assert min(seen) < 13
+
+
+def test_a_pair_that_does_not_move_keeps_its_window_and_gains_the_new_beam_voxels() -> None:
+    # Orbits and blocked moves leave the leader (so the window) in place: the fast path then only adds
+    # the step's new beam voxels to the measured channel. A full circle of orbits measures all around.
+    from tests.env.conftest import flat_world
+
+    env = BatchedScanEnv(small_config(max_steps=50), num_envs=3, seed=0, world=flat_world())
+    env.reset()
+    env.place([0, 1, 2], [[5, 5, 2], [6, 6, 3], [4, 7, 2]], [0, 3, 6])
+    _check(env)
+    before = env.obs["map"][:, 1].sum(axis=(1, 2, 3))
+    for t in range(8):
+        a = np.array([6, 7, 4 if t % 2 == 0 else 5])  # cw, ccw, up/down (the third pair moves)
+        env.step(a)
+        assert not env.final_mask.any()
+        _check(env)
+    after = env.obs["map"][:, 1].sum(axis=(1, 2, 3))
+    assert (after[:2] > before[:2] + 8).all()
