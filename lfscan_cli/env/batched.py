@@ -72,6 +72,7 @@ _G = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _J = np.uint64(0xD1B54A32D192ED03)
+_DRAWS = np.array([0, 1], dtype=np.uint64)  # reset draws: world, spawn
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -82,9 +83,16 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
     return z ^ (z >> np.uint64(31))
 
 
-def _uniform(keys: np.ndarray, episodes: np.ndarray, draw: int) -> np.ndarray:
-    """Counter-based uniform [0, 1) per (env key, episode, draw index)."""
-    z = _splitmix64(keys ^ _splitmix64(episodes * _J + np.uint64(draw)))
+def _uniform(keys: np.ndarray, episodes: np.ndarray, draw) -> np.ndarray:
+    """Counter-based uniform [0, 1) per (env key, episode, draw index).
+
+    `draw` an int, or an array of draw indices: then (len(keys), len(draw)), all in one pass.
+    """
+    if not np.isscalar(draw):
+        keys, episodes, draw = keys[:, None], episodes[:, None], np.asarray(draw, dtype=np.uint64)
+    else:
+        draw = np.uint64(draw)
+    z = _splitmix64(keys ^ _splitmix64(episodes * _J + draw))
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
@@ -282,7 +290,12 @@ class BatchedScanEnv:
         st = self._strides
         self._delta_flat = ACTION_DELTA_VOX @ st
         self._form_flat = t.formation @ st
-        self._arc_flat = t.arc_offsets @ st
+        arc = t.arc_offsets @ st
+        ka = arc.shape[2]
+        # Padded (repeats of the end voxel) to 1, 2, 4 or 8 voxels: "any voxel blocked" is then one
+        # word compare per pair instead of a reduction.
+        kap = next(q for q in (1, 2, 4, 8, ka) if q >= ka)
+        self._arc_flat = np.concatenate([arc, np.repeat(arc[:, :, -1:], kap - ka, axis=2)], axis=2)
         # Beam lines padded to 1, 2, 4 or 8 entries (repeats of the end point, marked invalid), so that
         # a pair's row of beam flags is one word: counting them is then a multiply, not a reduction.
         line = t.line_offsets @ st
@@ -309,7 +322,7 @@ class BatchedScanEnv:
         f = t.formation + h
         # Flat offset of the follower's voxel within the follower channel, per bearing.
         self._follower_pos = ((f[:, 0] * w + f[:, 1]) * w + f[:, 2]).astype(np.int64)
-        self._eye8 = np.eye(NUM_BEARINGS, dtype=np.float32)
+        self._bearings = np.arange(NUM_BEARINGS, dtype=np.int64)
         shp = np.asarray(self._shape, dtype=np.float64)
         self._inv_shape = 1.0 / shp
         self._inv_shape_m1 = 1.0 / np.maximum(shp - 1.0, 1.0)
@@ -498,8 +511,8 @@ class BatchedScanEnv:
         is_orbit = (a == 6) | (a == 7)
         dirj = (a == 7).astype(np.int64)
         arc = self._arc_flat[bearing, dirj] + lflat[:, None]
-        arc_out = outside[arc].any(axis=1)
-        arc_occ = occ[wbase[:, None] + arc].any(axis=1)
+        arc_out = _row_any(outside[arc])
+        arc_occ = _row_any(occ[wbase[:, None] + arc])
         orbit_ok = is_orbit & ~arc_occ
         boundary += is_orbit & arc_out
         collision += is_orbit & ~arc_out & arc_occ
@@ -530,8 +543,7 @@ class BatchedScanEnv:
         self._rtl[:] = _rtl_cost(self.leader_vox, self.home_vox, t.rates)
         need = self._rtl + cfg.battery_reserve_frac
         need[is_ret] = 0.0
-        depleted_uav = self.battery_frac < need
-        n_depleted = depleted_uav.sum(axis=1)
+        n_depleted = _row_counts(self.battery_frac < need)
         np.maximum(self.battery_frac, 0.0, out=self.battery_frac)
         depleted = n_depleted > 0
 
@@ -540,7 +552,7 @@ class BatchedScanEnv:
             - cfg.r_collision * collision
             - cfg.r_boundary * boundary
             - cfg.r_battery * n_depleted
-            - cfg.r_energy * drain.sum(axis=1)
+            - cfg.r_energy * (drain[:, 0] + drain[:, 1])  # = drain.sum(axis=1), two terms
             + cfg.r_return * (is_ret & ~depleted)
         )
         self.reward[:] = rew
@@ -687,13 +699,14 @@ class BatchedScanEnv:
         keys = self._keys[rows]
         ep = self._episode[rows]
         if self._procedural:
-            widx = np.minimum(
-                (_uniform(keys, ep, 0) * len(self.worlds)).astype(np.int64), len(self.worlds) - 1
-            )
+            u = _uniform(keys, ep, _DRAWS)
+            widx = np.minimum((u[:, 0] * len(self.worlds)).astype(np.int64), len(self.worlds) - 1)
+            u_spawn = u[:, 1]
         else:
             widx = np.zeros(len(rows), dtype=np.int64)
+            u_spawn = _uniform(keys, ep, 1)
         cnt = self._cand_count[widx]
-        pick = self._cand_start[widx] + np.minimum((_uniform(keys, ep, 1) * cnt).astype(np.int64), cnt - 1)
+        pick = self._cand_start[widx] + np.minimum((u_spawn * cnt).astype(np.int64), cnt - 1)
         self._episode[rows] += np.uint64(1)
         c = self._cand[pick]
         self.world_idx[rows] = widx
@@ -846,19 +859,26 @@ class BatchedScanEnv:
         return out
 
     def _write_vec(self, out: np.ndarray, rows) -> None:
+        # Each feature straight into its float32 columns (the ufuncs compute in float64 and round
+        # once on output, as assigning the float64 result would).
         lay = self._lay
         leader = self.leader_vox[rows]
-        d = (self.home_vox[rows] - leader).astype(np.float64)
+        d = self.home_vox[rows] - leader
         out[:, lay["battery"]] = self.battery_frac[rows]
-        out[:, lay["bearing_onehot"]] = self._eye8[self.bearing_idx[rows]]
-        out[:, lay["home_offset"]] = d * self._inv_shape
-        out[:, lay["home_dist"].start] = np.sqrt((d * d).sum(axis=1)) * self._inv_diag
-        out[:, lay["position"]] = leader * self._inv_shape_m1
+        np.equal(self.bearing_idx[rows][:, None], self._bearings, out=out[:, lay["bearing_onehot"]])
+        np.multiply(d, self._inv_shape, out=out[:, lay["home_offset"]])
+        # Integer squared distance: exact, so the same as summing the float squares.
+        np.multiply(np.sqrt(np.einsum("ij,ij->i", d, d)), self._inv_diag, out=out[:, lay["home_dist"].start])
+        np.multiply(leader, self._inv_shape_m1, out=out[:, lay["position"]])
         out[:, lay["step_frac"].start] = np.minimum(self.step_idx[rows] * (1.0 / self.config.max_steps), 1.0)
-        out[:, lay["battery_margin"]] = np.clip(self.battery_frac[rows] - self._rtl[rows], -1.0, 1.0)
-        out[:, lay["coverage"].start] = self._meas_count[rows] / self._pool_free[self.world_idx[rows]]
+        np.clip(self.battery_frac[rows] - self._rtl[rows], -1.0, 1.0, out=out[:, lay["battery_margin"]])
+        np.divide(
+            self._meas_count[rows], self._pool_free[self.world_idx[rows]], out=out[:, lay["coverage"].start]
+        )
         if self._nb:
-            out[:, lay["coarse_unmeasured"]] = self._unmeasured[rows, : self._nb] * self._block_inv_vol
+            np.multiply(
+                self._unmeasured[rows, : self._nb], self._block_inv_vol, out=out[:, lay["coarse_unmeasured"]]
+            )
 
 
 def _shifted(a: np.ndarray, off: int) -> np.ndarray:
@@ -870,6 +890,14 @@ def _shifted(a: np.ndarray, off: int) -> np.ndarray:
     else:
         out[:, -off:] = a[:, : p + off]
     return out
+
+
+def _row_any(flags: np.ndarray) -> np.ndarray:
+    """(K, L) bool (or 0/1 uint8) C-contiguous -> (K,) bool: any True per row."""
+    dt = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}.get(flags.shape[1])
+    if dt is None:
+        return flags.any(axis=1)
+    return flags.view(dt).reshape(-1) != 0
 
 
 def _row_counts(flags: np.ndarray) -> np.ndarray:
