@@ -249,7 +249,8 @@ class BatchedScanEnv:
             weights = np.ones(1, dtype=bd) << np.arange(zp, dtype=bd)
             self._bit_of_u = weights
             self._pool_bits = (occ_pad.astype(bd) * weights).sum(axis=3, dtype=bd).reshape(-1)
-            self._win_pool_bits = _column_windows(self._pool_bits, w, yp)
+            self._win_pool_bits = _row_words(self._pool_bits, w)
+            self._row_step = np.arange(w, dtype=np.int64) * yp  # column step from one window row to the next
             pat = np.arange(1 << w, dtype=np.int64)
             # Row of the table = the W bytes of a W-bit pattern plus zero padding to 16 bytes: np.take
             # copies 16-byte items with a fixed-size copy, W-byte items with a memmove each (2-3x slower).
@@ -353,7 +354,7 @@ class BatchedScanEnv:
             xp, yp = self._pshape[0], self._pshape[1]
             self._meas_bits: np.ndarray | None = np.zeros((n, xp, yp), dtype=self._bits_dtype)
             self._bits_flat = self._meas_bits.reshape(-1)
-            self._win_bits = _column_windows(self._bits_flat, w, yp)
+            self._win_bits = _row_words(self._bits_flat, w)
             self._bits_env_base = np.arange(n, dtype=np.int64) * (xp * yp)
         else:
             self._meas_bits = None
@@ -851,8 +852,9 @@ class BatchedScanEnv:
         int64, so np.take uses the patterns as they are instead of converting them first.
         """
         k = len(gi_occ)
-        occ_w = self._win_pool_bits[gi_occ].reshape(k, -1)
-        meas_w = self._win_bits[gi_meas].reshape(k, -1)
+        bd = self._bits_dtype
+        occ_w = self._win_pool_bits[gi_occ[:, None] + self._row_step].view(bd).reshape(k, -1)
+        meas_w = self._win_bits[gi_meas[:, None] + self._row_step].view(bd).reshape(k, -1)
         for c, words in enumerate((occ_w, meas_w)):  # in place: these are fresh gathers
             np.right_shift(words, u0, out=words)
             np.bitwise_and(words, self._bits_mask, out=out[:, c])
@@ -911,11 +913,15 @@ def _row_counts(flags: np.ndarray) -> np.ndarray:
     return ((words * dt(0x0101010101010101 & np.iinfo(dt).max)) >> dt(shift)).astype(np.int64)
 
 
-def _column_windows(words: np.ndarray, w: int, yp: int) -> np.ndarray:
-    """View of flat column words: element q is the (W, W) block of columns whose corner is column q."""
+def _row_words(words: np.ndarray, w: int) -> np.ndarray:
+    """View of flat column words: item q is the W words q..q+W-1 (one window row) as one void item.
+
+    Gathering whole rows as items copies each with one fixed-size copy, about twice as fast as
+    fancy indexing a (W, W) block view (which loops over the block's rows per pair).
+    """
     isz = words.itemsize
-    return np.lib.stride_tricks.as_strided(
-        words, shape=(words.size - (w - 1) * (yp + 1), w, w), strides=(isz, yp * isz, isz), writeable=False
+    return np.ndarray(
+        shape=(words.size - w + 1,), dtype=np.dtype((np.void, w * isz)), buffer=words, strides=(isz,)
     )
 
 
