@@ -285,6 +285,16 @@ class BatchedScanEnv:
             counts.append(len(c))
             total += len(c)
         self._cand = np.concatenate(cands)
+        # Per candidate what a reset sets: leader (n, e, u), bearing, follower (n, e, u), leader flat.
+        cl = self._cand[:, :3]
+        self._cand_spawn = np.concatenate(
+            [
+                self._cand,
+                cl + t.formation[self._cand[:, 3]],
+                ((cl + h) @ self._strides)[:, None],
+            ],
+            axis=1,
+        )
         self._cand_start = np.array(starts, dtype=np.int64)
         self._cand_count = np.array(counts, dtype=np.int64)
         # Flat offset tables.
@@ -341,6 +351,7 @@ class BatchedScanEnv:
         self._meas_pad = np.zeros((n, *self._pshape), dtype=bool)
         self._meas = self._meas_pad[:, h : h + x, h : h + y, h : h + z]
         self._meas_flat = self._meas_pad.reshape(-1)
+        self._battery_start = np.asarray(cfg.battery_start_frac, dtype=np.float32)
         s0, s1 = int(self._strides[0]), int(self._strides[1])
         span = (w - 1) * (s0 + s1 + 1) + 1
         self._win_meas = np.lib.stride_tricks.as_strided(
@@ -696,7 +707,6 @@ class BatchedScanEnv:
         return count
 
     def _reset_rows(self, rows: np.ndarray) -> None:
-        cfg = self.config
         keys = self._keys[rows]
         ep = self._episode[rows]
         if self._procedural:
@@ -709,14 +719,14 @@ class BatchedScanEnv:
         cnt = self._cand_count[widx]
         pick = self._cand_start[widx] + np.minimum((u_spawn * cnt).astype(np.int64), cnt - 1)
         self._episode[rows] += np.uint64(1)
-        c = self._cand[pick]
+        c = self._cand_spawn[pick]
         self.world_idx[rows] = widx
-        self.leader_vox[rows] = c[:, :3]
-        self.home_vox[rows] = c[:, :3]
+        self.leader_vox[rows] = c[:, 0:3]
+        self.home_vox[rows] = c[:, 0:3]
         self.bearing_idx[rows] = c[:, 3]
-        self.follower_vox[rows] = c[:, :3] + self._tables.formation[c[:, 3]]
-        self._lflat[rows] = (c[:, :3] + self._h) @ self._strides
-        self.battery_frac[rows] = np.asarray(cfg.battery_start_frac, dtype=np.float32)
+        self.follower_vox[rows] = c[:, 4:7]
+        self._lflat[rows] = c[:, 7]
+        self.battery_frac[rows] = self._battery_start
         self.step_idx[rows] = 0
         self._rtl[rows] = 0.0
         self._occ[rows] = self._pool_occ[widx]
