@@ -72,6 +72,7 @@ _G = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _J = np.uint64(0xD1B54A32D192ED03)
+_OCCUPIED, _OUTSIDE = 1, 2  # voxel codes of _pool_code (0 = free)
 _DRAWS = np.array([0, 1], dtype=np.uint64)  # reset draws: world, spawn
 
 
@@ -225,7 +226,8 @@ class BatchedScanEnv:
         self._pool_occ_flat = occ_pad.reshape(-1)
         outside = np.ones((xp, yp, zp), dtype=bool)
         outside[h : h + x, h : h + y, h : h + z] = False
-        self._outside_flat = outside.reshape(-1)
+        # Per padded voxel of each world: 0 free, _OCCUPIED (inside the grid), _OUTSIDE.
+        self._pool_code = np.where(outside, np.uint8(_OUTSIDE), occ_pad.astype(np.uint8)).reshape(-1)
         self._pool_free = np.array([wd.free_count for wd in pool], dtype=np.int64)
         if np.any(self._pool_free == 0):
             raise EnvError("a world has no free voxel")
@@ -300,6 +302,15 @@ class BatchedScanEnv:
         # Flat offset tables.
         st = self._strides
         self._delta_flat = ACTION_DELTA_VOX @ st
+        # Outcome of a move by the pair's two voxel codes (leader << 2 | follower).
+        lc, fc = np.arange(16) >> 2, np.arange(16) & 3
+        self._move_boundary = ((lc == _OUTSIDE).astype(np.int64) + (fc == _OUTSIDE)).astype(np.int64)
+        self._move_collision = ((lc == _OCCUPIED).astype(np.int64) + (fc == _OCCUPIED)).astype(np.int64)
+        self._move_free = (lc == 0) & (fc == 0)
+        acts = np.arange(NUM_ACTIONS)
+        self._act_move = acts < 6
+        self._act_orbit = (acts == 6) | (acts == 7)
+        self._act_dir = (acts == 7).astype(np.int64)  # orbit direction index (cw 0, ccw 1)
         self._form_flat = t.formation @ st
         arc = t.arc_offsets @ st
         ka = arc.shape[2]
@@ -501,30 +512,27 @@ class BatchedScanEnv:
         a = self._check_actions(actions)
         cfg = self.config
         t = self._tables
-        occ = self._pool_occ_flat
-        outside = self._outside_flat
+        code = self._pool_code
         wbase = self.world_idx * self._psize
         lflat = self._lflat
         bearing = self.bearing_idx
 
         # Moves: both UAVs translate; blocked if either would leave the grid or hit an obstacle.
-        dflat = self._delta_flat[a]
-        l_new = lflat + dflat
-        f_new = l_new + self._form_flat[bearing]
-        l_out = outside[l_new]
-        f_out = outside[f_new]
-        l_occ = occ[wbase + l_new].view(bool)  # outside counts as occupied in the padded world
-        f_occ = occ[wbase + f_new].view(bool)
-        boundary = l_out.astype(np.int64) + f_out
-        collision = (l_occ & ~l_out).astype(np.int64) + (f_occ & ~f_out)
-        move_ok = ~(l_occ | f_occ) & (a < 6)
+        # (Not a move: zero displacement onto the pair's own free voxels, so nothing counts.)
+        l_new = lflat + self._delta_flat[a]
+        wl = wbase + l_new
+        pair_code = code[wl] << np.uint8(2)
+        pair_code |= code[wl + self._form_flat[bearing]]
+        boundary = self._move_boundary[pair_code]
+        collision = self._move_collision[pair_code]
+        move_ok = self._move_free[pair_code] & self._act_move[a]
 
         # Orbit: the follower's whole arc must be inside and free.
-        is_orbit = (a == 6) | (a == 7)
-        dirj = (a == 7).astype(np.int64)
-        arc = self._arc_flat[bearing, dirj] + lflat[:, None]
-        arc_out = _row_any(outside[arc])
-        arc_occ = _row_any(occ[wbase[:, None] + arc])
+        is_orbit = self._act_orbit[a]
+        dirj = self._act_dir[a]
+        arc_code = code[(wbase + lflat)[:, None] + self._arc_flat[bearing, dirj]]
+        arc_occ = _row_any(arc_code)  # outside or occupied
+        arc_out = _row_any(arc_code & np.uint8(_OUTSIDE))
         orbit_ok = is_orbit & ~arc_occ
         boundary += is_orbit & arc_out
         collision += is_orbit & ~arc_out & arc_occ
