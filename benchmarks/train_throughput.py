@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import statistics
 import time
 
 import torch
@@ -141,8 +142,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=65536, help="env steps per trainer")
     ap.add_argument("--num-envs", type=int, default=32)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3, help="alternating runs of each trainer (medians)")
     ap.add_argument("--no-lookahead", action="store_true", help="lfscan without its lookahead features")
-    ap.add_argument("--encoder", choices=("conv3d", "flat"), default="conv3d", help="map encoder of both")
+    ap.add_argument(
+        "--encoder",
+        choices=("conv3d", "flat", "pool"),
+        default=NetworkConfig().encoder,
+        help="map encoder of both (default: lfscan's default, the shipped policy's)",
+    )
     ap.add_argument("--hidden", type=int, default=128, help="hidden width of both")
     ap.add_argument("--time-to-lawnmower", action="store_true")
     ap.add_argument("--config", default="policies/default/train.toml")
@@ -163,11 +170,34 @@ def main() -> None:
     print(
         f"{args.steps} env steps, {args.num_envs} envs, {args.threads} torch thread(s), network {cfg.network}"
     )
-    lf_wall, lf_cpu = bench_lfscan(cfg)
-    print(f"lfscan train      : {lf_wall:8.0f} steps/s wall  {lf_cpu:8.0f} steps/s CPU")
-    sb_wall, sb_cpu = bench_sb3(sb3_cfg)
-    print(f"SB3 PPO (Dummy)   : {sb_wall:8.0f} steps/s wall  {sb_cpu:8.0f} steps/s CPU")
-    print(f"ratio lfscan/SB3  : {lf_wall / sb_wall:8.2f} x wall      {lf_cpu / sb_cpu:8.2f} x CPU")
+    print(f"load average before: {_load()}")
+    rows = []
+    for r in range(args.repeats):  # alternating, so both see the same machine load
+        lf_wall, lf_cpu = bench_lfscan(cfg)
+        sb_wall, sb_cpu = bench_sb3(sb3_cfg)
+        rows.append((lf_wall, lf_cpu, sb_wall, sb_cpu))
+        print(
+            f"run {r + 1}: lfscan {lf_wall:6.0f} steps/s wall {lf_cpu:6.0f} CPU | "
+            f"SB3 {sb_wall:6.0f} wall {sb_cpu:6.0f} CPU | ratio {lf_wall / sb_wall:4.2f}x wall "
+            f"{lf_cpu / sb_cpu:4.2f}x CPU",
+            flush=True,
+        )
+    med = [statistics.median(col) for col in zip(*rows, strict=True)]
+    ratio_wall = statistics.median(r[0] / r[2] for r in rows)
+    ratio_cpu = statistics.median(r[1] / r[3] for r in rows)
+    print(f"median of {len(rows)} runs:")
+    print(f"lfscan train      : {med[0]:8.0f} steps/s wall  {med[1]:8.0f} steps/s CPU")
+    print(f"SB3 PPO (Dummy)   : {med[2]:8.0f} steps/s wall  {med[3]:8.0f} steps/s CPU")
+    print(f"ratio lfscan/SB3  : {ratio_wall:8.2f} x wall      {ratio_cpu:8.2f} x CPU")
+    print(f"load average after: {_load()}")
+
+
+def _load() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "n/a"
 
 
 if __name__ == "__main__":

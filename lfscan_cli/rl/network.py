@@ -38,6 +38,9 @@ class NetworkConfig:
     """Map encoder: two 3D convolutions, the flattened window straight into the MLP, or the window
     average-pooled (3 x 3 x 3 blocks, stride 2: the fraction of each block that is obstacle /
     measured / follower) into the MLP."""
+    center_vox: int = 0
+    """`pool` encoder only: edge of the cube around the leader also given at full resolution (odd,
+    0 = none), so the nearest obstacles and measured voxels are seen exactly."""
     conv_channels: tuple[int, int] = (8, 16)
     """Output channels of the two 3D convolutions."""
     lookahead: bool = True
@@ -53,12 +56,35 @@ class NetworkConfig:
             raise ValueError("network depth must be >= 1")
         if self.hidden < 1:
             raise ValueError("network hidden width must be >= 1")
+        if self.center_vox < 0 or (self.center_vox and self.center_vox % 2 == 0):
+            raise ValueError("network center_vox must be 0 or a positive odd number")
 
 
 POOL_KERNEL_VOX = 3
 """Edge of the blocks the `pool` encoder averages (voxels)."""
 POOL_STRIDE_VOX = 2
 """Step between those blocks (voxels): an 11^3 window becomes 5^3 overlapping blocks."""
+
+
+def _block_mean(x: torch.Tensor) -> torch.Tensor:
+    """Mean of each POOL_KERNEL_VOX^3 block at stride POOL_STRIDE_VOX over the last three axes.
+
+    The same numbers as `avg_pool3d` (integer block sums, then one division), as separable sums of
+    strided slices: on a batch of 32 windows this is a few times faster than avg_pool3d.
+    """
+    k, s = POOL_KERNEL_VOX, POOL_STRIDE_VOX
+    acc = x if x.dtype.is_floating_point else x.to(torch.int32 if k**3 > 255 else torch.uint8)
+    for dim in (2, 3, 4):
+        n = (acc.shape[dim] - k) // s + 1
+        total = acc.narrow(dim, 0, (n - 1) * s + 1)[_strided(dim, s)]
+        for o in range(1, k):
+            total = total + acc.narrow(dim, o, (n - 1) * s + 1)[_strided(dim, s)]
+        acc = total
+    return acc.float() / float(k**3)
+
+
+def _strided(dim: int, step: int) -> tuple[slice, ...]:
+    return (slice(None),) * dim + (slice(None, None, step),)
 
 
 def _layer_init(layer: nn.Module, std: float = float(np.sqrt(2)), bias: float = 0.0) -> nn.Module:
@@ -90,7 +116,11 @@ class ActorCritic(nn.Module):
             with torch.no_grad():
                 enc_dim = int(self.encoder(torch.zeros((1, *self.map_shape))).shape[1])
         elif config.encoder == "pool":
-            self.encoder = nn.Flatten()
+            if config.center_vox > min(self.map_shape[1:]):
+                raise ValueError(
+                    f"network center_vox {config.center_vox} exceeds the window {self.map_shape[1]}"
+                )
+            self.encoder = nn.Identity()
             enc_dim = int(np.prod(self.encode_input(torch.zeros((1, *self.map_shape))).shape[1:]))
         else:
             self.encoder = nn.Flatten()
@@ -107,11 +137,16 @@ class ActorCritic(nn.Module):
     def encode_input(self, map_obs: torch.Tensor) -> torch.Tensor:
         """The weight-free part of the encoder: `map` (B, C, W, W, W) any dtype -> float32 input of the
         learned layers. PPO computes it once per sample in the rollout, not once per update epoch."""
-        x = map_obs.float()
-        if self.config.encoder == "pool":
-            with torch.no_grad():
-                x = nn.functional.avg_pool3d(x, kernel_size=POOL_KERNEL_VOX, stride=POOL_STRIDE_VOX)
-        return x
+        if self.config.encoder != "pool":
+            return map_obs.float()
+        with torch.no_grad():
+            pooled = _block_mean(map_obs).flatten(1)
+            k = self.config.center_vox
+            if not k:
+                return pooled
+            lo = (self.map_shape[1] - k) // 2
+            centre = map_obs[:, :, lo : lo + k, lo : lo + k, lo : lo + k].float()
+            return torch.cat([pooled, centre.flatten(1)], dim=1)
 
     def features_encoded(self, enc_in: torch.Tensor, vec_obs: torch.Tensor) -> torch.Tensor:
         """Last hidden layer (B, hidden) from `encode_input(map)` and `vec`."""
