@@ -409,7 +409,8 @@ class BatchedScanEnv:
         self._follower_at = self._follower_base.copy()
         # Window corner (leader's padded flat offset) each pair's obs windows were last built for.
         self._obs_lflat = np.full((n,), -1, dtype=np.int64)
-        self._hit_obs = np.zeros((0,), dtype=np.int64)
+        self._hit_obs = self._hit_row = self._hit_blk = np.zeros((0,), dtype=np.int64)
+        self._vec_row_base = np.arange(n, dtype=np.int64) * f
         self._map_base = np.arange(n, dtype=np.int64) * (c * w**3)
         if self._use_bits:
             # The window is built in chunks of pairs so that its temporaries stay in the core's cache
@@ -699,12 +700,15 @@ class BatchedScanEnv:
         self._meas_count[rows] += count
         kp = new.shape[1]
         if rows is self._rows:
-            hit_row = fi // kp
-            if self._use_bits:  # for _write_obs(step=True): where the new voxels are in obs["map"]
+            # For _write_obs(step=True): the pair of each new voxel and where it is in obs["map"].
+            self._hit_row = hit_row = fi // kp
+            if self._use_bits:
                 self._hit_obs = self._line_obs[b].reshape(-1)[fi] + self._map_base[hit_row]
         if self._nb:
             nb1 = self._nb + 1
             blk = self._block_flat[line.reshape(-1)[fi]]
+            if rows is self._rows:
+                self._hit_blk = blk
             if rows is self._rows:
                 # Every pair once: subtract each new voxel from its block in place.
                 np.subtract.at(self._unmeasured.reshape(-1), hit_row * nb1 + blk, 1.0)
@@ -799,7 +803,7 @@ class BatchedScanEnv:
             # After the windows: the last window row's 16-byte item zeroed the channel's first bytes.
             np.add(self._follower_base, self._follower_pos[self.bearing_idx], out=self._follower_at)
             self._map_flat[self._follower_at] = 1
-            self._write_vec(vec, slice(None))
+            self._write_vec(vec, slice(None), step=step)
             return
         k = len(rows)
         start = self._lflat[rows] - self._corner
@@ -878,14 +882,21 @@ class BatchedScanEnv:
             np.bitwise_and(words, self._bits_mask, out=out[:, c])
         return out
 
-    def _write_vec(self, out: np.ndarray, rows) -> None:
+    def _write_vec(self, out: np.ndarray, rows, *, step: bool = False) -> None:
+        """The vec features of `rows` into `out` (len(rows), F).
+
+        `step` (all rows, `out` the obs buffer holding the previous step's): the coarse map changed
+        only in the blocks of the step's new beam voxels, so only those entries are recomputed.
+        """
         # Each feature straight into its float32 columns (the ufuncs compute in float64 and round
         # once on output, as assigning the float64 result would).
         lay = self._lay
         leader = self.leader_vox[rows]
         d = self.home_vox[rows] - leader
         out[:, lay["battery"]] = self.battery_frac[rows]
-        np.equal(self.bearing_idx[rows][:, None], self._bearings, out=out[:, lay["bearing_onehot"]])
+        onehot = lay["bearing_onehot"]
+        out[:, onehot] = 0.0
+        out.reshape(-1)[self._vec_row_base[: len(out)] + onehot.start + self.bearing_idx[rows]] = 1.0
         np.multiply(d, self._inv_shape, out=out[:, lay["home_offset"]])
         # Integer squared distance: exact, so the same as summing the float squares.
         np.multiply(np.sqrt(np.einsum("ij,ij->i", d, d)), self._inv_diag, out=out[:, lay["home_dist"].start])
@@ -895,7 +906,15 @@ class BatchedScanEnv:
         np.divide(
             self._meas_count[rows], self._pool_free[self.world_idx[rows]], out=out[:, lay["coverage"].start]
         )
-        if self._nb:
+        if not self._nb:
+            return
+        if step:
+            blk = self._hit_blk
+            unm = self._unmeasured.reshape(-1)[self._hit_row * (self._nb + 1) + blk]
+            out.reshape(-1)[self._vec_row_base[self._hit_row] + lay["coarse_unmeasured"].start + blk] = (
+                unm * self._block_inv_vol[blk]
+            )
+        else:
             np.multiply(
                 self._unmeasured[rows, : self._nb], self._block_inv_vol, out=out[:, lay["coarse_unmeasured"]]
             )
