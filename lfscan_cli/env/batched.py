@@ -308,6 +308,11 @@ class BatchedScanEnv:
         self._move_collision = ((lc == _OCCUPIED).astype(np.int64) + (fc == _OCCUPIED)).astype(np.int64)
         self._move_free = (lc == 0) & (fc == 0)
         acts = np.arange(NUM_ACTIONS)
+        # Per (action, whether the move happens): battery drained (hover + the move, as the float
+        # sum it is) and the pair's displacement.
+        ok = np.array([0.0, 1.0])
+        self._move_drain = (t.hover_frac + t.move_cost_frac.T[:, None, :] * ok[None, :, None]).reshape(-1, 2)
+        self._move_delta = (ACTION_DELTA_VOX[:, None, :] * np.array([0, 1])[None, :, None]).reshape(-1, 3)
         self._act_move = acts < 6
         self._act_orbit = (acts == 6) | (acts == 7)
         self._act_dir = (acts == 7).astype(np.int64)  # orbit direction index (cw 0, ccw 1)
@@ -540,20 +545,19 @@ class BatchedScanEnv:
 
         is_ret = a == RETURN
         # Energy: hover every step (not on return), moves and orbits that happen, the trip home on return.
-        drain = np.empty((self.num_envs, 2), dtype=np.float64)
-        drain[:] = t.hover_frac
-        drain += t.move_cost_frac[:, a].T * move_ok[:, None]
+        a_ok = a * 2 + move_ok  # row of the per-(action, move happens) tables
+        drain = self._move_drain[a_ok]
         drain[:, 1] += t.arc_cost_frac[bearing, dirj] * orbit_ok
-        drain[is_ret] = self._rtl[is_ret]
+        np.copyto(drain, self._rtl, where=is_ret[:, None])
 
         # Apply the motion.
-        self.leader_vox += ACTION_DELTA_VOX[a] * move_ok[:, None]
+        self.leader_vox += self._move_delta[a_ok]
         np.copyto(self.leader_vox, self.home_vox, where=is_ret[:, None])
-        lflat[:] = np.where(move_ok, l_new, lflat)
+        np.copyto(lflat, l_new, where=move_ok)
         if is_ret.any():
             lflat[is_ret] = (self.home_vox[is_ret] + self._h) @ self._strides
-        new_bearing = (bearing + ACTION_BEARING_STEP[a] * orbit_ok) % NUM_BEARINGS
-        bearing[:] = new_bearing
+        bearing += ACTION_BEARING_STEP[a] * orbit_ok
+        bearing %= NUM_BEARINGS
         np.add(self.leader_vox, t.formation[bearing], out=self.follower_vox)
         self.battery_frac -= drain.astype(np.float32)
 
