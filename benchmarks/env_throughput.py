@@ -5,7 +5,12 @@ so episodes end and auto-reset at a realistic rate). Each figure is the median o
 Besides wall-clock steps/s it prints CPU-time steps/s (process time), which is what a core of its
 own would give when other jobs share the machine.
 
+`--mix moves` samples only the six translations (and RETURN): nearly every pair's window moves every
+step, so the env's shortcut for pairs that stay in place (orbits, blocked moves) does not help; it is
+the slower case, closer to a policy that mostly flies.
+
     .venv/bin/python benchmarks/env_throughput.py [--sizes 1,64,256,1024] [--steps 200] [--repeats 5]
+        [--mix uniform|moves]
 """
 
 from __future__ import annotations
@@ -20,17 +25,19 @@ import numpy as np
 from lfscan_cli.env import BatchedScanEnv, EnvConfig, LeaderFollowerScanEnv
 
 
-def sample_actions(n: int, steps: int, seed: int) -> np.ndarray:
+def sample_actions(n: int, steps: int, seed: int, mix: str = "uniform") -> np.ndarray:
     rng = np.random.default_rng(seed)
-    a = rng.integers(0, 8, size=(steps, n))
+    a = rng.integers(0, 8 if mix == "uniform" else 6, size=(steps, n))
     a[rng.random((steps, n)) < 0.005] = 8
     return a
 
 
-def bench_batched(cfg: EnvConfig, n: int, steps: int, repeats: int) -> tuple[float, float]:
+def bench_batched(
+    cfg: EnvConfig, n: int, steps: int, repeats: int, mix: str = "uniform"
+) -> tuple[float, float]:
     env = BatchedScanEnv(cfg, num_envs=n, seed=0)
     env.reset()
-    acts = sample_actions(n, steps, 1)
+    acts = sample_actions(n, steps, 1, mix)
     for a in acts[: min(20, steps)]:  # warm-up
         env.step(a)
     rates, cpu_rates = [], []
@@ -44,14 +51,14 @@ def bench_batched(cfg: EnvConfig, n: int, steps: int, repeats: int) -> tuple[flo
     return statistics.median(rates), statistics.median(cpu_rates)
 
 
-def bench_sync(cfg: EnvConfig, n: int, steps: int, repeats: int) -> tuple[float, float]:
+def bench_sync(cfg: EnvConfig, n: int, steps: int, repeats: int, mix: str = "uniform") -> tuple[float, float]:
     venv = gym.vector.SyncVectorEnv(
         [lambda: LeaderFollowerScanEnv(cfg) for _ in range(n)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
         copy=False,
     )
     venv.reset(seed=0)
-    acts = sample_actions(n, steps, 1)
+    acts = sample_actions(n, steps, 1, mix)
     for a in acts[: min(5, steps)]:
         venv.step(a)
     rates, cpu_rates = [], []
@@ -71,16 +78,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200, help="steps per repeat (batched)")
     ap.add_argument("--sync-steps", type=int, default=20, help="steps per repeat (SyncVectorEnv)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--mix", choices=("uniform", "moves"), default="uniform", help="action mix (see above)")
     args = ap.parse_args()
     cfg = EnvConfig()
-    print(f"config: world {cfg.world.shape}, window {cfg.window_vox}, pool {cfg.world_pool_size}")
+    print(
+        f"config: world {cfg.world.shape}, window {cfg.window_vox}, pool {cfg.world_pool_size}, actions {args.mix}"
+    )
     print(f"load average before: {_load()}")
     print(
         f"{'N':>6} {'batched/s':>11} {'(cpu)':>11} {'SyncVectorEnv/s':>16} {'(cpu)':>9} {'ratio':>7} {'(cpu)':>7}"
     )
     for n in (int(x) for x in args.sizes.split(",")):
-        b, bc = bench_batched(cfg, n, args.steps, args.repeats)
-        s, sc = bench_sync(cfg, n, max(args.sync_steps, 200 // max(n, 1)), args.repeats)
+        b, bc = bench_batched(cfg, n, args.steps, args.repeats, args.mix)
+        s, sc = bench_sync(cfg, n, max(args.sync_steps, 200 // max(n, 1)), args.repeats, args.mix)
         print(
             f"{n:>6} {b:>11,.0f} {bc:>11,.0f} {s:>16,.0f} {sc:>9,.0f} {b / s:>6.1f}x {bc / sc:>6.1f}x",
             flush=True,
