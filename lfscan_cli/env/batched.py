@@ -142,7 +142,9 @@ class BatchedScanEnv:
     seed), or the fixed `world` / `worlds` given.
 
     Buffers: `step` and `reset` return the same preallocated arrays every time (overwritten by the next
-    call; copy what you keep). `state` is a ScanState of live views of the env's arrays.
+    call; copy what you keep, and do not write into them: `step` updates parts of them in place from
+    the previous step's contents, `reset` rewrites them whole). `state` is a ScanState of live views
+    of the env's arrays.
 
     Version history: v0 (this) - first release.
     """
@@ -712,8 +714,7 @@ class BatchedScanEnv:
             nb1 = self._nb + 1
             blk = self._block_flat[line.reshape(-1)[fi]]
             if rows is self._rows:
-                self._hit_blk = blk
-            if rows is self._rows:
+                self._hit_blk = blk  # for _write_vec(step=True)
                 # Every pair once: subtract each new voxel from its block in place.
                 np.subtract.at(self._unmeasured.reshape(-1), hit_row * nb1 + blk, 1.0)
             else:  # `rows` may repeat (place): one update per listed row, as a fancy assignment does
@@ -961,9 +962,11 @@ def _row_words(words: np.ndarray, w: int) -> np.ndarray:
     fancy indexing a (W, W) block view (which loops over the block's rows per pair).
     """
     isz = words.itemsize
-    return np.ndarray(
+    view = np.ndarray(
         shape=(words.size - w + 1,), dtype=np.dtype((np.void, w * isz)), buffer=words, strides=(isz,)
     )
+    view.setflags(write=False)  # items overlap
+    return view
 
 
 def _spawn_candidates(world: World, max_agl_vox: int, formation: np.ndarray) -> np.ndarray:
