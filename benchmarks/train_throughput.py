@@ -1,7 +1,8 @@
 """PPO training env steps/s: lfscan's batched PPO against Stable-Baselines3 PPO, same work, one run.
 
-Both train the same actor-critic (lfscan's 3D-conv encoder + `depth` hidden layers, shared by the
-policy and value heads; in SB3 as a features extractor with empty pi/vf nets) with the same PPO
+Both train the same actor-critic (by default the network of `--config`, the shipped policy's:
+encoder + `depth` hidden layers shared by the policy and value heads; in SB3 as a features extractor
+with empty pi/vf nets, so SB3 runs lfscan's layers, encoder included) with the same PPO
 settings (rollout 64 steps x N envs, 4 epochs, 4 minibatches, gamma, lambda, clip, entropy and value
 coefficients, grad clip, lr) on the same env config. lfscan steps all N pairs in one
 BatchedScanEnv and also masks invalid actions and computes its one-step lookahead features
@@ -10,7 +11,7 @@ envs (`lfscan/LeaderFollowerScan-v0`) in its DummyVecEnv. Both use one torch thr
 Figures: wall-clock and CPU-time (process time) steps/s - on a shared machine the CPU-time rate is
 what a core of its own would give.
 
-Second part (`--time-to-lawnmower`): trains lfscan with the default config and evaluates the
+Second part (`--time-to-lawnmower`): trains lfscan with `--config` from scratch and evaluates the
 deterministic policy on 100 held-out worlds every `--eval-every` env steps; prints the training wall
 time (evaluation excluded) until its mean coverage first exceeds the lawnmower baseline's.
 
@@ -28,7 +29,7 @@ import time
 import torch
 
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
-from lfscan_cli.rl.network import ActorCritic, NetworkConfig
+from lfscan_cli.rl.network import ActorCritic
 from lfscan_cli.rl.ppo import PPOConfig, TrainConfig, TrainSettings, train
 
 
@@ -73,7 +74,8 @@ def bench_sb3(cfg: TrainConfig) -> tuple[float, float]:
     model = PPO(
         "MultiInputPolicy",
         venv,
-        learning_rate=pc.lr,
+        # SB3 calls a schedule with the remaining fraction of training (1 -> 0): lfscan's lr_anneal.
+        learning_rate=(lambda remaining: pc.lr * remaining) if pc.lr_anneal else pc.lr,
         n_steps=pc.rollout_steps,
         batch_size=pc.rollout_steps * n // pc.minibatches,
         n_epochs=pc.update_epochs,
@@ -147,10 +149,10 @@ def main() -> None:
     ap.add_argument(
         "--encoder",
         choices=("conv3d", "flat", "pool"),
-        default=NetworkConfig().encoder,
-        help="map encoder of both (default: lfscan's default, the shipped policy's)",
+        default=None,
+        help="map encoder of both (default: the --config file's, i.e. the shipped policy's network)",
     )
-    ap.add_argument("--hidden", type=int, default=128, help="hidden width of both")
+    ap.add_argument("--hidden", type=int, default=None, help="hidden width of both (default: --config's)")
     ap.add_argument("--time-to-lawnmower", action="store_true")
     ap.add_argument("--config", default="policies/default/train.toml")
     ap.add_argument("--max-steps", type=int, default=1_000_000)
@@ -160,10 +162,19 @@ def main() -> None:
     if args.time_to_lawnmower:
         time_to_lawnmower(args)
         return
+    from lfscan_cli.rl.run import load_train_config
+
+    net = load_train_config(args.config).network
+    net = dataclasses.replace(
+        net,
+        lookahead=net.lookahead and not args.no_lookahead,
+        encoder=args.encoder or net.encoder,
+        hidden=args.hidden or net.hidden,
+    )
     cfg = TrainConfig(
         env=EnvConfig(),
         ppo=PPOConfig(),
-        network=NetworkConfig(lookahead=not args.no_lookahead, encoder=args.encoder, hidden=args.hidden),
+        network=net,
         train=TrainSettings(env_steps=args.steps, num_envs=args.num_envs, torch_threads=args.threads),
     )
     sb3_cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, lookahead=False))

@@ -135,6 +135,15 @@ def load_checkpoint(
     }
     restore_env(env, arrays, meta["env_meta"])
     obs = {k[4:]: v.numpy() for k, v in tensors.items() if k.startswith("obs.")}
+    live = getattr(env, "obs", None)
+    if isinstance(live, dict) and set(live) == set(obs):
+        # The env's observation buffers are state too (a pair whose window did not move keeps it),
+        # so they get the saved observation back and stay the arrays the trainer reads.
+        for k, v in obs.items():
+            if live[k].shape != v.shape:
+                raise TrainError(f"checkpoint {path} does not match this environment (obs {k} shape)")
+            live[k][...] = v
+        obs = live
     out = dict(meta["counters"])
     out["obs"] = obs
     return out

@@ -42,6 +42,8 @@ class PPOConfig:
     """GAE lambda: 0 = one-step TD advantages, 1 = Monte Carlo."""
     lr: float = 1e-4
     """Adam learning rate."""
+    lr_anneal: bool = False
+    """Decay the learning rate linearly from `lr` to 0 over the budget (as CleanRL's PPO)."""
     clip_coef: float = 0.2
     """PPO ratio clip range (and value clip range when clip_vloss)."""
     ent_coef: float = 0.01
@@ -135,6 +137,13 @@ def budget_done(settings: TrainSettings, episodes: int, env_steps: int) -> bool:
     if settings.env_steps is not None:
         return env_steps >= settings.env_steps
     return episodes >= settings.episodes
+
+
+def budget_fraction(settings: TrainSettings, episodes: int, env_steps: int) -> float:
+    """How much of the budget is spent, in [0, 1]."""
+    if settings.env_steps is not None:
+        return min(env_steps / max(settings.env_steps, 1), 1.0)
+    return min(episodes / max(settings.episodes, 1), 1.0)
 
 
 def make_model(config: TrainConfig, envs: BatchedScanEnv) -> ActorCritic:
@@ -254,6 +263,9 @@ def train(
             if should_stop is not None and should_stop():
                 interrupted = True
                 break
+            if pc.lr_anneal:  # the fraction of the budget left when this rollout starts
+                for group in optimizer.param_groups:
+                    group["lr"] = pc.lr * (1.0 - budget_fraction(ts, episodes, env_steps))
             # --- rollout -------------------------------------------------------------------
             for t in range(t_steps):
                 mask = envs.action_masks()

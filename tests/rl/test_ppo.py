@@ -89,8 +89,9 @@ def _weights(model) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in model.state_dict().items()}
 
 
-def test_resume_equals_uninterrupted(tmp_path) -> None:
-    cfg = tiny_train_config(env_steps=3 * 16 * 32)
+@pytest.mark.parametrize("lr_anneal", [False, True])
+def test_resume_equals_uninterrupted(tmp_path, lr_anneal: bool) -> None:
+    cfg = tiny_train_config(env_steps=3 * 16 * 32, lr_anneal=lr_anneal)
     a_dir, b_dir = tmp_path / "a", tmp_path / "b"
     a_dir.mkdir()
     b_dir.mkdir()
@@ -150,3 +151,27 @@ def test_tiny_training_beats_random_and_its_own_init() -> None:
     assert learned["coverage_ci95"][0] > rand["coverage_ci95"][1], (learned, rand)
     assert learned["coverage_ci95"][0] > before["coverage_ci95"][1], (learned, before)
     assert learned["reward_mean"] > max(rand["reward_mean"], before["reward_mean"])
+
+
+def test_budget_fraction_and_annealed_lr_reaches_zero() -> None:
+    from lfscan_cli.rl.ppo import TrainSettings, budget_fraction
+
+    assert budget_fraction(TrainSettings(env_steps=1000), 0, 250) == 0.25
+    assert budget_fraction(TrainSettings(env_steps=1000), 0, 5000) == 1.0
+    assert budget_fraction(TrainSettings(episodes=40), 10, 10**6) == 0.25
+    cfg = tiny_train_config(env_steps=2 * 16 * 32, lr_anneal=True)
+    seen: list[float] = []
+    envs = BatchedScanEnv(cfg.env, 16, cfg.train.seed)
+    orig = torch.optim.Adam.step
+
+    def spy(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return orig(self, *a, **k)
+
+    torch.optim.Adam.step = spy
+    try:
+        train(cfg, envs)
+    finally:
+        torch.optim.Adam.step = orig
+    # Two rollouts: the first one's updates at the full lr, the second's at half of it.
+    assert seen[0] == pytest.approx(cfg.ppo.lr) and seen[-1] == pytest.approx(cfg.ppo.lr * 0.5)
