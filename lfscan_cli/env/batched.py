@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -416,7 +417,6 @@ class BatchedScanEnv:
         self._follower_at = self._follower_base.copy()
         # Window corner (leader's padded flat offset) each pair's obs windows were last built for.
         self._obs_lflat = np.full((n,), -1, dtype=np.int64)
-        self._hit_obs = self._hit_row = self._hit_blk = np.zeros((0,), dtype=np.int64)
         self._vec_row_base = np.arange(n, dtype=np.int64) * f
         self._map_base = np.arange(n, dtype=np.int64) * (c * w**3)
         if self._use_bits:
@@ -564,7 +564,7 @@ class BatchedScanEnv:
         self.battery_frac -= drain.astype(np.float32)
 
         # Beam measurement from the new positions (not on return: the pair is flying home).
-        new_vox = self._measure(self._rows, wbase, skip=is_ret)
+        new_vox, hits = self._measure(self._rows, wbase, skip=is_ret)
 
         # Batteries: depleted when below the cost home (plus the reserve); on return, when below zero.
         self._rtl[:] = _rtl_cost(self.leader_vox, self.home_vox, t.rates)
@@ -591,7 +591,7 @@ class BatchedScanEnv:
         self._ep_bound += boundary
 
         done = self.terminated | self.truncated
-        self._write_obs(None, step=True)
+        self._write_obs(None, hits=hits)
         self.final_mask[:] = done
         if done.any():
             rows = np.flatnonzero(done)
@@ -684,8 +684,14 @@ class BatchedScanEnv:
             raise EnvError(f"action {bad} out of range 0..{NUM_ACTIONS - 1}")
         return a.astype(np.int64, copy=False)
 
-    def _measure(self, rows: np.ndarray, wbase: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
-        """Mark the beam voxels of `rows` measured where the line is clear; returns new voxels per row."""
+    def _measure(
+        self, rows: np.ndarray, wbase: np.ndarray, skip: np.ndarray | None = None
+    ) -> tuple[np.ndarray, _Hits | None]:
+        """Mark the beam voxels of `rows` measured where the line is clear.
+
+        Returns the new voxels per row and, when `rows` is every pair (a step), where the new voxels
+        are (for `_write_obs(hits=...)`; None otherwise).
+        """
         b = self.bearing_idx[rows]
         lf = self._lflat[rows]
         clear = (self._beam_ok[wbase + lf] >> b.astype(np.uint8)) & np.uint8(1)
@@ -705,23 +711,23 @@ class BatchedScanEnv:
         count = _row_counts(new)
         self._meas_count[rows] += count
         kp = new.shape[1]
+        hits = None
         if rows is self._rows:
-            # For _write_obs(step=True): the pair of each new voxel and where it is in obs["map"].
-            self._hit_row = hit_row = fi // kp
-            if self._use_bits:
-                self._hit_obs = self._line_obs[b].reshape(-1)[fi] + self._map_base[hit_row]
+            hit_row = fi // kp
+            obs_at = self._line_obs[b].reshape(-1)[fi] + self._map_base[hit_row] if self._use_bits else None
+            hits = _Hits(hit_row, obs_at, None)
         if self._nb:
             nb1 = self._nb + 1
             blk = self._block_flat[line.reshape(-1)[fi]]
-            if rows is self._rows:
-                self._hit_blk = blk  # for _write_vec(step=True)
+            if hits is not None:
+                hits = hits._replace(block=blk)
                 # Every pair once: subtract each new voxel from its block in place.
                 np.subtract.at(self._unmeasured.reshape(-1), hit_row * nb1 + blk, 1.0)
             else:  # `rows` may repeat (place): one update per listed row, as a fancy assignment does
                 ids = (fi // kp) * nb1 + blk
                 k = len(rows)
                 self._unmeasured[rows] -= np.bincount(ids, minlength=k * nb1).reshape(k, nb1)
-        return count
+        return count, hits
 
     def _reset_rows(self, rows: np.ndarray) -> None:
         keys = self._keys[rows]
@@ -779,16 +785,18 @@ class BatchedScanEnv:
             }
         )
 
-    def _write_obs(self, rows: np.ndarray | None, *, step: bool = False) -> None:
+    def _write_obs(self, rows: np.ndarray | None, *, hits: _Hits | None = None) -> None:
         """Fill the observation buffers for `rows` (None = all) from the current state.
 
-        `step`: the buffers hold the previous step's observation and the last `_measure` was the
-        step's, so the follower channel only needs its old voxel cleared (instead of rewriting all
-        W^3 bytes of every pair), and a pair whose window did not move (orbit, blocked move) keeps its
-        windows and gets just the step's new beam voxels (world and measured bits change nowhere else).
+        `hits` (all rows, in a step: the step's new voxels from `_measure`): the buffers hold the
+        previous step's observation, so the follower channel only needs its old voxel cleared
+        (instead of rewriting all W^3 bytes of every pair), and a pair whose window did not move
+        (orbit, blocked move) keeps its windows and gets just the new beam voxels (world and measured
+        bits change nowhere else).
         """
         vec = self.obs["vec"]
         n = self.num_envs
+        step = hits is not None
         if rows is None:
             if step:
                 self._map_flat[self._follower_at] = 0
@@ -798,7 +806,7 @@ class BatchedScanEnv:
                 if step:
                     moved = np.flatnonzero(self._lflat != self._obs_lflat)
                     self._build_windows(None if len(moved) == n else moved)
-                    self._map_flat[self._hit_obs] = 1  # rebuilt windows have them already
+                    self._map_flat[hits.obs_at] = 1  # rebuilt windows have them already
                 else:
                     self._build_windows(None)
             else:
@@ -808,7 +816,7 @@ class BatchedScanEnv:
             # After the windows: the last window row's 16-byte item zeroed the channel's first bytes.
             np.add(self._follower_base, self._follower_pos[self.bearing_idx], out=self._follower_at)
             self._map_flat[self._follower_at] = 1
-            self._write_vec(vec, slice(None), step=step)
+            self._write_vec(vec, slice(None), hits=hits)
             return
         k = len(rows)
         start = self._lflat[rows] - self._corner
@@ -887,10 +895,10 @@ class BatchedScanEnv:
             np.bitwise_and(words, self._bits_mask, out=out[:, c])
         return out
 
-    def _write_vec(self, out: np.ndarray, rows, *, step: bool = False) -> None:
+    def _write_vec(self, out: np.ndarray, rows, *, hits: _Hits | None = None) -> None:
         """The vec features of `rows` into `out` (len(rows), F).
 
-        `step` (all rows, `out` the obs buffer holding the previous step's): the coarse map changed
+        `hits` (all rows, `out` the obs buffer holding the previous step's): the coarse map changed
         only in the blocks of the step's new beam voxels, so only those entries are recomputed.
         """
         # Each feature straight into its float32 columns (the ufuncs compute in float64 and round
@@ -913,16 +921,24 @@ class BatchedScanEnv:
         )
         if not self._nb:
             return
-        if step:
-            blk = self._hit_blk
-            unm = self._unmeasured.reshape(-1)[self._hit_row * (self._nb + 1) + blk]
-            out.reshape(-1)[self._vec_row_base[self._hit_row] + lay["coarse_unmeasured"].start + blk] = (
+        if hits is not None:
+            blk = hits.block
+            unm = self._unmeasured.reshape(-1)[hits.row * (self._nb + 1) + blk]
+            out.reshape(-1)[self._vec_row_base[hits.row] + lay["coarse_unmeasured"].start + blk] = (
                 unm * self._block_inv_vol[blk]
             )
         else:
             np.multiply(
                 self._unmeasured[rows, : self._nb], self._block_inv_vol, out=out[:, lay["coarse_unmeasured"]]
             )
+
+
+class _Hits(NamedTuple):
+    """A step's new beam voxels: pair, offset in obs["map"] (bit-word windows), coarse block."""
+
+    row: np.ndarray
+    obs_at: np.ndarray | None
+    block: np.ndarray | None
 
 
 def _shifted(a: np.ndarray, off: int) -> np.ndarray:
