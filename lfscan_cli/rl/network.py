@@ -1,17 +1,27 @@
-"""The actor-critic network: a small 3D convolution encoder over the voxel window plus an MLP.
+"""The actor-critic network: an encoder for the 3D voxel window plus an MLP.
 
-Input is the environment's observation dict: `map` (B, C, W, W, W) float (channels such as obstacle,
-measured, follower around the leader) and `vec` (B, F) float (batteries, bearing, distance home, ...).
-The map goes through two 3x3x3 convolutions of stride 2 (each halves the window, 9 -> 5 -> 3),
-is flattened and joined with `vec`; `depth` fully connected hidden layers follow (the paper's
+Input is the environment's observation dict: `map` (B, C, W, W, W) (channels obstacle, measured,
+follower around the leader; uint8 or float) and `vec` (B, F) float (batteries, bearing, distance
+home, coarse map, ... plus the policy's lookahead features). The encoder turns the map into a flat
+vector that is joined with `vec`; `depth` fully connected hidden layers follow (the paper's
 "depth"), then a policy head (logits over the nine actions) and a value head.
 
-Why this shape (measured on one CPU thread, 4 x 9^3 window, minibatch 256, forward + backward +
-Adam): stride-1 then stride-2 convolutions took 110 ms, stride 2 twice 22 ms, a 2D convolution with
-altitude as channels 25-30 ms, a flat MLP 7.5 ms. Stride 2 twice keeps the 3D weight sharing (small
-policy files, obstacle shapes recognised anywhere in the window) at a cost the PPO update can afford;
-`encoder = "flat"` is the fast alternative. On the shipped 3 x 11^3 window, per training sample:
-channels (16, 32) 147 us, (8, 16) 89 us (the default), flat 50 us.
+Encoders (`NetworkConfig.encoder`):
+- `pool` (the default and the shipped policy's): the fraction of each 3 x 3 x 3 block (stride 2,
+  so 11^3 -> 5^3 overlapping blocks) that is obstacle / measured / follower, straight into the MLP;
+  `center_vox` adds the exact cube around the leader. The pooling has no weights, so PPO computes it
+  once per sample in the rollout (`encode_input`) and the update epochs train the MLP alone.
+- `conv3d`: two 3x3x3 convolutions of stride 2 (8 and 16 channels, 11^3 -> 6^3 -> 3^3).
+- `flat`: the whole window flattened into the first hidden layer.
+
+Why `pool` (measured on this 2-core machine, one torch thread; forward + backward + Adam of a
+512-sample minibatch, and the shipped config's training on 100 held-out worlds): conv3d 29-32 ms
+per minibatch (oneDNN's stride-2 backward is most of it; channels-last and im2col variants were no
+faster), flat 16 ms, pool 3.4 ms. `lfscan train` then runs at 9-11k env steps/s with pool against
+1.7k with conv3d. The conv3d policy (2M env steps, 20 min) evaluated at coverage 0.0886 [0.0878,
+0.0895]; pool at 3M env steps (5.5 min) 0.0874 [0.0864, 0.0883], a 1.4% lower mean for a sixth of
+the training time, well above greedy (0.0782). The exact centre cube did not help (0.0861 vs 0.0858
+at 3M without annealing).
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ class NetworkConfig:
     """Fully connected hidden layers after the map encoder (the paper's network depth)."""
     hidden: int = 128
     """Width of each hidden layer."""
-    encoder: Literal["conv3d", "flat", "pool"] = "conv3d"
+    encoder: Literal["conv3d", "flat", "pool"] = "pool"
     """Map encoder: two 3D convolutions, the flattened window straight into the MLP, or the window
     average-pooled (3 x 3 x 3 blocks, stride 2: the fraction of each block that is obstacle /
     measured / follower) into the MLP."""
