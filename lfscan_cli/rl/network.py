@@ -18,10 +18,10 @@ Why `pool` (measured on this 2-core machine, one torch thread; forward + backwar
 512-sample minibatch, and the shipped config's training on 100 held-out worlds): conv3d 29-32 ms
 per minibatch (oneDNN's stride-2 backward is most of it; channels-last and im2col variants were no
 faster), flat 16 ms, pool 3.4 ms. `lfscan train` then runs at 9-11k env steps/s with pool against
-1.7k with conv3d. The conv3d policy (2M env steps, 20 min) evaluated at coverage 0.0886 [0.0878,
-0.0895]; pool at 3M env steps (5.5 min) 0.0874 [0.0864, 0.0883], a 1.4% lower mean for a sixth of
-the training time, well above greedy (0.0782). The exact centre cube did not help (0.0861 vs 0.0858
-at 3M without annealing).
+1.7-2.6k with conv3d. The conv3d policy (2M env steps, 20 min) evaluated at coverage 0.0886 [0.0878,
+0.0895]; the shipped pool policy (6M env steps, 9.4 min, lr annealed) at 0.0898 [0.0891, 0.0904];
+greedy 0.0782. The exact centre cube did not help (0.0861 vs 0.0858 at 3M env steps); the model
+card in policies/default lists the variants tried.
 """
 
 from __future__ import annotations
@@ -79,8 +79,9 @@ POOL_STRIDE_VOX = 2
 def _block_mean(x: torch.Tensor) -> torch.Tensor:
     """Mean of each POOL_KERNEL_VOX^3 block at stride POOL_STRIDE_VOX over the last three axes.
 
-    The same numbers as `avg_pool3d` (integer block sums, then one division), as separable sums of
-    strided slices: on a batch of 32 windows this is a few times faster than avg_pool3d.
+    The same numbers as `avg_pool3d` (tested), as separable sums of strided slices of the integer
+    map, then one division: no float copy of the whole window is made (about as fast as avg_pool3d
+    on a rollout batch of 32 windows).
     """
     k, s = POOL_KERNEL_VOX, POOL_STRIDE_VOX
     acc = x if x.dtype.is_floating_point else x.to(torch.int32 if k**3 > 255 else torch.uint8)

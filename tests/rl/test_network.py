@@ -26,6 +26,8 @@ def test_pool_encoder_input_is_block_fractions_and_the_exact_centre() -> None:
     for i, j, q in [(0, 0, 0), (2, 1, 4), (4, 4, 4)]:
         want = m[:, :, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3, 2 * q : 2 * q + 3].mean(axis=(2, 3, 4))
         np.testing.assert_allclose(pooled[:, :, i, j, q], want, rtol=1e-6)
+    ref = torch.nn.functional.avg_pool3d(maps.float(), kernel_size=3, stride=2).flatten(1).numpy()
+    np.testing.assert_array_equal(enc[:, : 3 * blocks**3], ref)
     lo = (w - k) // 2
     centre = enc[:, 3 * blocks**3 :].reshape(4, 3, k, k, k)
     np.testing.assert_array_equal(centre, m[:, :, lo : lo + k, lo : lo + k, lo : lo + k])
