@@ -15,7 +15,7 @@ Second part (`--time-to-lawnmower`): trains lfscan with `--config` from scratch 
 deterministic policy on 100 held-out worlds every `--eval-every` env steps; prints the training wall
 time (evaluation excluded) until its mean coverage first exceeds the lawnmower baseline's.
 
-    .venv/bin/python benchmarks/train_throughput.py [--steps 65536] [--num-envs 32] [--threads 1]
+    .venv/bin/python benchmarks/train_throughput.py [--steps 65536] [--num-envs 32] [--threads 1] [--repeats 3]
     .venv/bin/python benchmarks/train_throughput.py --time-to-lawnmower [--max-steps 1000000]
 """
 
