@@ -141,6 +141,10 @@ def validate(config: TrainConfig) -> None:
         )
     if min(net.conv_channels) < 1:
         raise ConfigError(f"network.conv_channels must be positive, got {list(net.conv_channels)}")
+    if net.center_vox > config.env.window_vox:
+        raise ConfigError(
+            f"network.center_vox ({net.center_vox}) must not exceed env.window_vox ({config.env.window_vox})"
+        )
     if not _finite("network.return_shield_steps", net.return_shield_steps) >= 0:
         raise ConfigError(f"network.return_shield_steps must be >= 0, got {net.return_shield_steps}")
 

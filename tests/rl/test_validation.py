@@ -91,6 +91,7 @@ def test_bad_train_settings_fail_before_the_run_folder_exists(
         ("train", "torch_threads", 0, "train.torch_threads"),
         ("train", "env_steps", 0, "train.env_steps"),
         ("train", "checkpoint_every_s", -1.0, "train.checkpoint_every_s"),
+        ("network", "center_vox", 15, "network.center_vox"),
     ],
 )
 def test_whole_config_is_validated(table, key, value, needle) -> None:
