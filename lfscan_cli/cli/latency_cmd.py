@@ -126,7 +126,11 @@ def latency(
         mission_only=not whole_flight,
     )
     if json_out:
-        print_json(res.to_dict())
+        doc = res.to_dict()
+        mode = _follower_mode(logs)
+        if mode is not None:
+            doc["follower_mode"] = mode
+        print_json(doc)
         return
     lo, hi = res.ci95_s
     ci = f"{lo:.3f} .. {hi:.3f} s" if math.isfinite(lo) else "-"
@@ -193,20 +197,73 @@ def latency(
             ],
         )
     if res.composition is not None:
-        print_table(
-            "lag composition",
-            ["part", "time", "share"],
-            [
-                (
-                    c["part"],
-                    _ms(c["seconds"]),
-                    f"{c['share'] * 100:.0f} %" if math.isfinite(c["share"]) else "-",
-                )
-                for c in res.composition
-            ],
-        )
+        title, rows, note = composition_rows(res, _follower_mode(logs))
+        print_table(title, ["part", "time", "share"], rows)
+        if note:
+            info(note)
     for w in res.warnings:
         info(f"warning: {w}")
+
+
+def _follower_mode(logs: list[Path]) -> str | None:
+    """The follower mode of a flight run folder (its summary.json), None for bare logs."""
+    import json
+
+    if len(logs) != 1 or not logs[0].is_dir():
+        return None
+    try:
+        mode = json.loads((logs[0] / "summary.json").read_text()).get("follower_mode")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return mode if isinstance(mode, str) else None
+
+
+def composition_rows(res: object, mode: str | None) -> tuple[str, list[tuple[str, str, str]], str]:
+    """The lag composition as (title, rows, note) for the table.
+
+    A mirroring follower starts only after the leader's motion shows in its telemetry, so command
+    propagation and the leader's update interval are in series with the lag and the remainder is
+    the follower's own response. A predictive follower is commanded from the leader's target when
+    the leader is (feed-forward): its command path runs in parallel with the leader's, so the lag is
+    the difference of the two paths (plus dynamics), and "total minus propagation" would come out
+    negative. That case gets its own rows, built from the same measurements.
+    """
+    comp = res.composition  # type: ignore[attr-defined]
+    total = float(comp[0]["seconds"])
+
+    def share(v: float) -> str:
+        return f"{v / total * 100:.0f} %" if math.isfinite(v) and total > 0 else "-"
+
+    prop = res.propagation  # type: ignore[attr-defined]
+    if mode == "predictive" and prop is not None:
+        follower_s = float(prop["command_to_act"]["median_s"])
+        leader_s = float(prop["leader_reaction"]["median_s"])
+        diff = follower_s - leader_s
+        rest = total - diff if math.isfinite(diff) else float("nan")
+        rows = [
+            (comp[0]["part"], _ms(total), share(total)),
+            ("follower: command sent -> acts (median)", _ms(follower_s), "parallel"),
+            ("leader: command sent -> acts (median)", _ms(leader_s), "parallel"),
+            ("follower path minus leader path", _ms(diff), "-"),
+            ("remainder (flight dynamics)", _ms(rest), "-"),
+        ]
+        note = (
+            "note: predictive follower - its commands are sent with the leader's, so propagation and "
+            "the leader's update interval are not in series with the lag; the lag is the difference "
+            "of the two command paths plus dynamics (a mirror-mode breakdown would leave a negative "
+            "'unexplained')"
+        )
+        return "lag composition (predictive follower: parallel command paths)", rows, note
+    rows = [(c["part"], _ms(c["seconds"]), share(float(c["seconds"]))) for c in comp]
+    note = ""
+    unexplained = float(comp[-1]["seconds"])
+    if math.isfinite(unexplained) and unexplained < 0:
+        note = (
+            "note: 'unexplained' is negative - the measured parts add up to more than the lag, so they "
+            "overlap rather than follow each other (a follower commanded ahead of the leader's "
+            "telemetry, e.g. predictive mode, or a propagation measured on other moves than the lag)"
+        )
+    return "lag composition", rows, note
 
 
 def _num(v: float, digits: int = 1) -> str:

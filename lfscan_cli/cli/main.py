@@ -70,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args
     args = [a for a in args if a != "--debug"]
     try:
-        rv = app(args=args, prog_name="lfscan", standalone_mode=False)
+        from lfscan_cli.cli.help_conventions import command
+
+        rv = command(app)(args=args, prog_name="lfscan", standalone_mode=False)
         return int(rv) if isinstance(rv, int) else 0
     except LfscanError as e:
         if debug:

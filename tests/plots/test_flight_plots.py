@@ -68,3 +68,28 @@ def test_plot_run_with_nothing_drawable_is_one_line_error(run_cli, tmp_path) -> 
     (tmp_path / "flight.tlog").write_bytes(b"")
     r = run_cli("plot", tmp_path)
     assert r.code == 1 and len(r.err.strip().splitlines()) == 1 and "Traceback" not in r.err
+
+
+def test_no_run_folder_title_unless_asked_and_one_follower_colour(run, tmp_path) -> None:
+    from lfscan_cli.plots import latency, style
+
+    (t,) = plot_trajectory([run], tmp_path / "t.svg")
+    (c,) = plot_coverage([run], tmp_path / "c.svg")
+    for f in (t, c):
+        assert run.name not in f.read_text()
+    plot_coverage([run], tmp_path / "titled.svg", title="Figure 9")
+    assert "Figure 9" in (tmp_path / "titled.svg").read_text()
+    # the same follower colour in the flight and latency figures, drawn in both SVGs
+    assert latency.FOLLOWER_COLOR == style.FOLLOWER_COLOR
+    assert style.FOLLOWER_COLOR.lower() in t.read_text().lower()
+    assert style.LEADER_COLOR.lower() in c.read_text().lower()
+
+
+def test_format_option_and_one_file_for_several_figures(run_cli, run, tmp_path) -> None:
+    r = run_cli("plot", "trajectory", run, "--format", "pdf", "--json")
+    assert r.code == 0, r.err
+    assert r.json()["written"] == [str(run / "trajectory.pdf")]
+    r = run_cli("plot", run, "-o", tmp_path / "all.png")
+    assert r.code == 1 and "several figures" in r.err
+    r = run_cli("plot", "coverage", run, "--format", "bmp")
+    assert r.code == 1 and "unsupported figure format" in r.err

@@ -64,3 +64,26 @@ def test_precomputed_result_is_drawn_and_figures_are_closed(pair_tlog: Path, tmp
     assert set(plt.get_fignums()) == before  # figures closed
     assert abs(res.latency_s - 1.2) < 0.005
     assert np.isfinite(res.ci95_s).all()
+
+
+def test_auto_window_finds_the_manoeuvres() -> None:
+    from lfscan_cli.plots.latency import auto_window
+
+    t = np.arange(0.0, 200.0, 0.05)
+    v = np.where((t > 120) & (t < 150), 2 + np.sin(t * 3), 0.1)
+    lo, hi = auto_window(t, v, 30.0)
+    assert hi - lo == pytest.approx(30.0) and 118 <= lo <= 122
+    short = np.arange(0.0, 40.0, 0.1)
+    assert auto_window(short, np.sin(short), 30.0) == (0.0, pytest.approx(39.9))
+
+
+def test_speed_window_and_title_options(pair_tlog: Path, tmp_path: Path) -> None:
+    mae, speed = plot_latency([pair_tlog], tmp_path / "w.svg", from_s=5, to_s=15)
+    text = speed.read_text()
+    assert "pair.tlog" not in text and "pair.tlog" not in mae.read_text()  # no file-name title
+    plot_latency([pair_tlog], tmp_path / "t.svg", title="Figure 3")
+    assert "Figure 3" in (tmp_path / "t_speed.svg").read_text()
+    with pytest.raises(ConfigError, match="--from-s"):
+        plot_latency([pair_tlog], tmp_path / "bad.png", from_s=10, to_s=5)
+    with pytest.raises(ConfigError, match="outside"):
+        plot_latency([pair_tlog], tmp_path / "bad.png", from_s=500, to_s=600)
