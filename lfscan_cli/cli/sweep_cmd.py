@@ -64,7 +64,7 @@ def sweep(
       lfscan sweep --gammas 0.9,0.99 --lrs 1e-4 --depths 2 --budget-episodes 50 --json
       lfscan sweep --backend ray --address auto
     """
-    from lfscan_cli.config import load_toml
+    from lfscan_cli.config import ConfigFieldError, load_toml
     from lfscan_cli.rl.sweep import SweepConfig, run_sweep, validate_sweep
 
     if backend not in ("local", "ray"):
@@ -73,19 +73,24 @@ def sweep(
         depth_list = [int(x) for x in depths.split(",") if x.strip()]
     except ValueError:
         raise ConfigError(f"--depths must be comma-separated integers, got {depths!r}") from None
-    cfg = SweepConfig(
-        gammas=_floats(gammas, "gammas"),
-        lrs=_floats(lrs, "lrs"),
-        depths=depth_list,
-        budget_episodes=budget_episodes,
-        budget_env_steps=budget_env_steps,
-        eval_episodes=eval_episodes,
-        seed=seed,
-        backend=backend,  # type: ignore[arg-type]
-        workers=workers,
-        address=address,
-        base=load_toml(config) if config is not None else {},
-    )
+    try:
+        cfg = SweepConfig(
+            gammas=_floats(gammas, "gammas"),
+            lrs=_floats(lrs, "lrs"),
+            depths=depth_list,
+            budget_episodes=budget_episodes,
+            budget_env_steps=budget_env_steps,
+            eval_episodes=eval_episodes,
+            seed=seed,
+            backend=backend,  # type: ignore[arg-type]
+            workers=workers,
+            address=address,
+            base=load_toml(config) if config is not None else {},
+        )
+    except ConfigFieldError as e:
+        if e.table != SweepConfig.TABLE:
+            raise
+        raise ConfigError(f"--{e.key.replace('_', '-')} {e.problem}") from None
     if csv_out is not None:
         _check_csv_target(csv_out)
     n = len(validate_sweep(cfg))

@@ -5,6 +5,7 @@ Importing this package registers `lfscan/LeaderFollowerScan-v0` with gymnasium.
 
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS
 from lfscan_cli.env.batched import EPISODE_STAT_KEYS, BatchedScanEnv, world_pool
+from lfscan_cli.env.battery import rtl_cost_frac, step_drain_frac
 from lfscan_cli.env.config import ENV_VERSION, EnvConfig, config_for_world, env_config_from_toml
 from lfscan_cli.env.gym_env import (
     ENV_ID,
@@ -15,7 +16,6 @@ from lfscan_cli.env.gym_env import (
 from lfscan_cli.env.observation import (
     MAP_CHANNELS,
     build_observation,
-    rtl_cost_frac,
     valid_action_mask,
     vec_layout,
     vec_size,
@@ -41,6 +41,7 @@ __all__ = [
     "env_config_from_toml",
     "register",
     "rtl_cost_frac",
+    "step_drain_frac",
     "valid_action_mask",
     "vec_layout",
     "vec_size",

@@ -9,18 +9,24 @@ from typing import NamedTuple
 import numpy as np
 
 from lfscan_cli.env.actions import ACTION_BEARING_STEP, ACTION_DELTA_VOX, NUM_ACTIONS, RETURN
-from lfscan_cli.env.config import ENV_VERSION, EnvConfig, config_for_world
+from lfscan_cli.env.battery import rtl_cost_frac_from_rates, step_drain_frac
+from lfscan_cli.env.config import (
+    ENV_VERSION,
+    MAX_POOL_VOXELS,
+    EnvConfig,
+    config_for_world,
+    pool_padded_voxels,
+)
 from lfscan_cli.env.observation import (
     MAP_CHANNELS,
-    _rtl_cost,
     coarse_block_count,
     coarse_block_index,
-    make_tables,
     vec_layout,
     vec_size,
 )
 from lfscan_cli.env.state import ScanState
-from lfscan_cli.errors import EnvError, LfscanError
+from lfscan_cli.env.tables import make_tables
+from lfscan_cli.errors import ConfigError, EnvError, LfscanError
 from lfscan_cli.world.geometry import NUM_BEARINGS
 from lfscan_cli.world.grid import World, generate_world
 
@@ -55,6 +61,13 @@ def world_pool(config: EnvConfig) -> list[World]:
     With `procedural = False` the pool is the single world `world_seed`.
     """
     count = config.world_pool_size if config.procedural else 1
+    padded = pool_padded_voxels(config)
+    if count * padded > MAX_POOL_VOXELS:
+        # Checked before generating: the env holds about 5 bytes per padded voxel of every pool world.
+        raise ConfigError(
+            f"env.world_pool_size ({count}) x {padded:,} padded voxels per world is more than "
+            f"{MAX_POOL_VOXELS:,}; use fewer or smaller worlds"
+        )
     wkey = repr(dataclasses.astuple(config.world))
     out = []
     for k in range(count):
@@ -311,10 +324,7 @@ class BatchedScanEnv:
         self._move_collision = ((lc == _OCCUPIED).astype(np.int64) + (fc == _OCCUPIED)).astype(np.int64)
         self._move_free = (lc == 0) & (fc == 0)
         acts = np.arange(NUM_ACTIONS)
-        # Per (action, whether the move happens): battery drained (hover + the move, as the float
-        # sum it is) and the pair's displacement.
-        ok = np.array([0.0, 1.0])
-        self._move_drain = (t.hover_frac + t.move_cost_frac.T[:, None, :] * ok[None, :, None]).reshape(-1, 2)
+        # Per (action, whether the move happens): the pair's displacement.
         self._move_delta = (ACTION_DELTA_VOX[:, None, :] * np.array([0, 1])[None, :, None]).reshape(-1, 3)
         self._act_move = acts < 6
         self._act_orbit = (acts == 6) | (acts == 7)
@@ -547,10 +557,8 @@ class BatchedScanEnv:
 
         is_ret = a == RETURN
         # Energy: hover every step (not on return), moves and orbits that happen, the trip home on return.
-        a_ok = a * 2 + move_ok  # row of the per-(action, move happens) tables
-        drain = self._move_drain[a_ok]
-        drain[:, 1] += t.arc_cost_frac[bearing, dirj] * orbit_ok
-        np.copyto(drain, self._rtl, where=is_ret[:, None])
+        drain = step_drain_frac(t, a, move_ok | orbit_ok, bearing, self._rtl)
+        a_ok = a * 2 + move_ok  # row of the per-(action, move happens) displacement table
 
         # Apply the motion.
         self.leader_vox += self._move_delta[a_ok]
@@ -567,7 +575,7 @@ class BatchedScanEnv:
         new_vox, hits = self._measure(self._rows, wbase, skip=is_ret)
 
         # Batteries: depleted when below the cost home (plus the reserve); on return, when below zero.
-        self._rtl[:] = _rtl_cost(self.leader_vox, self.home_vox, t.rates)
+        self._rtl[:] = rtl_cost_frac_from_rates(self.leader_vox, self.home_vox, t.rates)
         need = self._rtl + cfg.battery_reserve_frac
         need[is_ret] = 0.0
         n_depleted = _row_counts(self.battery_frac < need)
@@ -662,7 +670,9 @@ class BatchedScanEnv:
             self.home_vox[rows] = np.asarray(home_vox, dtype=np.int64).reshape(len(rows), 3)
         if battery_frac is not None:
             self.battery_frac[rows] = np.asarray(battery_frac, dtype=np.float32).reshape(len(rows), 2)
-        self._rtl[rows] = _rtl_cost(self.leader_vox[rows], self.home_vox[rows], self._tables.rates)
+        self._rtl[rows] = rtl_cost_frac_from_rates(
+            self.leader_vox[rows], self.home_vox[rows], self._tables.rates
+        )
         self._measure(rows, self.world_idx[rows] * self._psize)
         self._write_obs(rows)
         return self.obs

@@ -9,116 +9,112 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
+from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.errors import EnvError
 from lfscan_cli.world.grid import World, WorldConfig
 
 ENV_VERSION = 0
 """Bumped whenever dynamics, rewards or the observation layout change (the `-v0` of the gym id)."""
+EVAL_WORLD_SEED = 1_000_000_000
+"""First world seed of the held-out evaluation worlds (training pools must stay below it)."""
+MAX_WINDOW_VOX = 31
+"""Largest observation window edge, voxels (3 x 31^3 bytes of map per pair)."""
+MAX_REWARD = 1e6
+"""Largest reward or penalty weight (larger ones only overflow the value function)."""
+MAX_POOL_VOXELS = 1 << 27
+"""Largest world pool, padded voxels summed over its worlds (about 5 bytes each: ~700 MB)."""
 
 
 @dataclass
 class EnvConfig:
     """Scan environment parameters; battery costs are fractions of a full battery (1.0)."""
 
+    TABLE: ClassVar[str] = "env"
+
     world: WorldConfig = field(default_factory=WorldConfig)
     """Procedural world parameters (grid size, voxel edge, terrain, obstacles, origin)."""
-    window_vox: int = 11
+    window_vox: int = setting(11, ge=3, le=MAX_WINDOW_VOX)
     """Edge of the cubic observation window centred on the leader, voxels (odd)."""
-    spacing_vox: int = 3
+    spacing_vox: int = setting(3, ge=1, le=MAX_WINDOW_VOX // 2)
     """Formation spacing leader -> follower, voxels (at most window_vox // 2)."""
-    max_steps: int = 400
+    max_steps: int = setting(400, ge=1, le=1_000_000)
     """Steps after which an episode is truncated."""
     procedural: bool = True
     """True: each episode draws a world from the pool; False: one fixed world (pool world 0 or the one given)."""
-    world_pool_size: int = 64
+    world_pool_size: int = setting(64, ge=1, le=65_536)
     """Number of pre-generated worlds episodes draw from when procedural (resets stay fast)."""
-    world_seed: int = 0
+    world_seed: int = setting(0, ge=0, le=2**62)
     """Pool world k is generate_world(world, world_seed + k); use a different range for held-out worlds."""
-    spawn_max_agl_vox: int = 1
+    spawn_max_agl_vox: int = setting(1, ge=0, le=1024)
     """Leader spawns 0..this many voxels above the top of its column's ground or obstacles."""
-    coarse_blocks: tuple[int, int, int] = (4, 4, 2)
+    coarse_blocks: tuple[int, int, int] = setting((4, 4, 2), ge=0, le=1024)
     """Coarse global map in `vec`: unmeasured free fraction per block of (n, e, u) blocks; (0, 0, 0) = off."""
 
-    r_scan: float = 1.0
+    r_scan: float = setting(1.0, ge=0.0, le=MAX_REWARD)
     """Reward per newly measured voxel."""
-    r_collision: float = 2.0
+    r_collision: float = setting(2.0, ge=0.0, le=MAX_REWARD)
     """Penalty per UAV whose move is blocked by terrain or an obstacle."""
-    r_boundary: float = 2.0
+    r_boundary: float = setting(2.0, ge=0.0, le=MAX_REWARD)
     """Penalty per UAV whose move would leave the grid."""
-    r_battery: float = 20.0
+    r_battery: float = setting(20.0, ge=0.0, le=MAX_REWARD)
     """Penalty per UAV whose battery can no longer bring it home (ends the episode)."""
-    r_energy: float = 20.0
+    r_energy: float = setting(20.0, ge=0.0, le=MAX_REWARD)
     """Penalty per unit of battery fraction drained (both UAVs summed), incl. the trip home."""
-    r_return: float = 0.0
+    r_return: float = setting(0.0, ge=0.0, le=MAX_REWARD)
     """Bonus for ending the episode by a safe return to launch (0 = the paper's reward)."""
 
-    battery_start_frac: tuple[float, float] = (1.0, 1.0)
+    battery_start_frac: tuple[float, float] = setting((1.0, 1.0), gt=0.0, le=1.0)
     """Leader and follower battery at spawn, fraction of full."""
-    battery_reserve_frac: float = 0.0
+    battery_reserve_frac: float = setting(0.0, ge=0.0, le=1.0)
     """A UAV is depleted when its battery falls below the cost of flying home plus this reserve."""
-    leader_horizontal_frac_per_vox: float = 0.002
+    leader_horizontal_frac_per_vox: float = setting(0.002, ge=0.0, le=1.0)
     """Leader battery per voxel flown horizontally."""
-    leader_climb_frac_per_vox: float = 0.004
+    leader_climb_frac_per_vox: float = setting(0.004, ge=0.0, le=1.0)
     """Leader battery per voxel climbed."""
-    leader_descend_frac_per_vox: float = 0.001
+    leader_descend_frac_per_vox: float = setting(0.001, ge=0.0, le=1.0)
     """Leader battery per voxel descended."""
-    leader_hover_frac_per_step: float = 0.0005
+    leader_hover_frac_per_step: float = setting(0.0005, ge=0.0, le=1.0)
     """Leader battery per step spent (every action but return)."""
-    follower_horizontal_frac_per_vox: float = 0.0025
+    follower_horizontal_frac_per_vox: float = setting(0.0025, ge=0.0, le=1.0)
     """Follower battery per voxel flown horizontally (also per voxel of orbit arc)."""
-    follower_climb_frac_per_vox: float = 0.005
+    follower_climb_frac_per_vox: float = setting(0.005, ge=0.0, le=1.0)
     """Follower battery per voxel climbed."""
-    follower_descend_frac_per_vox: float = 0.00125
+    follower_descend_frac_per_vox: float = setting(0.00125, ge=0.0, le=1.0)
     """Follower battery per voxel descended."""
-    follower_hover_frac_per_step: float = 0.0006
+    follower_hover_frac_per_step: float = setting(0.0006, ge=0.0, le=1.0)
     """Follower battery per step spent (every action but return)."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.world, dict):  # convenience for EnvConfig(world={...})
-            from lfscan_cli.config import from_dict
-
-            self.world = from_dict(WorldConfig, self.world, where="env.world")
+        check(self)
         w = self.window_vox
-        if not isinstance(w, int) or w < 3 or w % 2 == 0:
-            raise ValueError(f"window_vox must be an odd integer >= 3, got {w!r}")
-        if not isinstance(self.spacing_vox, int) or self.spacing_vox < 1:
-            raise ValueError(f"spacing_vox must be an integer >= 1, got {self.spacing_vox!r}")
+        if w % 2 == 0:
+            raise invalid(self, "window_vox", f"must be an odd integer >= 3, got {w}")
         if self.spacing_vox > w // 2:
-            raise ValueError(f"spacing_vox ({self.spacing_vox}) must be at most window_vox // 2 ({w // 2})")
+            raise invalid(
+                self, "spacing_vox", f"({self.spacing_vox}) must be at most window_vox // 2 ({w // 2})"
+            )
         if min(self.world.shape[:2]) <= self.spacing_vox:
-            raise ValueError("the grid must be wider than the formation spacing")
-        if self.max_steps < 1:
-            raise ValueError("max_steps must be >= 1")
-        if self.world_pool_size < 1:
-            raise ValueError("world_pool_size must be >= 1")
-        if self.world_seed < 0:
-            raise ValueError("world_seed must be >= 0")
-        if self.spawn_max_agl_vox < 0:
-            raise ValueError("spawn_max_agl_vox must be >= 0")
-        cb = tuple(self.coarse_blocks)
-        if len(cb) != 3 or any(b < 0 for b in cb) or (any(b == 0 for b in cb) and any(b > 0 for b in cb)):
-            raise ValueError("coarse_blocks must be three positive block counts, or (0, 0, 0) for off")
+            raise invalid(self, "spacing_vox", f"({self.spacing_vox}) must be less than the grid's width")
+        cb = self.coarse_blocks
+        if any(b == 0 for b in cb) and any(b > 0 for b in cb):
+            raise invalid(
+                self, "coarse_blocks", f"must be three positive block counts or [0, 0, 0], got {list(cb)}"
+            )
         if any(b > s for b, s in zip(cb, self.world.shape, strict=True)):
-            raise ValueError("coarse_blocks cannot exceed the grid size on any axis")
-        self.coarse_blocks = cb  # type: ignore[assignment]
-        lo, fo = self.battery_start_frac
-        if not (0.0 < lo <= 1.0 and 0.0 < fo <= 1.0):
-            raise ValueError("battery_start_frac values must be in (0, 1]")
-        for name in (
-            "battery_reserve_frac",
-            "leader_horizontal_frac_per_vox",
-            "leader_climb_frac_per_vox",
-            "leader_descend_frac_per_vox",
-            "leader_hover_frac_per_step",
-            "follower_horizontal_frac_per_vox",
-            "follower_climb_frac_per_vox",
-            "follower_descend_frac_per_vox",
-            "follower_hover_frac_per_step",
-        ):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0")
+            raise invalid(
+                self,
+                "coarse_blocks",
+                f"{list(cb)} cannot exceed the grid size {list(self.world.shape)} on any axis",
+            )
+
+
+def pool_padded_voxels(config: EnvConfig) -> int:
+    """Padded voxels of one pool world (the grid plus half a window on every side)."""
+    h = config.window_vox // 2
+    wc = config.world
+    return (wc.size_n_vox + 2 * h) * (wc.size_e_vox + 2 * h) * (wc.size_u_vox + 2 * h)
 
 
 def env_config_from_toml(doc: dict[str, Any]) -> EnvConfig:

@@ -1,7 +1,8 @@
-"""Observation layout, the pure `build_observation`, `valid_action_mask` and the battery/RTL model.
+"""Observation layout, the pure `build_observation` and `valid_action_mask`.
 
 These functions take a ScanState (any N, e.g. N = 1 built by the flight loop from real positions) and
-need no environment object. The batched env computes the same quantities with faster incremental
+need no environment object (the battery rules are in `env/battery.py`, the geometry and cost tables
+in `env/tables.py`). The batched env computes the same quantities with faster incremental
 buffers; tests check that both agree.
 
 Observation (a dict):
@@ -17,20 +18,14 @@ Observation (a dict):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from lfscan_cli.env.actions import ACTION_BEARING_STEP, ACTION_DELTA_VOX, NUM_ACTIONS, RETURN
+from lfscan_cli.env.battery import rtl_cost_frac, rtl_cost_frac_from_rates
 from lfscan_cli.env.config import EnvConfig
 from lfscan_cli.env.state import ScanState
-from lfscan_cli.world.geometry import (
-    NUM_BEARINGS,
-    bresenham3d,
-    formation_offsets_table,
-    orbit_arc_length_vox,
-    orbit_arc_offsets,
-)
+from lfscan_cli.env.tables import Tables, make_tables
+from lfscan_cli.world.geometry import NUM_BEARINGS
 
 MAP_CHANNELS = ("obstacle", "measured", "follower")
 
@@ -84,119 +79,6 @@ def coarse_block_index(config: EnvConfig) -> np.ndarray:
     return (n[:, None, None] * be + e[None, :, None]) * bu + u[None, None, :]
 
 
-@dataclass(frozen=True)
-class Tables:
-    """Per-config constants shared by the env and the pure functions (offsets, costs)."""
-
-    formation: np.ndarray
-    """(8, 3) int64 follower offset from the leader per bearing."""
-    line_offsets: np.ndarray
-    """(8, K) -> (8, K, 3) int64 beam voxels relative to the leader per bearing, padded with the end point."""
-    line_valid: np.ndarray
-    """(8, K) bool: which entries of line_offsets are real (not padding)."""
-    arc_offsets: np.ndarray
-    """(8, 2, Ka, 3) int64 follower orbit path relative to the leader per bearing and direction (cw, ccw)."""
-    arc_cost_frac: np.ndarray
-    """(8, 2) float64 follower battery for that orbit step."""
-    move_cost_frac: np.ndarray
-    """(2, 9) float64 leader/follower battery per action when the move happens (no hover)."""
-    hover_frac: np.ndarray
-    """(2,) float64 leader/follower battery per step."""
-    rates: np.ndarray
-    """(2, 3) float64 per UAV: horizontal, climb, descend battery per voxel (for the trip home)."""
-
-
-def make_tables(config: EnvConfig) -> Tables:
-    """Precompute the formation, beam and orbit geometry and the cost tables for `config` (cached)."""
-    key = (
-        config.spacing_vox,
-        config.follower_horizontal_frac_per_vox,
-        config.leader_horizontal_frac_per_vox,
-        config.leader_climb_frac_per_vox,
-        config.leader_descend_frac_per_vox,
-        config.follower_climb_frac_per_vox,
-        config.follower_descend_frac_per_vox,
-        config.leader_hover_frac_per_step,
-        config.follower_hover_frac_per_step,
-    )
-    hit = _TABLES.get(key)
-    if hit is None:
-        hit = _TABLES[key] = _make_tables(config)
-    return hit
-
-
-_TABLES: dict[tuple, Tables] = {}
-
-
-def _make_tables(config: EnvConfig) -> Tables:
-    s = config.spacing_vox
-    form = formation_offsets_table(s)
-    lines = [bresenham3d(np.zeros(3, dtype=np.int64), form[b]) for b in range(NUM_BEARINGS)]
-    k = max(len(x) for x in lines)
-    line_offsets = np.zeros((NUM_BEARINGS, k, 3), dtype=np.int64)
-    line_valid = np.zeros((NUM_BEARINGS, k), dtype=bool)
-    for b, ln in enumerate(lines):
-        line_offsets[b, : len(ln)] = ln
-        line_offsets[b, len(ln) :] = ln[-1]
-        line_valid[b, : len(ln)] = True
-    arcs = [[orbit_arc_offsets(b, d, s) for d in (1, -1)] for b in range(NUM_BEARINGS)]
-    ka = max(len(a) for row in arcs for a in row)
-    arc_offsets = np.zeros((NUM_BEARINGS, 2, ka, 3), dtype=np.int64)
-    arc_cost = np.zeros((NUM_BEARINGS, 2), dtype=np.float64)
-    for b in range(NUM_BEARINGS):
-        for j, d in enumerate((1, -1)):
-            a = arcs[b][j]
-            arc_offsets[b, j, : len(a)] = a
-            arc_offsets[b, j, len(a) :] = a[-1]
-            arc_cost[b, j] = orbit_arc_length_vox(b, d, s) * config.follower_horizontal_frac_per_vox
-    rates = np.array(
-        [
-            [
-                config.leader_horizontal_frac_per_vox,
-                config.leader_climb_frac_per_vox,
-                config.leader_descend_frac_per_vox,
-            ],
-            [
-                config.follower_horizontal_frac_per_vox,
-                config.follower_climb_frac_per_vox,
-                config.follower_descend_frac_per_vox,
-            ],
-        ],
-        dtype=np.float64,
-    )
-    move = np.zeros((2, NUM_ACTIONS), dtype=np.float64)
-    for u in range(2):
-        move[u, 0:4] = rates[u, 0]
-        move[u, 4] = rates[u, 1]
-        move[u, 5] = rates[u, 2]
-    hover = np.array([config.leader_hover_frac_per_step, config.follower_hover_frac_per_step])
-    for arr in (form, line_offsets, line_valid, arc_offsets, arc_cost, move, hover, rates):
-        arr.setflags(write=False)
-    return Tables(form, line_offsets, line_valid, arc_offsets, arc_cost, move, hover, rates)
-
-
-def rtl_cost_frac(leader_vox: np.ndarray, home_vox: np.ndarray, config: EnvConfig) -> np.ndarray:
-    """(N, 2) float64: leader and follower battery needed to fly home from here.
-
-    Return to launch flies the pair in formation straight back until the leader is over its launch
-    voxel, so both UAVs travel the leader's displacement: horizontal distance (Euclidean, voxels) times
-    each UAV's horizontal rate, plus the height change times its climb or descend rate.
-    """
-    return _rtl_cost(np.asarray(leader_vox), np.asarray(home_vox), make_tables(config).rates)
-
-
-def _rtl_cost(leader_vox: np.ndarray, home_vox: np.ndarray, rates: np.ndarray) -> np.ndarray:
-    d = home_vox - leader_vox
-    horiz = np.sqrt((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).astype(np.float64))
-    up = np.maximum(d[:, 2], 0).astype(np.float64)
-    down = np.maximum(-d[:, 2], 0).astype(np.float64)
-    return (
-        horiz[:, None] * rates[None, :, 0]
-        + up[:, None] * rates[None, :, 1]
-        + down[:, None] * rates[None, :, 2]
-    )
-
-
 def _free_at(occupied: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """occupied (N, X, Y, Z), pts (N, ..., 3) -> (N, ...) bool: inside the grid and free."""
     shape = np.asarray(occupied.shape[1:])
@@ -234,7 +116,7 @@ def build_observation(state: ScanState, config: EnvConfig) -> dict[str, np.ndarr
     vec[:, lay["home_dist"]] = (np.sqrt((d * d).sum(axis=1)) / np.sqrt((shape * shape).sum()))[:, None]
     vec[:, lay["position"]] = state.leader_vox / np.maximum(shape - 1, 1)
     vec[:, lay["step_frac"]] = np.minimum(state.step_idx / config.max_steps, 1.0)[:, None]
-    margin = state.battery_frac - _rtl_cost(state.leader_vox, state.home_vox, t.rates)
+    margin = state.battery_frac - rtl_cost_frac_from_rates(state.leader_vox, state.home_vox, t.rates)
     vec[:, lay["battery_margin"]] = np.clip(margin, -1.0, 1.0)
     free = ~state.occupied
     free_n = free.reshape(n, -1).sum(axis=1)

@@ -24,8 +24,9 @@ from lfscan_cli.env.actions import (
     UP,
     WEST,
 )
-from lfscan_cli.env.observation import make_tables, rtl_cost_frac
+from lfscan_cli.env.battery import rtl_cost_frac, worst_step_cost_frac
 from lfscan_cli.env.state import ScanState
+from lfscan_cli.env.tables import make_tables
 from lfscan_cli.errors import ConfigError
 from lfscan_cli.world.geometry import NUM_BEARINGS
 
@@ -47,8 +48,6 @@ def make_baseline(name: str, env_config: EnvConfig, seed: int = 0):
 
 def _return_needed(state: ScanState, config: EnvConfig) -> np.ndarray:
     """(N,) bool: the next step could leave a UAV without the battery to get home."""
-    from lfscan_cli.rl.features import worst_step_cost_frac
-
     margin = state.battery_frac - rtl_cost_frac(state.leader_vox, state.home_vox, config)
     # Worst case of one more step: its own cost, the hover, and the trip home growing by one voxel.
     worst = worst_step_cost_frac(config)

@@ -20,10 +20,10 @@ import numpy as np
 from scipy import stats as sps
 
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
+from lfscan_cli.env.config import EVAL_WORLD_SEED
 from lfscan_cli.errors import ConfigError
 from lfscan_cli.rl.policy import Policy
 
-EVAL_WORLD_SEED = 1_000_000_000
 """First world seed of the evaluation namespace; training world seeds stay below it."""
 EVAL_SEED_STRIDE = 1_000_000
 """World seeds reserved per evaluation seed (so --seed 0 and --seed 1 use disjoint pools)."""

@@ -19,6 +19,7 @@ import numpy as np
 
 from lfscan_cli.env import EnvConfig
 from lfscan_cli.env.actions import NUM_ACTIONS
+from lfscan_cli.env.battery import worst_step_cost_frac
 from lfscan_cli.env.state import ScanState
 
 BATTERY_STEPS_SCALE = 20.0
@@ -28,16 +29,6 @@ BATTERY_STEPS_SCALE = 20.0
 def extra_vec_size(lookahead: bool, battery_steps: bool = False) -> int:
     """Features added to `vec` by the policy."""
     return (NUM_ACTIONS if lookahead else 0) + (2 if battery_steps else 0)
-
-
-def worst_step_cost_frac(env_config: EnvConfig) -> np.ndarray:
-    """(2,) leader/follower: the most battery one step can take, the trip home growing included."""
-    from lfscan_cli.env.observation import make_tables
-
-    t = make_tables(env_config)
-    worst = t.move_cost_frac.max(axis=1) + t.hover_frac + t.rates.max(axis=1)
-    worst[1] = max(worst[1], float(t.arc_cost_frac.max()) + t.hover_frac[1] + t.rates[1].max())
-    return worst
 
 
 def policy_vec(

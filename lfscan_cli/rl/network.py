@@ -27,47 +27,52 @@ card in policies/default lists the variants tried.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
 from torch import nn
 
+from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.env.actions import NUM_ACTIONS
+
+MAX_DEPTH = 16
+"""Most hidden layers a network may have (checked before anything is allocated)."""
+MAX_HIDDEN = 4096
+"""Widest hidden layer (4096^2 weights = 64 MB per layer)."""
 
 
 @dataclass
 class NetworkConfig:
     """Actor-critic architecture."""
 
-    depth: int = 2
+    TABLE: ClassVar[str] = "network"
+
+    depth: int = setting(2, ge=1, le=MAX_DEPTH)
     """Fully connected hidden layers after the map encoder (the paper's network depth)."""
-    hidden: int = 128
+    hidden: int = setting(128, ge=1, le=MAX_HIDDEN)
     """Width of each hidden layer."""
     encoder: Literal["conv3d", "flat", "pool"] = "pool"
     """Map encoder: two 3D convolutions, the flattened window straight into the MLP, or the window
     average-pooled (3 x 3 x 3 blocks, stride 2: the fraction of each block that is obstacle /
     measured / follower) into the MLP."""
-    center_vox: int = 0
+    center_vox: int = setting(0, ge=0, le=31)
     """`pool` encoder only: edge of the cube around the leader also given at full resolution (odd,
     0 = none), so the nearest obstacles and measured voxels are seen exactly."""
-    conv_channels: tuple[int, int] = (8, 16)
+    conv_channels: tuple[int, int] = setting((8, 16), ge=1, le=256)
     """Output channels of the two 3D convolutions."""
     lookahead: bool = True
     """Append the per-action one-step new-voxel counts to `vec` (see rl/features.py)."""
     battery_steps: bool = False
     """Append the battery margin in steps of worst-case cost per UAV to `vec` (see rl/features.py)."""
-    return_shield_steps: float = 1.5
+    return_shield_steps: float = setting(1.5, ge=0.0, le=1000.0)
     """Policy rule, not a layer: only RETURN is allowed once a battery margin is down to this many
     worst-case steps (0 = off); applied in training and at evaluation (see rl/features.py)."""
 
     def __post_init__(self) -> None:
-        if self.depth < 1:
-            raise ValueError("network depth must be >= 1")
-        if self.hidden < 1:
-            raise ValueError("network hidden width must be >= 1")
-        if self.center_vox < 0 or (self.center_vox and self.center_vox % 2 == 0):
-            raise ValueError("network center_vox must be 0 or a positive odd number")
+        check(self)
+        if self.center_vox and self.center_vox % 2 == 0:
+            raise invalid(self, "center_vox", f"must be 0 or a positive odd number, got {self.center_vox}")
 
 
 POOL_KERNEL_VOX = 3

@@ -20,76 +20,97 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
+from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
+from lfscan_cli.env.config import EVAL_WORLD_SEED
 from lfscan_cli.errors import TrainError
 from lfscan_cli.rl.features import extra_vec_size, policy_vec, return_shield
 from lfscan_cli.rl.gae import compute_gae
 from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
+
+MAX_BATCH = 1 << 20
+"""Most samples one rollout may hold (rollout_steps x num_envs)."""
 
 
 @dataclass
 class PPOConfig:
     """PPO hyperparameters (defaults: the paper's best, discount 0.9, lr 1e-4, clip 0.2)."""
 
-    gamma: float = 0.9
+    TABLE: ClassVar[str] = "ppo"
+
+    gamma: float = setting(0.9, gt=0.0, le=1.0)
     """Discount factor per env step."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = setting(0.95, ge=0.0, le=1.0)
     """GAE lambda: 0 = one-step TD advantages, 1 = Monte Carlo."""
-    lr: float = 1e-4
+    lr: float = setting(1e-4, gt=0.0, le=1.0)
     """Adam learning rate."""
     lr_anneal: bool = False
     """Decay the learning rate linearly from `lr` to 0 over the budget (as CleanRL's PPO)."""
-    clip_coef: float = 0.2
+    clip_coef: float = setting(0.2, gt=0.0, le=10.0)
     """PPO ratio clip range (and value clip range when clip_vloss)."""
-    ent_coef: float = 0.01
+    ent_coef: float = setting(0.01, ge=0.0, le=100.0)
     """Weight of the entropy bonus."""
-    vf_coef: float = 0.5
+    vf_coef: float = setting(0.5, ge=0.0, le=100.0)
     """Weight of the value loss."""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = setting(0.5, gt=0.0, le=1e6)
     """Global gradient norm clip."""
-    rollout_steps: int = 64
+    rollout_steps: int = setting(64, ge=1, le=100_000)
     """Env steps per environment between updates."""
-    update_epochs: int = 4
+    update_epochs: int = setting(4, ge=1, le=1000)
     """Passes over each rollout."""
-    minibatches: int = 4
+    minibatches: int = setting(4, ge=1, le=MAX_BATCH)
     """Minibatches per pass (batch = rollout_steps * num_envs)."""
     norm_adv: bool = True
     """Normalise advantages per minibatch."""
     clip_vloss: bool = False
     """Clip the value update like the policy update (off: returns here are tens of reward units)."""
-    reward_scale: float = 0.1
+    reward_scale: float = setting(0.1, gt=0.0, le=1e6)
     """Rewards are multiplied by this for learning (keeps value errors near 1, so the value loss does
     not dominate the shared trunk's clipped gradient); metrics report unscaled rewards."""
-    adam_eps: float = 1e-5
+    adam_eps: float = setting(1e-5, gt=0.0, le=1.0)
     """Adam epsilon."""
+    target_kl: float | None = setting(None, gt=0.0, le=10.0)
+    """Stop an update's epochs early once the approximate KL to the rollout policy exceeds this
+    (None = never; CleanRL's `target_kl`)."""
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 @dataclass
 class TrainSettings:
     """Budget, parallelism and bookkeeping of a training run."""
 
-    episodes: int = 3000
+    TABLE: ClassVar[str] = "train"
+
+    episodes: int = setting(3000, ge=1, le=10**9)
     """Budget in finished episodes (ignored when env_steps is set)."""
-    env_steps: int | None = None
+    env_steps: int | None = setting(None, ge=1, le=10**13)
     """Budget in env steps summed over all environments (overrides episodes)."""
-    num_envs: int = 32
+    num_envs: int = setting(32, ge=1, le=4096)
     """Environments stepped together in one batch."""
-    seed: int = 0
+    seed: int = setting(0, ge=0, le=2**62)
     """Seed of the network init, the action sampling and the training worlds."""
-    torch_threads: int = 1
+    torch_threads: int = setting(1, ge=1, le=256)
     """torch intra-op threads (1 is robust on a shared 2-core machine)."""
-    checkpoint_every_s: float = 60.0
-    """Wall seconds between checkpoints (one is always written at the end)."""
+    checkpoint_every_s: float = setting(60.0, ge=0.0, le=1e6)
+    """Wall seconds between checkpoints (0 = after every update; one is also written after the first
+    update and at the end)."""
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 @dataclass
 class TrainConfig:
     """Everything a run needs; stored in the run folder as config.json."""
+
+    TABLE: ClassVar[str] = ""  # its tables are [world]/[env], [ppo], [network], [train]
 
     env: EnvConfig = field(default_factory=EnvConfig)
     """The scan environment (with its world generator)."""
@@ -99,6 +120,36 @@ class TrainConfig:
     """Actor-critic architecture."""
     train: TrainSettings = field(default_factory=TrainSettings)
     """Budget and bookkeeping."""
+
+    def __post_init__(self) -> None:
+        """The rules that span tables (each table checked its own fields when it was built)."""
+        check(self)
+        env, ppo, net, ts = self.env, self.ppo, self.network, self.train
+        if env.world_seed + env.world_pool_size > EVAL_WORLD_SEED:
+            raise invalid(
+                self,
+                "env.world_seed",
+                f"+ env.world_pool_size must stay below {EVAL_WORLD_SEED} (evaluation worlds start there)",
+            )
+        batch = ppo.rollout_steps * ts.num_envs
+        if batch > MAX_BATCH:
+            raise invalid(
+                self,
+                "ppo.rollout_steps",
+                f"x train.num_envs ({batch:,}) must be at most {MAX_BATCH:,} samples",
+            )
+        if ppo.minibatches > batch:
+            raise invalid(
+                self,
+                "ppo.minibatches",
+                f"({ppo.minibatches}) must be at most rollout_steps * num_envs ({batch})",
+            )
+        if net.center_vox > env.window_vox:
+            raise invalid(
+                self,
+                "network.center_vox",
+                f"({net.center_vox}) must not exceed env.window_vox ({env.window_vox})",
+            )
 
 
 @dataclass

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,7 +20,6 @@ from lfscan_cli.env import EnvConfig
 from lfscan_cli.env.config import WorldConfig
 from lfscan_cli.errors import ConfigError, TrainError
 from lfscan_cli.rl.checkpoint import CHECKPOINT_NAME
-from lfscan_cli.rl.evaluate import EVAL_WORLD_SEED
 from lfscan_cli.rl.network import NetworkConfig
 from lfscan_cli.rl.policy import save_policy
 from lfscan_cli.rl.ppo import PPOConfig, Progress, TrainConfig, TrainResult, TrainSettings, train
@@ -88,65 +86,8 @@ def with_overrides(config: TrainConfig, **overrides: Any) -> TrainConfig:
         tr = dataclasses.replace(tr, env_steps=int(overrides["env_steps"]))
     elif overrides.get("episodes") is not None:
         tr = dataclasses.replace(tr, env_steps=None)
-    out = dataclasses.replace(config, ppo=ppo, network=net, train=tr)
-    validate(out)
-    return out
-
-
-def _finite(name: str, value: float) -> float:
-    if not math.isfinite(value):
-        raise ConfigError(f"{name} must be a finite number, got {value!r}")
-    return value
-
-
-def validate(config: TrainConfig) -> None:
-    """Check every PPO, network and training setting; a ConfigError names the first bad one.
-
-    Runs before a run folder is made, so bad settings never leave a half-made run behind.
-    """
-    ts, ppo, net = config.train, config.ppo, config.network
-    check_seed(ts.seed, "train.seed")
-    if config.env.world_seed + config.env.world_pool_size > EVAL_WORLD_SEED:
-        raise ConfigError(
-            f"env.world_seed + env.world_pool_size must stay below {EVAL_WORLD_SEED} (evaluation worlds start there)"
-        )
-    for name in ("num_envs", "torch_threads"):
-        if getattr(ts, name) < 1:
-            raise ConfigError(f"train.{name} must be at least 1, got {getattr(ts, name)}")
-    if ts.episodes < 1 and ts.env_steps is None:
-        raise ConfigError(f"train.episodes must be at least 1, got {ts.episodes}")
-    if ts.env_steps is not None and ts.env_steps < 1:
-        raise ConfigError(f"train.env_steps must be at least 1, got {ts.env_steps}")
-    if not _finite("train.checkpoint_every_s", ts.checkpoint_every_s) > 0:
-        raise ConfigError(f"train.checkpoint_every_s must be > 0, got {ts.checkpoint_every_s}")
-    if not 0.0 < _finite("ppo.gamma", ppo.gamma) <= 1.0:
-        raise ConfigError(f"ppo.gamma must be in (0, 1], got {ppo.gamma}")
-    if not 0.0 <= _finite("ppo.gae_lambda", ppo.gae_lambda) <= 1.0:
-        raise ConfigError(f"ppo.gae_lambda must be in [0, 1], got {ppo.gae_lambda}")
-    for name in ("lr", "clip_coef", "max_grad_norm", "reward_scale", "adam_eps"):
-        value = getattr(ppo, name)
-        if not _finite(f"ppo.{name}", value) > 0:
-            raise ConfigError(f"ppo.{name} must be > 0, got {value}")
-    for name in ("ent_coef", "vf_coef"):
-        value = getattr(ppo, name)
-        if not _finite(f"ppo.{name}", value) >= 0:
-            raise ConfigError(f"ppo.{name} must be >= 0, got {value}")
-    for name in ("rollout_steps", "update_epochs", "minibatches"):
-        if getattr(ppo, name) < 1:
-            raise ConfigError(f"ppo.{name} must be at least 1, got {getattr(ppo, name)}")
-    if ppo.minibatches > ppo.rollout_steps * ts.num_envs:
-        raise ConfigError(
-            f"ppo.minibatches ({ppo.minibatches}) must be at most rollout_steps * num_envs "
-            f"({ppo.rollout_steps * ts.num_envs})"
-        )
-    if min(net.conv_channels) < 1:
-        raise ConfigError(f"network.conv_channels must be positive, got {list(net.conv_channels)}")
-    if net.center_vox > config.env.window_vox:
-        raise ConfigError(
-            f"network.center_vox ({net.center_vox}) must not exceed env.window_vox ({config.env.window_vox})"
-        )
-    if not _finite("network.return_shield_steps", net.return_shield_steps) >= 0:
-        raise ConfigError(f"network.return_shield_steps must be >= 0, got {net.return_shield_steps}")
+    # TrainConfig checks the rules that span its tables when it is built.
+    return dataclasses.replace(config, ppo=ppo, network=net, train=tr)
 
 
 def check_seed(seed: int, name: str = "--seed") -> int:

@@ -18,8 +18,9 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
+from lfscan_cli.config import check, setting
 from lfscan_cli.errors import ConfigError
 
 PAPER_GRID = {"gamma": (0.9, 0.95, 0.99), "lr": (1e-4, 5e-4, 1e-3), "depth": (2, 3, 4)}
@@ -29,28 +30,33 @@ PAPER_GRID = {"gamma": (0.9, 0.95, 0.99), "lr": (1e-4, 5e-4, 1e-3), "depth": (2,
 class SweepConfig:
     """A grid, its budget and where it runs."""
 
-    gammas: Sequence[float] = PAPER_GRID["gamma"]
+    TABLE: ClassVar[str] = "sweep"
+
+    gammas: Sequence[float] = setting(PAPER_GRID["gamma"], gt=0.0, le=1.0)
     """Discount factors to try."""
-    lrs: Sequence[float] = PAPER_GRID["lr"]
+    lrs: Sequence[float] = setting(PAPER_GRID["lr"], gt=0.0, le=1.0)
     """Learning rates to try."""
-    depths: Sequence[int] = PAPER_GRID["depth"]
+    depths: Sequence[int] = setting(PAPER_GRID["depth"], ge=1, le=16)
     """Network depths (hidden layers after the encoder) to try."""
-    budget_episodes: int = 3000
+    budget_episodes: int = setting(3000, ge=1, le=10**9)
     """Training budget per grid point, episodes (the paper's 3000)."""
-    budget_env_steps: int | None = None
+    budget_env_steps: int | None = setting(None, ge=1, le=10**13)
     """Training budget per grid point in env steps (replaces budget_episodes when set)."""
-    eval_episodes: int = 100
+    eval_episodes: int = setting(100, ge=1, le=1_000_000)
     """Held-out evaluation episodes per grid point."""
-    seed: int = 0
+    seed: int = setting(0, ge=0, le=2**62)
     """Training seed (the same for every grid point) and evaluation seed."""
     backend: Literal["local", "ray"] = "local"
     """Where the grid points run."""
-    workers: int = 2
+    workers: int = setting(2, ge=1, le=1024)
     """Grid points trained at once (process-pool size, or CPUs of a local Ray)."""
     address: str | None = None
     """Ray cluster to join (e.g. ray://head:10001 or auto); None starts a local Ray."""
     base: dict[str, Any] = field(default_factory=dict)
     """The train config tables every grid point starts from (as from a TOML file)."""
+
+    def __post_init__(self) -> None:
+        check(self)
 
     def points(self) -> list[dict[str, Any]]:
         return [
@@ -121,18 +127,11 @@ def validate_sweep(config: SweepConfig) -> list[dict[str, Any]]:
     milliseconds rather than after the points before it have trained.
     """
     from lfscan_cli.rl.evaluate import check_eval_args
-    from lfscan_cli.rl.run import check_seed, train_config_from_dict, with_overrides
+    from lfscan_cli.rl.run import train_config_from_dict, with_overrides
 
     pts = config.points()
     if not pts:
         raise ConfigError("the sweep grid is empty")
-    if config.budget_episodes < 1:
-        raise ConfigError(f"--budget-episodes must be at least 1, got {config.budget_episodes}")
-    if config.budget_env_steps is not None and config.budget_env_steps < 1:
-        raise ConfigError(f"--budget-env-steps must be at least 1, got {config.budget_env_steps}")
-    if config.workers < 1:
-        raise ConfigError(f"--workers must be at least 1, got {config.workers}")
-    check_seed(config.seed)
     check_eval_args(config.eval_episodes, config.seed)
     if config.backend == "ray" and config.address is not None:
         ray_address_endpoint(config.address)

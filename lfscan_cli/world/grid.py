@@ -15,9 +15,11 @@ import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.errors import WorldError
 
 WORLD_FORMAT_VERSION = 1
@@ -29,91 +31,65 @@ MAX_VOXELS = 1 << 26
 class WorldConfig:
     """Procedural world parameters (all sizes in voxels unless the name says otherwise)."""
 
-    size_n_vox: int = 32
+    TABLE: ClassVar[str] = "world"
+
+    size_n_vox: int = setting(32, ge=4, le=1024)
     """Grid size along north (axis 0), voxels."""
-    size_e_vox: int = 32
+    size_e_vox: int = setting(32, ge=4, le=1024)
     """Grid size along east (axis 1), voxels."""
-    size_u_vox: int = 16
+    size_u_vox: int = setting(16, ge=4, le=1024)
     """Grid size along up (axis 2), voxels."""
-    voxel_m: float = 4.0
+    voxel_m: float = setting(4.0, ge=0.01, le=1000.0)
     """Voxel edge length, metres."""
-    ground_base_vox: int = 1
+    ground_base_vox: int = setting(1, ge=1, le=1023)
     """Lowest terrain height (solid layers at every column), voxels; at least 1."""
-    hill_height_vox: float = 5.0
+    hill_height_vox: float = setting(5.0, ge=0.0, le=1024.0)
     """Maximum terrain relief above the base, voxels (0 = flat)."""
-    hill_scale_vox: float = 12.0
+    hill_scale_vox: float = setting(12.0, gt=0.0, le=1e6)
     """Horizontal wavelength of the hills, voxels (larger = smoother)."""
-    tree_density: float = 0.02
+    tree_density: float = setting(0.02, ge=0.0, le=1.0)
     """Trees per ground column (0.02 on 32 x 32 = about 20 trees)."""
-    tree_height_vox: tuple[int, int] = (2, 5)
+    tree_height_vox: tuple[int, int] = setting((2, 5), ge=1, le=1024)
     """Tree height above the ground (trunk plus crown), inclusive min and max, voxels."""
-    tree_crown_radius_vox: int = 1
+    tree_crown_radius_vox: int = setting(1, ge=0, le=64)
     """Crown half-width (Chebyshev radius) of a tree, voxels."""
-    building_density: float = 0.004
+    building_density: float = setting(0.004, ge=0.0, le=1.0)
     """Buildings per ground column (0.004 on 32 x 32 = about 4 buildings)."""
-    building_size_vox: tuple[int, int] = (2, 5)
+    building_size_vox: tuple[int, int] = setting((2, 5), ge=1, le=1024)
     """Building footprint edge, inclusive min and max, voxels."""
-    building_height_vox: tuple[int, int] = (2, 7)
+    building_height_vox: tuple[int, int] = setting((2, 7), ge=1, le=1024)
     """Building height above its lowest ground column, inclusive min and max, voxels."""
-    clear_top_vox: int = 3
+    clear_top_vox: int = setting(3, ge=1, le=1023)
     """Top layers kept free of terrain and obstacles so the pair can always fly over, voxels."""
-    origin_lat_deg: float = 47.397742
+    origin_lat_deg: float = setting(47.397742, ge=-90.0, le=90.0)
     """Latitude of the min corner of voxel (0, 0, 0), degrees (WGS84)."""
-    origin_lon_deg: float = 8.545594
+    origin_lon_deg: float = setting(8.545594, ge=-180.0, le=180.0)
     """Longitude of the min corner of voxel (0, 0, 0), degrees (WGS84)."""
-    origin_alt_m: float = 488.0
+    origin_alt_m: float = setting(488.0, ge=-1000.0, le=10000.0)
     """Altitude AMSL of the min corner of voxel (0, 0, 0), metres."""
 
     def __post_init__(self) -> None:
-        for name in ("size_n_vox", "size_e_vox", "size_u_vox"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 4 or v > 1024:
-                raise ValueError(f"{name} must be an integer in 4..1024, got {v!r}")
+        check(self)  # types, NaN/inf (inf would overflow the integer heights) and the ranges above
         n_vox = self.size_n_vox * self.size_e_vox * self.size_u_vox
         if n_vox > MAX_VOXELS:
             # 1024^3 would need gigabytes per world (and the env holds a pool of them).
-            raise ValueError(
-                f"{self.size_n_vox} x {self.size_e_vox} x {self.size_u_vox} = {n_vox:,} voxels is more "
-                f"than {MAX_VOXELS:,}; use fewer or larger voxels"
+            raise invalid(
+                self,
+                "size_n_vox x size_e_vox x size_u_vox",
+                f"= {self.size_n_vox} x {self.size_e_vox} x {self.size_u_vox} = {n_vox:,} voxels is more "
+                f"than {MAX_VOXELS:,}; use fewer or larger voxels",
             )
-        for name in (
-            "voxel_m",
-            "hill_height_vox",
-            "hill_scale_vox",
-            "tree_density",
-            "building_density",
-            "origin_lat_deg",
-            "origin_lon_deg",
-            "origin_alt_m",
-        ):
-            # NaN passes every comparison below unnoticed, and inf overflows the integer heights.
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
-        if not self.voxel_m > 0:
-            raise ValueError(f"voxel_m must be > 0, got {self.voxel_m!r}")
-        if self.ground_base_vox < 1:
-            raise ValueError("ground_base_vox must be at least 1")
-        if self.clear_top_vox < 1:
-            raise ValueError("clear_top_vox must be at least 1")
         if self.ground_base_vox + self.clear_top_vox >= self.size_u_vox:
-            raise ValueError(
-                f"ground_base_vox ({self.ground_base_vox}) + clear_top_vox ({self.clear_top_vox}) must be "
-                f"less than size_u_vox ({self.size_u_vox}) to leave layers for terrain and flight"
+            raise invalid(
+                self,
+                "size_u_vox",
+                f"must exceed ground_base_vox ({self.ground_base_vox}) + clear_top_vox ({self.clear_top_vox}) "
+                f"to leave layers for terrain and flight, got size_u_vox ({self.size_u_vox})",
             )
-        if self.hill_height_vox < 0 or self.hill_scale_vox <= 0:
-            raise ValueError("hill_height_vox must be >= 0 and hill_scale_vox > 0")
-        for name in ("tree_density", "building_density"):
-            v = getattr(self, name)
-            if not (0.0 <= v <= 1.0):
-                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
         for name in ("tree_height_vox", "building_size_vox", "building_height_vox"):
             lo, hi = getattr(self, name)
-            if lo < 1 or hi < lo:
-                raise ValueError(f"{name} must be (min, max) with 1 <= min <= max, got {(lo, hi)!r}")
-        if self.tree_crown_radius_vox < 0:
-            raise ValueError("tree_crown_radius_vox must be >= 0")
-        if not (-90.0 <= self.origin_lat_deg <= 90.0) or not (-180.0 <= self.origin_lon_deg <= 180.0):
-            raise ValueError("origin_lat_deg/origin_lon_deg out of range")
+            if hi < lo:
+                raise invalid(self, name, f"must be [min, max] with min <= max, got {[lo, hi]}")
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -7,6 +7,7 @@ import pytest
 
 from lfscan_cli.env import actions as A
 from lfscan_cli.env.batched import BatchedScanEnv
+from lfscan_cli.env.battery import step_drain_frac
 from lfscan_cli.env.gym_env import LeaderFollowerScanEnv
 from lfscan_cli.env.observation import build_observation, rtl_cost_frac, valid_action_mask, vec_layout
 from lfscan_cli.errors import EnvError
@@ -107,17 +108,10 @@ def test_observation_matches_direct_slicing_and_pure_function() -> None:
     assert env.observation_space.contains(env.obs)
 
 
-def _drain(cfg, action, moved=True, orbit_len=0.0):
-    lh, fh = cfg.leader_hover_frac_per_step, cfg.follower_hover_frac_per_step
-    rates = {
-        "h": (cfg.leader_horizontal_frac_per_vox, cfg.follower_horizontal_frac_per_vox),
-        "up": (cfg.leader_climb_frac_per_vox, cfg.follower_climb_frac_per_vox),
-        "down": (cfg.leader_descend_frac_per_vox, cfg.follower_descend_frac_per_vox),
-    }
-    kind = {0: "h", 1: "h", 2: "h", 3: "h", 4: "up", 5: "down"}.get(action)
-    if kind is None or not moved:
-        return lh, fh + orbit_len * cfg.follower_horizontal_frac_per_vox
-    return lh + rates[kind][0], fh + rates[kind][1]
+def _drain(cfg, action, moved=True, bearing_idx=0):
+    """The env's battery rule for one pair's step (env/battery.py; checked there by hand)."""
+    d = step_drain_frac(cfg, np.array([action]), np.array([moved]), np.array([bearing_idx]), np.zeros((1, 2)))
+    return float(d[0, 0]), float(d[0, 1])
 
 
 def test_reward_decomposition_scan_and_energy(flat_env) -> None:
@@ -189,7 +183,7 @@ def test_blocked_moves_leave_the_pair_in_place() -> None:
 
 
 def test_orbit_moves_the_follower_and_costs_its_arc() -> None:
-    from lfscan_cli.world.geometry import orbit_arc_length_vox, orbit_arc_vox
+    from lfscan_cli.world.geometry import orbit_arc_vox
 
     world = flat_world()
     cfg = small_config()
@@ -199,7 +193,7 @@ def test_orbit_moves_the_follower_and_costs_its_arc() -> None:
     env.step(np.array([A.ORBIT_CW]))
     assert env.bearing_idx[0] == 1 and env.follower_vox[0].tolist() == [7, 7, 2]
     assert env.leader_vox[0].tolist() == [5, 5, 2]
-    dl, df = _drain(cfg, A.ORBIT_CW, orbit_len=orbit_arc_length_vox(0, 1, 3))
+    dl, df = _drain(cfg, A.ORBIT_CW, bearing_idx=0)
     assert (1.0 - env.battery_frac[0].astype(np.float64)).tolist() == pytest.approx([dl, df], abs=1e-6)
     env.step(np.array([A.ORBIT_CCW]))
     assert env.bearing_idx[0] == 0

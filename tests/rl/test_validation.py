@@ -95,9 +95,9 @@ def test_bad_train_settings_fail_before_the_run_folder_exists(
     ],
 )
 def test_whole_config_is_validated(table, key, value, needle) -> None:
-    cfg = train_config_from_dict({table: {key: value}})
+    # Refused where the config is read (every table checks its fields when it is built).
     with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
-        with_overrides(cfg)
+        train_config_from_dict({table: {key: value}})
 
 
 def test_defaults_validate() -> None:
@@ -136,7 +136,7 @@ def test_sweep_bad_grid_value_fails_before_training(run_cli) -> None:
     err = _one_line_error(
         run_cli("sweep", "--gammas", "0.9,2", "--lrs", "1e-4", "--depths", "2", "--budget-episodes", "1")
     )
-    assert "gamma=2.0" in err and "ppo.gamma" in err
+    assert "--gammas" in err and "2.0" in err and "(0, 1]" in err
     err = _one_line_error(run_cli("sweep", "--workers", "0", *SWEEP_TINY))
     assert "--workers" in err
 
