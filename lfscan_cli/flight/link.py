@@ -29,6 +29,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
+from lfscan_cli.ardupilot import COPTER_MODE_NAMES as MODE_NAMES
+from lfscan_cli.ardupilot import COPTER_MODES, MAV_RESULT_NAMES
 from lfscan_cli.errors import FlightError, LinkError
 from lfscan_cli.flight.relay import Relay
 from lfscan_cli.flight.runlog import EventLog, TlogWriter
@@ -38,19 +40,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger("lfscan.flight.link")
 log.addHandler(logging.NullHandler())
-
-# ArduCopter custom modes (HEARTBEAT.custom_mode).
-COPTER_MODES: dict[str, int] = {
-    "STABILIZE": 0,
-    "ALT_HOLD": 2,
-    "AUTO": 3,
-    "GUIDED": 4,
-    "LOITER": 5,
-    "RTL": 6,
-    "LAND": 9,
-    "BRAKE": 17,
-}
-MODE_NAMES: dict[int, str] = {v: k for k, v in COPTER_MODES.items()}
 
 # MAVLink ids used here.
 MSG_HEARTBEAT = 0
@@ -65,15 +54,6 @@ CMD_DO_SET_MODE = 176
 CMD_COMPONENT_ARM_DISARM = 400
 CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
-MAV_RESULT_NAMES = {
-    0: "ACCEPTED",
-    1: "TEMPORARILY_REJECTED",
-    2: "DENIED",
-    3: "UNSUPPORTED",
-    4: "FAILED",
-    5: "IN_PROGRESS",
-    6: "CANCELLED",
-}
 MAV_FRAME_GLOBAL_INT = 5
 # SET_POSITION_TARGET type_mask: ignore accelerations (bits 6-8), yaw (10) and yaw rate (11);
 # position only also ignores the velocity bits 3-5.

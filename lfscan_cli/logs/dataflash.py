@@ -17,11 +17,12 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
+from lfscan_cli.ardupilot import GPS_EPOCH_UNIX_S as GPS_EPOCH_UNIX_S  # re-exported
+from lfscan_cli.ardupilot import SYSID_PARAM_NAMES, gps_to_unix_s
 from lfscan_cli.errors import LogFormatError
 from lfscan_cli.logs.tlog import ChainJumps, _gather, _read_bytes
 
@@ -51,42 +52,6 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "q": ("<i8", None),
     "Q": ("<u8", None),
 }
-
-GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
-# (UTC date from which it holds, GPS - UTC seconds)
-_LEAP_TABLE = [
-    ((1981, 7, 1), 1),
-    ((1982, 7, 1), 2),
-    ((1983, 7, 1), 3),
-    ((1985, 7, 1), 4),
-    ((1988, 1, 1), 5),
-    ((1990, 1, 1), 6),
-    ((1991, 1, 1), 7),
-    ((1992, 7, 1), 8),
-    ((1993, 7, 1), 9),
-    ((1994, 7, 1), 10),
-    ((1996, 1, 1), 11),
-    ((1997, 7, 1), 12),
-    ((1999, 1, 1), 13),
-    ((2006, 1, 1), 14),
-    ((2009, 1, 1), 15),
-    ((2012, 7, 1), 16),
-    ((2015, 7, 1), 17),
-    ((2017, 1, 1), 18),
-]
-_LEAP_UNIX = np.array([datetime(*d, tzinfo=UTC).timestamp() for d, _ in _LEAP_TABLE])
-_LEAP_S = np.array([s for _, s in _LEAP_TABLE], dtype=np.float64)
-
-
-def gps_to_unix_s(week: np.ndarray, ms_of_week: np.ndarray) -> np.ndarray:
-    """UNIX seconds from GPS week and milliseconds of week, minus the GPS-UTC leap seconds then in force."""
-    gps_as_unix = (
-        GPS_EPOCH_UNIX_S + np.asarray(week, np.float64) * 604800.0 + np.asarray(ms_of_week, np.float64) * 1e-3
-    )
-    idx = np.searchsorted(_LEAP_UNIX, gps_as_unix - 18.0, side="right") - 1
-    leap = np.where(idx >= 0, _LEAP_S[np.maximum(idx, 0)], 0.0)
-    return gps_as_unix - leap
-
 
 @dataclass(frozen=True)
 class DfFormat:
@@ -149,9 +114,12 @@ class BinData:
 
     @property
     def sysid(self) -> int | None:
-        """SYSID_THISMAV from the logged parameters."""
-        v = self.params.get("SYSID_THISMAV")
-        return int(v) if v is not None else None
+        """SYSID_THISMAV (MAV_SYSID from ArduPilot 4.7) from the logged parameters."""
+        for name in SYSID_PARAM_NAMES:
+            v = self.params.get(name)
+            if v is not None:
+                return int(v)
+        return None
 
     @property
     def vehicle(self) -> str | None:

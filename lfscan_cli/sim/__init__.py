@@ -13,9 +13,10 @@ Truth positions (`north_m`, `east_m`, `down_m`) are NED metres from the referenc
 home_lat/lon/alt, or the world's centre column); `home_*_m` give each vehicle's home in that frame.
 """
 
+from lfscan_cli.ardupilot import unix_to_gps as gps_week_ms  # GPS time is an ArduPilot fact
 from lfscan_cli.sim.config import DEFAULT_RATES_HZ, FaultConfig, SimConfig
 from lfscan_cli.sim.link import LinkStats
-from lfscan_cli.sim.simulator import Simulator, gps_week_ms
+from lfscan_cli.sim.simulator import Simulator
 from lfscan_cli.sim.vehicle import MODE_NAMES, VehicleTruth
 
 __all__ = [

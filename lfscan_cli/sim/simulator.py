@@ -353,10 +353,3 @@ def _next_log_number(folder: Path) -> int:
     n += 1
     last.write_text(f"{n}\n")
     return n
-
-
-def gps_week_ms(unix_s: float) -> tuple[int, int]:
-    """GPS week and milliseconds of week for a UNIX time (18 leap seconds)."""
-    gps_s = unix_s - 315964800.0 + 18.0
-    week = int(gps_s // 604800)
-    return week, int(round((gps_s - week * 604800) * 1000.0))

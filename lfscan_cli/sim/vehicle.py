@@ -20,23 +20,33 @@ from typing import Any
 import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from lfscan_cli.ardupilot import (
+    ARM_DISARM_FORCE_MAGIC,
+    COPTER_MODE_NAMES,
+    CopterMode,
+    firmware_version,
+    unix_to_gps,
+)
 from lfscan_cli.sim.config import FaultConfig, SimConfig
 from lfscan_cli.sim.dataflash import DataFlashWriter, open_sim_log
 from lfscan_cli.sim.link import Link, LinkFaults
 from lfscan_cli.sim.params import default_params
 from lfscan_cli.sim.physics import Battery, Copter, Limits, Terrain
 
-STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = 0, 2, 3, 4, 5, 6, 9, 16, 17
-MODE_NAMES = {
-    STABILIZE: "STABILIZE",
-    ALT_HOLD: "ALT_HOLD",
-    GUIDED: "GUIDED",
-    LOITER: "LOITER",
-    RTL: "RTL",
-    LAND: "LAND",
-    POSHOLD: "POSHOLD",
-    BRAKE: "BRAKE",
-}
+STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = (
+    CopterMode.STABILIZE,
+    CopterMode.ALT_HOLD,
+    CopterMode.AUTO,
+    CopterMode.GUIDED,
+    CopterMode.LOITER,
+    CopterMode.RTL,
+    CopterMode.LAND,
+    CopterMode.POSHOLD,
+    CopterMode.BRAKE,
+)
+# The modes this simulator flies (others are refused as ArduCopter refuses a mode it cannot enter).
+SUPPORTED_MODES = frozenset({STABILIZE, ALT_HOLD, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE})
+MODE_NAMES = COPTER_MODE_NAMES  # every ArduCopter mode's name (also those the simulator does not fly)
 ARMABLE_MODES = {STABILIZE, ALT_HOLD, GUIDED, LOITER, POSHOLD}
 # Modes that hold position in the air without pilot input (no RC in the simulator).
 HOLD_MODES = {STABILIZE, ALT_HOLD, LOITER, POSHOLD, BRAKE}
@@ -90,9 +100,7 @@ CAPABILITIES = (
     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 )
 # ArduCopter 4.5.7, official release.
-FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255
-GPS_EPOCH_UNIX_S = 315964800.0
-GPS_LEAP_S = 18.0
+FLIGHT_SW_VERSION = firmware_version(4, 5, 7)
 
 # Legacy REQUEST_DATA_STREAM groups as ArduPilot maps them.
 DATA_STREAMS: dict[int, tuple[str, ...]] = {
@@ -459,7 +467,7 @@ class SimVehicle:
             )  # fmt: skip
 
     def _cmd_arm(self, now: float, c: Cmd) -> int:
-        force = abs(c.p2 - 21196.0) < 0.5
+        force = abs(c.p2 - ARM_DISARM_FORCE_MAGIC) < 0.5
         if c.p1 >= 0.5:
             if self.armed:
                 return ACCEPTED
@@ -523,7 +531,7 @@ class SimVehicle:
 
     def set_mode(self, now: float, mode: int, reason: str, rsn: int = 2) -> int:
         """Change flight mode as ArduCopter does; returns a MAV_RESULT."""
-        if mode not in MODE_NAMES:
+        if mode not in SUPPORTED_MODES:
             self.statustext(mav.MAV_SEVERITY_WARNING, f"Flight mode change failed ({mode})")
             return FAILED
         if mode == self.mode:
@@ -1390,9 +1398,7 @@ class SimVehicle:
                 round(b.remaining_frac * 100),
             )
             df.write_row("ATT", tus, roll, roll, pitch, pitch, yaw, yaw, 0.0, 0.0, 0)
-            gps_s = unix - GPS_EPOCH_UNIX_S + GPS_LEAP_S
-            week = int(gps_s // 604800)
-            gms = int(round((gps_s - week * 604800) * 1000.0))
+            week, gms = unix_to_gps(unix)
             if self.gps_ok:
                 gn, ge, gd = self._gps_reading()
                 glat, glon, galt = pymap3d.ned2geodetic(gn, ge, gd, *self.origin)
