@@ -59,6 +59,7 @@ def make_tlog(path: Path, seconds: float) -> int:
             )
             recs += [(float(t), sid, kind, lag) for t in ts]
     recs.sort()
+    path.unlink(missing_ok=True)  # the writer appends; a --keep folder from an earlier run is rewritten
     with TlogWriter(path) as w:
         for t, sid, kind, lag in recs:
             m = w.mav(sid)

@@ -505,7 +505,7 @@ def latency_from_logs(
 
 def mission_window(events: Path) -> tuple[float, float] | None:
     """(first mission_start, last mission_end) UNIX s of a flight's events.jsonl, or None without both."""
-    from lfscan_cli.analysis.propagation import read_events
+    from lfscan_cli.logs.events import read_events
 
     t0 = t1 = None
     for e in read_events(Path(events)):

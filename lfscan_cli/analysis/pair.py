@@ -13,11 +13,11 @@ from lfscan_cli.analysis.series import (
     VehicleSeries,
     from_bin,
     from_tlog,
-    log_format,
     tlog_vehicles,
 )
 from lfscan_cli.errors import AnalysisError, ConfigError, LogError, LogFormatError
 from lfscan_cli.logs.dataflash import is_dataflash, read_bin
+from lfscan_cli.logs.formats import log_format
 from lfscan_cli.logs.tlog import read_tlog
 
 
@@ -92,7 +92,7 @@ def _one_from_tlog(path: Path, requested: str | None, sysid: int | None, role: s
 
 
 def _sysids_from_events(events: Path) -> tuple[int | None, int | None]:
-    from lfscan_cli.analysis.propagation import read_events
+    from lfscan_cli.logs.events import read_events
 
     lead = foll = None
     for e in read_events(events):

@@ -26,7 +26,6 @@ includes part of the follower's own dynamics and is not used for propagation_s.
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,8 @@ import numpy as np
 
 from lfscan_cli.analysis.intervals import quantile
 from lfscan_cli.analysis.series import VehicleSeries
-from lfscan_cli.errors import ConfigError, LogFormatError
+from lfscan_cli.errors import ConfigError
+from lfscan_cli.logs.events import read_events
 
 
 @dataclass
@@ -57,28 +57,6 @@ class PropagationConfig:
         for name, value in asdict(self).items():
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive number, got {value!r}")
-
-
-def read_events(path: Path) -> list[dict[str, Any]]:
-    """The events of an events.jsonl file; LogFormatError on a line that is not a JSON object."""
-    out: list[dict[str, Any]] = []
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as e:
-        raise LogFormatError(f"cannot read {path}: {e.strerror or e}") from None
-    except UnicodeDecodeError:
-        raise LogFormatError(f"{path} is not UTF-8 text") from None
-    for i, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise LogFormatError(f"{path}:{i}: not JSON ({e.msg})") from None
-        if not isinstance(obj, dict):
-            raise LogFormatError(f"{path}:{i}: an event must be a JSON object")
-        out.append(obj)
-    return out
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
@@ -177,7 +155,7 @@ def propagation_from_events(
     cfg = config or PropagationConfig()
     cfg.validate()
     events = read_events(events_path)
-    warnings: list[str] = []
+    warnings: list[str] = list(events.warnings)
     lts_all = sorted(
         (e for e in events if e.get("kind") == "leader_target" and "t_unix_s" in e),
         key=lambda e: e["t_unix_s"],

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from lfscan_cli.analysis.intervals import IntervalStats, interval_stats
-from lfscan_cli.errors import AnalysisError, ConfigError, LogFormatError
-from lfscan_cli.logs.dataflash import BinData, is_dataflash, read_bin
-from lfscan_cli.logs.tlog import TlogData, is_tlog, read_tlog
+from lfscan_cli.errors import AnalysisError, ConfigError
+from lfscan_cli.logs.dataflash import BinData, read_bin
+from lfscan_cli.logs.formats import log_format, mav_type_name
+from lfscan_cli.logs.tlog import TlogData, read_tlog
 
 TLOG_SOURCES = ("gpi", "lpn")
 BIN_SOURCES = ("xkf1",)
@@ -56,27 +57,6 @@ class VehicleSeries:
     def label(self) -> str:
         sid = f"sysid {self.sysid}" if self.sysid is not None else "sysid ?"
         return f"{self.path.name} ({sid}, {self.message})"
-
-
-def log_format(path: Path) -> str:
-    """'tlog' or 'bin' by content (extension as tie-breaker); raises LogFormatError otherwise."""
-    path = Path(path)
-    if not path.exists():
-        raise LogFormatError(f"no such log: {path}")
-    if path.is_dir():
-        raise LogFormatError(f"{path} is a folder, not a log file")
-    if path.stat().st_size == 0:
-        raise LogFormatError(f"{path} is empty")
-    if is_dataflash(path):
-        return "bin"
-    if is_tlog(path):
-        return "tlog"
-    ext = path.suffix.lower()
-    if ext in (".bin", ".log"):
-        return "bin"
-    if ext in (".tlog", ".mavlink"):
-        return "tlog"
-    raise LogFormatError(f"{path} is neither a MAVLink tlog nor a DataFlash .bin log")
 
 
 def read_any(path: Path, types: set[str] | None) -> TlogData | BinData:
@@ -159,37 +139,3 @@ def from_bin(data: BinData, source: str = "xkf1") -> VehicleSeries:
         vehicle=data.vehicle,
         warnings=list(data.warnings),
     )
-
-
-_MAV_TYPES = {
-    0: "generic",
-    1: "fixed wing",
-    2: "quadrotor",
-    3: "coaxial",
-    4: "helicopter",
-    6: "GCS",
-    10: "ground rover",
-    12: "submarine",
-    13: "hexarotor",
-    14: "octorotor",
-    15: "tricopter",
-    19: "VTOL tailsitter duo",
-    20: "VTOL tailsitter quad",
-    21: "VTOL tiltrotor",
-    22: "VTOL fixed rotor",
-    26: "gimbal",
-    27: "ADSB",
-}
-
-
-def mav_type_name(t: int) -> str:
-    """Readable MAV_TYPE (HEARTBEAT.type)."""
-    if t in _MAV_TYPES:
-        return _MAV_TYPES[t]
-    try:
-        from pymavlink.dialects.v20 import ardupilotmega as d
-
-        e = d.enums["MAV_TYPE"][t]
-        return e.name.removeprefix("MAV_TYPE_").lower().replace("_", " ")
-    except (KeyError, ImportError):
-        return f"type {t}"

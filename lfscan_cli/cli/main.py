@@ -104,9 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the user gets one line; --debug gives the rest
         if debug:
             traceback.print_exc()
-        sys.stderr.write(
-            f"lfscan: internal error: {type(e).__name__}: {_one_line(str(e))} (rerun with --debug)\n"
-        )
+        hint = "" if debug else " (rerun with --debug)"
+        sys.stderr.write(f"lfscan: internal error: {type(e).__name__}: {_one_line(str(e))}{hint}\n")
         return 1
 
 

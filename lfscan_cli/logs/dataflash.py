@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lfscan_cli.errors import LogFormatError
-from lfscan_cli.logs.tlog import ChainJumps, _gather, _read_bytes
+from lfscan_cli.logs.bytescan import ChainJumps, gather, read_bytes
 
 HEAD1, HEAD2, FMT_TYPE = 0xA3, 0x95, 0x80
 FMT_LEN = 89
@@ -173,7 +173,7 @@ def _parse_fmts(buf: np.ndarray) -> tuple[dict[int, DfFormat], int]:
     pos = pos[(buf[pos + 1] == HEAD2) & (buf[pos + 2] == FMT_TYPE) & (pos + FMT_LEN <= n)]
     fmts: dict[int, DfFormat] = {}
     conflicts = 0
-    raw = _gather(buf, pos, FMT_LEN) if pos.size else np.zeros((0, FMT_LEN), np.uint8)
+    raw = gather(buf, pos, FMT_LEN) if pos.size else np.zeros((0, FMT_LEN), np.uint8)
     for row in raw:
         b = row.tobytes()
         type_id, length = b[3], b[4]
@@ -267,7 +267,7 @@ class _Chain:
 
 def _decode(buf: np.ndarray, starts: np.ndarray, f: DfFormat) -> dict[str, np.ndarray]:
     dt = f.dtype()
-    pay = _gather(buf, starts + 3, dt.itemsize)
+    pay = gather(buf, starts + 3, dt.itemsize)
     rec = np.ascontiguousarray(pay).view(dt).reshape(-1)
     cols: dict[str, np.ndarray] = {}
     for c, ch in zip(f.columns, f.fmt, strict=True):
@@ -288,7 +288,7 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     counted. Raises LogFormatError when the file holds no DataFlash records.
     """
     path = Path(path)
-    buf = _read_bytes(path)
+    buf = read_bytes(path)
     if buf.size == 0:
         raise LogFormatError(f"{path} is empty")
     fmts, _conflicts = _parse_fmts(buf)
@@ -338,7 +338,7 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
         if rows.size == 0:
             continue
         sz = 8 if f.fmt[0] == "Q" else 4
-        raw = _gather(buf, rows[[0, -1]] + 3, sz)
+        raw = gather(buf, rows[[0, -1]] + 3, sz)
         v = raw.view("<u8" if sz == 8 else "<u4").reshape(-1).astype(np.float64) * 1e-6
         first_last[f.name] = (float(v[0]), float(v[1]))
 

@@ -10,9 +10,8 @@ from typing import Any
 import numpy as np
 
 from lfscan_cli.logs.dataflash import read_bin
+from lfscan_cli.logs.formats import autopilot_name, firmware_banner, log_format, mav_type_name, vehicle_kind
 from lfscan_cli.logs.tlog import read_tlog
-
-_AUTOPILOTS = {0: "generic", 3: "ArduPilot", 8: "no autopilot", 12: "PX4", 18: "Paparazzi"}
 
 
 @dataclass
@@ -88,17 +87,8 @@ def _instances(cols: dict[str, np.ndarray] | None) -> int:
     return 1
 
 
-def _banner(texts: list[str]) -> str | None:
-    for s in texts:
-        if s.startswith(("ArduCopter", "ArduPlane", "ArduRover", "ArduSub", "APM:", "PX4", "Blimp")):
-            return s
-    return None
-
-
 def summarize_log(path: str | Path) -> LogSummary:
     """Summary of one tlog or DataFlash log (format detected from the content)."""
-    from lfscan_cli.analysis.series import log_format, mav_type_name
-
     path = Path(path)
     fmt = log_format(path)
     size = path.stat().st_size
@@ -115,14 +105,14 @@ def summarize_log(path: str | Path) -> LogSummary:
             if hb is not None and hb["type"].size:
                 typ = mav_type_name(int(np.bincount(hb["type"]).argmax()))
                 a = int(np.bincount(hb["autopilot"]).argmax())
-                ap = _AUTOPILOTS.get(a, f"autopilot {a}")
+                ap = autopilot_name(a)
             st = d.get(sid, "STATUSTEXT")
             texts = (
                 [t.split(b"\0", 1)[0].decode("latin-1") for t in st["text"].tolist()]
                 if st is not None
                 else []
             )
-            vehicles.append(Vehicle(sid, typ, ap, _banner(texts)))
+            vehicles.append(Vehicle(sid, typ, ap, firmware_banner(texts)))
         s = d.stats
         damage = {
             "damaged_bytes": s.damaged_bytes,
@@ -159,15 +149,6 @@ def summarize_log(path: str | Path) -> LogSummary:
         "time_jumps": bs.time_jumps,
         "records": bs.records,
     }
-    kind = None
-    if b.vehicle:
-        for prefix, k in (
-            ("ArduCopter", "copter"),
-            ("ArduPlane", "plane"),
-            ("ArduRover", "rover"),
-            ("ArduSub", "sub"),
-        ):
-            if b.vehicle.startswith(prefix):
-                kind = k
+    kind = vehicle_kind(b.vehicle)
     vehicle = Vehicle(b.sysid, kind, "ArduPilot" if b.vehicle else None, b.vehicle)
     return LogSummary(path, "bin", size, b.time_source, t0, t1, t1 - t0, [vehicle], msgs, damage, b.warnings)

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from lfscan_cli.errors import LogError, LogFormatError
+from lfscan_cli.logs.bytescan import ChainJumps, gather, read_bytes
 from lfscan_cli.logs.mavlink_defs import (
     X25_TABLE,
     _x25_table16,
@@ -96,18 +96,6 @@ class TlogData:
         return self.series.get((sysid, name))
 
 
-def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
-    """(len(pos), width) bytes starting at each pos; positions past the end read as 0."""
-    pos = np.asarray(pos, dtype=np.int64)
-    if pos.size == 0:
-        return np.zeros((0, width), dtype=np.uint8)
-    if int(pos.max()) + width > buf.size:
-        # Rare (a short record at the very end): pad a copy instead of masking every gather.
-        buf = np.concatenate([buf, np.zeros(width, dtype=np.uint8)])
-    # Row gather from a strided window view: one contiguous copy per record, not one per byte.
-    return sliding_window_view(buf, width)[pos]
-
-
 def _distinct(a: np.ndarray) -> np.ndarray:
     """Sorted distinct values (np.unique without return_* imports numpy.ma: ~90 ms at CLI start)."""
     if a.size == 0:
@@ -117,7 +105,7 @@ def _distinct(a: np.ndarray) -> np.ndarray:
 
 
 def _stamps(buf: np.ndarray, magic_pos: np.ndarray) -> np.ndarray:
-    raw = _gather(buf, magic_pos - 8, 8)
+    raw = gather(buf, magic_pos - 8, 8)
     return raw.view(">u8").reshape(-1).astype(np.int64)
 
 
@@ -144,7 +132,7 @@ def _crc_ok(
     crc_s = crc[order]
     if max_words:
         w_sorted = words[order]
-        rows = _gather(buf, first[order] + odd[order], 2 * max_words)
+        rows = gather(buf, first[order] + odd[order], 2 * max_words)
         # column k = the k-th 16-bit word of every frame, contiguous for the loop below
         cols = np.ascontiguousarray(rows.view("<u2").T)
         active = np.searchsorted(-w_sorted, -np.arange(max_words), side="left").tolist()
@@ -160,47 +148,6 @@ def _crc_ok(
     pos = start + 1 + span
     got = buf[pos].astype(np.uint16) | (buf[np.minimum(pos + 1, buf.size - 1)].astype(np.uint16) << 8)
     return got == crc
-
-
-class ChainJumps:
-    """Pointer-doubling tables over a 'next record' array, to list a record chain in a few numpy steps.
-
-    `nxt[i]` is the candidate that record i chains to when `link[i]`; walking it in Python costs about
-    as much as all the rest of the scan, doubling costs O(log n) vectorised gathers.
-    """
-
-    MAX_LEVEL = 12  # blocks of 4096 records: bounded memory on huge logs
-
-    def __init__(self, nxt: np.ndarray, link: np.ndarray) -> None:
-        n = int(nxt.size)
-        dt = np.int32 if n < 2**31 - 1 else np.int64
-        j = np.where(link, nxt, n).astype(dt)
-        self.sentinel = n
-        self.tables = [np.append(j, np.array([n], dtype=dt))]
-
-    def _table(self, k: int) -> np.ndarray:
-        while len(self.tables) <= k:
-            t = self.tables[-1]
-            self.tables.append(t[t])
-        return self.tables[k]
-
-    def path(self, start: int) -> np.ndarray:
-        """`start` and the records after it while links hold; the last one is the first without a link."""
-        parts = [np.array([start], dtype=self.tables[0].dtype)]
-        block = parts[0]
-        k = 0
-        while True:
-            q = self._table(k)[block]
-            stop = q == self.sentinel
-            if stop.any():
-                parts.append(q[: int(np.argmax(stop))])
-                return np.concatenate(parts).astype(np.int64)
-            parts.append(q)
-            if k < self.MAX_LEVEL:
-                block = np.concatenate(parts) if k < self.MAX_LEVEL else q
-                k += 1
-            else:
-                block = q
 
 
 class _Scanner:
@@ -308,25 +255,6 @@ class _Scanner:
         return np.asarray(chain, dtype=np.int64), resyncs
 
 
-def _read_bytes(path: Path) -> np.ndarray:
-    """The file as a read-only uint8 array: memory-mapped (no copy of a large log), else read."""
-    path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > 0:
-            try:
-                return np.asarray(np.memmap(path, dtype=np.uint8, mode="r"))
-            except (OSError, ValueError):
-                pass  # not mappable (e.g. a special file): read it instead
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise LogError(f"no such log: {path}") from None
-    except IsADirectoryError:
-        raise LogError(f"{path} is a folder, not a log file") from None
-    except OSError as e:
-        raise LogError(f"cannot read {path}: {e.strerror or e}") from None
-    return np.frombuffer(raw, dtype=np.uint8)
-
-
 def read_tlog(
     path: str | Path,
     types: Iterable[str] | None = None,
@@ -347,7 +275,7 @@ def read_tlog(
     Raises LogFormatError when the file holds no MAVLink frames.
     """
     path = Path(path)
-    buf = _read_bytes(path)
+    buf = read_bytes(path)
     if buf.size == 0:
         raise LogFormatError(f"{path} is empty")
     names = ids_by_name()
@@ -433,7 +361,7 @@ def read_tlog(
         rows = np.flatnonzero(sel)
         if rows.size == 0:
             continue
-        pay = _gather(buf, g_start[rows] + g_hdr[rows], d.wire_len)
+        pay = gather(buf, g_start[rows] + g_hdr[rows], d.wire_len)
         # Zero-truncated MAVLink 2 payloads (and v1 frames without extensions) end early: pad with 0.
         short = np.minimum(g_plen[rows], d.wire_len)
         cut = np.flatnonzero(short < d.wire_len)

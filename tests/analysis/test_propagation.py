@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from lfscan_cli.analysis.latency import LatencyConfig, latency_from_logs
-from lfscan_cli.analysis.propagation import compose, read_events
+from lfscan_cli.analysis.propagation import compose
 from lfscan_cli.errors import LogFormatError
+from lfscan_cli.logs.events import read_events
 from tests.logs.synth import write_run_folder
 
 FAST = LatencyConfig(bootstrap_n=100)

@@ -136,8 +136,10 @@ def test_fuzz_mutated_bins_raise_only_lfscan_errors(tmp_path_factory, edits) -> 
     _read_mutated(tmp_path_factory.mktemp("b"), edits)
 
 
-def _read_mutated(base: Path, edits) -> None:
-    """Apply byte edits to a small log and read it: anything but an LfscanError fails the test."""
+def _read_mutated(base: Path, edits):
+    """Apply byte edits to a small log and read it: the BinData, or the LfscanError it raised.
+
+    Anything but an LfscanError propagates and fails the calling test."""
     raw = bytearray(_bin(base, n_s=4.0).read_bytes())
     for op, pos, data in edits:
         if not raw:
@@ -154,9 +156,9 @@ def _read_mutated(base: Path, edits) -> None:
     p = base / "m.bin"
     p.write_bytes(bytes(raw))
     try:
-        read_bin(p, types={"XKF1", "GPS"})
-    except LfscanError:
-        pass
+        return read_bin(p, types={"XKF1", "GPS"})
+    except LfscanError as e:
+        return e
 
 
 def test_real_bins_match_dfreader(real_logs: Path) -> None:
@@ -188,10 +190,14 @@ def test_real_bin_golden_counts(real_logs: Path) -> None:
 def test_damaged_parm_format_is_read_without_its_columns(tmp_path: Path) -> None:
     # Found by the fuzz test: shifting the bytes of the first FMT records gives a PARM format whose
     # columns are not Name/Value; the reader must go on (no KeyError), without those parameters.
-    _read_mutated(
+    d = _read_mutated(
         tmp_path,
         [("insert", 0, b"\x00"), ("delete", 86, b"\x00" * 6), ("insert", 97063, b"\x00")],
     )
+    assert not isinstance(d, LfscanError), d
+    assert d.get("XKF1") is not None and d.get("XKF1")["VN"].size > 10
+    assert d.stats.damaged_bytes > 0
+    assert d.params == {}  # the clean log has SYSID_THISMAV; this PARM format has no Name/Value
 
 
 def test_mode_char_m_is_one_unsigned_byte_like_ardupilot(tmp_path) -> None:

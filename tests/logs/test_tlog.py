@@ -257,3 +257,23 @@ def test_records_slightly_out_of_order_are_no_time_jump(tmp_path: Path) -> None:
             w.send(T0 + t, w.mav(1).heartbeat_encode(2, 3, 81, 4, 4), 1)
     d = read_tlog(p)
     assert d.stats.time_jumps == 0 and not any("time jump" in x for x in d.warnings)
+
+
+def test_live_recording_stamps_never_go_backwards_but_built_logs_keep_theirs(tmp_path: Path) -> None:
+    p = tmp_path / "live.tlog"
+    w = TlogWriter(p)
+    hb = w.mav(1).heartbeat_encode(2, 3, 81, 4, 4).pack(w.mav(1))
+    w.write(hb, T0 + 1.0)
+    w.write(hb, T0 + 0.5)  # a thread that read its clock before the previous writer took the lock
+    w.write_frame(T0 + 0.25, hb)  # a built log keeps the stamp it is given
+    w.close()
+    w.write(hb, T0 + 9.0)  # after close: ignored
+    raw = p.read_bytes()
+    n = len(hb) + 8
+    stamps = [struct.unpack(">Q", raw[i : i + 8])[0] for i in range(0, len(raw), n)]
+    assert stamps == [int(T0 * 1e6) + 1_000_000, int(T0 * 1e6) + 1_000_000, int(T0 * 1e6) + 250_000]
+    assert w.records == 3
+    # A path is appended to, never truncated.
+    with TlogWriter(p) as w2:
+        w2.write_frame(T0 + 2.0, hb)
+    assert len(p.read_bytes()) == 4 * n
