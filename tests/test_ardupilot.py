@@ -20,7 +20,9 @@ def test_mode_table_matches_the_dialect_enum() -> None:
     }
     for number, name in dialect.items():
         assert ap.COPTER_MODE_NAMES[number] == name
-    assert ap.COPTER_MODES["POSHOLD"] == 16 and ap.COPTER_MODES["AUTO"] == 3 and ap.COPTER_MODES["BRAKE"] == 17
+    assert (
+        ap.COPTER_MODES["POSHOLD"] == 16 and ap.COPTER_MODES["AUTO"] == 3 and ap.COPTER_MODES["BRAKE"] == 17
+    )
     assert ap.copter_mode_name(8) == "8"  # POSITION is gone from ArduCopter
 
 

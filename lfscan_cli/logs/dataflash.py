@@ -53,6 +53,7 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "Q": ("<u8", None),
 }
 
+
 @dataclass(frozen=True)
 class DfFormat:
     """One FMT record: type id, record length (with the 3-byte header), name, format chars, columns."""
