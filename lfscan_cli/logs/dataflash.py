@@ -17,13 +17,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
+from lfscan_cli.ardupilot import GPS_EPOCH_UNIX_S as GPS_EPOCH_UNIX_S  # re-exported
+from lfscan_cli.ardupilot import SYSID_PARAM_NAMES, gps_to_unix_s
 from lfscan_cli.errors import LogFormatError
-from lfscan_cli.logs.tlog import ChainJumps, _gather, _read_bytes
+from lfscan_cli.logs.bytescan import ChainJumps, gather, read_bytes
 
 HEAD1, HEAD2, FMT_TYPE = 0xA3, 0x95, 0x80
 FMT_LEN = 89
@@ -51,41 +52,6 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "q": ("<i8", None),
     "Q": ("<u8", None),
 }
-
-GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
-# (UTC date from which it holds, GPS - UTC seconds)
-_LEAP_TABLE = [
-    ((1981, 7, 1), 1),
-    ((1982, 7, 1), 2),
-    ((1983, 7, 1), 3),
-    ((1985, 7, 1), 4),
-    ((1988, 1, 1), 5),
-    ((1990, 1, 1), 6),
-    ((1991, 1, 1), 7),
-    ((1992, 7, 1), 8),
-    ((1993, 7, 1), 9),
-    ((1994, 7, 1), 10),
-    ((1996, 1, 1), 11),
-    ((1997, 7, 1), 12),
-    ((1999, 1, 1), 13),
-    ((2006, 1, 1), 14),
-    ((2009, 1, 1), 15),
-    ((2012, 7, 1), 16),
-    ((2015, 7, 1), 17),
-    ((2017, 1, 1), 18),
-]
-_LEAP_UNIX = np.array([datetime(*d, tzinfo=UTC).timestamp() for d, _ in _LEAP_TABLE])
-_LEAP_S = np.array([s for _, s in _LEAP_TABLE], dtype=np.float64)
-
-
-def gps_to_unix_s(week: np.ndarray, ms_of_week: np.ndarray) -> np.ndarray:
-    """UNIX seconds from GPS week and milliseconds of week, minus the GPS-UTC leap seconds then in force."""
-    gps_as_unix = (
-        GPS_EPOCH_UNIX_S + np.asarray(week, np.float64) * 604800.0 + np.asarray(ms_of_week, np.float64) * 1e-3
-    )
-    idx = np.searchsorted(_LEAP_UNIX, gps_as_unix - 18.0, side="right") - 1
-    leap = np.where(idx >= 0, _LEAP_S[np.maximum(idx, 0)], 0.0)
-    return gps_as_unix - leap
 
 
 @dataclass(frozen=True)
@@ -149,9 +115,12 @@ class BinData:
 
     @property
     def sysid(self) -> int | None:
-        """SYSID_THISMAV from the logged parameters."""
-        v = self.params.get("SYSID_THISMAV")
-        return int(v) if v is not None else None
+        """SYSID_THISMAV (MAV_SYSID from ArduPilot 4.7) from the logged parameters."""
+        for name in SYSID_PARAM_NAMES:
+            v = self.params.get(name)
+            if v is not None:
+                return int(v)
+        return None
 
     @property
     def vehicle(self) -> str | None:
@@ -173,7 +142,7 @@ def _parse_fmts(buf: np.ndarray) -> tuple[dict[int, DfFormat], int]:
     pos = pos[(buf[pos + 1] == HEAD2) & (buf[pos + 2] == FMT_TYPE) & (pos + FMT_LEN <= n)]
     fmts: dict[int, DfFormat] = {}
     conflicts = 0
-    raw = _gather(buf, pos, FMT_LEN) if pos.size else np.zeros((0, FMT_LEN), np.uint8)
+    raw = gather(buf, pos, FMT_LEN) if pos.size else np.zeros((0, FMT_LEN), np.uint8)
     for row in raw:
         b = row.tobytes()
         type_id, length = b[3], b[4]
@@ -267,7 +236,7 @@ class _Chain:
 
 def _decode(buf: np.ndarray, starts: np.ndarray, f: DfFormat) -> dict[str, np.ndarray]:
     dt = f.dtype()
-    pay = _gather(buf, starts + 3, dt.itemsize)
+    pay = gather(buf, starts + 3, dt.itemsize)
     rec = np.ascontiguousarray(pay).view(dt).reshape(-1)
     cols: dict[str, np.ndarray] = {}
     for c, ch in zip(f.columns, f.fmt, strict=True):
@@ -288,7 +257,7 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     counted. Raises LogFormatError when the file holds no DataFlash records.
     """
     path = Path(path)
-    buf = _read_bytes(path)
+    buf = read_bytes(path)
     if buf.size == 0:
         raise LogFormatError(f"{path} is empty")
     fmts, _conflicts = _parse_fmts(buf)
@@ -338,7 +307,7 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
         if rows.size == 0:
             continue
         sz = 8 if f.fmt[0] == "Q" else 4
-        raw = _gather(buf, rows[[0, -1]] + 3, sz)
+        raw = gather(buf, rows[[0, -1]] + 3, sz)
         v = raw.view("<u8" if sz == 8 else "<u4").reshape(-1).astype(np.float64) * 1e-6
         first_last[f.name] = (float(v[0]), float(v[1]))
 
