@@ -26,7 +26,8 @@ def eval_(
         Path | None, typer.Argument(help="Policy folder (policy.json + policy.safetensors).")
     ] = None,
     baseline: Annotated[
-        str | None, typer.Option(help="Evaluate a baseline: random, lawnmower or greedy.")
+        str | None,
+        typer.Option(metavar="[random|lawnmower|greedy]", help="Evaluate a baseline instead of a policy."),
     ] = None,
     config: Annotated[
         Path | None,
@@ -48,7 +49,7 @@ def eval_(
     Examples:
       lfscan eval policies/default --episodes 100
       lfscan eval --baseline lawnmower --episodes 100 --json
-      lfscan eval runs/default/policy --world examples/worlds/hills.npz
+      lfscan eval runs/default/policy --world examples/world.npz
     """
     from lfscan_cli.rl.evaluate import check_eval_args, evaluate
     from lfscan_cli.rl.policy import load_policy, make_baseline

@@ -29,14 +29,18 @@ def latency(
             "or LEADER,FOLLOWER like xkf1,gpi. Default: xkf1 for .bin, gpi for tlogs."
         ),
     ] = None,
-    resample_dt: Annotated[float, typer.Option("--resample-dt", help="Spline resampling step, s.")] = 0.02,
+    resample_dt: Annotated[
+        float, typer.Option("--resample-dt-s", "--resample-dt", help="Spline resampling step, s.")
+    ] = 0.02,
     min_shift: Annotated[
-        float, typer.Option("--min-shift", help="First follower shift of the sweep, s.")
+        float, typer.Option("--min-shift-s", "--min-shift", help="First follower shift of the sweep, s.")
     ] = 0.0,
     max_shift: Annotated[
-        float, typer.Option("--max-shift", help="Last follower shift of the sweep, s.")
+        float, typer.Option("--max-shift-s", "--max-shift", help="Last follower shift of the sweep, s.")
     ] = 3.0,
-    shift_step: Annotated[float, typer.Option("--shift-step", help="Shift sweep step, s.")] = 0.005,
+    shift_step: Annotated[
+        float, typer.Option("--shift-step-s", "--shift-step", help="Shift sweep step, s.")
+    ] = 0.005,
     refine: Annotated[
         bool, typer.Option("--refine/--no-refine", help="Parabolic sub-step refinement.")
     ] = True,
@@ -44,15 +48,15 @@ def latency(
         bool, typer.Option("--horizontal/--3d", help="Speed from north/east only, or the 3D norm.")
     ] = False,
     max_gap: Annotated[
-        float, typer.Option("--max-gap", help="Leave out sample gaps longer than this, s.")
+        float, typer.Option("--max-gap-s", "--max-gap", help="Leave out sample gaps longer than this, s.")
     ] = 1.0,
     min_compare: Annotated[
-        float, typer.Option("--min-compare", help="Least span compared at every shift, s.")
+        float, typer.Option("--min-compare-s", "--min-compare", help="Least span compared at every shift, s.")
     ] = 5.0,
     bootstrap: Annotated[
         int, typer.Option("--bootstrap", help="Bootstrap replicates for the CI (0: off).")
     ] = 400,
-    block: Annotated[float, typer.Option("--block", help="Bootstrap block length, s.")] = 5.0,
+    block: Annotated[float, typer.Option("--block-s", "--block", help="Bootstrap block length, s.")] = 5.0,
     seed: Annotated[int, typer.Option("--seed", help="Bootstrap random seed.")] = 0,
     flat_depth: Annotated[
         float, typer.Option("--flat-depth", help="Flag flat below this depth 1-min/median.")
@@ -61,16 +65,22 @@ def latency(
         float, typer.Option("--flat-nmae", help="Flag flat above this MAE_min/MAD(leader).")
     ] = 1.0,
     flat_ci: Annotated[
-        float, typer.Option("--flat-ci", help="Flag flat when the CI is wider than this, s.")
+        float, typer.Option("--flat-ci-s", "--flat-ci", help="Flag flat when the CI is wider than this, s.")
     ] = 0.5,
     events: Annotated[
         Path | None, typer.Option(help="events.jsonl for the propagation (default: the run folder's).")
     ] = None,
     target_change: Annotated[
-        float, typer.Option("--target-change", help="Propagation: follower target moved this far, m.")
+        float,
+        typer.Option(
+            "--target-change-m", "--target-change", help="Propagation: follower target moved this far, m."
+        ),
     ] = 0.15,
     act_speed: Annotated[
-        float, typer.Option("--act-speed", help="Propagation: follower acts at this velocity rise, m/s.")
+        float,
+        typer.Option(
+            "--act-speed-m-s", "--act-speed", help="Propagation: follower acts at this velocity rise, m/s."
+        ),
     ] = 0.15,
     whole_flight: Annotated[
         bool,
@@ -90,10 +100,10 @@ def latency(
 
     \b
     Examples:
-      lfscan latency runs/fly-2026-01-01T12-00-00
+      lfscan latency runs/fly-20261213-165029
       lfscan latency flight.tlog --leader-sysid 1 --follower-sysid 2
       lfscan latency leader.bin follower.bin --json
-      lfscan latency leader.bin follower.tlog --source xkf1,gpi --max-shift 5
+      lfscan latency leader.bin follower.tlog --source xkf1,gpi --max-shift-s 5
     """
     from lfscan_cli.analysis.latency import LatencyConfig, latency_from_logs
     from lfscan_cli.analysis.propagation import PropagationConfig

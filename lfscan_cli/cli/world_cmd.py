@@ -119,7 +119,7 @@ def generate(
     Options override the --config file, which overrides the defaults.
 
     \b
-    Example:
+    Examples:
       lfscan world generate --seed 7 -o world.npz
       lfscan world generate --seed 3 --size 48x48x20 --voxel-m 2 -o big.npz --json
       lfscan world generate --config examples/train.toml --seed 1 -o w1.npz
@@ -176,7 +176,7 @@ def info_cmd(
     terrain and obstacles in voxels, 0-9 then a-z.
 
     \b
-    Example:
+    Examples:
       lfscan world info world.npz
       lfscan world info examples/world.npz --png preview.png --json
     """
