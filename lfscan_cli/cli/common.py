@@ -87,6 +87,26 @@ def fmt(v: Any) -> str:
     return str(v)
 
 
+def fmt_mean_ci(mean: float, lo: float, hi: float) -> tuple[str, str]:
+    """A mean and its interval with the same decimals and separators: ("1,100", "[1,082, 1,117]").
+
+    Decimals follow the interval's width (two significant digits of it), so the mean shows no more
+    precision than the interval supports; a zero-width interval keeps two decimals.
+    """
+    import math
+
+    vals = (mean, lo, hi)
+    if not all(isinstance(v, int | float) and math.isfinite(v) for v in vals):
+        return fmt(float(mean)), f"[{fmt(float(lo))}, {fmt(float(hi))}]"
+    width = abs(hi - lo)
+    decimals = 2 if width == 0 else max(0, min(6, 1 - math.floor(math.log10(width))))
+
+    def f(v: float) -> str:
+        return f"{v:,.{decimals}f}"
+
+    return f(mean), f"[{f(lo)}, {f(hi)}]"
+
+
 def _term_width() -> int:
     import shutil
 

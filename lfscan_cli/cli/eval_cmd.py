@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from lfscan_cli.cli.common import JsonOpt, print_json, print_table, progress
+from lfscan_cli.cli.common import JsonOpt, fmt_mean_ci, print_json, print_table, progress
 from lfscan_cli.errors import ConfigError
 
 ROWS = (
@@ -79,8 +79,7 @@ def eval_(
         return
     rows = []
     for label, mk, ck in ROWS:
-        lo, hi = s[ck]
-        rows.append((label, s[mk], f"[{lo:.4g}, {hi:.4g}]"))
+        rows.append((label, *fmt_mean_ci(s[mk], *s[ck])))
     where = f"on {world}" if world is not None else "held-out"
     print_table(f"{pol.name}: {episodes} {where} episodes (seed {seed})", ["metric", "mean", "95% CI"], rows)
 

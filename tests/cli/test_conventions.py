@@ -27,18 +27,47 @@ def _commands() -> list[tuple[str, ...]]:
     return out
 
 
-def test_there_are_commands() -> None:
-    assert len(_commands()) >= 1
+# The commands DESIGN.md promises (others may add more; none of these may go missing).
+CORE_COMMANDS = {
+    ("train",),
+    ("eval",),
+    ("sweep",),
+    ("sim",),
+    ("fly",),
+    ("orbit",),
+    ("rtl",),
+    ("latency",),
+    ("plot",),
+    ("logs",),
+    ("world", "generate"),
+    ("world", "info"),
+}
+
+
+def test_the_designed_commands_exist() -> None:
+    missing = CORE_COMMANDS - set(_commands())
+    assert not missing, f"commands missing from the app: {sorted(missing)}"
 
 
 @pytest.mark.parametrize("path", _commands(), ids=lambda p: " ".join(p))
 def test_command_has_help_with_example(run_cli, path: tuple[str, ...]) -> None:
+    from tests.cli.test_help_examples import examples_in
+
     r = run_cli(*path, "--help")
     assert r.code == 0, r.err
-    assert "Usage:" in r.out
-    assert re.search(r"lfscan " + re.escape(" ".join(path)), r.out.split("Usage:", 1)[1]), (
-        f"help of 'lfscan {' '.join(path)}' shows no example"
-    )
+    assert r.out.startswith(f"Usage: lfscan {' '.join(path)} ")
+    # An example is a line under "Example(s):" that runs this very command (the usage line does not count).
+    own = [ex for ex in examples_in(r.out) if re.match(rf"lfscan {re.escape(' '.join(path))}( |$)", ex)]
+    assert own, f"help of 'lfscan {' '.join(path)}' shows no example of itself"
+
+
+@pytest.mark.parametrize("path", _commands(), ids=lambda p: " ".join(p))
+def test_help_lists_debug_and_no_raw_types(run_cli, path: tuple[str, ...]) -> None:
+    out = run_cli(*path, "--help").out
+    assert re.search(r"^  --debug ", out, re.M), "--debug is not listed"
+    usage = out.splitlines()[0]
+    assert "{" not in usage, usage  # typer's {name} for required arguments
+    assert "<list[" not in out and "| None" not in out
 
 
 @pytest.mark.parametrize("path", _commands(), ids=lambda p: " ".join(p))

@@ -60,3 +60,13 @@ def test_unwritable_figure_path_is_one_line(run_cli, tmp_path) -> None:
     assert r.code == 1, r.err
     assert r.err.startswith("lfscan: error:") and "internal" not in r.err
     assert len(r.err.strip().splitlines()) == 1
+
+
+def test_means_and_intervals_are_formatted_alike() -> None:
+    from lfscan_cli.cli.common import fmt_mean_ci
+
+    assert fmt_mean_ci(1099.533, 1082.1, 1117.2) == ("1,100", "[1,082, 1,117]")
+    assert fmt_mean_ci(0.08977, 0.08911, 0.09043) == ("0.0898", "[0.0891, 0.0904]")
+    assert fmt_mean_ci(294.04, 292.7, 295.4) == ("294.0", "[292.7, 295.4]")
+    assert fmt_mean_ci(0.0, 0.0, 0.0) == ("0.00", "[0.00, 0.00]")
+    assert fmt_mean_ci(float("nan"), float("nan"), float("nan")) == ("-", "[-, -]")
