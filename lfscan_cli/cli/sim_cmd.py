@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Annotated
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, info, print_json, print_table
+from lfscan_cli.cli.signals import sigterm_as_interrupt
 from lfscan_cli.errors import ConfigError
 
 
@@ -190,23 +190,9 @@ def sim(
         **kw,
     )
     stop = threading.Event()
-    restore = _stop_on_sigterm()
-    try:
+    # SIGTERM (a process manager, `kill`) stops as cleanly as Ctrl-C: logs closed, exit 130.
+    with sigterm_as_interrupt():
         _run(cfg, stop, vehicles, duration_s, json_out)
-    finally:
-        restore()
-
-
-def _stop_on_sigterm():
-    """SIGTERM (from a process manager or `kill`) stops as cleanly as Ctrl-C: logs closed, exit 130."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def on_term(signum, frame):  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_term)
-    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, json_out: bool) -> None:

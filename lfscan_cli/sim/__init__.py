@@ -13,11 +13,12 @@ Truth positions (`north_m`, `east_m`, `down_m`) are NED metres from the referenc
 home_lat/lon/alt, or the world's centre column); `home_*_m` give each vehicle's home in that frame.
 """
 
+from lfscan_cli.ardupilot import COPTER_MODE_NAMES as MODE_NAMES
 from lfscan_cli.ardupilot import unix_to_gps as gps_week_ms  # GPS time is an ArduPilot fact
 from lfscan_cli.sim.config import DEFAULT_RATES_HZ, FaultConfig, SimConfig
 from lfscan_cli.sim.link import LinkStats
 from lfscan_cli.sim.simulator import Simulator
-from lfscan_cli.sim.vehicle import MODE_NAMES, VehicleTruth
+from lfscan_cli.sim.vehicle import VehicleTruth
 
 __all__ = [
     "DEFAULT_RATES_HZ",

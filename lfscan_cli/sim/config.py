@@ -158,6 +158,12 @@ class SimConfig:
     """Remaining charge that triggers the low-battery failsafe (RTL), fraction of capacity."""
     battery_critical_frac: float = 0.1
     """Remaining charge that triggers the critical failsafe (LAND), fraction of capacity."""
+    fs_gcs_enable: int = 0
+    """GCS failsafe (FS_GCS_ENABLE, ArduCopter's values): 0 off, 1 RTL, 5 LAND, 7 BRAKE; others RTL."""
+    fs_gcs_timeout_s: float = 5.0
+    """Seconds without a heartbeat from the GCS (system SYSID_MYGCS, 255) before it acts (FS_GCS_TIMEOUT)."""
+    signing_key: bytes | None = None
+    """MAVLink 2 signing key (32 bytes): unsigned or badly signed commands get no effect; None = no signing."""
     world: Any = None
     """World-like object with .occupied (n,e,u bool), .voxel_m, .origin_lla; None = flat ground, no obstacles."""
     faults: tuple[FaultConfig, ...] = ()

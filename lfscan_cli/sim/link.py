@@ -28,6 +28,10 @@ class LinkStats:
     """Incoming packets passed on to the vehicle."""
     dropped_in: int = 0
     """Incoming packets dropped by loss or outage."""
+    rejected_unsigned: int = 0
+    """With signing on: incoming packets without a signature, ignored."""
+    rejected_signature: int = 0
+    """With signing on: incoming packets with a wrong signature or a replayed or stale timestamp, ignored."""
 
 
 class LinkFaults:

@@ -52,7 +52,8 @@ def default_params(config: SimConfig, sysid: int) -> dict[str, tuple[float, int]
         "FENCE_ALT_MAX": (100.0, REAL32),
         "FENCE_RADIUS": (300.0, REAL32),
         "FENCE_MARGIN": (2.0, REAL32),
-        "FS_GCS_ENABLE": (0.0, INT8),
+        "FS_GCS_ENABLE": (float(config.fs_gcs_enable), INT8),
+        "FS_GCS_TIMEOUT": (config.fs_gcs_timeout_s, REAL32),
         "FS_EKF_ACTION": (1.0, INT8),
         "GPS_TYPE": (1.0, INT8),
         "EK3_ENABLE": (1.0, INT8),
@@ -63,3 +64,23 @@ def default_params(config: SimConfig, sysid: int) -> dict[str, tuple[float, int]
         "SIM_WIND_TURB": (config.wind_gust_m_s, REAL32),
     }
     return p
+
+
+class ParamStore:
+    """The parameters of one vehicle: values with their MAVLink types, in a fixed order (the index)."""
+
+    def __init__(self, values: dict[str, tuple[float, int]]) -> None:
+        self.values = dict(values)
+        self.names = list(self.values)
+
+    def set(self, name: str, value: float) -> float:
+        """Store a new value (integers rounded, as ArduPilot stores them); returns what was stored."""
+        _, t = self.values[name]
+        if t != REAL32:
+            value = float(int(round(value)))
+        self.values[name] = (value, t)
+        return value
+
+    def plain(self) -> dict[str, float]:
+        """Name -> value."""
+        return {k: v for k, (v, _t) in self.values.items()}

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 
 G_M_S2 = 9.80665
+Ned = tuple[float, float, float]
+"""A point or velocity in the simulator frame: (north, east, down), metres or m/s."""
 
 
 class Terrain:
@@ -103,27 +105,49 @@ class Copter:
     def __init__(
         self, north_m: float, east_m: float, down_m: float, seed: int, gust_m_s: float, tau_s: float
     ):
-        self.n, self.e, self.d = north_m, east_m, down_m
-        self.vn = self.ve = self.vd = 0.0
-        self.an = self.ae = self.ad = 0.0
+        self.north_m, self.east_m, self.down_m = north_m, east_m, down_m
+        # Velocity the controller flies (ground velocity is this plus the gust), m/s NED.
+        self.vn_m_s = self.ve_m_s = self.vd_m_s = 0.0
+        self.an_m_s2 = self.ae_m_s2 = self.ad_m_s2 = 0.0
         self.yaw_rad = 0.0
         self.roll_rad = self.pitch_rad = 0.0
         self.rng = random.Random(seed)
-        self.gust_sigma = gust_m_s
-        self.gust_tau = tau_s
-        self.gn = self.ge = self.gd = 0.0
+        self.gust_sigma_m_s = gust_m_s
+        self.gust_tau_s = tau_s
+        # Wind gust velocity, m/s NED.
+        self.gust_n_m_s = self.gust_e_m_s = self.gust_d_m_s = 0.0
+
+    # Short read-only names (north, east, down; velocity; gust), kept for the physics tests.
+    n = property(lambda self: self.north_m)
+    e = property(lambda self: self.east_m)
+    d = property(lambda self: self.down_m)
+    vn = property(lambda self: self.vn_m_s)
+    ve = property(lambda self: self.ve_m_s)
+    vd = property(lambda self: self.vd_m_s)
+    gn = property(lambda self: self.gust_n_m_s)
+    ge = property(lambda self: self.gust_e_m_s)
+    gd = property(lambda self: self.gust_d_m_s)
+
+    @property
+    def position_ned_m(self) -> tuple[float, float, float]:
+        """True position in the simulator frame, m NED."""
+        return self.north_m, self.east_m, self.down_m
+
+    def place(self, north_m: float, east_m: float, down_m: float) -> None:
+        """Put the copter at a position (collision: back to where it was)."""
+        self.north_m, self.east_m, self.down_m = north_m, east_m, down_m
 
     def _gust(self, dt: float, flying: bool) -> None:
-        if not flying or self.gust_sigma <= 0:
-            self.gn = self.ge = self.gd = 0.0
+        if not flying or self.gust_sigma_m_s <= 0:
+            self.gust_n_m_s = self.gust_e_m_s = self.gust_d_m_s = 0.0
             return
         # Ornstein-Uhlenbeck process: stationary std gust_sigma, correlation time gust_tau.
-        a = math.exp(-dt / self.gust_tau)
-        b = self.gust_sigma * math.sqrt(1.0 - a * a)
+        a = math.exp(-dt / self.gust_tau_s)
+        b = self.gust_sigma_m_s * math.sqrt(1.0 - a * a)
         g = self.rng.gauss
-        self.gn = a * self.gn + b * g(0.0, 1.0)
-        self.ge = a * self.ge + b * g(0.0, 1.0)
-        self.gd = a * self.gd + 0.3 * b * g(0.0, 1.0)
+        self.gust_n_m_s = a * self.gust_n_m_s + b * g(0.0, 1.0)
+        self.gust_e_m_s = a * self.gust_e_m_s + b * g(0.0, 1.0)
+        self.gust_d_m_s = a * self.gust_d_m_s + 0.3 * b * g(0.0, 1.0)
 
     def step(
         self,
@@ -144,7 +168,7 @@ class Copter:
         kp_xy, kp_z = lim.kp_xy, lim.kp_z
         # Desired velocity from the square-root position controller.
         if pos is not None:
-            en, ee = pos[0] - self.n, pos[1] - self.e
+            en, ee = pos[0] - self.north_m, pos[1] - self.east_m
             dist = math.hypot(en, ee)
             vmax = lim.speed_m_s
             s = sqrt_speed(dist, lim.accel_m_s2, kp_xy, vmax)
@@ -155,7 +179,7 @@ class Copter:
             if descend_m_s is not None:
                 wd = descend_m_s
             else:
-                ed = pos[2] - self.d
+                ed = pos[2] - self.down_m
                 if ed > 0:
                     wd = sqrt_speed(ed, lim.accel_z_m_s2, kp_z, lim.speed_down_m_s)
                 else:
@@ -171,26 +195,26 @@ class Copter:
         else:
             wn = we = wd = 0.0
         # Acceleration limits (the vehicle cannot change velocity faster).
-        dn, de = wn - self.vn, we - self.ve
+        dn, de = wn - self.vn_m_s, we - self.ve_m_s
         dv = math.hypot(dn, de)
         amax = lim.accel_m_s2 * dt
         if dv > amax:
             dn, de = dn / dv * amax, de / dv * amax
-        dd = wd - self.vd
+        dd = wd - self.vd_m_s
         azmax = lim.accel_z_m_s2 * dt
         dd = min(max(dd, -azmax), azmax)
-        self.an, self.ae, self.ad = dn / dt, de / dt, dd / dt
-        self.vn += dn
-        self.ve += de
-        self.vd += dd
+        self.an_m_s2, self.ae_m_s2, self.ad_m_s2 = dn / dt, de / dt, dd / dt
+        self.vn_m_s += dn
+        self.ve_m_s += de
+        self.vd_m_s += dd
         self._gust(dt, flying)
-        self.n += (self.vn + self.gn) * dt
-        self.e += (self.ve + self.ge) * dt
-        self.d += (self.vd + self.gd) * dt
+        self.north_m += (self.vn_m_s + self.gust_n_m_s) * dt
+        self.east_m += (self.ve_m_s + self.gust_e_m_s) * dt
+        self.down_m += (self.vd_m_s + self.gust_d_m_s) * dt
         # Attitude follows the horizontal acceleration the controller asks for.
         cy, sy = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-        a_fwd = self.an * cy + self.ae * sy
-        a_right = -self.an * sy + self.ae * cy
+        a_fwd = self.an_m_s2 * cy + self.ae_m_s2 * sy
+        a_right = -self.an_m_s2 * sy + self.ae_m_s2 * cy
         self.pitch_rad = -math.atan2(a_fwd, G_M_S2)
         self.roll_rad = math.atan2(a_right, G_M_S2)
         if yaw_target_rad is not None:
@@ -201,13 +225,13 @@ class Copter:
     @property
     def velocity_ned(self) -> tuple[float, float, float]:
         """Ground velocity including gusts, m/s NED."""
-        return self.vn + self.gn, self.ve + self.ge, self.vd + self.gd
+        return self.vn_m_s + self.gust_n_m_s, self.ve_m_s + self.gust_e_m_s, self.vd_m_s + self.gust_d_m_s
 
     def stop_dead(self) -> None:
         """Zero velocity and acceleration (touchdown or collision)."""
-        self.vn = self.ve = self.vd = 0.0
-        self.an = self.ae = self.ad = 0.0
-        self.gn = self.ge = self.gd = 0.0
+        self.vn_m_s = self.ve_m_s = self.vd_m_s = 0.0
+        self.an_m_s2 = self.ae_m_s2 = self.ad_m_s2 = 0.0
+        self.gust_n_m_s = self.gust_e_m_s = self.gust_d_m_s = 0.0
         self.roll_rad = self.pitch_rad = 0.0
 
 
@@ -224,7 +248,7 @@ class Battery:
     def __init__(self, capacity_mah: float, cells: int, hover_current_a: float):
         self.capacity_mah = capacity_mah
         self.cells = cells
-        self.hover_a = hover_current_a
+        self.hover_current_a = hover_current_a
         self.used_mah = 0.0
         self.energy_wh = 0.0
         self.current_a = 0.0
@@ -237,10 +261,10 @@ class Battery:
         if not armed:
             cur = 0.3
         elif not flying:
-            cur = 0.2 * self.hover_a
+            cur = 0.2 * self.hover_current_a
         else:
             effort = 1.0 + 0.6 * accel_m_s2 / G_M_S2 + 0.08 * max(climb_m_s, 0.0) + 0.01 * speed_m_s
-            cur = self.hover_a * effort
+            cur = self.hover_current_a * effort
         self.current_a = cur
         self.used_mah += cur * dt / 3.6
         self.used_mah = min(self.used_mah, self.capacity_mah)

@@ -187,16 +187,16 @@ class Simulator:
                     if owner is None:
                         continue
                     v = owner
-                    v._now = now
+                    v.clock.now = now
                     for chunk in v.link.read(s):
                         v.receive(now, chunk, s)
                     if v.link.new_peer:
                         # A heartbeat right away, so a new client knows the autopilot type before
                         # any other message (MAVSDK treats a system as GENERIC until then).
                         v.link.new_peer = False
-                        v._send_heartbeat(now)
+                        v.greet(now)
                 for v in vehicles:
-                    v._now = now
+                    v.clock.now = now
                     v.handle_due(now)
                     v.run_deferred(now)
                 stepped = False
@@ -208,7 +208,6 @@ class Simulator:
                     if now - next_step > 1.0:  # stalled (debugger, suspended): do not replay the gap
                         next_step = now + dt
                 for v in vehicles:
-                    v._now = now
                     v.send_due(now)
                     v.link.flush_due(now)
                     if stepped:
@@ -300,9 +299,10 @@ class Simulator:
             )
         v = self._get(sysid)
         with self._lock:
-            f = FaultConfig(**{**vars(v.fault), **changes})
+            ap = v.autopilot
+            f = FaultConfig(**{**vars(ap.fault), **changes})
             f.validate(f"fault of vehicle {sysid}")
-            v.fault = f
+            ap.fault = f
             v.link.faults.fault = f
             if (
                 "outage_start_s" in changes or "outage_duration_s" in changes
@@ -311,9 +311,9 @@ class Simulator:
                     start = self.t0_mono + f.outage_start_s
                     v.link.faults.outages.append((start, start + f.outage_duration_s))
             if "battery_failure_at_s" in changes:
-                v.battery_failed = False  # a new failure time arms it again
+                ap.battery_failed = False  # a new failure time arms it again
             if "gps_loss_at_s" in changes:
-                v.gps_lost_until = None if not v.gps_lost else v.gps_lost_until
+                ap.gps_lost_until = None if not ap.gps_lost else ap.gps_lost_until
             return f
 
     def start_outage(self, sysid: int, duration_s: float) -> None:
@@ -330,16 +330,16 @@ class Simulator:
             raise SimError(f"capacity_frac must be in 0..1, got {capacity_frac}")
         v = self._get(sysid)
         with self._lock:
-            v._now = time.monotonic()
-            v.fail_battery(capacity_frac)
+            v.clock.now = time.monotonic()
+            v.autopilot.fail_battery(capacity_frac)
 
     def lose_gps(self, sysid: int, duration_s: float | None = None) -> None:
         """GPS fix lost now for duration_s seconds (None = for good); in flight the vehicle lands."""
         v = self._get(sysid)
         with self._lock:
             now = time.monotonic()
-            v._now = now
-            v.lose_gps(now, duration_s)
+            v.clock.now = now
+            v.autopilot.lose_gps(now, duration_s)
 
 
 def _next_log_number(folder: Path) -> int:
