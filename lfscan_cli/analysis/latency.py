@@ -40,6 +40,16 @@ if TYPE_CHECKING:
     from lfscan_cli.analysis.propagation import PropagationConfig
 
 
+MIN_CONFIDENT_BLOCKS = 4
+"""A lag is 'ok' only when the compared span holds at least this many bootstrap blocks (20 s at the
+default 5 s blocks): over fewer, one manoeuvre (a take-off on one command) decides the minimum and
+the interval is a resampling of two or three numbers."""
+MAX_GRID_POINTS = 5_000_000
+"""Largest resampling grid (28 h at 20 ms): bounds memory whatever the stamps claim."""
+GRID_POINTS_PER_SAMPLE = 100
+"""The grid may hold at most this many points per velocity sample in the compared span: a span
+longer than the samples can fill (a damaged stamp days away) is refused, not allocated."""
+
 MAX_BOOTSTRAP = 100_000
 """Upper bound of `LatencyConfig.bootstrap_n` (replicates are drawn in chunks; this bounds the time)."""
 _BOOTSTRAP_CHUNK = 500
@@ -123,7 +133,7 @@ class LatencyResult:
     edge: bool
     """The minimum is on the first or last shift of the sweep (the true lag may lie outside it)."""
     following: bool
-    """A confident lag: neither flat nor on the edge of the sweep."""
+    """A confident lag: neither flat, nor on the edge of the sweep, nor `weak`."""
     depth: float
     nmae: float
     overlap_s: float
@@ -132,6 +142,15 @@ class LatencyResult:
     shifts_s: np.ndarray
     mae: np.ndarray
     config: LatencyConfig
+    n_blocks: int = 0
+    """Bootstrap blocks of `config.bootstrap_block_s` in the compared span."""
+    sample_interval_s: float = float("nan")
+    """The coarser of the two vehicles' median sample intervals (seconds)."""
+    weak: str | None = None
+    """Why the data cannot support a confident lag (too short a comparison, a lag below the sample
+    interval), or None."""
+    clocks: str | None = None
+    """Why the two logs' clocks cannot be compared (per-instance SITL GPS time), or None."""
     leader_sysid: int | None = None
     follower_sysid: int | None = None
     leader: dict[str, Any] = field(default_factory=dict)
@@ -153,6 +172,8 @@ class LatencyResult:
 
     @property
     def verdict(self) -> str:
+        if self.clocks:
+            return f"clocks not comparable: {self.clocks}"
         if self.flat:
             return "no following visible: the MAE curve has no clear minimum"
         if self.edge and self.latency_grid_s <= max(0.0, self.config.min_shift_s):
@@ -161,6 +182,8 @@ class LatencyResult:
             )
         if self.edge:
             return "the minimum is at the end of the sweep: the lag may be longer (raise --max-shift)"
+        if self.weak:
+            return f"not confident: {self.weak}"
         return "ok"
 
     def to_dict(self) -> dict[str, Any]:
@@ -178,6 +201,10 @@ class LatencyResult:
             "nmae": self.nmae,
             "overlap_s": self.overlap_s,
             "compared_s": self.compared_s,
+            "n_blocks": self.n_blocks,
+            "sample_interval_s": self.sample_interval_s,
+            "weak": self.weak,
+            "clocks": self.clocks,
             "leader_sysid": self.leader_sysid,
             "follower_sysid": self.follower_sysid,
             "leader": self.leader,
@@ -290,6 +317,12 @@ def estimate_latency(
             f"{cfg.min_compare_s + max(0.0, cfg.max_shift_s) - min(0.0, cfg.min_shift_s):.2f} s"
         )
     n = int(np.floor(compared / dt + 1e-9)) + 1
+    held = int(((lt >= g0) & (lt <= g1)).sum() + ((ft >= g0) & (ft <= g1 + shifts[-1])).sum())
+    if n > MAX_GRID_POINTS or n > GRID_POINTS_PER_SAMPLE * max(held, 1):
+        raise AnalysisError(
+            f"the compared span ({_span(g0, g1)}, {compared:.0f} s) holds only {held} velocity samples: "
+            "the stamps claim far more time than the data fill (damaged stamps, or logs of different days)"
+        )
     grid = g0 + dt * np.arange(n)
     sl, sf = _spline(lt, lv), _spline(ft, fv)
     L = sl(grid)
@@ -369,6 +402,18 @@ def estimate_latency(
         warnings.append(
             f"only {n_blocks} bootstrap blocks of {cfg.bootstrap_block_s:g} s: the interval is rough"
         )
+    interval = max(_median_step(lt), _median_step(ft))
+    weak = None
+    if n_blocks < MIN_CONFIDENT_BLOCKS:
+        weak = (
+            f"only {compared:.1f} s compared ({n_blocks} blocks of {cfg.bootstrap_block_s:g} s; "
+            f"at least {MIN_CONFIDENT_BLOCKS} are needed)"
+        )
+    elif np.isfinite(interval) and abs(lat) < interval:
+        weak = (
+            f"the lag ({abs(lat) * 1e3:.1f} ms) is shorter than the sample interval "
+            f"({interval * 1e3:.0f} ms): the logs cannot resolve it"
+        )
     return LatencyResult(
         latency_s=float(lat),
         latency_grid_s=lat_grid,
@@ -377,7 +422,7 @@ def estimate_latency(
         ci95_s=ci,
         flat=flat,
         edge=edge,
-        following=not (flat or edge),
+        following=not (flat or edge or weak),
         depth=float(depth),
         nmae=float(nmae),
         overlap_s=float(overlap),
@@ -385,6 +430,9 @@ def estimate_latency(
         shifts_s=shifts,
         mae=mae,
         config=cfg,
+        n_blocks=n_blocks,
+        sample_interval_s=float(interval),
+        weak=weak,
         warnings=warnings,
         grid_t_s=grid,
         leader_speed_grid=np.where(wl, L, np.nan),
@@ -393,6 +441,13 @@ def estimate_latency(
         leader_t_s=lt,
         leader_speed=lv,
     )
+
+
+def _median_step(t: np.ndarray) -> float:
+    """Median spacing of sorted sample times (NaN for fewer than two)."""
+    if t.size < 2:
+        return float("nan")
+    return quantile(np.diff(t), 0.5)
 
 
 def _bootstrap(
@@ -443,6 +498,8 @@ def latency_from_logs(
     events: Path | None = None,
     propagation_config: PropagationConfig | None = None,
     mission_only: bool = True,
+    offset_s: float | None = None,
+    clock_tlog: Path | None = None,
 ) -> LatencyResult:
     """Follower lag from logs: one tlog with both vehicles, two logs (leader first) or a flight run folder.
 
@@ -451,6 +508,11 @@ def latency_from_logs(
     only the mission is compared, as `lfscan fly` does for its summary: take-off, the staggered
     return and the landing are not formation flight and would blur the estimate. `source` is 'gpi', 'lpn' or 'xkf1' (or 'LEADER,FOLLOWER', e.g. 'xkf1,gpi');
     None picks per log: xkf1 for .bin, gpi for tlogs (lpn when a tlog has no GLOBAL_POSITION_INT).
+
+    Two logs whose clocks only look comparable (ArduPilot SITL's GPS time is per instance) give a
+    result whose verdict says so (`clocks`), unless aligned: `clock_tlog` (a tlog of the same flight)
+    puts each DataFlash series on the tlog's clock through both vehicles' boot times; `offset_s` is
+    added to the follower's times (its clock runs that much behind the leader's).
     """
     from lfscan_cli.analysis.pair import load_pair
 
@@ -466,6 +528,7 @@ def latency_from_logs(
     if events is None and pair.events_path is not None:
         events = pair.events_path
     lead, foll = pair.leader, pair.follower
+    lead, foll, clocks, clock_notes = _align_clocks(lead, foll, offset_s, clock_tlog)
     window = mission_window(events) if (mission_only and events is not None) else None
     if window is not None:
         lead, foll = _in_window(lead, window), _in_window(foll, window)
@@ -492,7 +555,9 @@ def latency_from_logs(
         getattr(res, key).update(info)
         res.update_interval_s[key] = v.interval.to_dict()
     res.window_unix_s = window
-    res.warnings = list(dict.fromkeys(pair.warnings + res.warnings))
+    res.clocks = clocks
+    res.following = res.following and clocks is None
+    res.warnings = list(dict.fromkeys(pair.warnings + clock_notes + res.warnings))
     if events is not None and Path(events).exists():
         from lfscan_cli.analysis.propagation import compose, propagation_from_events
 
@@ -501,6 +566,50 @@ def latency_from_logs(
         res.composition = compose(res.latency_s, prop.propagation_s, lead.interval.median_s)
         res.warnings += prop.warnings
     return res
+
+
+def _align_clocks(lead: Any, foll: Any, offset_s: float | None, clock_tlog: Path | None):
+    """(leader, follower, why the clocks cannot be compared or None, notes) after any alignment."""
+    import dataclasses
+
+    from lfscan_cli.analysis.clocks import boot_offsets_from_tlog, sitl_clock_note
+
+    notes: list[str] = []
+    clocks = None
+    if offset_s is not None and not np.isfinite(offset_s):
+        raise ConfigError(f"offset_s must be a finite number of seconds, got {offset_s!r}")
+    if clock_tlog is not None:
+        bins = [v for v in (lead, foll) if v.unix_offset_s is not None]
+        if not bins:
+            raise ConfigError("--clock-tlog aligns DataFlash logs; these logs are tlogs already on one clock")
+        missing = [v.path.name for v in bins if v.sysid is None]
+        if missing:
+            raise AnalysisError(
+                f"{', '.join(missing)}: no SYSID_THISMAV/MAV_SYSID to find it in {clock_tlog}"
+            )
+        offs = boot_offsets_from_tlog(Path(clock_tlog), sorted({v.sysid for v in bins}))
+        moved = []
+        for v in bins:
+            shift = offs[v.sysid] - v.unix_offset_s
+            moved.append((v, shift))
+        out = []
+        for v in (lead, foll):
+            shift = next((sh for w, sh in moved if w is v), 0.0)
+            out.append(dataclasses.replace(v, t_s=v.t_s + shift) if shift else v)
+        lead, foll = out
+        notes.append(
+            "clocks aligned by "
+            + Path(clock_tlog).name
+            + ": "
+            + ", ".join(f"{w.path.name} {sh:+.3f} s" for w, sh in moved)
+        )
+    elif lead.path != foll.path and (lead.sitl_clock or foll.sitl_clock) and offset_s is None:
+        which = lead.path.name if lead.sitl_clock else foll.path.name
+        clocks = sitl_clock_note(lead.path.name, foll.path.name, which)
+    if offset_s:
+        foll = dataclasses.replace(foll, t_s=foll.t_s + offset_s)
+        notes.append(f"follower times moved by {offset_s:+.3f} s (--offset-s)")
+    return lead, foll, clocks, notes
 
 
 def mission_window(events: Path) -> tuple[float, float] | None:

@@ -60,7 +60,7 @@ def _tlog_source(requested: str | None, path: Path) -> list[str]:
 def _bin_series(path: Path, requested: str | None, sysid: int | None, role: str) -> VehicleSeries:
     if requested is not None and requested not in BIN_SOURCES:
         raise ConfigError(f"{path.name} is a DataFlash log: source {requested!r} does not apply (use xkf1)")
-    data = read_bin(path, types={"XKF1", "NKF1"})
+    data = read_bin(path, types={"XKF1", "NKF1", "EKF1"})
     v = from_bin(data, "xkf1")
     if sysid is not None and v.sysid is not None and v.sysid != sysid:
         raise AnalysisError(f"{path.name} is from sysid {v.sysid}, not the {role} sysid {sysid} you gave")

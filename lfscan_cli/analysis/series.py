@@ -6,7 +6,8 @@ Sources (the `source` names of `lfscan latency --source`):
   receive stamp (UNIX s). Also gives lat/lon/alt for the command-propagation analysis.
 - `lpn`: LOCAL_POSITION_NED vx/vy/vz (tlog; m/s, NED), time = tlog receive stamp.
 - `xkf1`: XKF1 VN/VE/VD of the primary EKF core (C == 0) (DataFlash; m/s, NED), time = GPS-derived
-  UNIX seconds (boot seconds when the log has no GPS time). Falls back to NKF1 in older logs.
+  UNIX seconds (boot seconds when the log has no GPS time). Falls back to NKF1, then EKF1 (ArduPilot
+  3.2 and older, TimeMS-stamped) in older logs.
 """
 
 from __future__ import annotations
@@ -47,6 +48,10 @@ class VehicleSeries:
     """(n, 3) lat_deg, lon_deg, alt_m (AMSL) when the source carries position (gpi), else None."""
     vehicle: str | None = None
     warnings: list[str] = field(default_factory=list)
+    unix_offset_s: float | None = None
+    """DataFlash: UNIX - boot seconds the log's own GPS time gave (None for tlogs)."""
+    sitl_clock: bool = False
+    """DataFlash from ArduPilot SITL: its GPS-derived times are per instance, not a shared clock."""
 
     def speed_m_s(self, horizontal_only: bool = False) -> np.ndarray:
         """Norm of the velocity vector: 3D by default, north/east only with horizontal_only."""
@@ -114,15 +119,17 @@ def from_bin(data: BinData, source: str = "xkf1") -> VehicleSeries:
     """Velocity series from a decoded DataFlash log: XKF1 (or NKF1) VN/VE/VD of core 0."""
     if source != "xkf1":
         raise ConfigError(f"source {source!r} is for tlogs; a DataFlash log takes 'xkf1'")
-    for name in ("XKF1", "NKF1"):
+    for name in ("XKF1", "NKF1", "EKF1"):  # EKF3, EKF2, and the EKF of ArduPilot 3.2 and older
         s = data.get(name)
         if s is not None and all(c in s for c in ("VN", "VE", "VD")):
             break
     else:
-        raise AnalysisError(f"{data.path.name} has no XKF1 (or NKF1) velocity records")
+        raise AnalysisError(f"{data.path.name} has no XKF1 (or NKF1, EKF1) velocity records")
     sel = s["C"] == 0 if "C" in s else np.ones(s["VN"].size, dtype=bool)
     if not sel.any():
         raise AnalysisError(f"{data.path.name}: {name} has no records of the primary EKF core (C=0)")
+    if "time_unix_s" not in s:
+        raise AnalysisError(f"{data.path.name}: its {name} records carry no time stamps")
     t = s["time_unix_s"][sel]
     vel = np.stack([s["VN"][sel], s["VE"][sel], s["VD"][sel]], axis=1).astype(np.float64)
     clock = "gps" if data.time_source == "gps" else "boot"
@@ -138,4 +145,6 @@ def from_bin(data: BinData, source: str = "xkf1") -> VehicleSeries:
         pos_lla=None,
         vehicle=data.vehicle,
         warnings=list(data.warnings),
+        unix_offset_s=data.unix_offset_s,
+        sitl_clock=bool(data.sitl),
     )

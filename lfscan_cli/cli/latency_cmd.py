@@ -72,6 +72,20 @@ def latency(
     act_speed: Annotated[
         float, typer.Option("--act-speed", help="Propagation: follower acts at this velocity rise, m/s.")
     ] = 0.15,
+    offset_s: Annotated[
+        float | None,
+        typer.Option(
+            "--offset-s",
+            help="Add this many seconds to the follower's times (its clock runs behind the leader's).",
+        ),
+    ] = None,
+    clock_tlog: Annotated[
+        Path | None,
+        typer.Option(
+            "--clock-tlog",
+            help="A tlog of the same flight: put DataFlash logs on its clock (SITL GPS time is per instance).",
+        ),
+    ] = None,
     whole_flight: Annotated[
         bool,
         typer.Option(
@@ -94,6 +108,7 @@ def latency(
       lfscan latency flight.tlog --leader-sysid 1 --follower-sysid 2
       lfscan latency leader.bin follower.bin --json
       lfscan latency leader.bin follower.tlog --source xkf1,gpi --max-shift 5
+      lfscan latency sitl0.BIN sitl1.BIN --clock-tlog flight.tlog
     """
     from lfscan_cli.analysis.latency import LatencyConfig, latency_from_logs
     from lfscan_cli.analysis.propagation import PropagationConfig
@@ -124,6 +139,8 @@ def latency(
         events=events,
         propagation_config=pcfg,
         mission_only=not whole_flight,
+        offset_s=offset_s,
+        clock_tlog=clock_tlog,
     )
     if json_out:
         print_json(res.to_dict())

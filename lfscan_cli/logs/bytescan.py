@@ -81,3 +81,71 @@ class ChainJumps:
                 k += 1
             else:
                 block = q
+
+
+STAMP_OUTLIER_S = 2.0
+"""A record stamp this far (seconds) outside what its neighbours in file order allow is an outlier."""
+_HALF_WINDOW = 8
+
+
+def stamp_outliers(t: np.ndarray, tol: float, half_window: int = _HALF_WINDOW) -> np.ndarray:
+    """True for the stamps that break the log's own time order (same unit as `tol`).
+
+    A log is written in time order, so a record's stamp lies between those of the records around it.
+    With L the median of the `half_window` records before it and R the median of those after it, a
+    record is an outlier when L <= R (its neighbours are in order) and its stamp is below L - tol or
+    above R + tol: a damaged stamp (a flipped bit moves it by days or years). The medians ignore
+    a few other outliers nearby. A step of the clock (set forward or back) is no outlier: around a
+    backward step L > R, and a forward step leaves every record between its neighbours. At the ends
+    of the file one side is missing: the stamp must then lie within tol plus the other side's
+    (robust) spread of that side's median. Only records near a backward step larger than `tol` are
+    examined, so a clean log costs one diff.
+    """
+    t = np.asarray(t)
+    n = t.size
+    out = np.zeros(n, dtype=bool)
+    if n < 3:
+        return out
+    back = np.flatnonzero(np.diff(t) < -tol)
+    if back.size == 0:
+        return out
+    k = max(1, min(half_window, n - 1))
+    near = (back[:, None] + np.arange(-k, k + 2)[None, :]).reshape(-1)
+    idx = _distinct_int(np.clip(near, 0, n - 1))
+    offs = np.arange(1, k + 1)[None, :]
+    for a in range(0, idx.size, 65536):  # bounded memory: (chunk, window) at a time
+        i = idx[a : a + 65536]
+        ti = t[i].astype(np.float64)
+        lo_med, lo_spread, lo_ok = _side(t, i[:, None] - offs, n)
+        hi_med, hi_spread, hi_ok = _side(t, i[:, None] + offs, n)
+        both = lo_ok & hi_ok
+        bad = both & (lo_med <= hi_med) & ((ti < lo_med - tol) | (ti > hi_med + tol))
+        only_hi = ~lo_ok & hi_ok
+        bad |= only_hi & (np.abs(ti - hi_med) > tol + hi_spread)
+        only_lo = lo_ok & ~hi_ok
+        bad |= only_lo & (np.abs(ti - lo_med) > tol + lo_spread)
+        out[i] = bad
+    return out
+
+
+def _side(t: np.ndarray, pos: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(median, robust spread, has values) of the stamps at `pos` rows (positions outside 0..n-1 left out)."""
+    valid = (pos >= 0) & (pos < n)
+    vals = np.where(valid, t[np.clip(pos, 0, n - 1)].astype(np.float64), np.nan)
+    srt = np.sort(vals, axis=1)  # NaN last
+    cnt = valid.sum(axis=1)
+    ok = cnt > 0
+    c = np.maximum(cnt, 1)
+    rows = np.arange(pos.shape[0])
+    med = srt[rows, (c - 1) // 2]
+    # spread between the second lowest and second highest value: one wild neighbour does not widen it
+    lo = srt[rows, np.minimum(1, c - 1)]
+    hi = srt[rows, np.maximum(c - 2, 0)]
+    return med, np.where(ok, hi - lo, 0.0), ok
+
+
+def _distinct_int(a: np.ndarray) -> np.ndarray:
+    if a.size == 0:
+        return a
+    s = np.sort(a)
+    return s[np.concatenate(([True], s[1:] != s[:-1]))]

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lfscan_cli.errors import LogFormatError
-from lfscan_cli.logs.bytescan import ChainJumps, gather, read_bytes
+from lfscan_cli.logs.bytescan import STAMP_OUTLIER_S, ChainJumps, gather, read_bytes, stamp_outliers
 
 HEAD1, HEAD2, FMT_TYPE = 0xA3, 0x95, 0x80
 FMT_LEN = 89
@@ -118,6 +118,9 @@ class BinStats:
     """Distinct record type ids met in the record chain without a FMT (those records are skipped)."""
     time_jumps: int = 0
     """Backward steps of TimeUS in the wanted series (a reboot inside the log, or damage)."""
+    stamp_outliers: int = 0
+    """Records whose time stamp breaks the log's time order (a damaged stamp): left out of every
+    series, count and time span."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -149,9 +152,29 @@ class BinData:
 
     @property
     def sysid(self) -> int | None:
-        """SYSID_THISMAV from the logged parameters."""
-        v = self.params.get("SYSID_THISMAV")
-        return int(v) if v is not None else None
+        """SYSID_THISMAV (MAV_SYSID since ArduPilot 4.7) from the logged parameters."""
+        v = self.params.get("SYSID_THISMAV", self.params.get("MAV_SYSID"))
+        try:
+            return int(v) if v is not None and 0 < v < 256 else None
+        except (TypeError, ValueError, OverflowError):
+            return None
+
+    @property
+    def sitl(self) -> bool:
+        """Written by ArduPilot's SITL (SIM_* parameters, or 'RC Protocol: SITL'), not a real vehicle.
+
+        SITL's GPS time is per instance: each instance maps its own boot clock to a GPS base, so two
+        SITL logs (or one and a tlog) do not share a clock even when both say 'gps'. lfscan's
+        embedded simulator also logs SIM_* parameters but stamps GPS time from the host's UNIX clock:
+        it is not counted.
+        """
+        if any("lfscan embedded simulator" in m for m in self.messages) or "lfscan-sim" in (
+            self.vehicle or ""
+        ):
+            return False
+        return any(k.startswith("SIM_") for k in self.params) or any(
+            m == "RC Protocol: SITL" for m in self.messages
+        )
 
     @property
     def vehicle(self) -> str | None:
@@ -165,6 +188,29 @@ class BinData:
 
     def get(self, name: str) -> dict[str, np.ndarray] | None:
         return self.series.get(name)
+
+
+FMT_COLUMNS = ("Type", "Length", "Name", "Format", "Columns")
+
+
+def _column_names(cols: tuple[str, ...], n: int) -> tuple[str, ...]:
+    """`n` distinct column names: as given, unnamed trailing fields as `_2`..., repeats suffixed.
+
+    pymavlink's DFReader decodes by the format chars and names what the columns name; a format with
+    fewer (or repeated) names is still a readable record.
+    """
+    out: list[str] = []
+    seen: set[str] = set()
+    for i in range(n):
+        c = cols[i].strip() if i < len(cols) else ""
+        c = c if c and c.isprintable() else f"_{i}"
+        base, k = c, 1
+        while c in seen:
+            k += 1
+            c = f"{base}_{k}"
+        seen.add(c)
+        out.append(c)
+    return tuple(out)
 
 
 def _parse_fmts(buf: np.ndarray) -> tuple[dict[int, DfFormat], int]:
@@ -185,8 +231,11 @@ def _parse_fmts(buf: np.ndarray) -> tuple[dict[int, DfFormat], int]:
             continue
         if not name or not name.isprintable() or any(ch not in FORMAT_CHARS for ch in fmt):
             continue
-        if len(cols) != len(fmt) or not all(cols):
-            continue
+        if type_id == FMT_TYPE and name == "FMT" and fmt == "BBnNZ":
+            # ArduCopter 3.1 and older name only 4 columns of their FMT-of-FMT ("Type,Length,Name,
+            # Format"): the record layout is fixed, so take the canonical names.
+            cols = FMT_COLUMNS
+        cols = _column_names(cols, len(fmt))
         try:
             f = DfFormat(type_id, length, name, fmt, cols)
             if f.dtype().itemsize + 3 != length:
@@ -281,11 +330,42 @@ def _text(v: bytes) -> str:
     return v.split(b"\0", 1)[0].decode("latin-1").strip()
 
 
+GPS_NAMES = ("GPS", "GPS2")
+
+
+def _column_at(buf: np.ndarray, rows: np.ndarray, f: DfFormat, col: str) -> np.ndarray:
+    """One column of the records starting at `rows`, as float64 (raw units, no scaling)."""
+    sub, off = f.dtype().fields[col][:2]
+    raw = gather(buf, rows + 3 + off, sub.itemsize)
+    return np.ascontiguousarray(raw).view(sub).reshape(-1).astype(np.float64)
+
+
+def _boot_clock_column(f: DfFormat) -> tuple[str, float] | None:
+    """(column, seconds per unit) of the boot clock a format carries, or None.
+
+    TimeUS (microseconds since boot, every record since ArduPilot 3.3); TimeMS (milliseconds since
+    boot) as first column of the older msec logs, except in GPS records where TimeMS is GPS time of
+    week and the boot clock is `T`.
+    """
+    if "TimeUS" in f.columns and f.fmt[f.columns.index("TimeUS")] in "QIq":
+        return "TimeUS", 1e-6
+    if f.name in GPS_NAMES:
+        return ("T", 1e-3) if "T" in f.columns and f.fmt[f.columns.index("T")] in "Ii" else None
+    if f.columns and f.columns[0] == "TimeMS" and f.fmt[0] in "Ii":
+        return "TimeMS", 1e-3
+    return None
+
+
 def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     """Read a DataFlash log, decoding only the message `types` (e.g. {'XKF1', 'GPS'}; None = all).
 
     GPS, PARM and MSG are always read (time base, system id, vehicle). Damaged records are skipped and
-    counted. Raises LogFormatError when the file holds no DataFlash records.
+    counted; records whose time stamp breaks the log's time order (a damaged stamp) are left out and
+    counted. Every generation of the format that pymavlink's DFReader reads is read: TimeUS records
+    with GPS GWk/GMS (ArduPilot 3.3+), TimeMS records with GPS Week/TimeMS/T (3.1, 3.2), records
+    without a clock between GPS Week/TimeMS records (interpolated in file order, as DFReader does),
+    and PX4's TIME.StartTime + GPS.GPSTime. Raises LogFormatError when the file holds no DataFlash
+    records.
     """
     path = Path(path)
     buf = read_bytes(path)
@@ -309,38 +389,61 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     stats.truncated_tail_bytes = int(buf.size - ch.end[chain[-1]])
     stats.damaged_bytes = int(buf.size - (ch.end[chain] - starts).sum()) - stats.truncated_tail_bytes
     stats.unknown_types = len(ch.unknown_types)
-
     by_name = {f.name: f for f in fmts.values()}
-    tcount = np.bincount(typ, minlength=256)
+
+    # The boot clock of every record that carries one (NaN for the others), in file order.
+    boot = np.full(chain.size, np.nan)
+    for f in fmts.values():
+        clk = _boot_clock_column(f)
+        if clk is None:
+            continue
+        idx = np.flatnonzero(typ == f.type_id)
+        if idx.size:
+            boot[idx] = _column_at(buf, starts[idx], f, clk[0]) * clk[1]
+    clocked = np.flatnonzero(np.isfinite(boot))
+    if clocked.size == 0 and "TIME" in by_name and "StartTime" in by_name["TIME"].columns:
+        # PX4 sdlog2: a TIME record (boot microseconds) before each batch stamps what follows it.
+        tf = by_name["TIME"]
+        t_idx = np.flatnonzero(typ == tf.type_id)
+        if t_idx.size:
+            st = _column_at(buf, starts[t_idx], tf, "StartTime") * 1e-6
+            k = np.searchsorted(t_idx, np.arange(chain.size), side="right") - 1
+            boot = np.where(k >= 0, st[np.maximum(k, 0)], np.nan)
+            clocked = np.flatnonzero(np.isfinite(boot))
+    keep = np.ones(chain.size, dtype=bool)
+    if clocked.size:
+        out = stamp_outliers(boot[clocked], STAMP_OUTLIER_S)
+        if out.any():
+            stats.stamp_outliers = int(out.sum())
+            keep[clocked[out]] = False
+            boot[clocked[out]] = np.nan
+
+    tcount = np.bincount(typ[keep], minlength=256)
     counts = {fmts[t].name: int(c) for t, c in enumerate(tcount.tolist()) if c and t in fmts}
 
     wanted = set(by_name) if types is None else set(types)
-    wanted |= {"GPS", "PARM", "MSG"}
+    wanted |= {"PARM", "MSG", *GPS_NAMES}
     series: dict[str, dict[str, np.ndarray]] = {}
+    rec_idx: dict[str, np.ndarray] = {}
     for name in sorted(wanted & set(by_name)):
         f = by_name[name]
-        rows = starts[typ == f.type_id]
-        if rows.size == 0:
+        idx = np.flatnonzero((typ == f.type_id) & keep)
+        if idx.size == 0:
             continue
-        cols = _decode(buf, rows, f)
-        if "TimeUS" in cols:
-            cols["time_boot_s"] = cols["TimeUS"].astype(np.float64) * 1e-6
-        elif "TimeMS" in cols:
-            cols["time_boot_s"] = cols["TimeMS"].astype(np.float64) * 1e-3
-        if "time_boot_s" in cols:
-            stats.time_jumps += int((np.diff(cols["time_boot_s"]) < 0).sum())
+        cols = _decode(buf, starts[idx], f)
+        b = boot[idx]
+        if np.isfinite(b).all():
+            cols["time_boot_s"] = b
+            stats.time_jumps += int((np.diff(b) < 0).sum())
         series[name] = cols
+        rec_idx[name] = idx
 
     first_last: dict[str, tuple[float, float]] = {}
-    tus_types = [f for f in fmts.values() if f.columns and f.columns[0] == "TimeUS" and f.fmt[0] in "QI"]
-    for f in tus_types:
-        rows = starts[typ == f.type_id]
-        if rows.size == 0:
-            continue
-        sz = 8 if f.fmt[0] == "Q" else 4
-        raw = gather(buf, rows[[0, -1]] + 3, sz)
-        v = raw.view("<u8" if sz == 8 else "<u4").reshape(-1).astype(np.float64) * 1e-6
-        first_last[f.name] = (float(v[0]), float(v[1]))
+    for f in fmts.values():
+        idx = np.flatnonzero((typ == f.type_id) & keep)
+        if idx.size and np.isfinite(boot[idx]).all():
+            b = boot[idx]
+            first_last[f.name] = (float(b.min()), float(b.max()))
 
     warnings: list[str] = []
     params: dict[str, float] = {}
@@ -352,15 +455,37 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     msg = series.get("MSG", {})
     messages = [_text(m) for m in msg["Message"].tolist()] if "Message" in msg else []
 
-    offset, source = _unix_offset(series.get("GPS"))
+    offset, source = _unix_offset(series)
+    if offset is None and clocked.size == 0:
+        # No boot clock at all: DFReader's interpolated clock, UNIX time between GPS fixes by file order.
+        interp = _gps_interpolated(series, rec_idx, chain.size)
+        if interp is not None:
+            t0 = float(interp[0])
+            for name, cols in series.items():
+                cols["time_unix_s"] = interp[rec_idx[name]]
+                cols["time_boot_s"] = cols["time_unix_s"] - t0
+            for f in fmts.values():
+                idx = np.flatnonzero((typ == f.type_id) & keep)
+                if idx.size:
+                    first_last[f.name] = (float(interp[idx].min() - t0), float(interp[idx].max() - t0))
+            offset, source = t0, "gps"
+            warnings.append(
+                f"{path.name}: its records carry no clock; times are interpolated between GPS fixes "
+                "in file order (as pymavlink does)"
+            )
     if offset is None:
         warnings.append(f"{path.name}: no GPS time in the log; times are seconds since boot, not UNIX time")
     for cols in series.values():
-        if "time_boot_s" in cols:
+        if "time_boot_s" in cols and "time_unix_s" not in cols:
             cols["time_unix_s"] = cols["time_boot_s"] + (offset if offset is not None else 0.0)
     if stats.damaged_records:
         warnings.append(
             f"{path.name}: skipped {stats.damaged_bytes} damaged bytes in {stats.damaged_records} stretch(es)"
+        )
+    if stats.stamp_outliers:
+        warnings.append(
+            f"{path.name}: left out {stats.stamp_outliers} records whose time stamps break the log's time "
+            "order (damaged stamps)"
         )
     if stats.time_jumps:
         warnings.append(f"{path.name}: boot time steps backwards {stats.time_jumps} times")
@@ -379,22 +504,69 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     )
 
 
-def _unix_offset(gps: dict[str, np.ndarray] | None) -> tuple[float | None, str]:
-    """Median (UNIX - boot) seconds over GPS records with a valid week, preferring 3D fixes."""
-    if gps is None or "GWk" not in gps or "GMS" not in gps or "time_boot_s" not in gps:
-        return None, "boot"
-    ok = gps["GWk"] > 0
+def _gps_fix_times(gps: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(selected rows, UNIX s) of the GPS records with a valid GPS time, preferring 3D fixes.
+
+    Modern logs name GPS time GWk/GMS; ArduPilot 3.2 and older Week/TimeMS; PX4 GPSTime (UNIX us).
+    """
+    if "GWk" in gps and "GMS" in gps:
+        wk, ms = gps["GWk"], gps["GMS"]
+    elif "Week" in gps and "TimeMS" in gps:
+        wk, ms = gps["Week"], gps["TimeMS"]
+    elif "GPSTime" in gps:
+        t = gps["GPSTime"].astype(np.float64) * 1e-6
+        ok = t > 1e9  # after 2001: a fix, not the zero of no fix
+        return (np.flatnonzero(ok), t[ok]) if ok.any() else None
+    else:
+        return None
+    ok = (wk > 0) & (ms >= 0) & (ms < 604_800_000)
     if "I" in gps:
         ok &= gps["I"] == 0
     if "Status" in gps and (ok & (gps["Status"] >= 3)).any():
         ok &= gps["Status"] >= 3
     if not ok.any():
+        return None
+    rows = np.flatnonzero(ok)
+    return rows, gps_to_unix_s(wk[rows], ms[rows])
+
+
+def _unix_offset(series: dict[str, dict[str, np.ndarray]]) -> tuple[float | None, str]:
+    """Median (UNIX - boot) seconds over the GPS records with a valid GPS time and a boot clock."""
+    gps = series.get("GPS")
+    if gps is None or "time_boot_s" not in gps:
         return None, "boot"
-    unix = gps_to_unix_s(gps["GWk"][ok], gps["GMS"][ok])
-    off = np.sort(unix - gps["time_boot_s"][ok])
+    fix = _gps_fix_times(gps)
+    if fix is None:
+        return None, "boot"
+    rows, unix = fix
+    off = np.sort(unix - gps["time_boot_s"][rows])
     # middle element(s) by hand: np.median imports numpy.ma, a noticeable share of a CLI run
     mid = off.size // 2
     return float(off[mid] if off.size % 2 else 0.5 * (off[mid - 1] + off[mid])), "gps"
+
+
+def _gps_interpolated(
+    series: dict[str, dict[str, np.ndarray]], rec_idx: dict[str, np.ndarray], n_records: int
+) -> np.ndarray | None:
+    """UNIX time of every record, linear in file position between GPS fixes (None without two fixes)."""
+    gps = series.get("GPS")
+    if gps is None:
+        return None
+    fix = _gps_fix_times(gps)
+    if fix is None or fix[0].size < 2:
+        return None
+    rows, unix = fix
+    pos = rec_idx["GPS"][rows].astype(np.float64)
+    order = np.argsort(pos, kind="stable")
+    pos, unix = pos[order], unix[order]
+    if pos[-1] <= pos[0]:
+        return None
+    x = np.arange(n_records, dtype=np.float64)
+    t = np.interp(x, pos, unix)
+    # Before the first and after the last fix: extrapolate at the mean record rate between fixes.
+    rate = (unix[-1] - unix[0]) / (pos[-1] - pos[0])
+    t = np.where(x < pos[0], unix[0] + (x - pos[0]) * rate, t)
+    return np.where(x > pos[-1], unix[-1] + (x - pos[-1]) * rate, t)
 
 
 def is_dataflash(path: str | Path) -> bool:

@@ -116,8 +116,12 @@ def summarize_log(path: str | Path) -> LogSummary:
         s = d.stats
         damage = {
             "damaged_bytes": s.damaged_bytes,
+            "unchained_bytes": s.unchained_bytes,
             "truncated_tail_bytes": s.truncated_tail_bytes,
+            "crc_checked": s.crc_checked,
             "crc_errors": s.crc_errors,
+            "stamp_outliers": s.stamp_outliers,
+            "unverified_frames": s.unverified_frames,
             "unknown_msgids": s.unknown_msgids,
             "resyncs": s.resyncs,
             "time_jumps": s.time_jumps,

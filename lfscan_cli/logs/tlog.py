@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from lfscan_cli.errors import LogError, LogFormatError
-from lfscan_cli.logs.bytescan import ChainJumps, gather, read_bytes
+from lfscan_cli.logs.bytescan import STAMP_OUTLIER_S, ChainJumps, gather, read_bytes, stamp_outliers
 from lfscan_cli.logs.mavlink_defs import (
     X25_TABLE,
     _x25_table16,
@@ -50,7 +50,11 @@ class TlogStats:
     mavlink2_frames: int = 0
     signed_frames: int = 0
     damaged_bytes: int = 0
-    """Bytes not part of any good record (garbage, text, damaged frames)."""
+    """Bytes not part of any good record: `unchained_bytes` plus the frames that failed the CRC check
+    (depends on `verify`: 'wanted' checks only the decoded types)."""
+    unchained_bytes: int = 0
+    """Bytes outside the record chain (garbage, text, frames with a damaged header); the same whatever
+    is decoded or verified."""
     truncated_tail_bytes: int = 0
     """Bytes of an incomplete last record (the logger stopped mid-write)."""
     crc_checked: int = 0
@@ -63,6 +67,12 @@ class TlogStats:
     """Times the scanner lost the record chain and searched for the next frame."""
     time_jumps: int = 0
     """Consecutive record stamps going forward by more than `time_jump_s` or back by more than `time_back_s`."""
+    stamp_outliers: int = 0
+    """Good frames whose stamp breaks the log's time order (a damaged stamp): left out of every series,
+    count and time span (see `bytescan.stamp_outliers`)."""
+    unverified_frames: int = 0
+    """Frames of unknown message ids from systems that sent no frame with a checked CRC: a chance byte
+    pattern or a stranger's frame cannot be told apart, so they make no vehicle and are not counted."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -89,7 +99,7 @@ class TlogData:
 
     @property
     def sysids(self) -> list[int]:
-        """System ids that sent at least one good frame."""
+        """System ids that sent at least one good frame (every system counted sent a CRC-checked one)."""
         return sorted({s for s, _ in self.counts})
 
     def get(self, sysid: int, name: str) -> dict[str, np.ndarray] | None:
@@ -314,22 +324,40 @@ def read_tlog(
         ok[check] = _crc_ok(buf, start[check], hdr[check], plen[check], extra[check])
     stats.crc_errors = int((~ok).sum())
     stats.unknown_msgids = int((ok & ~known).sum())
+    stats.truncated_tail_bytes = int(buf.size - sc.end[chain[-1]])
+    flen = sc.flen[chain] + 8
+    stats.unchained_bytes = int(buf.size - flen.sum()) - stats.truncated_tail_bytes
+    stats.damaged_bytes = int(buf.size - flen[ok].sum()) - stats.truncated_tail_bytes
     good = ok
+    if not known.all():
+        # A frame whose CRC could not be checked makes no vehicle: keep unknown ids only from systems
+        # that also sent a checked frame.
+        verified_sys = _distinct(sysid[ok & check])
+        stranger = ok & ~known & ~np.isin(sysid, verified_sys)
+        if stranger.any():
+            stats.unverified_frames = int(stranger.sum())
+            good = ok & ~stranger
+    ts_all = _stamps(buf, start)
+    out = stamp_outliers(ts_all[good], int(STAMP_OUTLIER_S * 1e6))
+    if out.any():
+        stats.stamp_outliers = int(out.sum())
+        g_idx = np.flatnonzero(good)
+        good = good.copy()
+        good[g_idx[out]] = False
     stats.frames = int(good.sum())
     if stats.frames == 0:
         raise LogFormatError(f"{path} holds no MAVLink frame with a valid checksum")
     stats.mavlink2_frames = int((good & v2).sum())
     stats.mavlink1_frames = stats.frames - stats.mavlink2_frames
     stats.signed_frames = int((good & (sc.signed[chain] == 1)).sum())
-    stats.truncated_tail_bytes = int(buf.size - sc.end[chain[-1]])
-    stats.damaged_bytes = int(buf.size - (sc.flen[chain][good] + 8).sum()) - stats.truncated_tail_bytes
 
     if good.all():  # the usual case: no copies
         g_start, g_msgid, g_sys, g_comp, g_plen, g_hdr = start, msgid, sysid, compid, plen, hdr
+        g_ts = ts_all
     else:
         g_start, g_msgid, g_sys = start[good], msgid[good], sysid[good]
         g_comp, g_plen, g_hdr = compid[good], plen[good], hdr[good]
-    g_ts = _stamps(buf, g_start)
+        g_ts = ts_all[good]
     t_s = g_ts.astype(np.float64) * 1e-6
     dts = np.diff(t_s)
     stats.time_jumps = int(((dts < -time_back_s) | (dts > time_jump_s)).sum())
@@ -382,8 +410,16 @@ def read_tlog(
 
     warnings: list[str] = []
     if stats.crc_errors or stats.damaged_bytes:
+        what = "checked frames (all types)" if verify == "all" else "checked frames (the decoded types)"
         warnings.append(
-            f"{path.name}: skipped {stats.damaged_bytes} damaged bytes ({stats.crc_errors} frames failed the CRC)"
+            f"{path.name}: skipped {stats.unchained_bytes} bytes outside the record chain and "
+            f"{stats.crc_errors} of {stats.crc_checked} {what} that failed the CRC "
+            f"({stats.damaged_bytes} damaged bytes in all)"
+        )
+    if stats.stamp_outliers:
+        warnings.append(
+            f"{path.name}: left out {stats.stamp_outliers} frames whose stamps break the log's time order "
+            "(damaged stamps)"
         )
     if stats.time_jumps:
         warnings.append(f"{path.name}: {stats.time_jumps} time jumps in the record stamps")

@@ -23,7 +23,7 @@ def _speed(v: np.ndarray) -> np.ndarray:
 
 @settings(max_examples=60, deadline=None)
 @given(
-    lag=st.floats(0.1, 2.5),
+    lag=st.floats(0.11, 2.5),  # above the coarsest sample interval (10 Hz): shorter lags are not "ok"
     seed=st.integers(0, 10_000),
     noise=st.floats(0.0, 0.03),
     jitter=st.floats(0.0, 0.015),
@@ -187,3 +187,31 @@ def test_second_component_of_a_vehicle_is_not_interleaved(tmp_path: Path) -> Non
                 )
     v = from_tlog(read_tlog(p, types={"GLOBAL_POSITION_INT"}), 1, "gpi")
     assert v.t_s.size == 40 and (v.vel_ned_m_s[:, 0] == 1.0).all()
+
+
+def test_a_lag_below_the_sample_interval_is_not_ok() -> None:
+    # 10 Hz samples, a 40 ms lag: the minimum may be right, but the logs cannot back it.
+    p = make_pair(3, 0.04, duration_s=80, rate_hz=10.0, jitter_s=0.0, noise_m_s=0.0)
+    r = estimate_latency(p.leader_t, _speed(p.leader_vel), p.follower_t, _speed(p.follower_vel), FAST)
+    assert not r.flat and not r.edge and abs(r.latency_s - 0.04) < 0.01
+    assert not r.following and r.weak and "sample interval" in r.verdict and r.verdict != "ok"
+    assert r.sample_interval_s == pytest.approx(0.1, abs=1e-6)
+
+
+def test_a_short_overlap_is_not_ok() -> None:
+    # 11 s of both vehicles (a take-off on one command): two bootstrap blocks decide nothing.
+    p = make_pair(5, 0.6, duration_s=14.5, rate_hz=10.0)
+    r = estimate_latency(p.leader_t, _speed(p.leader_vel), p.follower_t, _speed(p.follower_vel), FAST)
+    assert r.n_blocks < 4 and not r.following
+    assert r.verdict.startswith("not confident: only") and "blocks" in r.verdict
+
+
+def test_stamps_that_claim_more_time_than_the_samples_fill_are_refused() -> None:
+    # One leader sample days after the rest (a damaged stamp the reader did not catch): no 100 GiB grid.
+    p = make_pair(6, 0.5, duration_s=60, rate_hz=10.0)
+    lt = np.append(p.leader_t, p.leader_t[-1] + 12.7 * 86400)
+    ft = np.append(p.follower_t, p.follower_t[-1] + 12.7 * 86400)
+    lv = np.append(_speed(p.leader_vel), 1.0)
+    fv = np.append(_speed(p.follower_vel), 1.0)
+    with pytest.raises(AnalysisError, match="claim far more time"):
+        estimate_latency(lt, lv, ft, fv, FAST)

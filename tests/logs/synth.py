@@ -142,11 +142,19 @@ def write_bin(
     gps: bool = True,
     second_core: bool = True,
     gps_rate_hz: float = 5.0,
+    params: dict[str, float] | None = None,
+    gps_error_s: float = 0.0,
 ) -> Path:
-    """A DataFlash log like ArduCopter's: PARM SYSID_THISMAV, MSG banner, XKF1 (cores 0, 1), GPS."""
+    """A DataFlash log like ArduCopter's: PARM SYSID_THISMAV, MSG banner, XKF1 (cores 0, 1), GPS.
+
+    `gps_error_s` is added to the GPS time written (a clock that maps boot time to the wrong GPS base,
+    like a second ArduPilot SITL instance); `params` are logged besides SYSID_THISMAV.
+    """
     with DataFlashWriter(path) as w:
         w.write_msg("ArduCopter V4.5.7 (synthetic)")
         w.write_param("SYSID_THISMAV", sysid)
+        for k, v in (params or {}).items():
+            w.write_param(k, v)
         events: list[tuple[float, str, dict]] = []
         for t, v in zip(t_unix, vel, strict=True):
             us = int(round((t - boot_unix_s) * 1e6))
@@ -155,7 +163,7 @@ def write_bin(
                 events.append((t, "XKF1", dict(TimeUS=us, C=1, VN=v[0] + 5, VE=v[1] - 5, VD=v[2])))
         if gps:
             tg = np.arange(t_unix[0], t_unix[-1], 1.0 / gps_rate_hz)
-            wk, ms = unix_to_gps(tg)
+            wk, ms = unix_to_gps(tg + gps_error_s)
             for t, a, b in zip(tg, wk, ms, strict=True):
                 us = int(round((t - boot_unix_s) * 1e6))
                 events.append(
