@@ -3,7 +3,7 @@
 Each example line (`lfscan ...` under "Example(s):") runs in-process in its own copy of a small
 workspace holding what the examples name: the repository's `examples/` and `policies/`, a training
 run `runs/default`, a flight run folder `runs/fly-20261213-165029`, and logs (`flight.tlog`,
-`leader.bin`, `follower.bin`, `follower.tlog`) made by tests/logs/synth.py. The budget options
+`leader.bin`, `follower.bin`, `follower.tlog`, `sitl0.BIN`, `sitl1.BIN`) made by tests/logs/synth.py. The budget options
 are cut down (episodes, env steps, grid, mission steps, duration) and nothing else is changed; it
 must exit 0. Examples that need two real vehicles (`--leader URL`: fly, orbit, rtl), a Ray
 cluster or a user's ArduPilot build (`--sitl-binary ~/...`; tests/flight flies the real SITL) cannot
@@ -198,9 +198,11 @@ def _write_logs(ws: Path) -> None:
     with TlogWriter(ws / "follower.tlog") as w:  # the follower's own telemetry only
         for t, v in zip(pair.follower_t, pair.follower_vel, strict=True):
             _gpi(w, 2, float(t), int((t - T0_UNIX_S + 40.0) * 1000), v)
-    t0 = float(pair.leader_t[0]) - 30.0
-    write_bin(ws / "leader.bin", pair.leader_t, pair.leader_vel, sysid=1, boot_unix_s=t0)
-    write_bin(ws / "follower.bin", pair.follower_t, pair.follower_vel, sysid=2, boot_unix_s=t0 + 3.0)
+    # Booted when flight.tlog says (its boot offsets 12 s and 345 s), so --clock-tlog can align them.
+    write_bin(ws / "leader.bin", pair.leader_t, pair.leader_vel, sysid=1, boot_unix_s=T0_UNIX_S - 12.0)
+    write_bin(ws / "follower.bin", pair.follower_t, pair.follower_vel, sysid=2, boot_unix_s=T0_UNIX_S - 345.0)
+    shutil.copy(ws / "leader.bin", ws / "sitl0.BIN")  # ArduPilot SITL's own log names
+    shutil.copy(ws / "follower.bin", ws / "sitl1.BIN")
     run = ws / RUN_FOLDER
     write_run_folder(run, seed=3, steps=8, orbit_steps=(2, 5))
     occ = np.zeros((10, 12, 8), dtype=bool)
