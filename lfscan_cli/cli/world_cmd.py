@@ -219,4 +219,7 @@ def _print_summary(s: dict) -> None:
 
 def register(app: typer.Typer) -> None:
     """Add the `world` command group to the lfscan app."""
+    from lfscan_cli.cli import world_import_cmd
+
+    world_import_cmd.register(world_app)
     app.add_typer(world_app, name="world")
