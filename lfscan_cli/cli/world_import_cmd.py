@@ -35,9 +35,15 @@ def import_cmd(
         typer.Option("--buildings", help="Building footprints (GeoJSON, GeoPackage, shapefile); repeatable."),
     ] = None,
     bbox: Annotated[str | None, typer.Option("--bbox", help="Box as S,W,N,E degrees (WGS 84).")] = None,
-    center: Annotated[str | None, typer.Option("--center", help="Box centre LAT,LON (with --size-m).")] = None,
-    size_m: Annotated[str | None, typer.Option("--size-m", help="Box size NORTH,EAST metres (with --center).")] = None,
-    top_m: Annotated[float, typer.Option("--top-m", help="Airspace above the highest ground or obstacle, m.")] = 60.0,
+    center: Annotated[
+        str | None, typer.Option("--center", help="Box centre LAT,LON (with --size-m).")
+    ] = None,
+    size_m: Annotated[
+        str | None, typer.Option("--size-m", help="Box size NORTH,EAST metres (with --center).")
+    ] = None,
+    top_m: Annotated[
+        float, typer.Option("--top-m", help="Airspace above the highest ground or obstacle, m.")
+    ] = 60.0,
     voxel_m: Annotated[float, typer.Option("--voxel-m", help="Voxel edge, metres.")] = 4.0,
     crs: Annotated[
         str | None, typer.Option("--crs", help="CRS of inputs that carry none (e.g. EPSG:32632).")
@@ -88,7 +94,9 @@ def import_cmd(
     from lfscan_cli.world.grid import MAX_VOXELS, save_world
 
     if (bbox is None) == (center is None):
-        raise ConfigError("give the box as --bbox S,W,N,E or as --center LAT,LON --size-m NORTH,EAST (one of them)")
+        raise ConfigError(
+            "give the box as --bbox S,W,N,E or as --center LAT,LON --size-m NORTH,EAST (one of them)"
+        )
     if center is not None:
         if size_m is None:
             raise ConfigError("--center needs --size-m NORTH,EAST (metres)")
@@ -134,8 +142,12 @@ def import_cmd(
     for s in result.sources:
         used = s.get("pixels_read", s.get("points_in_box", s.get("footprints_in_box")))
         w, so, e, n = s["bounds_lonlat"]
-        rows.append((s["kind"], s["path"], s["crs"], used, f"{w:.5f},{so:.5f} .. {e:.5f},{n:.5f}", s["used_for"]))
-    print_table("sources", ["kind", "path", "crs", "pixels/points/footprints", "lon,lat bounds", "used for"], rows)
+        rows.append(
+            (s["kind"], s["path"], s["crs"], used, f"{w:.5f},{so:.5f} .. {e:.5f},{n:.5f}", s["used_for"])
+        )
+    print_table(
+        "sources", ["kind", "path", "crs", "pixels/points/footprints", "lon,lat bounds", "used for"], rows
+    )
 
 
 def register(world_app: typer.Typer) -> None:

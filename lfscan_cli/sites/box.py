@@ -56,7 +56,10 @@ class Box:
 
     def shape(self, voxel_m: float) -> tuple[int, int]:
         """(X, Y) columns along north and east covering the box."""
-        return (max(1, math.ceil(self.size_n_m / voxel_m - 1e-9)), max(1, math.ceil(self.size_e_m / voxel_m - 1e-9)))
+        return (
+            max(1, math.ceil(self.size_n_m / voxel_m - 1e-9)),
+            max(1, math.ceil(self.size_e_m / voxel_m - 1e-9)),
+        )
 
     def column_lonlat(self, voxel_m: float, sub: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Lon, lat (degrees) of `sub` x `sub` evenly spread sample points in every column.

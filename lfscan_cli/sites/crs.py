@@ -133,7 +133,9 @@ def resolve(
     elif crs_option is not None:
         crs, source = crs_option, "--crs"
     else:
-        raise SiteError(f"{path} has no coordinate reference system; give one with --crs (e.g. --crs EPSG:32632)")
+        raise SiteError(
+            f"{path} has no coordinate reference system; give one with --crs (e.g. --crs EPSG:32632)"
+        )
     if z_declared_m is None:
         z_declared_m = vertical_unit_from_crs(crs)
     if z_declared_m is not None:

@@ -99,9 +99,13 @@ def read_dem(
 
         dist_px = max(1.0, fill_m / px_m)
         mask = valid.astype(np.uint8)
-        got = fillnodata(valid.astype(np.float32), mask=mask, max_search_distance=dist_px, smoothing_iterations=0)
+        got = fillnodata(
+            valid.astype(np.float32), mask=mask, max_search_distance=dist_px, smoothing_iterations=0
+        )
         vals = fillnodata(
-            np.where(valid, data, 0.0).astype(np.float32), mask=mask, max_search_distance=dist_px,
+            np.where(valid, data, 0.0).astype(np.float32),
+            mask=mask,
+            max_search_distance=dist_px,
             smoothing_iterations=0,
         )
         now_valid = valid | (got > 0.5)
@@ -150,7 +154,12 @@ def _bilinear(data: np.ndarray, valid: np.ndarray, r: np.ndarray, c: np.ndarray)
     tc = c - j0
     acc = np.zeros(r.shape)
     wsum = np.zeros(r.shape)
-    for di, dj, wt in ((0, 0, (1 - tr) * (1 - tc)), (1, 0, tr * (1 - tc)), (0, 1, (1 - tr) * tc), (1, 1, tr * tc)):
+    for di, dj, wt in (
+        (0, 0, (1 - tr) * (1 - tc)),
+        (1, 0, tr * (1 - tc)),
+        (0, 1, (1 - tr) * tc),
+        (1, 1, tr * tc),
+    ):
         ii = i0 + di
         jj = j0 + dj
         inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)

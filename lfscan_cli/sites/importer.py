@@ -70,7 +70,9 @@ class ImportConfig:
         if not self.voxel_m > 0:
             raise SiteError(f"--voxel-m must be a positive length, got {self.voxel_m:g}")
         if self.top_m <= 0:
-            raise SiteError(f"--top-m must be positive (airspace above the highest obstacle), got {self.top_m:g}")
+            raise SiteError(
+                f"--top-m must be positive (airspace above the highest obstacle), got {self.top_m:g}"
+            )
         if self.min_points_per_voxel < 1:
             raise SiteError(f"--min-points must be at least 1, got {self.min_points_per_voxel}")
         if self.default_building_height_m <= 0 or self.level_m <= 0:
@@ -139,7 +141,11 @@ def import_site(
         sources.extend(pts.sources)
     fps = [
         read_footprints(
-            b, box, crs_option=crs_option, default_height_m=config.default_building_height_m, level_m=config.level_m
+            b,
+            box,
+            crs_option=crs_option,
+            default_height_m=config.default_building_height_m,
+            level_m=config.level_m,
         )
         for b in buildings
     ]
@@ -217,7 +223,9 @@ def import_site(
     world = World(occupied=occupied, voxel_m=v, origin_lla=(box.origin_lat_deg, box.origin_lon_deg, bottom))
     for s in sources:
         s.setdefault("used_for", _used_for(s["kind"], ground_from))
-    return SiteImport(world=world, sources=sources, ground_up_m=ground_up0 - bottom, ground_from=ground_from, stats=stats)
+    return SiteImport(
+        world=world, sources=sources, ground_up_m=ground_up0 - bottom, ground_from=ground_from, stats=stats
+    )
 
 
 def _used_for(kind: str, ground_from: str) -> str:
@@ -238,20 +246,27 @@ def _check_size(x: int, y: int, z: int, config: ImportConfig, *, early: bool) ->
             "a smaller box or a lower --top-m"
         )
     if max(x, y, z) > MAX_AXIS_VOX:
-        raise SiteError(f"the grid would be {what}; an axis may have at most {MAX_AXIS_VOX} voxels: use larger --voxel-m")
+        raise SiteError(
+            f"the grid would be {what}; an axis may have at most {MAX_AXIS_VOX} voxels: use larger --voxel-m"
+        )
     if min(x, y) < MIN_AXIS_VOX:
-        raise SiteError(f"the grid would be {what}; each axis needs at least {MIN_AXIS_VOX} voxels: use a larger box")
+        raise SiteError(
+            f"the grid would be {what}; each axis needs at least {MIN_AXIS_VOX} voxels: use a larger box"
+        )
 
 
 def _ground_from_points(pts, box: Box, v: float, config: ImportConfig, paths) -> np.ndarray:
-    """Per column the highest ground-class point; empty columns from the nearest one within fill_m."""
+    """Per column the highest ground/water/road point; empty columns from the nearest one within fill_m."""
     from scipy import ndimage
 
     x, y = box.shape(v)
-    g = np.isin(pts.classification, (2,))
+    g = np.isin(pts.classification, config.ground_classes)
     if not g.any():
         names = ", ".join(str(p) for p in paths)
-        raise SiteError(f"--points {names} has no ground points (class 2) in the box; give --dem or --ground-alt-m")
+        classes = ", ".join(str(c) for c in config.ground_classes)
+        raise SiteError(
+            f"--points {names} has no ground points (classes {classes}) in the box; give --dem or --ground-alt-m"
+        )
     ci = np.minimum((pts.north_m[g] / v).astype(np.int64), x - 1)
     cj = np.minimum((pts.east_m[g] / v).astype(np.int64), y - 1)
     top = np.full(x * y, -np.inf)

@@ -1,0 +1,96 @@
+"""Frames: a UTM raster far from its central meridian is read rotated (grid convergence), feet are metres."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import rasterio
+from pyproj import Transformer
+from rasterio.transform import from_origin
+
+from lfscan_cli.sites import Box, ImportConfig, import_site
+from tests.sites.conftest import column_centres_lonlat, surface_alt_m
+
+
+def _ramp_raster(
+    path, epsg: int, x0: float, y0: float, slope: float, px: float = 1.0, n: int = 600, unit=None
+):
+    """A north-up raster whose height rises along the CRS's x axis (grid easting) only."""
+    xs = x0 + (np.arange(n) + 0.5) * px
+    h = np.tile(100.0 + slope * (xs - x0), (n, 1)).astype(np.float32)
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        width=n,
+        height=n,
+        count=1,
+        dtype="float32",
+        crs=f"EPSG:{epsg}",
+        transform=from_origin(x0, y0 + n * px, px, px),
+    ) as ds:
+        ds.write(h, 1)
+        if unit:
+            ds.units = (unit,)
+    return path
+
+
+def test_utm_raster_far_from_central_meridian_is_rotated(tmp_path) -> None:
+    # UTM 32N's central meridian is 9 E; at 12 E, 60 N the grid is rotated ~2.6 degrees from true north.
+    t = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    cx, cy = t.transform(12.0, 60.0)
+    x0, y0 = cx - 300.0, cy - 300.0
+    slope = 0.2
+    path = _ramp_raster(tmp_path / "ramp.tif", 32632, x0, y0, slope)
+    res = import_site(
+        Box.from_center(60.0, 12.0, 400.0, 400.0), ImportConfig(voxel_m=1.0, top_m=10.0), dem=path
+    )
+    w = res.world
+    clon, clat = column_centres_lonlat(w)
+    gx, _ = t.transform(clon, clat)
+    expect = 100.0 + slope * (gx - x0)  # the ramp at each column centre's true grid easting
+    surf = surface_alt_m(w)
+    err = surf - expect
+    assert np.abs(err).max() <= 1.0  # one voxel
+    # Ignoring convergence (grid easting = local east) would misplace the ramp by ~2.6 degrees:
+    n_m = (np.arange(w.shape[0])[:, None] + 0.5) * w.voxel_m
+    e_m = (np.arange(w.shape[1])[None, :] + 0.5) * w.voxel_m
+    ox, oy = t.transform(w.origin_lla[1], w.origin_lla[0])
+    naive = 100.0 + slope * (ox + e_m + 0 * n_m - x0)
+    conv = np.degrees(np.arctan2(*np.gradient(gx, axis=(0, 1))))
+    assert 2.4 < abs(float(np.median(conv))) < 2.8
+    assert np.abs(surf - naive).max() > 3.0  # a naive import would be off by more than 3 voxels here
+    assert np.abs(err).mean() < np.abs(surf - naive).mean() / 5
+
+
+def test_feet_raster_heights_are_converted(tmp_path) -> None:
+    # EPSG:2994 (Oregon Lambert, international feet): x, y and, undeclared, z in feet.
+    t = Transformer.from_crs("EPSG:4326", "EPSG:2994", always_xy=True)
+    cx, cy = t.transform(-123.07, 44.05)
+    path = _ramp_raster(tmp_path / "ft.tif", 2994, cx - 600, cy - 600, 0.0, px=2.0)
+    res = import_site(
+        Box.from_center(44.05, -123.07, 200.0, 200.0), ImportConfig(voxel_m=2.0, top_m=10.0), dem=path
+    )
+    assert res.sources[0]["z_unit_from"] == "horizontal unit"
+    assert res.sources[0]["z_unit_m"] == pytest.approx(0.3048)
+    assert np.abs(surface_alt_m(res.world) - 100 * 0.3048).max() <= 1.0 + 1e-9
+    # A declared band unit wins over the horizontal one.
+    path2 = _ramp_raster(tmp_path / "m.tif", 2994, cx - 600, cy - 600, 0.0, px=2.0, unit="metre")
+    res2 = import_site(
+        Box.from_center(44.05, -123.07, 200.0, 200.0), ImportConfig(voxel_m=2.0, top_m=10.0), dem=path2
+    )
+    assert res2.sources[0]["z_unit_from"] == "file"
+    assert np.abs(surface_alt_m(res2.world) - 100.0).max() <= 1.0 + 1e-9
+
+
+def test_bbox_and_center_boxes() -> None:
+    b = Box.from_bbox(46.505, -93.921, 46.507, -93.918)
+    assert b.origin_lat_deg == 46.505 and b.origin_lon_deg == -93.921
+    assert b.size_n_m == pytest.approx(222.4, abs=0.5) and b.size_e_m == pytest.approx(230.0, abs=1.0)
+    c = Box.from_center(46.506, -93.9195, 200.0, 300.0)
+    lon, lat = c.column_lonlat(100.0)
+    assert lon.shape == (2, 3, 1, 1)
+    n, e, _ = c.to_ned(np.array([-93.9195]), np.array([46.506]))
+    assert n[0] == pytest.approx(100.0, abs=0.01) and e[0] == pytest.approx(
+        150.0, abs=0.01
+    )  # two tangent planes
