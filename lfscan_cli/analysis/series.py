@@ -6,7 +6,8 @@ Sources (the `source` names of `lfscan latency --source`):
   receive stamp (UNIX s). Also gives lat/lon/alt for the command-propagation analysis.
 - `lpn`: LOCAL_POSITION_NED vx/vy/vz (tlog; m/s, NED), time = tlog receive stamp.
 - `xkf1`: XKF1 VN/VE/VD of the primary EKF core (C == 0) (DataFlash; m/s, NED), time = GPS-derived
-  UNIX seconds (boot seconds when the log has no GPS time). Falls back to NKF1 in older logs.
+  UNIX seconds (boot seconds when the log has no GPS time). Falls back to NKF1, then EKF1 (ArduPilot
+  3.2 and older, TimeMS-stamped) in older logs.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from lfscan_cli.analysis.intervals import IntervalStats, interval_stats
-from lfscan_cli.errors import AnalysisError, ConfigError, LogFormatError
-from lfscan_cli.logs.dataflash import BinData, is_dataflash, read_bin
-from lfscan_cli.logs.tlog import TlogData, is_tlog, read_tlog
+from lfscan_cli.errors import AnalysisError, ConfigError
+from lfscan_cli.logs.dataflash import BinData, read_bin
+from lfscan_cli.logs.formats import log_format, mav_type_name
+from lfscan_cli.logs.tlog import TlogData, read_tlog
 
 TLOG_SOURCES = ("gpi", "lpn")
 BIN_SOURCES = ("xkf1",)
@@ -46,6 +48,10 @@ class VehicleSeries:
     """(n, 3) lat_deg, lon_deg, alt_m (AMSL) when the source carries position (gpi), else None."""
     vehicle: str | None = None
     warnings: list[str] = field(default_factory=list)
+    unix_offset_s: float | None = None
+    """DataFlash: UNIX - boot seconds the log's own GPS time gave (None for tlogs)."""
+    sitl_clock: bool = False
+    """DataFlash from ArduPilot SITL: its GPS-derived times are per instance, not a shared clock."""
 
     def speed_m_s(self, horizontal_only: bool = False) -> np.ndarray:
         """Norm of the velocity vector: 3D by default, north/east only with horizontal_only."""
@@ -56,27 +62,6 @@ class VehicleSeries:
     def label(self) -> str:
         sid = f"sysid {self.sysid}" if self.sysid is not None else "sysid ?"
         return f"{self.path.name} ({sid}, {self.message})"
-
-
-def log_format(path: Path) -> str:
-    """'tlog' or 'bin' by content (extension as tie-breaker); raises LogFormatError otherwise."""
-    path = Path(path)
-    if not path.exists():
-        raise LogFormatError(f"no such log: {path}")
-    if path.is_dir():
-        raise LogFormatError(f"{path} is a folder, not a log file")
-    if path.stat().st_size == 0:
-        raise LogFormatError(f"{path} is empty")
-    if is_dataflash(path):
-        return "bin"
-    if is_tlog(path):
-        return "tlog"
-    ext = path.suffix.lower()
-    if ext in (".bin", ".log"):
-        return "bin"
-    if ext in (".tlog", ".mavlink"):
-        return "tlog"
-    raise LogFormatError(f"{path} is neither a MAVLink tlog nor a DataFlash .bin log")
 
 
 def read_any(path: Path, types: set[str] | None) -> TlogData | BinData:
@@ -134,15 +119,17 @@ def from_bin(data: BinData, source: str = "xkf1") -> VehicleSeries:
     """Velocity series from a decoded DataFlash log: XKF1 (or NKF1) VN/VE/VD of core 0."""
     if source != "xkf1":
         raise ConfigError(f"source {source!r} is for tlogs; a DataFlash log takes 'xkf1'")
-    for name in ("XKF1", "NKF1"):
+    for name in ("XKF1", "NKF1", "EKF1"):  # EKF3, EKF2, and the EKF of ArduPilot 3.2 and older
         s = data.get(name)
         if s is not None and all(c in s for c in ("VN", "VE", "VD")):
             break
     else:
-        raise AnalysisError(f"{data.path.name} has no XKF1 (or NKF1) velocity records")
+        raise AnalysisError(f"{data.path.name} has no XKF1 (or NKF1, EKF1) velocity records")
     sel = s["C"] == 0 if "C" in s else np.ones(s["VN"].size, dtype=bool)
     if not sel.any():
         raise AnalysisError(f"{data.path.name}: {name} has no records of the primary EKF core (C=0)")
+    if "time_unix_s" not in s:
+        raise AnalysisError(f"{data.path.name}: its {name} records carry no time stamps")
     t = s["time_unix_s"][sel]
     vel = np.stack([s["VN"][sel], s["VE"][sel], s["VD"][sel]], axis=1).astype(np.float64)
     clock = "gps" if data.time_source == "gps" else "boot"
@@ -158,38 +145,6 @@ def from_bin(data: BinData, source: str = "xkf1") -> VehicleSeries:
         pos_lla=None,
         vehicle=data.vehicle,
         warnings=list(data.warnings),
+        unix_offset_s=data.unix_offset_s,
+        sitl_clock=bool(data.sitl),
     )
-
-
-_MAV_TYPES = {
-    0: "generic",
-    1: "fixed wing",
-    2: "quadrotor",
-    3: "coaxial",
-    4: "helicopter",
-    6: "GCS",
-    10: "ground rover",
-    12: "submarine",
-    13: "hexarotor",
-    14: "octorotor",
-    15: "tricopter",
-    19: "VTOL tailsitter duo",
-    20: "VTOL tailsitter quad",
-    21: "VTOL tiltrotor",
-    22: "VTOL fixed rotor",
-    26: "gimbal",
-    27: "ADSB",
-}
-
-
-def mav_type_name(t: int) -> str:
-    """Readable MAV_TYPE (HEARTBEAT.type)."""
-    if t in _MAV_TYPES:
-        return _MAV_TYPES[t]
-    try:
-        from pymavlink.dialects.v20 import ardupilotmega as d
-
-        e = d.enums["MAV_TYPE"][t]
-        return e.name.removeprefix("MAV_TYPE_").lower().replace("_", " ")
-    except (KeyError, ImportError):
-        return f"type {t}"

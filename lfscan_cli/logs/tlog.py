@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from lfscan_cli.errors import LogError, LogFormatError
+from lfscan_cli.logs.bytescan import STAMP_OUTLIER_S, ChainJumps, gather, read_bytes, stamp_outliers
 from lfscan_cli.logs.mavlink_defs import (
     X25_TABLE,
     _x25_table16,
@@ -50,7 +50,11 @@ class TlogStats:
     mavlink2_frames: int = 0
     signed_frames: int = 0
     damaged_bytes: int = 0
-    """Bytes not part of any good record (garbage, text, damaged frames)."""
+    """Bytes not part of any good record: `unchained_bytes` plus the frames that failed the CRC check
+    (depends on `verify`: 'wanted' checks only the decoded types)."""
+    unchained_bytes: int = 0
+    """Bytes outside the record chain (garbage, text, frames with a damaged header); the same whatever
+    is decoded or verified."""
     truncated_tail_bytes: int = 0
     """Bytes of an incomplete last record (the logger stopped mid-write)."""
     crc_checked: int = 0
@@ -63,6 +67,12 @@ class TlogStats:
     """Times the scanner lost the record chain and searched for the next frame."""
     time_jumps: int = 0
     """Consecutive record stamps going forward by more than `time_jump_s` or back by more than `time_back_s`."""
+    stamp_outliers: int = 0
+    """Good frames whose stamp breaks the log's time order (a damaged stamp): left out of every series,
+    count and time span (see `bytescan.stamp_outliers`)."""
+    unverified_frames: int = 0
+    """Frames of unknown message ids from systems that sent no frame with a checked CRC: a chance byte
+    pattern or a stranger's frame cannot be told apart, so they make no vehicle and are not counted."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -89,23 +99,11 @@ class TlogData:
 
     @property
     def sysids(self) -> list[int]:
-        """System ids that sent at least one good frame."""
+        """System ids that sent at least one good frame (every system counted sent a CRC-checked one)."""
         return sorted({s for s, _ in self.counts})
 
     def get(self, sysid: int, name: str) -> dict[str, np.ndarray] | None:
         return self.series.get((sysid, name))
-
-
-def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
-    """(len(pos), width) bytes starting at each pos; positions past the end read as 0."""
-    pos = np.asarray(pos, dtype=np.int64)
-    if pos.size == 0:
-        return np.zeros((0, width), dtype=np.uint8)
-    if int(pos.max()) + width > buf.size:
-        # Rare (a short record at the very end): pad a copy instead of masking every gather.
-        buf = np.concatenate([buf, np.zeros(width, dtype=np.uint8)])
-    # Row gather from a strided window view: one contiguous copy per record, not one per byte.
-    return sliding_window_view(buf, width)[pos]
 
 
 def _distinct(a: np.ndarray) -> np.ndarray:
@@ -117,7 +115,7 @@ def _distinct(a: np.ndarray) -> np.ndarray:
 
 
 def _stamps(buf: np.ndarray, magic_pos: np.ndarray) -> np.ndarray:
-    raw = _gather(buf, magic_pos - 8, 8)
+    raw = gather(buf, magic_pos - 8, 8)
     return raw.view(">u8").reshape(-1).astype(np.int64)
 
 
@@ -144,7 +142,7 @@ def _crc_ok(
     crc_s = crc[order]
     if max_words:
         w_sorted = words[order]
-        rows = _gather(buf, first[order] + odd[order], 2 * max_words)
+        rows = gather(buf, first[order] + odd[order], 2 * max_words)
         # column k = the k-th 16-bit word of every frame, contiguous for the loop below
         cols = np.ascontiguousarray(rows.view("<u2").T)
         active = np.searchsorted(-w_sorted, -np.arange(max_words), side="left").tolist()
@@ -160,47 +158,6 @@ def _crc_ok(
     pos = start + 1 + span
     got = buf[pos].astype(np.uint16) | (buf[np.minimum(pos + 1, buf.size - 1)].astype(np.uint16) << 8)
     return got == crc
-
-
-class ChainJumps:
-    """Pointer-doubling tables over a 'next record' array, to list a record chain in a few numpy steps.
-
-    `nxt[i]` is the candidate that record i chains to when `link[i]`; walking it in Python costs about
-    as much as all the rest of the scan, doubling costs O(log n) vectorised gathers.
-    """
-
-    MAX_LEVEL = 12  # blocks of 4096 records: bounded memory on huge logs
-
-    def __init__(self, nxt: np.ndarray, link: np.ndarray) -> None:
-        n = int(nxt.size)
-        dt = np.int32 if n < 2**31 - 1 else np.int64
-        j = np.where(link, nxt, n).astype(dt)
-        self.sentinel = n
-        self.tables = [np.append(j, np.array([n], dtype=dt))]
-
-    def _table(self, k: int) -> np.ndarray:
-        while len(self.tables) <= k:
-            t = self.tables[-1]
-            self.tables.append(t[t])
-        return self.tables[k]
-
-    def path(self, start: int) -> np.ndarray:
-        """`start` and the records after it while links hold; the last one is the first without a link."""
-        parts = [np.array([start], dtype=self.tables[0].dtype)]
-        block = parts[0]
-        k = 0
-        while True:
-            q = self._table(k)[block]
-            stop = q == self.sentinel
-            if stop.any():
-                parts.append(q[: int(np.argmax(stop))])
-                return np.concatenate(parts).astype(np.int64)
-            parts.append(q)
-            if k < self.MAX_LEVEL:
-                block = np.concatenate(parts) if k < self.MAX_LEVEL else q
-                k += 1
-            else:
-                block = q
 
 
 class _Scanner:
@@ -308,25 +265,6 @@ class _Scanner:
         return np.asarray(chain, dtype=np.int64), resyncs
 
 
-def _read_bytes(path: Path) -> np.ndarray:
-    """The file as a read-only uint8 array: memory-mapped (no copy of a large log), else read."""
-    path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > 0:
-            try:
-                return np.asarray(np.memmap(path, dtype=np.uint8, mode="r"))
-            except (OSError, ValueError):
-                pass  # not mappable (e.g. a special file): read it instead
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise LogError(f"no such log: {path}") from None
-    except IsADirectoryError:
-        raise LogError(f"{path} is a folder, not a log file") from None
-    except OSError as e:
-        raise LogError(f"cannot read {path}: {e.strerror or e}") from None
-    return np.frombuffer(raw, dtype=np.uint8)
-
-
 def read_tlog(
     path: str | Path,
     types: Iterable[str] | None = None,
@@ -347,7 +285,7 @@ def read_tlog(
     Raises LogFormatError when the file holds no MAVLink frames.
     """
     path = Path(path)
-    buf = _read_bytes(path)
+    buf = read_bytes(path)
     if buf.size == 0:
         raise LogFormatError(f"{path} is empty")
     names = ids_by_name()
@@ -386,22 +324,40 @@ def read_tlog(
         ok[check] = _crc_ok(buf, start[check], hdr[check], plen[check], extra[check])
     stats.crc_errors = int((~ok).sum())
     stats.unknown_msgids = int((ok & ~known).sum())
+    stats.truncated_tail_bytes = int(buf.size - sc.end[chain[-1]])
+    flen = sc.flen[chain] + 8
+    stats.unchained_bytes = int(buf.size - flen.sum()) - stats.truncated_tail_bytes
+    stats.damaged_bytes = int(buf.size - flen[ok].sum()) - stats.truncated_tail_bytes
     good = ok
+    if not known.all():
+        # A frame whose CRC could not be checked makes no vehicle: keep unknown ids only from systems
+        # that also sent a checked frame.
+        verified_sys = _distinct(sysid[ok & check])
+        stranger = ok & ~known & ~np.isin(sysid, verified_sys)
+        if stranger.any():
+            stats.unverified_frames = int(stranger.sum())
+            good = ok & ~stranger
+    ts_all = _stamps(buf, start)
+    out = stamp_outliers(ts_all[good], int(STAMP_OUTLIER_S * 1e6))
+    if out.any():
+        stats.stamp_outliers = int(out.sum())
+        g_idx = np.flatnonzero(good)
+        good = good.copy()
+        good[g_idx[out]] = False
     stats.frames = int(good.sum())
     if stats.frames == 0:
         raise LogFormatError(f"{path} holds no MAVLink frame with a valid checksum")
     stats.mavlink2_frames = int((good & v2).sum())
     stats.mavlink1_frames = stats.frames - stats.mavlink2_frames
     stats.signed_frames = int((good & (sc.signed[chain] == 1)).sum())
-    stats.truncated_tail_bytes = int(buf.size - sc.end[chain[-1]])
-    stats.damaged_bytes = int(buf.size - (sc.flen[chain][good] + 8).sum()) - stats.truncated_tail_bytes
 
     if good.all():  # the usual case: no copies
         g_start, g_msgid, g_sys, g_comp, g_plen, g_hdr = start, msgid, sysid, compid, plen, hdr
+        g_ts = ts_all
     else:
         g_start, g_msgid, g_sys = start[good], msgid[good], sysid[good]
         g_comp, g_plen, g_hdr = compid[good], plen[good], hdr[good]
-    g_ts = _stamps(buf, g_start)
+        g_ts = ts_all[good]
     t_s = g_ts.astype(np.float64) * 1e-6
     dts = np.diff(t_s)
     stats.time_jumps = int(((dts < -time_back_s) | (dts > time_jump_s)).sum())
@@ -433,7 +389,7 @@ def read_tlog(
         rows = np.flatnonzero(sel)
         if rows.size == 0:
             continue
-        pay = _gather(buf, g_start[rows] + g_hdr[rows], d.wire_len)
+        pay = gather(buf, g_start[rows] + g_hdr[rows], d.wire_len)
         # Zero-truncated MAVLink 2 payloads (and v1 frames without extensions) end early: pad with 0.
         short = np.minimum(g_plen[rows], d.wire_len)
         cut = np.flatnonzero(short < d.wire_len)
@@ -454,8 +410,16 @@ def read_tlog(
 
     warnings: list[str] = []
     if stats.crc_errors or stats.damaged_bytes:
+        what = "checked frames (all types)" if verify == "all" else "checked frames (the decoded types)"
         warnings.append(
-            f"{path.name}: skipped {stats.damaged_bytes} damaged bytes ({stats.crc_errors} frames failed the CRC)"
+            f"{path.name}: skipped {stats.unchained_bytes} bytes outside the record chain and "
+            f"{stats.crc_errors} of {stats.crc_checked} {what} that failed the CRC "
+            f"({stats.damaged_bytes} damaged bytes in all)"
+        )
+    if stats.stamp_outliers:
+        warnings.append(
+            f"{path.name}: left out {stats.stamp_outliers} frames whose stamps break the log's time order "
+            "(damaged stamps)"
         )
     if stats.time_jumps:
         warnings.append(f"{path.name}: {stats.time_jumps} time jumps in the record stamps")
