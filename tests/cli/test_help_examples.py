@@ -6,8 +6,8 @@ run `runs/default`, a flight run folder `runs/fly-20261213-165029`, and logs (`f
 `leader.bin`, `follower.bin`, `follower.tlog`, `sitl0.BIN`, `sitl1.BIN`) made by tests/logs/synth.py. The budget options
 are cut down (episodes, env steps, grid, mission steps, duration) and nothing else is changed; it
 must exit 0. Examples that need two real vehicles (`--leader URL`: fly, orbit, rtl), a Ray
-cluster or a user's ArduPilot build (`--sitl-binary ~/...`; tests/flight flies the real SITL) cannot
-run here: they are parsed by the real command (every option must exist and take its
+cluster, a user's ArduPilot build (`--sitl-binary ~/...`; tests/flight flies the real SITL) or a
+user's site data (`world import`; tests/sites imports real files) cannot run here: they are parsed by the real command (every option must exist and take its
 value) and the repository files they name must exist. Examples that fly (`fly --sitl`) are slow.
 """
 
@@ -96,7 +96,13 @@ def examples_in(text: str) -> list[str]:
     """The `lfscan ...` lines of the Example(s) blocks of a help text (comments after # cut)."""
     found: list[str] = []
     inside = False
-    for line in text.splitlines():
+    joined: list[str] = []
+    for line in text.splitlines():  # a line ending in a backslash continues on the next one
+        if joined and joined[-1].endswith("\\"):
+            joined[-1] = joined[-1][:-1].rstrip() + " " + line.strip()
+        else:
+            joined.append(line)
+    for line in joined:
         s = line.strip()
         if s in ("Example:", "Examples:"):
             inside = True
@@ -121,6 +127,8 @@ def _kind(args: list[str]) -> str:
         return "vehicles"
     if "--backend" in args and args[args.index("--backend") + 1] == "ray":
         return "ray"
+    if args[:2] == ["world", "import"]:  # the user's site data; tests/sites imports real files
+        return "site-data"
     if "--sitl-binary" in args:  # a user's path to ArduPilot; tests/flight flies the real SITL
         return "sitl-binary"
     if cmd == "fly":
@@ -252,7 +260,7 @@ def test_every_command_has_examples_and_they_are_collected() -> None:
 def test_help_example_runs(example: str, kind: str, base_workspace: Path, tmp_path, monkeypatch, run_cli):
     args = shlex.split(example)[1:]
     _repo_paths_exist(args)
-    if kind in ("vehicles", "ray", "sitl-binary"):
+    if kind in ("vehicles", "ray", "sitl-binary", "site-data"):
         from lfscan_cli.cli.help_conventions import command
         from lfscan_cli.cli.main import app
 
