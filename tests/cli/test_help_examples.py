@@ -290,8 +290,9 @@ def _fly_args(args: list[str], tmp_path: Path) -> list[str]:
 
 def test_examples_helpers() -> None:
     text = (
-        "Usage: x\n\n  Examples:\n    lfscan a --b 1   # note\n    mavproxy.py --x\n\nOptions:\n  lfscan no\n"
+        "Usage: x\n\n  Examples:\n    lfscan a --b 1   # note\n    mavproxy.py --x\n    lfscan c \\\n"
+        "      --d 2\n\nOptions:\n  lfscan no\n"
     )
-    assert examples_in(text) == ["lfscan a --b 1"]
+    assert examples_in(text) == ["lfscan a --b 1", "lfscan c --d 2"]
     assert budgeted(["train", "--env-steps", "9999999"]) == ["train", "--env-steps", "256"]
     assert budgeted(["eval", "policies/default"]) == ["eval", "policies/default", "--episodes", "2"]
