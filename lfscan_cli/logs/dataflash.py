@@ -357,20 +357,28 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     stats.unknown_types = len(ch.unknown_types)
     by_name = {f.name: f for f in fmts.values()}
 
-    # The boot clock of every record that carries one (NaN for the others), in file order.
+    # Chain indices of each record type (one stable sort instead of a scan per type).
+    order = np.argsort(typ.astype(np.uint8), kind="stable")  # 8-bit keys: a radix sort
+    tcount_all = np.bincount(typ, minlength=256)
+    bounds = np.concatenate(([0], np.cumsum(tcount_all)))
+    of_type = {t: order[bounds[t] : bounds[t + 1]] for t in fmts if tcount_all[t]}
+
+    wanted = set(by_name) if types is None else set(types)
+    wanted |= {"PARM", "MSG", *GPS_NAMES}
+    # The boot clock of the wanted records that carry one (NaN for the others), in file order; damaged
+    # stamps are judged among these. The other types' spans come from their first and last records.
     boot = np.full(chain.size, np.nan)
-    for f in fmts.values():
-        clk = _boot_clock_column(f)
+    for t, idx in of_type.items():
+        clk = _boot_clock_column(fmts[t])
         if clk is None:
             continue
-        idx = np.flatnonzero(typ == f.type_id)
-        if idx.size:
-            boot[idx] = _column_at(buf, starts[idx], f, clk[0]) * clk[1]
+        rows = idx if fmts[t].name in wanted else idx[[0, -1]]
+        boot[rows] = _column_at(buf, starts[rows], fmts[t], clk[0]) * clk[1]
     clocked = np.flatnonzero(np.isfinite(boot))
     if clocked.size == 0 and "TIME" in by_name and "StartTime" in by_name["TIME"].columns:
         # PX4 sdlog2: a TIME record (boot microseconds) before each batch stamps what follows it.
         tf = by_name["TIME"]
-        t_idx = np.flatnonzero(typ == tf.type_id)
+        t_idx = of_type.get(tf.type_id, np.zeros(0, np.int64))
         if t_idx.size:
             st = _column_at(buf, starts[t_idx], tf, "StartTime") * 1e-6
             k = np.searchsorted(t_idx, np.arange(chain.size), side="right") - 1
@@ -383,18 +391,14 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
             stats.stamp_outliers = int(out.sum())
             keep[clocked[out]] = False
             boot[clocked[out]] = np.nan
-
-    tcount = np.bincount(typ[keep], minlength=256)
-    counts = {fmts[t].name: int(c) for t, c in enumerate(tcount.tolist()) if c and t in fmts}
-
-    wanted = set(by_name) if types is None else set(types)
-    wanted |= {"PARM", "MSG", *GPS_NAMES}
+            of_type = {t: idx[keep[idx]] for t, idx in of_type.items()}
+    counts = {fmts[t].name: int(idx.size) for t, idx in sorted(of_type.items()) if idx.size}
     series: dict[str, dict[str, np.ndarray]] = {}
     rec_idx: dict[str, np.ndarray] = {}
     for name in sorted(wanted & set(by_name)):
         f = by_name[name]
-        idx = np.flatnonzero((typ == f.type_id) & keep)
-        if idx.size == 0:
+        idx = of_type.get(f.type_id)
+        if idx is None or idx.size == 0:
             continue
         cols = _decode(buf, starts[idx], f)
         b = boot[idx]
@@ -405,11 +409,11 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
         rec_idx[name] = idx
 
     first_last: dict[str, tuple[float, float]] = {}
-    for f in fmts.values():
-        idx = np.flatnonzero((typ == f.type_id) & keep)
-        if idx.size and np.isfinite(boot[idx]).all():
-            b = boot[idx]
-            first_last[f.name] = (float(b.min()), float(b.max()))
+    for t, idx in of_type.items():
+        b = boot[idx]
+        b = b[np.isfinite(b)]
+        if b.size:
+            first_last[fmts[t].name] = (float(b.min()), float(b.max()))
 
     warnings: list[str] = []
     params: dict[str, float] = {}
@@ -430,10 +434,9 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
             for name, cols in series.items():
                 cols["time_unix_s"] = interp[rec_idx[name]]
                 cols["time_boot_s"] = cols["time_unix_s"] - t0
-            for f in fmts.values():
-                idx = np.flatnonzero((typ == f.type_id) & keep)
+            for t, idx in of_type.items():
                 if idx.size:
-                    first_last[f.name] = (float(interp[idx].min() - t0), float(interp[idx].max() - t0))
+                    first_last[fmts[t].name] = (float(interp[idx].min() - t0), float(interp[idx].max() - t0))
             offset, source = t0, "gps"
             warnings.append(
                 f"{path.name}: its records carry no clock; times are interpolated between GPS fixes "

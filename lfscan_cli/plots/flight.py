@@ -44,11 +44,11 @@ def _load(p: Path) -> dict[str, np.ndarray]:
     f = p / "coverage.npz" if p.is_dir() else p
     if not f.exists():
         raise ConfigError(f"{p} has no coverage.npz (is it a flight run folder?)")
-    try:
-        with np.load(f, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"cannot read {f}: {e}") from None
+    from lfscan_cli.world.grid import MAX_VOXELS
+    from lfscan_cli.world.npz import read_npz
+
+    # No pickles, sizes checked before reading: a run folder's coverage.npz is input like any other.
+    return read_npz(f, max_bytes=8 * MAX_VOXELS, error=ConfigError, what="coverage file")
 
 
 def _target(inp: Path, out: Path | None, name: str, many: bool, ext: str = ".png") -> Path:

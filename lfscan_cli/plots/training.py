@@ -18,8 +18,21 @@ def read_metrics(run: Path) -> dict[str, np.ndarray]:
     path = run / "metrics.csv" if run.is_dir() else run
     if not path.is_file():
         raise ConfigError(f"{run} has no metrics.csv (is it a training run folder?)")
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with path.open("rb") as fb:
+            head = fb.read(64)
+        if b"\0" in head or (head and not _is_text(head)):
+            from lfscan_cli.world.npz import describe_file
+
+            raise ConfigError(f"{path} is not a metrics.csv (it is {describe_file(head)})")
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not a metrics.csv (not UTF-8 text)") from None
+    except csv.Error as e:
+        raise ConfigError(f"{path} is not a readable metrics.csv ({e})") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read {path}: {e.strerror or e}") from None
     if not rows:
         raise ConfigError(f"{path} holds no finished episodes yet")
     cols: dict[str, np.ndarray] = {}
@@ -31,6 +44,14 @@ def read_metrics(run: Path) -> dict[str, np.ndarray]:
         except (TypeError, ValueError):
             raise ConfigError(f"{path}: column '{key}' holds a non-number") from None
     return cols
+
+
+def _is_text(head: bytes) -> bool:
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as e:
+        return e.start >= len(head) - 3  # a character cut at the end of the sniffed bytes
+    return True
 
 
 def smooth(x: np.ndarray, window: int) -> np.ndarray:

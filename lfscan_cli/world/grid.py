@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import io
 import math
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
@@ -25,6 +24,8 @@ from lfscan_cli.errors import WorldError
 WORLD_FORMAT_VERSION = 1
 MAX_VOXELS = 1 << 26
 """Largest generated world, voxels (64 Mi: 64 MB of occupancy, e.g. 1024 x 1024 x 64)."""
+VOXEL_M_MIN, VOXEL_M_MAX = 1e-3, 1e4
+"""Voxel edges a world may have, metres (a file's 1e308 would overflow every distance)."""
 
 
 @dataclass
@@ -119,15 +120,20 @@ class World:
             raise WorldError("world occupancy must be a 3-D bool array (north, east, up)")
         if min(occ.shape) < 1:
             raise WorldError(f"world occupancy has an empty axis: shape {occ.shape}")
-        v = float(self.voxel_m)
-        if not (math.isfinite(v) and v > 0):
-            raise WorldError(f"voxel_m must be a positive number, got {self.voxel_m!r}")
+        try:
+            v = float(self.voxel_m)
+        except (TypeError, ValueError, OverflowError):
+            v = float("nan")
+        if not (math.isfinite(v) and VOXEL_M_MIN <= v <= VOXEL_M_MAX):
+            raise WorldError(f"voxel_m must be {VOXEL_M_MIN:g}..{VOXEL_M_MAX:g} metres, got {self.voxel_m!r}")
         self.voxel_m = v
         lla = tuple(float(x) for x in self.origin_lla)
         if len(lla) != 3 or not all(math.isfinite(x) for x in lla):
             raise WorldError("origin_lla must be three finite numbers (lat_deg, lon_deg, alt_m)")
         if not (-90.0 <= lla[0] <= 90.0 and -180.0 <= lla[1] <= 180.0):
             raise WorldError(f"origin_lla latitude/longitude out of range: {lla[:2]}")
+        if not -12_000.0 <= lla[2] <= 100_000.0:
+            raise WorldError(f"origin_lla altitude must be -12000..100000 m AMSL, got {lla[2]!r}")
         self.origin_lla = lla  # type: ignore[assignment]
 
     @property
@@ -333,32 +339,21 @@ def save_world(world: World, path: str | Path) -> Path:
 
 
 def load_world(path: str | Path) -> World:
-    """Read a world .npz; anything missing, malformed, of the wrong dtype or shape is a WorldError."""
+    """Read a world .npz; anything missing, malformed, of the wrong dtype or shape is a WorldError.
+
+    Never unpickles, and checks every array's declared size against MAX_VOXELS before reading it
+    (a small zip of zeros can declare gigabytes).
+    """
+    from lfscan_cli.world.npz import read_npz
+
     p = Path(path)
-    if not p.exists():
-        raise WorldError(f"world file not found: {p}")
-    if p.is_dir():
-        raise WorldError(f"world file {p} is a directory")
-    if not zipfile.is_zipfile(p):
-        # np.load would try a pickle on anything else and report "pickled (object) data".
-        raise WorldError(
-            f"world file {p} is not a readable .npz (not a zip archive: empty, truncated or another format)"
-        )
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            keys = set(z.files)
-            missing = [k for k in ("occupied", "voxel_m", "origin_lla") if k not in keys]
-            if missing:
-                raise WorldError(
-                    f"world file {p} lacks {', '.join(missing)} (has: {', '.join(sorted(keys))})"
-                )
-            occ = z["occupied"]
-            voxel_m = z["voxel_m"]
-            origin = z["origin_lla"]
-    except WorldError:
-        raise
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
-        raise WorldError(f"world file {p} is not a readable .npz: {_one_line(e)}") from None
+    z = read_npz(
+        p, ("occupied", "voxel_m", "origin_lla"), max_bytes=MAX_VOXELS, error=WorldError, what="world file"
+    )
+    missing = [k for k in ("occupied", "voxel_m", "origin_lla") if k not in z]
+    if missing:
+        raise WorldError(f"world file {p} lacks {', '.join(missing)}")
+    occ, voxel_m, origin = z["occupied"], z["voxel_m"], z["origin_lla"]
     if occ.dtype != np.bool_:
         raise WorldError(f"world file {p}: occupied must be bool, got {occ.dtype}")
     if occ.ndim != 3 or min(occ.shape) < 1:
