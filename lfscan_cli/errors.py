@@ -51,3 +51,7 @@ class LinkError(FlightError):
 
 class SafetyError(FlightError):
     """A target or action was refused by the safety shield, or a pre-flight check failed."""
+
+
+class GasError(LfscanError):
+    """A beams file, sensor log, plume or gas analysis input is missing, malformed or unusable."""

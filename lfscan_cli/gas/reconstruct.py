@@ -1,0 +1,402 @@
+"""3D excess-concentration field from beams: a regularised, non-negative inverse problem on scipy.sparse.
+
+Model: beam i measures y_i = b * L_i + sum_j A_ij x_j + noise, with L_i its length (m), A_ij the
+length (m) of beam i inside voxel j (exact segment-voxel intersection, `raytrace.segment_voxels`),
+x_j >= 0 the mean excess (ppm) in voxel j and b >= 0 the background (ppm), estimated with the field.
+The unknowns are the free voxels that at least one used beam crosses (`observed`) and their free
+neighbours (`support`, one voxel around by default, so the smoothness bridges the gaps between
+beams); elsewhere the field is unknown and stored as 0. Solved:
+
+    minimise 1/2 |A x + L b - y|^2 + 1/2 lam_s |D x|^2 + 1/2 lam_d |x|^2 + lam_1 sum(x),   x >= 0, b >= 0
+
+D the differences between face-neighbouring unknown voxels (smoothness), lam_s = smooth * s and
+lam_d = damping * s with s the mean of diag(A^T A) (relative to how strongly a typical voxel is
+measured, so they do not depend on the voxel size or the beam count), and lam_1 = sparsity_sigma *
+noise * sqrt(s) (the L1 term, linear because x >= 0, keeps voxels that only the noise would lift at 0:
+without it the non-negative field soaks up positive noise and the background comes out low), by
+L-BFGS-B with bounds and the exact gradient (sparse products only).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from lfscan_cli.errors import GasError
+from lfscan_cli.gas.beamsfile import Beams
+from lfscan_cli.gas.raytrace import segment_voxels
+
+
+@dataclass
+class ReconstructConfig:
+    """Regularisation and solver settings of the reconstruction."""
+
+    smooth: float = 0.3
+    """Smoothness weight relative to the mean data weight of a voxel (0 = none)."""
+    damping: float = 1e-3
+    """Ridge weight on the field relative to the mean data weight of a voxel."""
+    sparsity_sigma: float = 1.5
+    """L1 weight in noise units: a voxel stays 0 unless the beams through it see it at this many sigma."""
+    noise_ppm_m: float | None = None
+    """Beam noise for the L1 weight, ppm*m; None = estimated from the beams nearest the background."""
+    max_iter: int = 3000
+    """L-BFGS-B iteration limit."""
+    rel_tol: float = 1e-10
+    """L-BFGS-B stops when the relative objective decrease is below this."""
+
+    def __post_init__(self) -> None:
+        if self.noise_ppm_m is not None and not (math.isfinite(self.noise_ppm_m) and self.noise_ppm_m > 0):
+            raise ValueError(f"noise_ppm_m must be a finite number > 0, got {self.noise_ppm_m!r}")
+        for n in ("smooth", "damping", "sparsity_sigma", "rel_tol"):
+            v = getattr(self, n)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{n} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+
+
+@dataclass
+class BeamSystem:
+    """The linear system of usable beams in a world."""
+
+    A: sp.csr_matrix
+    """(M, n) metres of beam i in unknown voxel j."""
+    length_m: np.ndarray
+    """(M,) beam lengths, metres."""
+    y_ppm_m: np.ndarray
+    """(M,) beam readings, ppm*m."""
+    voxels: np.ndarray
+    """(n,) sorted flat indices (C order into the world shape) of the unknown voxels (the support)."""
+    observed: np.ndarray
+    """Sorted flat indices of the voxels some used beam crosses (a subset of `voxels`)."""
+    used: np.ndarray
+    """(M_all,) bool: which beams of the input are in the system."""
+    leader_m: np.ndarray
+    """(M, 3) local metres (north, east, up) of the used beams' leader ends."""
+    follower_m: np.ndarray
+    beams_outside: int
+    beams_blocked: int
+
+
+def build_system(beams: Beams, world, *, dilate_vox: int = 1) -> BeamSystem:
+    """Beams -> sparse system on the world's free voxels. Beams leaving the grid or crossing an occupied
+    voxel are dropped and counted; none left, or none through the plume, is a GasError."""
+    if len(beams) == 0:
+        raise GasError("no beams to use")
+    a, b = beams.local_m(world)
+    return build_system_local(a, b, beams.ppm_m, world, dilate_vox=dilate_vox)
+
+
+def build_system_local(
+    a: np.ndarray, b: np.ndarray, y: np.ndarray, world, *, dilate_vox: int = 1
+) -> BeamSystem:
+    """`build_system` for beams already in local metres (north, east, up).
+
+    The unknowns are the crossed voxels grown by `dilate_vox` free face neighbours (the smoothness
+    fills the gaps between beams there, which a cross-section's flux needs)."""
+    flat, seg = segment_voxels(a, b, world.shape, world.voxel_m)
+    real = seg > 0
+    outside = (real & (flat < 0)).any(axis=1)
+    occ = world.occupied.reshape(-1)
+    blocked = ~outside & ((flat >= 0) & occ[np.maximum(flat, 0)]).any(axis=1)
+    length = np.linalg.norm(b - a, axis=1)
+    used = ~outside & ~blocked & (length > 0)
+    if not used.any():
+        if outside.all():
+            raise GasError(
+                f"all {len(a)} beams lie (partly) outside the world "
+                f"({world.shape[0]} x {world.shape[1]} x {world.shape[2]} voxels of {world.voxel_m:g} m): wrong --world?"
+            )
+        raise GasError(
+            f"no usable beam: {int(outside.sum())} leave the world, {int(blocked.sum())} cross terrain or obstacles"
+        )
+    rows = np.nonzero(used)[0]
+    f = flat[rows]
+    s = seg[rows]
+    keep = f >= 0
+    r_idx = np.broadcast_to(np.arange(len(rows))[:, None], f.shape)[keep]
+    observed = np.unique(f[keep])
+    voxels = observed
+    if dilate_vox > 0:
+        from scipy.ndimage import binary_dilation
+
+        m = np.zeros(world.occupied.size, dtype=bool)
+        m[observed] = True
+        m = binary_dilation(m.reshape(world.shape), iterations=dilate_vox) & ~world.occupied
+        voxels = np.flatnonzero(m)
+    col = np.searchsorted(voxels, f[keep])
+    A = sp.csr_matrix((s[keep], (r_idx, col)), shape=(len(rows), len(voxels)))
+    A.sum_duplicates()
+    return BeamSystem(
+        observed=observed,
+        A=A,
+        length_m=length[rows],
+        y_ppm_m=np.asarray(y, dtype=np.float64)[rows],
+        voxels=voxels,
+        used=used,
+        leader_m=a[rows],
+        follower_m=b[rows],
+        beams_outside=int(outside.sum()),
+        beams_blocked=int(blocked.sum()),
+    )
+
+
+def neighbour_differences(voxels: np.ndarray, shape: tuple[int, int, int]) -> sp.csr_matrix:
+    """(P, n) sparse: +1/-1 rows for every pair of face-neighbouring voxels among `voxels` (flat, sorted)."""
+    n = len(voxels)
+    pos = np.full(int(np.prod(shape)), -1, dtype=np.int64)
+    pos[voxels] = np.arange(n)
+    ijk = np.stack(np.unravel_index(voxels, shape), axis=1)
+    rows_i, rows_j = [], []
+    for ax in range(3):
+        nb = ijk.copy()
+        nb[:, ax] += 1
+        ok = nb[:, ax] < shape[ax]
+        j = np.full(n, -1, dtype=np.int64)
+        j[ok] = pos[np.ravel_multi_index(tuple(nb[ok].T), shape)]
+        good = j >= 0
+        rows_i.append(np.nonzero(good)[0])
+        rows_j.append(j[good])
+    i = np.concatenate(rows_i)
+    j = np.concatenate(rows_j)
+    p = len(i)
+    data = np.concatenate([np.ones(p), -np.ones(p)])
+    r = np.concatenate([np.arange(p), np.arange(p)])
+    c = np.concatenate([i, j])
+    return sp.csr_matrix((data, (r, c)), shape=(p, n))
+
+
+def noise_estimate_ppm_m(y: np.ndarray, length_m: np.ndarray) -> float:
+    """Beam noise, ppm*m, from the lower half of the readings about the median background.
+
+    Beams that miss the plume read background * length + noise; the half below the median is mostly
+    such beams, and for a normal distribution its mean squared deviation from the median is sigma^2.
+    A plume wider than half the beams makes this larger (more regularisation), never smaller.
+    """
+    b0 = float(np.median(y / length_m))
+    e = y - b0 * length_m
+    med = float(np.median(e))
+    low = e[e <= med] - med
+    return float(np.sqrt(np.mean(low * low))) if low.size else 1.0
+
+
+def regularisation_weights(
+    A: sp.csr_matrix, config: ReconstructConfig, noise_ppm_m: float = 1.0
+) -> tuple[float, float, float]:
+    """(lam_s, lam_d, lam_1): smooth and damping times s = mean diag(A^T A); sparsity_sigma * noise * sqrt(s).
+
+    At x_j = 0 the data gradient of voxel j is the sum of A_ij r_i, of std noise * sqrt(s_j) for noise
+    residuals r: an L1 weight of k times that keeps voxels that only noise would lift at 0 (at k sigma).
+    """
+    colsq = np.asarray(A.multiply(A).sum(axis=0)).ravel()
+    s = float(colsq.mean()) if colsq.size else 1.0
+    return config.smooth * s, config.damping * s, config.sparsity_sigma * noise_ppm_m * math.sqrt(s)
+
+
+def no_plume_check(system: BeamSystem, noise_ppm_m: float = 1.0) -> None:
+    """GasError when no beam reads clearly above the background (median ppm/m of all beams)."""
+    y, L = system.y_ppm_m, system.length_m
+    bg = float(np.median(y / L))
+    ex = y - bg * L
+    mad = float(np.median(np.abs(ex - np.median(ex)))) * 1.4826
+    thr = 5.0 * max(mad, noise_ppm_m)
+    if not (ex > thr).any():
+        raise GasError(
+            f"no beam passes through the plume: all {len(y)} beams are within {thr:.2g} ppm*m of the "
+            f"background ({bg:.3g} ppm)"
+        )
+
+
+@dataclass
+class Reconstruction:
+    """A reconstructed field on a world's voxels."""
+
+    excess_ppm: np.ndarray
+    """(X, Y, Z) mean excess per voxel, ppm (0 where not observed)."""
+    observed: np.ndarray
+    """(X, Y, Z) bool: voxels crossed by at least one used beam."""
+    support: np.ndarray
+    """(X, Y, Z) bool: the unknowns (observed voxels and their free neighbours)."""
+    background_ppm: float
+    beams_used: int
+    beams_outside: int
+    beams_blocked: int
+    residual_rms_ppm_m: float
+    iterations: int
+    solve_s: float
+    system: BeamSystem = field(repr=False)
+
+
+def solve_system(system: BeamSystem, config: ReconstructConfig, shape) -> tuple[np.ndarray, float, int]:
+    """(x (n,), background_ppm, iterations) minimising the regularised objective with x, b >= 0."""
+    from scipy.optimize import minimize
+
+    A = system.A
+    At = A.T.tocsr()
+    L = system.length_m
+    y = system.y_ppm_m
+    n = A.shape[1]
+    D = neighbour_differences(system.voxels, shape)
+    DtD = (D.T @ D).tocsr()
+    noise = config.noise_ppm_m or noise_estimate_ppm_m(y, L)
+    lam_s, lam_d, lam_1 = regularisation_weights(A, config, noise)
+    # Start: background from the lowest readings per metre, field 0.
+    b0 = float(np.percentile(y / L, 10))
+    z0 = np.zeros(n + 1)
+    z0[-1] = max(b0, 0.0)
+    scale = float(np.dot(y, y)) or 1.0
+
+    def fg(z: np.ndarray) -> tuple[float, np.ndarray]:
+        x = z[:-1]
+        r = A @ x + L * z[-1] - y
+        dx = DtD @ x
+        f = 0.5 * (r @ r) + 0.5 * lam_s * (x @ dx) + 0.5 * lam_d * (x @ x) + lam_1 * x.sum()
+        g = np.empty_like(z)
+        g[:-1] = At @ r + lam_s * dx + lam_d * x + lam_1
+        g[-1] = L @ r
+        return f / scale, g / scale
+
+    from threadpoolctl import threadpool_limits
+
+    # L-BFGS-B does thousands of BLAS calls on vectors of ~1e4: threads only add their wake-up cost
+    # (measured: 20x slower with OpenBLAS's threads than with one on this 2-core machine).
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = minimize(
+            fg,
+            z0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(0.0, None)] * (n + 1),
+            options={"maxiter": config.max_iter, "ftol": config.rel_tol, "gtol": 1e-12, "maxcor": 20},
+        )
+    return res.x[:-1], float(res.x[-1]), int(res.nit)
+
+
+def reconstruct(
+    beams: Beams, world, config: ReconstructConfig | None = None, *, check_plume: bool = True
+) -> Reconstruction:
+    """The excess field of `beams` on `world` (see the module docstring)."""
+    return reconstruct_system(build_system(beams, world), world, config, check_plume=check_plume)
+
+
+def reconstruct_system(
+    system: BeamSystem, world, config: ReconstructConfig | None = None, *, check_plume: bool = True
+) -> Reconstruction:
+    import time
+
+    config = config or ReconstructConfig()
+    if check_plume:
+        no_plume_check(system)
+    t0 = time.perf_counter()
+    x, bg, nit = solve_system(system, config, world.shape)
+    dt = time.perf_counter() - t0
+    r = system.A @ x + system.length_m * bg - system.y_ppm_m
+    field_ = np.zeros(int(np.prod(world.shape)))
+    field_[system.voxels] = x
+    obs = np.zeros(field_.shape, dtype=bool)
+    obs[system.observed] = True
+    sup = np.zeros(field_.shape, dtype=bool)
+    sup[system.voxels] = True
+    return Reconstruction(
+        excess_ppm=field_.reshape(world.shape),
+        observed=obs.reshape(world.shape),
+        support=sup.reshape(world.shape),
+        background_ppm=bg,
+        beams_used=int(system.A.shape[0]),
+        beams_outside=system.beams_outside,
+        beams_blocked=system.beams_blocked,
+        residual_rms_ppm_m=float(np.sqrt(np.mean(r * r))),
+        iterations=nit,
+        solve_s=dt,
+        system=system,
+    )
+
+
+def peak(rec: Reconstruction, world) -> tuple[float, tuple[float, float, float]]:
+    """(peak_ppm, (lat_deg, lon_deg, alt_m AMSL) of the peak voxel's centre)."""
+    i = int(np.argmax(rec.excess_ppm))
+    idx = np.array(np.unravel_index(i, world.shape))
+    lat, lon, alt = world.voxel_to_lla(idx)
+    return float(rec.excess_ppm.reshape(-1)[i]), (float(lat), float(lon), float(alt))
+
+
+def truth_metrics(
+    rec: Reconstruction, true_excess_ppm: np.ndarray, voxel_m: float, ppm_per_g_m3: float
+) -> dict:
+    """rmse_ppm, correlation (over observed voxels), mass_recovery, and the same over all free voxels."""
+    obs = rec.observed
+    est = rec.excess_ppm[obs]
+    tru = true_excess_ppm[obs]
+    v = voxel_m**3
+    out = {
+        "rmse_ppm": float(np.sqrt(np.mean((est - tru) ** 2))),
+        "correlation": _corr(est, tru),
+        "mass_recovery": float(est.sum() / tru.sum()) if tru.sum() > 0 else float("nan"),
+        "observed_voxels": int(obs.sum()),
+        "true_mass_observed_g": float(tru.sum() * v / ppm_per_g_m3),
+        "estimated_mass_g": float(est.sum() * v / ppm_per_g_m3),
+    }
+    return out
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+    if a.size < 2 or np.std(a) == 0 or np.std(b) == 0:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+# --- field files ------------------------------------------------------------------------------------
+
+
+def save_field(path: str | Path, rec: Reconstruction, world, *, extra: dict | None = None) -> Path:
+    """field.npz: excess_ppm, observed, background_ppm, world (occupied, voxel_m, origin_lla), used beams."""
+    import io
+
+    from lfscan_cli.atomic import atomic_write_bytes
+
+    arrays = dict(
+        excess_ppm=rec.excess_ppm.astype(np.float32),
+        observed=rec.observed,
+        support=rec.support,
+        background_ppm=np.float64(rec.background_ppm),
+        occupied=world.occupied,
+        voxel_m=np.float64(world.voxel_m),
+        origin_lla=np.asarray(world.origin_lla, dtype=np.float64),
+        beams_leader_m=rec.system.leader_m.astype(np.float32),
+        beams_follower_m=rec.system.follower_m.astype(np.float32),
+        beams_ppm_m=rec.system.y_ppm_m.astype(np.float32),
+    )
+    for k, v in (extra or {}).items():
+        arrays[k] = np.asarray(v)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    try:
+        return atomic_write_bytes(path, buf.getvalue())
+    except OSError as e:
+        raise GasError(f"cannot write field file {path}: {e.strerror or e}") from None
+
+
+def load_field(path: str | Path) -> dict[str, np.ndarray]:
+    """A field.npz as a dict of arrays; anything else is a GasError."""
+    import zipfile
+
+    p = Path(path)
+    if not p.is_file():
+        raise GasError(f"no such field file: {p}")
+    if not zipfile.is_zipfile(p):
+        raise GasError(f"{p} is not a field file (.npz written by lfscan gas reconstruct)")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise GasError(f"{p} is not a readable field file: {e}") from None
+    for k in ("excess_ppm", "observed", "occupied", "voxel_m", "origin_lla"):
+        if k not in d:
+            raise GasError(
+                f"{p} is not a field file: it lacks {k} (write one with lfscan gas reconstruct -o)"
+            )
+    return d
