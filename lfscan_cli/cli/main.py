@@ -70,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args
     args = [a for a in args if a != "--debug"]
     try:
-        rv = app(args=args, prog_name="lfscan", standalone_mode=False)
+        from lfscan_cli.cli.help_conventions import command
+
+        rv = command(app)(args=args, prog_name="lfscan", standalone_mode=False)
         return int(rv) if isinstance(rv, int) else 0
     except LfscanError as e:
         if debug:
@@ -104,9 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the user gets one line; --debug gives the rest
         if debug:
             traceback.print_exc()
-        sys.stderr.write(
-            f"lfscan: internal error: {type(e).__name__}: {_one_line(str(e))} (rerun with --debug)\n"
-        )
+        hint = "" if debug else " (rerun with --debug)"
+        sys.stderr.write(f"lfscan: internal error: {type(e).__name__}: {_one_line(str(e))}{hint}\n")
         return 1
 
 
