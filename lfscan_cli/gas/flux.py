@@ -26,9 +26,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.errors import GasError
 from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, SourceConfig, WindConfig
 from lfscan_cli.gas.plume import Plume, wind_to_unit
@@ -42,30 +44,25 @@ from lfscan_cli.gas.reconstruct import (
 class FluxConfig:
     """Settings of the emission estimates."""
 
-    bootstrap: int = 1000
+    TABLE: ClassVar[str] = "flux"
+
+    bootstrap: int = setting(1000, ge=0, le=100_000)
     """Bootstrap resamples of the cross-sections for the mass-balance interval (0 = none)."""
-    min_coverage_rel: float = 0.5
-    """A slab counts when its observed share is at least this fraction of the best slab's."""
-    grid_step_vox: int = 2
+    min_coverage_rel: float = setting(0.5, gt=0.0, le=1.0)
+    """A slab counts when its reconstructed share is at least this fraction of the best slab's."""
+    grid_step_vox: int = setting(2, ge=1, le=64)
     """Source search grid: every this many ground columns along north and east."""
-    search_heights_m: tuple[float, ...] = (0.5, 3.0)
+    search_heights_m: tuple[float, ...] = setting((0.5, 3.0), ge=0.0, le=500.0)
     """Source heights above ground tried in the grid search, metres."""
-    search_beams: int = 400
+    search_beams: int = setting(400, ge=10, le=1_000_000)
     """Beams used in the grid search (the strongest half and an even spread of the rest)."""
-    seed: int = 0
+    seed: int = setting(0, ge=0, le=2**63 - 1)
     """Seed of the bootstrap."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.bootstrap, int) or not 0 <= self.bootstrap <= 2000:
-            raise ValueError(f"bootstrap must be an integer in 0..2000, got {self.bootstrap!r}")
-        if not 0.0 < self.min_coverage_rel <= 1.0:
-            raise ValueError("min_coverage_rel must be in (0, 1]")
-        if not isinstance(self.grid_step_vox, int) or self.grid_step_vox < 1:
-            raise ValueError("grid_step_vox must be an integer >= 1")
-        if not self.search_heights_m or any(not (math.isfinite(h) and h >= 0) for h in self.search_heights_m):
-            raise ValueError("search_heights_m must be finite heights >= 0")
-        if self.search_beams < 10:
-            raise ValueError("search_beams must be >= 10")
+        check(self)
+        if not self.search_heights_m:
+            raise invalid(self, "search_heights_m", "must hold at least one height")
 
 
 def check_wind(wind: WindConfig) -> None:

@@ -22,10 +22,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import scipy.sparse as sp
 
+from lfscan_cli.config import check, setting
 from lfscan_cli.errors import GasError
 from lfscan_cli.gas.beamsfile import Beams
 from lfscan_cli.gas.raytrace import segment_voxels
@@ -35,28 +37,25 @@ from lfscan_cli.gas.raytrace import segment_voxels
 class ReconstructConfig:
     """Regularisation and solver settings of the reconstruction."""
 
-    smooth: float = 0.3
+    TABLE: ClassVar[str] = "reconstruct"
+
+    smooth: float = setting(0.3, ge=0.0, le=1e3)
     """Smoothness weight relative to the mean data weight of a voxel (0 = none)."""
-    damping: float = 1e-3
+    damping: float = setting(1e-3, ge=0.0, le=1e3)
     """Ridge weight on the field relative to the mean data weight of a voxel."""
-    sparsity_sigma: float = 1.5
+    sparsity_sigma: float = setting(1.5, ge=0.0, le=100.0)
     """L1 weight in noise units: a voxel stays 0 unless the beams through it see it at this many sigma."""
-    noise_ppm_m: float | None = None
+    noise_ppm_m: float | None = setting(None, gt=0.0, le=1e4)
     """Beam noise for the L1 weight, ppm*m; None = estimated from the beams nearest the background."""
-    max_iter: int = 3000
+    support_vox: int = setting(1, ge=0, le=5)
+    """Unknowns: the voxels beams cross grown by this many free neighbours (smoothness bridges gaps)."""
+    max_iter: int = setting(3000, ge=1, le=1_000_000)
     """L-BFGS-B iteration limit."""
-    rel_tol: float = 1e-10
+    rel_tol: float = setting(1e-10, ge=0.0, le=1.0)
     """L-BFGS-B stops when the relative objective decrease is below this."""
 
     def __post_init__(self) -> None:
-        if self.noise_ppm_m is not None and not (math.isfinite(self.noise_ppm_m) and self.noise_ppm_m > 0):
-            raise ValueError(f"noise_ppm_m must be a finite number > 0, got {self.noise_ppm_m!r}")
-        for n in ("smooth", "damping", "sparsity_sigma", "rel_tol"):
-            v = getattr(self, n)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{n} must be a finite number >= 0, got {v!r}")
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        check(self)
 
 
 @dataclass

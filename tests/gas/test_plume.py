@@ -169,7 +169,7 @@ def test_config_table_and_refusals(tmp_path):
         from_dict(GasConfig, {"background_ppm": math.nan}, where="gas")
     with pytest.raises(ConfigError, match="stability"):
         from_dict(GasConfig, {"wind": {"stability": "G"}}, where="gas")
-    with pytest.raises(ConfigError, match="kelvin"):
+    with pytest.raises(ConfigError, match=r"gas.temperature_k must be a finite number in \[150, 350\]"):
         from_dict(GasConfig, {"temperature_k": 15.0}, where="gas")
     (tmp_path / "n.toml").write_text("[env]\n")
     with pytest.raises(ConfigError, match=r"no \[gas\]"):
@@ -181,3 +181,11 @@ def test_example_plume_toml_loads():
 
     g = load_gas_config(Path(__file__).parents[2] / "examples" / "plume.toml")
     assert g.sources and g.sensor.rate_hz > 0
+
+
+def test_every_number_of_the_gas_config_has_a_range():
+    from lfscan_cli.config import unranged_numbers
+    from lfscan_cli.gas.config import SensorConfig, TurbulenceConfig
+
+    for cls in (GasConfig, SourceConfig, WindConfig, TurbulenceConfig, SensorConfig):
+        assert unranged_numbers(cls) == []
