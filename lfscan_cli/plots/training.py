@@ -64,61 +64,65 @@ def smooth(x: np.ndarray, window: int) -> np.ndarray:
 
 
 def plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[Path]:
+    """`_plot_training` in the shared look (plots/style.py: fonts, sizes, 300-dpi PNG)."""
+    from lfscan_cli.plots import style
+
+    with style.figure_style():
+        return _plot_training(inputs, out, **options)
+
+
+def _plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[Path]:
     """Draw one learning curve per run (several runs overlay on one figure when `out` is a file).
 
     Left axis: episodic reward per episode (faint) and its moving average over `smooth` episodes;
     right axis: smoothed coverage (fraction of free voxels measured). Returns the files written.
     """
-    import matplotlib
+    from lfscan_cli.plots import style
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = style.pyplot()
     window = options.get("smooth")
     window = 50 if window is None else int(window)
     if window < 1:
         raise ConfigError(f"--smooth must be at least 1 episode, got {window}")
-    target = _target(inputs, out)
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
+    target = _target(inputs, out, style.default_ext(options))
+    fig, ax = plt.subplots(figsize=(style.COLUMN_IN * 1.25, style.COLUMN_IN * 0.75))
     ax2 = ax.twinx()
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     handles = []
     cov_max = 0.0
     for i, run in enumerate(inputs):
         m = read_metrics(run)
-        c = colors[i % len(colors)]
+        # One run: reward black, coverage the measured-voxel green (blue/vermillion mean leader/follower).
+        c = style.NEUTRAL_COLOR if len(inputs) == 1 else colors[i % len(colors)]
         label = run.name if len(inputs) > 1 else "reward"
         ax.plot(m["episode"], m["reward"], color=c, alpha=0.18, lw=0.7)
         (h,) = ax.plot(
-            m["episode"], smooth(m["reward"], window), color=c, lw=2, label=f"{label} ({window}-ep mean)"
+            m["episode"], smooth(m["reward"], window), color=c, lw=1.2, label=f"{label} ({window}-ep mean)"
         )
         cov = smooth(m["coverage"], window)
         cov_max = max(cov_max, float(np.max(cov)))
         # One run: coverage in its own colour; several: the run's colour, dashed.
-        c2 = colors[1] if len(inputs) == 1 else c
-        (h2,) = ax2.plot(m["episode"], cov, color=c2, lw=1.5, ls="--", label=f"coverage ({window}-ep mean)")
+        c2 = style.MEASURED_COLOR if len(inputs) == 1 else c
+        (h2,) = ax2.plot(m["episode"], cov, color=c2, lw=1.2, ls="--", label=f"coverage ({window}-ep mean)")
         handles += [h, h2]
     ax.set_xlabel("episode")
     ax.set_ylabel("episodic reward")
-    ax2.set_ylabel("coverage (fraction of free voxels measured)")
+    ax2.set_ylabel("coverage (share of free voxels)")
     ax2.set_ylim(0, max(cov_max * 1.15, 1e-3))
     ax.grid(alpha=0.3)
-    title = inputs[0].name if len(inputs) == 1 else f"{len(inputs)} runs"
-    ax.set_title(f"Training: {title}")
-    ax.legend(handles=handles, loc="lower right", fontsize=8)
+    if options.get("title"):  # no run-folder title unless asked
+        ax.set_title(str(options["title"]))
+    ax.legend(handles=handles, loc="upper left", frameon=False)
     fig.tight_layout()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(target)
-    plt.close(fig)
-    return [target]
+    return [style.save(fig, target)]
 
 
-def _target(inputs: list[Path], out: Path | None) -> Path:
+def _target(inputs: list[Path], out: Path | None, ext: str = ".png") -> Path:
     if out is None:
         base = inputs[0] if inputs[0].is_dir() else inputs[0].parent
-        return base / "training.png"
+        return base / f"training{ext}"
     if out.suffix.lower() in FORMATS:
         return out
     if out.suffix:
         raise ConfigError(f"unsupported figure format '{out.suffix}' (use {', '.join(FORMATS)})")
-    return out / "training.png"
+    return out / f"training{ext}"
