@@ -65,6 +65,9 @@ def read_points(path: Path, box: Box, *, crs_option=None, z_option_m: float | No
             raise SiteError(f"--points {path}: the box does not transform into the file's CRS")
         pad = 0.01 * max(bx.max() - bx.min(), by.max() - by.min()) + 1.0
         x0, x1, y0, y1 = bx.min() - pad, bx.max() + pad, by.min() - pad, by.max() + pad
+        # Horizontal only (x, y -> lon, lat), heights kept as the file gives them: a 3-D datum
+        # transformation would shift heights (0.4 m for NAD83(HARN)) that have no vertical datum, and
+        # the DEM path keeps them too, so points and terrain stay consistent.
         to_ll = crsmod.to_wgs84(path, icrs.crs)
         parts: list[tuple[np.ndarray, ...]] = []
         total = 0
