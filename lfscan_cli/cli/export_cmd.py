@@ -24,8 +24,8 @@ def export(
 
     \b
     Example:
-      lfscan export runs/fly-20261218-093000
-      lfscan export runs/fly-20261218-093000 -o site-export --mesh obj --json
+      lfscan export runs/fly-20261213-165029
+      lfscan export runs/fly-20261213-165029 -o site-export --mesh obj --json
     """
     from lfscan_cli.sites.export import export_run
 
