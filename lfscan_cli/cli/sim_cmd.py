@@ -113,6 +113,29 @@ def sim(
     gps_loss: Annotated[
         list[str] | None, typer.Option(help="GPS loss SYSID:AT_S[:DURATION_S] (repeatable).")
     ] = None,
+    fs_gcs_enable: Annotated[
+        int,
+        typer.Option(
+            help="GCS failsafe as ArduCopter's FS_GCS_ENABLE: 0 off, 1 RTL, 5 LAND, 7 BRAKE (others RTL) "
+            "after --fs-gcs-timeout-s without heartbeats from system 255 while armed."
+        ),
+    ] = 0,
+    fs_gcs_timeout_s: Annotated[float, typer.Option(help="FS_GCS_TIMEOUT, seconds (2..120).")] = 5.0,
+    signing_key: Annotated[
+        Path | None,
+        typer.Option(
+            help="MAVLink 2 signing key file (64 hex digits or 'passphrase:TEXT'; default: the "
+            "LFSCAN_SIGNING_KEY variable): unsigned or badly signed commands get no effect."
+        ),
+    ] = None,
+    unasked_telemetry: Annotated[
+        bool,
+        typer.Option(
+            "--unasked-telemetry/--no-unasked-telemetry",
+            help="Stream position, attitude, status... from the start. ArduPilot does not: by default "
+            "only HEARTBEAT until a client asks (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM).",
+        ),
+    ] = False,
     logs: Annotated[
         Path, typer.Option("--logs", help="Folder for DataFlash .BIN and truth .jsonl logs.")
     ] = Path("logs"),
@@ -134,8 +157,10 @@ def sim(
       lfscan sim --vehicles 2
       lfscan sim --tcp --seed 3 --response-delay-s 1.0
       lfscan sim --loss-pct 0,20 --outage 2:30:5 --duration-s 120 --json
+      lfscan sim --fs-gcs-enable 1 --signing-key ~/.lfscan/signing.key
       mavproxy.py --master udpin:0.0.0.0:14540     # in another terminal
     """
+    from lfscan_cli.mavlink_signing import resolve_key
     from lfscan_cli.sim import FaultConfig, SimConfig
 
     if world is not None and seed is not None:
@@ -187,6 +212,10 @@ def sim(
         logs_dir=None if no_logs else str(logs),
         world=w,
         faults=tuple(faults),
+        fs_gcs_enable=fs_gcs_enable,
+        fs_gcs_timeout_s=fs_gcs_timeout_s,
+        signing_key=resolve_key(signing_key),
+        stream_unasked=unasked_telemetry,
         **kw,
     )
     stop = threading.Event()
@@ -198,7 +227,8 @@ def sim(
 def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, json_out: bool) -> None:
     from lfscan_cli.sim import Simulator
 
-    with Simulator(cfg) as s:
+    # Warnings from the simulator thread (it falls behind real time) are shown as they happen.
+    with Simulator(cfg, on_event=lambda e: info(f"lfscan sim: {e['message']}")) as s:
         urls = s.connection_urls()
         rows = []
         for k in range(1, vehicles + 1):
@@ -216,7 +246,15 @@ def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, js
                 }
             )
         if json_out:
-            print_json({"transport": cfg.transport, "vehicles": rows, "duration_s": duration_s})
+            print_json(
+                {
+                    "transport": cfg.transport,
+                    "vehicles": rows,
+                    "duration_s": duration_s,
+                    "signing": cfg.signing_key is not None,
+                    "fs_gcs_enable": cfg.fs_gcs_enable,
+                }
+            )
         else:
             print_table(
                 "lfscan sim: simulated ArduCopters",
@@ -235,6 +273,8 @@ def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, js
             )
         if s.log_dir is not None and not json_out:
             info(f"logs in {s.log_dir}/")
+        if cfg.signing_key is not None:
+            info("MAVLink 2 signing on: unsigned or badly signed commands are ignored")
         info("running" + (f" for {duration_s:g} s" if duration_s else "; Ctrl-C to stop"))
         # Wait in short slices so Ctrl-C is handled promptly; stop early if the simulator thread dies.
         end = None if duration_s is None else time.monotonic() + duration_s
@@ -243,9 +283,12 @@ def _run(cfg, stop: threading.Event, vehicles: int, duration_s: float | None, js
             s.check_alive()
         for k in range(1, vehicles + 1):
             st = s.link_stats(k)
+            refused = ""
+            if cfg.signing_key is not None:
+                refused = f", ignored {st.rejected_unsigned} unsigned / {st.rejected_signature} badly signed"
             info(
                 f"vehicle {k}: sent {st.sent} packets, received {st.received}, "
-                f"dropped {st.dropped_out} out / {st.dropped_in} in"
+                f"dropped {st.dropped_out} out / {st.dropped_in} in{refused}"
             )
 
 

@@ -22,16 +22,89 @@ from lfscan_cli.sim.vehicle import SimVehicle, VehicleTruth
 _FAULT_FIELDS = {f.name for f in fields(FaultConfig)}
 
 
+CLOCK_WINDOW_S = 5.0
+"""The simulator compares simulated with wall-clock time over windows of this length."""
+SLOW_BELOW = 0.9
+"""A window in which less than this share of real time was simulated counts as falling behind."""
+RECOVERED_ABOVE = 0.98
+
+
+class ClockMonitor:
+    """Counts simulated against wall-clock time; says when the simulator falls behind real time.
+
+    Two ways of falling behind, both measured per window: the physics steps lag (the loop drops the
+    time it missed rather than replay a backlog), or a loop turn takes longer than a telemetry
+    interval, so scheduled messages are skipped and every stream runs below its rate. `observe`
+    returns an event dict when the state changes (slow, or back to real time), else None.
+    """
+
+    def __init__(self, start: float, vehicles: int) -> None:
+        self.vehicles = vehicles
+        self.window_start = start
+        self.simulated_s = 0.0
+        self._sent0 = self._missed0 = 0
+        self.slow = False
+        self.real_time_factor = 1.0
+        """Simulated seconds per wall-clock second in the last whole window."""
+        self.telemetry_factor = 1.0
+        """Scheduled telemetry messages sent / due in the last whole window."""
+
+    def stepped(self, dt: float) -> None:
+        self.simulated_s += dt
+
+    def observe(self, now: float, sent: int, missed: int) -> dict[str, Any] | None:
+        """`sent`/`missed`: all vehicles' scheduled telemetry so far (Telemetry.sent, .missed)."""
+        wall = now - self.window_start
+        if wall < CLOCK_WINDOW_S:
+            return None
+        d_sent, d_missed = sent - self._sent0, missed - self._missed0
+        self._sent0, self._missed0 = sent, missed
+        self.real_time_factor = self.simulated_s / wall
+        self.telemetry_factor = d_sent / (d_sent + d_missed) if d_sent + d_missed else 1.0
+        self.window_start, self.simulated_s = now, 0.0
+        factor = min(self.real_time_factor, self.telemetry_factor)
+        if factor < SLOW_BELOW and not self.slow:
+            self.slow = True
+            return {
+                "event": "sim_clock_slow",
+                "real_time_factor": round(self.real_time_factor, 3),
+                "telemetry_factor": round(self.telemetry_factor, 3),
+                "vehicles": self.vehicles,
+                "message": (
+                    f"the simulator falls behind real time with {self.vehicles} vehicles: "
+                    f"{self.real_time_factor:.2f} s simulated per second, telemetry at "
+                    f"{self.telemetry_factor:.0%} of its rates; use fewer vehicles or lower rates"
+                ),
+            }
+        if factor >= RECOVERED_ABOVE and self.slow:
+            self.slow = False
+            return {
+                "event": "sim_clock_ok",
+                "real_time_factor": round(self.real_time_factor, 3),
+                "telemetry_factor": round(self.telemetry_factor, 3),
+                "vehicles": self.vehicles,
+                "message": "the simulator keeps real time again",
+            }
+        return None
+
+
 class Simulator:
     """Simulated ArduCopters speaking MAVLink 2; use as a context manager or start()/stop().
 
     Vehicle k (system id k) is reached by the URL `connection_urls()[k - 1]`. Everything runs on one
     background thread; the methods here are safe to call from any other thread.
+
+    `on_event(event)` is called (on the simulator thread) with a dict for what a user must know while
+    it runs: `{"event": "sim_clock_slow", "real_time_factor": 0.24, "message": "..."}` when it falls
+    behind real time, `sim_clock_ok` when it recovers. `events` keeps them too.
     """
 
-    def __init__(self, config: SimConfig):
+    def __init__(self, config: SimConfig, on_event: Callable[[dict[str, Any]], None] | None = None):
         config.validate()
         self.config = config
+        self.on_event = on_event
+        self.events: list[dict[str, Any]] = []
+        self.clock_monitor: ClockMonitor | None = None
         self.vehicles: dict[int, SimVehicle] = {}
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -149,6 +222,7 @@ class Simulator:
         dt = 1.0 / self.config.physics_rate_hz
         next_step = time.monotonic()
         vehicles = list(self.vehicles.values())
+        monitor = self.clock_monitor = ClockMonitor(next_step, len(vehicles))
         sock_owner: dict[socket.socket, SimVehicle] = {}
         while not self._stop.is_set():
             now = time.monotonic()
@@ -204,6 +278,7 @@ class Simulator:
                     for v in vehicles:
                         v.step(next_step, dt)
                     next_step += dt
+                    monitor.stepped(dt)
                     stepped = True
                     if now - next_step > 1.0:  # stalled (debugger, suspended): do not replay the gap
                         next_step = now + dt
@@ -214,6 +289,23 @@ class Simulator:
                         v.log_due(now)
                 if stepped:
                     self._cond.notify_all()
+            if now - monitor.window_start >= CLOCK_WINDOW_S:
+                sent = sum(v.telemetry.sent for v in vehicles)
+                event = monitor.observe(now, sent, sum(v.telemetry.missed for v in vehicles))
+                if event is not None:
+                    self._emit(event)
+
+    def _emit(self, event: dict[str, Any]) -> None:
+        event = {"time_unix_s": round(time.time(), 3), **event}
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
+
+    @property
+    def real_time_factor(self) -> float | None:
+        """Simulated seconds per wall-clock second over the last window (None before the first)."""
+        m = self.clock_monitor
+        return None if m is None else m.real_time_factor
 
     # -- access for tests and tools ------------------------------------------------------------------
     def connection_urls(self) -> list[str]:
@@ -301,7 +393,7 @@ class Simulator:
         with self._lock:
             ap = v.autopilot
             f = FaultConfig(**{**vars(ap.fault), **changes})
-            f.validate(f"fault of vehicle {sysid}")
+            f.validate("fault")
             ap.fault = f
             v.link.faults.fault = f
             if (

@@ -117,10 +117,15 @@ class Telemetry:
         self.ap = ap
         self.cfg = config
         self.clock = clock
+        self.sent = 0
+        """Scheduled messages sent so far."""
+        self.missed = 0
+        """Scheduled messages skipped because the loop came too late for them."""
         # Message name -> [interval_s (0 = off), next_due].
         self.streams: dict[str, list[float]] = {}
         for name in STREAMED:
-            self.streams[name] = [self._default_interval(name), clock.t0_mono]
+            r = config.initial_rate_hz(name)
+            self.streams[name] = [1.0 / r if r > 0 else 0.0, clock.t0_mono]
         self.producers: dict[str, Callable[[float], None]] = {
             "HEARTBEAT": self.heartbeat,
             "GLOBAL_POSITION_INT": self.global_position,
@@ -156,9 +161,12 @@ class Telemetry:
             iv = st[0]
             if iv > 0 and st[1] <= now:
                 self.producers[name](now)
-                # Keep the rate exact on average; after a long stall, do not burst.
+                self.sent += 1
+                # Keep the rate exact on average; after a long stall, do not burst (but count the
+                # messages that were never sent: the simulator fell behind real time).
                 st[1] += iv
                 if st[1] < now - iv:
+                    self.missed += int((now - st[1]) / iv)
                     st[1] = now + iv
 
     def send_now(self, name: str) -> None:
