@@ -1,0 +1,185 @@
+"""`[gas]` config: sources, wind, turbulence, air state and the beam sensor (examples/plume.toml).
+
+Frames: source positions are local metres from the world's origin (the min corner of voxel (0, 0, 0)),
+`north_m` and `east_m`, and `height_m` above the ground of the world at that point (the top of the
+column's terrain or obstacle; 0 m above the origin altitude when no world is given). The wind
+direction is meteorological: the direction the wind blows FROM, degrees clockwise from north
+(270 = a west wind that carries the plume east).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from lfscan_cli.config import check, invalid, setting
+from lfscan_cli.errors import ConfigError
+
+STABILITY_CLASSES = ("A", "B", "C", "D", "E", "F")
+
+# Power-law wind profile exponents per Pasquill-Gifford class (US EPA ISC3 defaults, after Irwin 1979).
+PROFILE_EXPONENT = {
+    "rural": {"A": 0.07, "B": 0.07, "C": 0.10, "D": 0.15, "E": 0.35, "F": 0.55},
+    "urban": {"A": 0.15, "B": 0.15, "C": 0.20, "D": 0.25, "E": 0.30, "F": 0.30},
+}
+
+
+@dataclass
+class SourceConfig:
+    """One point source of the plume (local frame of the world, see the module docstring)."""
+
+    TABLE: ClassVar[str] = "gas.sources"
+
+    north_m: float = setting(20.0, ge=-1e6, le=1e6)
+    """Source position north of the world origin, metres."""
+    east_m: float = setting(64.0, ge=-1e6, le=1e6)
+    """Source position east of the world origin, metres."""
+    height_m: float = setting(1.0, ge=0.0, le=500.0)
+    """Release height above the ground at the source, metres."""
+    rate_g_s: float = setting(1.0, gt=0.0, le=1e4)
+    """Emission rate, grams per second."""
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+@dataclass
+class WindConfig:
+    """Mean wind: speed at a reference height, power-law profile, direction, stability."""
+
+    TABLE: ClassVar[str] = "gas.wind"
+
+    speed_mps: float = setting(4.0, ge=0.1, le=50.0)
+    """Mean wind speed at `reference_height_m`, metres per second (a Gaussian plume needs wind)."""
+    reference_height_m: float = setting(10.0, ge=0.5, le=500.0)
+    """Height above ground of `speed_mps`, metres."""
+    from_deg: float = setting(270.0, ge=0.0, le=360.0)
+    """Direction the wind blows from, degrees clockwise from north (meteorological)."""
+    stability: Literal["A", "B", "C", "D", "E", "F"] = "D"
+    """Pasquill-Gifford stability class, A (very unstable) .. F (very stable)."""
+    terrain: Literal["rural", "urban"] = "rural"
+    """Briggs dispersion coefficients for open country (rural) or a city (urban)."""
+    profile_exponent: float | None = setting(None, ge=0.0, le=1.0)
+    """Power-law exponent p of u(z) = speed (z / reference)^p; None = the class default (EPA ISC3)."""
+    min_transport_height_m: float = setting(10.0, ge=0.5, le=500.0)
+    """The plume is carried at the wind speed at max(source height, this), metres."""
+
+    def __post_init__(self) -> None:
+        check(self)
+
+    @property
+    def exponent(self) -> float:
+        """The power-law exponent in use."""
+        if self.profile_exponent is not None:
+            return float(self.profile_exponent)
+        return PROFILE_EXPONENT[self.terrain][self.stability]
+
+    def speed_at(self, height_m):
+        """Wind speed (m/s) at height(s) above ground by the power law; heights below 0.5 m count as 0.5 m."""
+        import numpy as np
+
+        z = np.maximum(np.asarray(height_m, dtype=np.float64), 0.5)
+        return self.speed_mps * (z / self.reference_height_m) ** self.exponent
+
+
+@dataclass
+class TurbulenceConfig:
+    """Seeded unsteadiness: plume meandering (wind direction wanders) and puffs (advected intermittency)."""
+
+    TABLE: ClassVar[str] = "gas.turbulence"
+
+    meander_deg: float = setting(0.0, ge=0.0, le=45.0)
+    """Standard deviation of the wind direction's slow wander, degrees (0 = steady direction)."""
+    meander_tau_s: float = setting(60.0, ge=1.0, le=1e5)
+    """Correlation time of the wander (exponential autocorrelation), seconds."""
+    puff_rel: float = setting(0.0, ge=0.0, le=3.0)
+    """Relative standard deviation of the puff factor carried along the plume (0 = smooth plume)."""
+    puff_length_m: float = setting(20.0, ge=0.5, le=1e4)
+    """Correlation length of the puffs along the wind, metres."""
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+@dataclass
+class SensorConfig:
+    """The open-path laser between leader and follower (TDLAS): rate, noise and detection floor."""
+
+    TABLE: ClassVar[str] = "gas.sensor"
+
+    rate_hz: float = setting(10.0, ge=0.01, le=1000.0)
+    """Beams per second while flying."""
+    noise_ppm_m: float = setting(1.0, ge=0.0, le=1e4)
+    """Standard deviation of the additive noise, ppm*m."""
+    noise_rel: float = setting(0.02, ge=0.0, le=1.0)
+    """Standard deviation of the noise proportional to the reading (fraction of it)."""
+    floor_ppm_m: float = setting(5.0, ge=0.0, le=1e4)
+    """Detection floor: readings below it are reported as 0 ppm*m, ppm*m."""
+    max_range_m: float = setting(100.0, ge=0.1, le=1e4)
+    """Longest beam the sensor measures (retro-reflector range), metres."""
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def _default_sources() -> tuple[SourceConfig, ...]:
+    return (SourceConfig(),)
+
+
+@dataclass
+class GasConfig:
+    """The `[gas]` table: the plume (sources, wind, turbulence), the air state, the sensor, env reward."""
+
+    TABLE: ClassVar[str] = "gas"
+
+    sources: tuple[SourceConfig, ...] = setting(default_factory=_default_sources)
+    """Point sources, `[[gas.sources]]` tables."""
+    wind: WindConfig = setting(default_factory=WindConfig)
+    """Mean wind, `[gas.wind]`."""
+    turbulence: TurbulenceConfig = setting(default_factory=TurbulenceConfig)
+    """Meandering and puffs, `[gas.turbulence]`."""
+    sensor: SensorConfig = setting(default_factory=SensorConfig)
+    """Beam sensor, `[gas.sensor]`."""
+    background_ppm: float = setting(1.9, ge=0.0, le=1e4)
+    """Background methane mole fraction, ppm."""
+    temperature_k: float = setting(288.15, ge=150.0, le=350.0)
+    """Air temperature for the g/m3 -> ppm conversion, kelvin (not Celsius)."""
+    pressure_pa: float = setting(101325.0, ge=1e4, le=1.2e5)
+    """Air pressure for the g/m3 -> ppm conversion, pascal (not hPa)."""
+    molar_mass_g_mol: float = setting(16.043, ge=1.0, le=500.0)
+    """Molar mass of the gas (methane 16.043), grams per mole."""
+    source_sigma_m: float = setting(0.5, ge=0.01, le=50.0)
+    """Initial plume width at the source (virtual-source spread), metres."""
+    seed: int = setting(0, ge=0, le=2**63 - 1)
+    """Seed of the turbulence and the sensor noise."""
+    r_gas_per_ppm_m: float = setting(0.0, ge=0.0, le=1e3)
+    """Env reward per ppm*m of beam excess above background (0 = coverage reward only)."""
+
+    def __post_init__(self) -> None:
+        check(self)
+        if not self.sources:
+            raise invalid(self, "sources", "must hold at least one source ([[gas.sources]])")
+
+    @property
+    def ppm_per_g_m3(self) -> float:
+        """Mole fraction in ppm of 1 g/m3 of the gas at this temperature and pressure (ideal gas)."""
+        r = 8.314462618  # J / (mol K)
+        return r * self.temperature_k / (self.molar_mass_g_mol * self.pressure_pa) * 1e6
+
+
+def gas_config_from_dict(table: dict[str, Any] | None, *, where: str = "gas") -> GasConfig:
+    """GasConfig from the `[gas]` table of a parsed TOML document (unknown keys refused)."""
+    from lfscan_cli.config import from_dict
+
+    return from_dict(GasConfig, table or {}, where=where)
+
+
+def load_gas_config(path: str | Path) -> GasConfig:
+    """The `[gas]` table of a TOML file (a plume.toml or a training config); missing table -> ConfigError."""
+    from lfscan_cli.config import load_toml
+
+    doc = load_toml(path)
+    if "gas" not in doc:
+        raise ConfigError(f"{path} has no [gas] table (see examples/plume.toml)")
+    return gas_config_from_dict(doc["gas"])
