@@ -157,7 +157,7 @@ def sim(
       lfscan sim --vehicles 2
       lfscan sim --tcp --seed 3 --response-delay-s 1.0
       lfscan sim --loss-pct 0,20 --outage 2:30:5 --duration-s 120 --json
-      lfscan sim --fs-gcs-enable 1 --signing-key ~/.lfscan/signing.key
+      lfscan sim --fs-gcs-enable 1 --fs-gcs-timeout-s 5
       mavproxy.py --master udpin:0.0.0.0:14540     # in another terminal
     """
     from lfscan_cli.mavlink_signing import resolve_key
