@@ -86,6 +86,13 @@ class EnvConfig:
     follower_hover_frac_per_step: float = setting(0.0006, ge=0.0, le=1.0)
     """Follower battery per step spent (every action but return)."""
 
+    pairs: int = setting(1, ge=1, le=64)
+    """Leader-follower pairs sharing one world and its measured map (SwarmScanEnv; 1 = one pair)."""
+    separation_vox: int = setting(2, ge=1, le=64)
+    """Least distance between UAVs of different pairs, voxels (Euclidean between voxel indices)."""
+    r_separation: float = setting(2.0, ge=0.0, le=MAX_REWARD)
+    """Penalty per pair whose move is blocked because it would come closer than the separation."""
+
     def __post_init__(self) -> None:
         check(self)
         w = self.window_vox
