@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from lfscan_cli.cli.common import JsonOpt, print_json, print_table, progress
+from lfscan_cli.cli.common import JsonOpt, fmt_mean_ci, print_json, print_table, progress
 from lfscan_cli.errors import ConfigError
 
 ROWS = (
@@ -26,7 +26,8 @@ def eval_(
         Path | None, typer.Argument(help="Policy folder (policy.json + policy.safetensors).")
     ] = None,
     baseline: Annotated[
-        str | None, typer.Option(help="Evaluate a baseline: random, lawnmower or greedy.")
+        str | None,
+        typer.Option(metavar="[random|lawnmower|greedy]", help="Evaluate a baseline instead of a policy."),
     ] = None,
     config: Annotated[
         Path | None,
@@ -48,7 +49,7 @@ def eval_(
     Examples:
       lfscan eval policies/default --episodes 100
       lfscan eval --baseline lawnmower --episodes 100 --json
-      lfscan eval runs/default/policy --world examples/worlds/hills.npz
+      lfscan eval runs/default/policy --world examples/world.npz
     """
     from lfscan_cli.rl.evaluate import check_eval_args, evaluate
     from lfscan_cli.rl.policy import load_policy, make_baseline
@@ -78,8 +79,7 @@ def eval_(
         return
     rows = []
     for label, mk, ck in ROWS:
-        lo, hi = s[ck]
-        rows.append((label, s[mk], f"[{lo:.4g}, {hi:.4g}]"))
+        rows.append((label, *fmt_mean_ci(s[mk], *s[ck])))
     where = f"on {world}" if world is not None else "held-out"
     print_table(f"{pol.name}: {episodes} {where} episodes (seed {seed})", ["metric", "mean", "95% CI"], rows)
 
