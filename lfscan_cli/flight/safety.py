@@ -57,6 +57,20 @@ class SafetyConfig:
     max_target_age_s: float = 2.0
     """A checked target older than this is refused by the link (its path check is stale), seconds."""
 
+    RANGES = {
+        "geofence_margin_m": (0.0, 10_000.0),
+        "min_up_m": (-10_000.0, 100_000.0),
+        "max_up_m": (-10_000.0, 100_000.0),
+        "max_target_age_s": (0.01, 10.0),
+    }
+    """Allowed range of each field (inclusive); None keeps the world-derived default."""
+
+    def validate(self) -> None:
+        """ConfigError naming the key and its range for a value out of range (NaN and inf included)."""
+        from lfscan_cli.flight.config import check_ranges
+
+        check_ranges(self, self.RANGES, "safety")
+
 
 @dataclass(frozen=True)
 class CheckedTarget:
@@ -72,6 +86,8 @@ class CheckedTarget:
     vel_ned_m_s: tuple[float, float, float] | None
     """Velocity feed-forward (north, east, down) m/s, or None for a position-only target."""
     t_check_unix_s: float
+    max_age_s: float = 2.0
+    """The link refuses to send this target once it is older than this (SafetyConfig.max_target_age_s)."""
     _token: object = field(repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
@@ -79,13 +95,13 @@ class CheckedTarget:
             raise SafetyError("a CheckedTarget can only be made by the safety shield")
 
 
-def verify_checked(target: object, sysid: int, max_age_s: float = 2.0) -> None:
+def verify_checked(target: object, sysid: int, max_age_s: float | None = None) -> None:
     """Raise SafetyError unless `target` is a fresh CheckedTarget made by the shield for `sysid`."""
     if not isinstance(target, CheckedTarget) or target._token is not _TOKEN:
         raise SafetyError("refusing to send a position target that the safety shield did not check")
     if target.sysid != sysid:
         raise SafetyError(f"target checked for system {target.sysid} cannot be sent to system {sysid}")
-    if time.time() - target.t_check_unix_s > max_age_s:
+    if time.time() - target.t_check_unix_s > (target.max_age_s if max_age_s is None else max_age_s):
         raise SafetyError(f"target checked {time.time() - target.t_check_unix_s:.1f} s ago is stale")
 
 
@@ -129,6 +145,7 @@ class Shield:
         self.world = world
         self.config = config or SafetyConfig()
         c = self.config
+        c.validate()
         v = world.voxel_m
         nx, ny, nz = world.shape
         if c.geofence_margin_m < 0:
@@ -243,6 +260,7 @@ class Shield:
             alt_m=float(alt),
             vel_ned_m_s=vel,  # type: ignore[arg-type]
             t_check_unix_s=time.time(),
+            max_age_s=float(self.config.max_target_age_s),
             _token=_TOKEN,
         )
 
@@ -257,12 +275,13 @@ class Shield:
         """Both voxels flyable and the straight path between their centres through free voxels only."""
         a = np.asarray(a_vox, dtype=np.int64)
         b = np.asarray(b_vox, dtype=np.int64)
-        if not (self._flyable(b) and bool(self.world.is_free(a))):
+        if not (self.is_flyable(b) and bool(self.world.is_free(a))):
             return False
         path = segment_voxels(a + 0.5, b + 0.5)
         return bool(self.world.is_free(path).all())
 
-    def _flyable(self, vox: np.ndarray) -> bool:
+    def is_flyable(self, vox: np.ndarray) -> bool:
+        """Whether voxel `vox` (n, e, u) is in the grid, free, and its centre inside the mission volume."""
         vox = np.asarray(vox, dtype=np.int64)
         if not bool(self.world.in_grid(vox)):
             return False
@@ -308,7 +327,7 @@ class Shield:
             ok = all(self.voxel_path_ok(lp[i], lp[i + 1]) for i in range(len(lp) - 1))
             ok = ok and all(self.voxel_path_ok(fp[i], fp[i + 1]) for i in range(len(fp) - 1))
             if len(fp) > 1:
-                ok = ok and self._flyable(fp[-1])
+                ok = ok and self.is_flyable(fp[-1])
             mask[a] = ok
         return mask
 
