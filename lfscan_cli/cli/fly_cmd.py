@@ -1,172 +1,69 @@
-"""`lfscan fly`, `lfscan orbit`, `lfscan rtl`: fly the pair, rotate the follower, bring both home."""
+"""`lfscan fly`, `lfscan orbit`, `lfscan rtl`: fly the pair, rotate the follower, bring both home.
+
+Thin: parse the options into a `FlyRequest` (lfscan_cli/flight/request.py checks them all), call
+`flight.fly.fly`, add the lag from the analysis layer (as `lfscan latency RUN` computes it), render.
+"""
 
 from __future__ import annotations
 
-import math
-import os
-import signal
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, confirm, info, is_terminal, print_json, print_kv, progress
-from lfscan_cli.errors import ConfigError, FlightError, PolicyError
+from lfscan_cli.errors import ConfigError, FlightError
+from lfscan_cli.flight.request import BASELINES, default_policy_dir  # noqa: F401 - re-exported for callers
+from lfscan_cli.signals import signals_as_interrupt, stop_on_signals
 
-BASELINES = ("random", "lawnmower", "greedy")
+
+class FollowerMode(StrEnum):
+    mirror = "mirror"
+    predictive = "predictive"
 
 
-def default_policy_dir() -> Path:
-    """The shipped policy: `policies/default` next to the source tree (a checkout or editable install),
-    else under the current folder."""
-    import lfscan_cli
+Baseline = StrEnum("Baseline", {b: b for b in BASELINES})  # type: ignore[misc]
 
-    here = Path(lfscan_cli.__file__).resolve().parent.parent / "policies" / "default"
-    if here.exists():
-        return here
-    return Path("policies") / "default"
+DebugOpt = Annotated[bool, typer.Option("--debug", help="Show a traceback on errors (anywhere on the line).")]
+ForceOpt = Annotated[
+    bool,
+    typer.Option("--force", help="Use a non-empty --out folder, replacing a previous flight's files there."),
+]
 
 
 @contextmanager
-def _safe_stop() -> Iterator[threading.Event]:
-    """Ctrl-C sets the event (the flight returns both vehicles, then exits 130) instead of killing it."""
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
+def _safe_stop() -> Iterator[Any]:
+    """Ctrl-C or SIGTERM sets the event (the flight returns both vehicles, then exits 130) instead of killing it."""
 
-    def handler(signum: int, frame: Any) -> None:
-        if not stop.is_set():
+    def say(count: int) -> None:
+        if count == 1:
             info("lfscan: stopping - both vehicles return to launch and land (this takes a moment)")
         else:
             info("lfscan: already returning to launch; waiting for both vehicles to land")
-        stop.set()
 
-    # SIGTERM (kill, a process manager, a closing session) gets the same safe return as Ctrl-C.
-    old = signal.signal(signal.SIGINT, handler)
-    old_term = signal.signal(signal.SIGTERM, handler)
-    try:
+    with stop_on_signals(say) as stop:
         yield stop
-    finally:
-        signal.signal(signal.SIGINT, old)
-        signal.signal(signal.SIGTERM, old_term)
 
 
-@contextmanager
-def _term_as_interrupt() -> Iterator[None]:
-    """SIGTERM raises KeyboardInterrupt (exit 130 with logs closed) instead of killing the process."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+def _venv_lfscan() -> str:
+    """How to run lfscan again: `.venv/bin/lfscan` when this one runs from ./.venv, else `lfscan`."""
+    import sys
 
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, handler)
+    exe = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
     try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-def _load_toml_tables(path: Path | None) -> dict[str, Any]:
-    if path is None:
-        return {}
-    from lfscan_cli.config import load_toml
-
-    doc = load_toml(path)
-    known = {"flight", "safety", "sim", "env", "world"}
-    unknown = sorted(set(doc) - known)
-    if unknown:
-        raise ConfigError(
-            f"unknown table(s) in {path}: {', '.join(unknown)} (known: {', '.join(sorted(known))})"
-        )
-    return doc
-
-
-def _policy_and_env(
-    policy: Path | None, baseline: str | None, doc: dict[str, Any], seed: int
-) -> tuple[Any, Any, dict]:
-    from lfscan_cli.env.config import EnvConfig, env_config_from_toml
-
-    if baseline is not None:
-        if policy is not None:
-            raise ConfigError("give --policy or --baseline, not both")
-        if baseline not in BASELINES:
-            raise ConfigError(f"unknown baseline {baseline!r} (choose from {', '.join(BASELINES)})")
-        from lfscan_cli.rl.policy import make_baseline
-
-        env_cfg = env_config_from_toml(doc) if ("env" in doc or "world" in doc) else EnvConfig()
-        return make_baseline(baseline, env_cfg, seed), env_cfg, {"policy": f"baseline:{baseline}"}
-    from lfscan_cli.rl.policy import load_policy
-
-    path = policy if policy is not None else default_policy_dir()
-    if not path.exists():
-        raise PolicyError(
-            f"no policy at {path}"
-            + (" (the shipped default)" if policy is None else "")
-            + f"; pass --policy DIR or --baseline NAME ({', '.join(BASELINES)})"
-        )
-    try:
-        pol = load_policy(path)
-    except PolicyError as e:
-        if policy is not None:
-            raise
-        raise PolicyError(
-            f"the shipped policy cannot be used ({e}); pass --policy DIR or --baseline NAME"
-        ) from None
-    conflicts = _env_conflicts(doc, pol.env_config)
-    if conflicts:
-        raise ConfigError(
-            f"the policy at {path} flies with the environment it was trained with, but the --config file "
-            f"sets {'; '.join(conflicts[:3])}{' ...' if len(conflicts) > 3 else ''}: remove these from "
-            "[env]/[world] (use --world FILE for another map)"
-        )
-    return pol, pol.env_config, {"policy": str(path)}
-
-
-def _env_conflicts(doc: dict[str, Any], env_cfg: Any) -> list[str]:
-    """Keys the file's [env]/[world] tables set to values other than the policy's (unknown keys raise)."""
-    if "env" not in doc and "world" not in doc:
-        return []
-    from lfscan_cli.config import to_dict
-    from lfscan_cli.env.config import env_config_from_toml
-
-    env_config_from_toml(doc)  # unknown keys and bad values are errors, as without a policy
-    table = dict(doc.get("env") or {})
-    if "world" in doc:
-        table["world"] = doc["world"]
-    have = to_dict(env_cfg)
-    out: list[str] = []
-
-    def walk(given: dict[str, Any], actual: dict[str, Any], prefix: str) -> None:
-        for k, v in given.items():
-            a = actual.get(k)
-            if isinstance(v, dict) and isinstance(a, dict):
-                walk(v, a, f"{prefix}{k}.")
-                continue
-            same = a == v or (isinstance(a, list) and isinstance(v, list | tuple) and list(v) == a)
-            if isinstance(a, int | float) and isinstance(v, int | float) and not isinstance(v, bool):
-                same = float(a) == float(v)
-            if not same:
-                out.append(f"{prefix}{k} = {v!r} (policy: {a!r})")
-
-    walk(table, have, "env.")
-    return out
-
-
-def _world(world_file: Path | None, env_cfg: Any, seed: int) -> tuple[Any, dict]:
-    from lfscan_cli.world import generate_world, load_world
-
-    if world_file is not None:
-        w = load_world(world_file)
-        return w, {"world": str(world_file), "world_digest": w.digest()}
-    w = generate_world(env_cfg.world, seed)
-    return w, {"world": f"generated seed {seed}", "world_seed": seed, "world_digest": w.digest()}
+        if (
+            exe is not None
+            and exe.name == "lfscan"
+            and exe.resolve().parent == (Path(".venv") / "bin").resolve()
+        ):
+            return ".venv/bin/lfscan"
+    except OSError:
+        pass
+    return "lfscan"
 
 
 def _render(summary: dict[str, Any], json_out: bool) -> None:
@@ -205,37 +102,9 @@ def _render(summary: dict[str, Any], json_out: bool) -> None:
                 )
             )
     print_kv("lfscan fly", pairs)
-    info(
-        f"run folder: {summary.get('run_dir')}  (next: lfscan latency {summary.get('run_dir')}; lfscan plot {summary.get('run_dir')})"
-    )
-
-
-def _check_binary(path: Path) -> None:
-    if not path.is_file():
-        raise ConfigError(f"--sitl-binary {path}: no such file")
-    if not os.access(path, os.X_OK):
-        raise ConfigError(f"--sitl-binary {path}: not executable (chmod +x it)")
-
-
-def _check_out(out: Path | None) -> None:
-    if out is None:
-        return
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} exists and is not a folder")
-    if (out / "flight.tlog").exists():
-        raise ConfigError(f"--out {out} already holds a flight (flight.tlog); choose another folder")
-
-
-def _check_sim_table(table: dict[str, Any] | None, response_delay_s: float | None) -> None:
-    """The [sim] table's keys and values, checked like the simulator will (unknown keys are errors)."""
-    from lfscan_cli.config import from_dict
-    from lfscan_cli.flight.fly import SITL_SIM_DEFAULTS
-    from lfscan_cli.sim.config import SimConfig
-
-    fields = {**SITL_SIM_DEFAULTS, **(table or {})}
-    if response_delay_s is not None:
-        fields["response_delay_s"] = response_delay_s
-    from_dict(SimConfig, fields, where="sim").validate()
+    exe = _venv_lfscan()
+    run = summary.get("run_dir")
+    info(f"run folder: {run}  (next: {exe} latency {run}; {exe} plot {run})")
 
 
 # Events worth a line in a pipe (warnings); on a terminal every progress event gets one.
@@ -312,7 +181,7 @@ def fly(
     follower: Annotated[str | None, typer.Option("--follower", help="Follower connection URL.")] = None,
     leader_sysid: Annotated[
         int | None,
-        typer.Option(help="Leader MAVLink system id (default: whatever the URL's vehicle reports)."),
+        typer.Option(help="Leader MAVLink system id (default: the one autopilot heard on its link)."),
     ] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower MAVLink system id.")] = None,
     yes: Annotated[
@@ -322,8 +191,8 @@ def fly(
         Path | None, typer.Option("--policy", help="Policy folder (default: the shipped policies/default).")
     ] = None,
     baseline: Annotated[
-        str | None,
-        typer.Option("--baseline", help=f"Fly a rule-based policy instead: {', '.join(BASELINES)}."),
+        Baseline | None,
+        typer.Option("--baseline", help="Fly a rule-based policy instead."),
     ] = None,
     seed: Annotated[
         int, typer.Option("--seed", help="World seed (generated world) and launch pick (--sitl).")
@@ -335,10 +204,12 @@ def fly(
         int | None, typer.Option("--max-steps", help="Mission steps before both return (default 40).")
     ] = None,
     out: Annotated[
-        Path | None, typer.Option("--out", help="Run folder (default runs/fly-YYYYmmdd-HHMMSS).")
+        Path | None,
+        typer.Option("--out", help="Run folder (default runs/fly-YYYYmmdd-HHMMSS); must be new or empty."),
     ] = None,
+    force: ForceOpt = False,
     follower_mode: Annotated[
-        str | None,
+        FollowerMode | None,
         typer.Option(
             "--follower-mode", help="mirror (leader position + offset, as the paper) or predictive (default)."
         ),
@@ -359,6 +230,7 @@ def fly(
         ),
     ] = None,
     json_out: JsonOpt = False,
+    debug: DebugOpt = False,
 ) -> int:
     """Fly the leader-follower pair with the policy in the loop; both return to launch at the end.
 
@@ -371,98 +243,45 @@ def fly(
     Examples:
       lfscan fly --sitl
       lfscan fly --sitl --baseline lawnmower --max-steps 20 --follower-mode mirror
-      lfscan fly --sitl --sitl-binary ~/ardupilot/build/sitl/bin/arducopter
+      lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
     """
-    from lfscan_cli.config import from_dict, replace
-    from lfscan_cli.flight.fly import FlightInputs, default_run_dir, fly_sitl
     from lfscan_cli.flight.fly import fly as fly_run
-    from lfscan_cli.flight.mission import FlightConfig
-    from lfscan_cli.flight.safety import SafetyConfig
+    from lfscan_cli.flight.request import FlyRequest
 
-    if sitl and (leader or follower):
-        raise ConfigError("--sitl starts its own vehicles: leave out --leader/--follower")
-    if not sitl and (leader is None or follower is None):
-        raise ConfigError("give --sitl, or both --leader URL and --follower URL")
-    if sitl_binary is not None and not sitl:
-        raise ConfigError("--sitl-binary goes with --sitl")
-    if response_delay_s is not None and (not sitl or sitl_binary is not None):
-        raise ConfigError("--response-delay-s applies to the embedded simulator (--sitl) only")
-    # Everything is checked before a link opens or a vehicle arms.
-    if max_steps is not None and max_steps < 1:
-        raise ConfigError(f"--max-steps must be >= 1, got {max_steps}")
-    if response_delay_s is not None and not (math.isfinite(response_delay_s) and response_delay_s >= 0):
-        raise ConfigError(f"--response-delay-s must be a finite number >= 0, got {response_delay_s}")
-    for opt, sid in (("--leader-sysid", leader_sysid), ("--follower-sysid", follower_sysid)):
-        if sid is not None and not 1 <= sid <= 255:
-            raise ConfigError(f"{opt} must be a MAVLink system id 1..255, got {sid}")
-    if leader_sysid is not None and leader_sysid == follower_sysid:
-        raise ConfigError("--leader-sysid and --follower-sysid must differ")
-    if not sitl:
-        from lfscan_cli.flight.relay import check_urls
-
-        check_urls(str(leader), str(follower))
-    if sitl_binary is not None:
-        _check_binary(sitl_binary)
-    _check_out(out)
-    doc = _load_toml_tables(config)
-    fcfg = from_dict(FlightConfig, doc.get("flight"), where="flight")
-    fcfg = replace(
-        fcfg, {"max_steps": max_steps, "follower_mode": follower_mode, "seed": seed}, where="flight"
+    request = FlyRequest(
+        sitl=sitl,
+        sitl_binary=sitl_binary,
+        leader_url=leader,
+        follower_url=follower,
+        leader_sysid=leader_sysid,
+        follower_sysid=follower_sysid,
+        policy=policy,
+        baseline=baseline.value if baseline is not None else None,
+        seed=seed,
+        world_file=world,
+        max_steps=max_steps,
+        out=out,
+        force=force,
+        follower_mode=follower_mode.value if follower_mode is not None else None,
+        response_delay_s=response_delay_s,
+        config_file=config,
     )
-    fcfg.validate()
-    scfg = from_dict(SafetyConfig, doc.get("safety"), where="safety")
-    if sitl and sitl_binary is None:
-        _check_sim_table(doc.get("sim"), response_delay_s)
-    pol, env_cfg, pinfo = _policy_and_env(policy, baseline, doc, seed)
-    w, winfo = _world(world, env_cfg, seed)
-    run_dir = out if out is not None else default_run_dir()
-    inputs = FlightInputs(w, env_cfg, pol, {**pinfo, **winfo})
+    # Everything is checked and loaded before a link opens or a vehicle arms.
+    plan = request.resolve()
     if not sitl:
-        confirm(
-            f"Fly the pair at {leader} (leader) and {follower} (follower)? Both will arm, take off and follow "
-            f"{pinfo['policy']} for up to {fcfg.max_steps} steps",
-            yes,
-        )
-
-    on_event = _event_printer(fcfg.max_steps, is_terminal() and not json_out)
-
-    with _safe_stop() as stop, progress("flying", fcfg.max_steps, "steps") as update:
+        confirm(plan.describe(), yes)
+    steps = plan.config.max_steps
+    on_event = _event_printer(steps, is_terminal() and not json_out)
+    with _safe_stop() as stop, progress("mission", steps + 1, "steps (+ landing)") as update:
 
         def prog(done: int, total: int, status: str) -> None:
             update(done, status=status)
 
-        if sitl:
-            sim_over = dict(doc.get("sim") or {})
-            if response_delay_s is not None:
-                sim_over["response_delay_s"] = response_delay_s
-            result = fly_sitl(
-                inputs,
-                run_dir,
-                seed=seed,
-                sim_overrides=sim_over,
-                binary=str(sitl_binary) if sitl_binary is not None else None,
-                config=fcfg,
-                safety=scfg,
-                stop=stop,
-                progress=prog,
-                on_event=on_event,
-            )
-        else:
-            result = fly_run(
-                inputs,
-                run_dir,
-                leader_url=str(leader),
-                follower_url=str(follower),
-                leader_sysid=leader_sysid,
-                follower_sysid=follower_sysid,
-                config=fcfg,
-                safety=scfg,
-                stop=stop,
-                progress=prog,
-                on_event=on_event,
-            )
-    _render(result.summary, json_out)
+        result = fly_run(plan, stop=stop, progress=prog, on_event=on_event)
+        update(steps + 1, status="landed" if result.summary.get("landed") else "ended")
+    summary = _with_lag(result.summary)
+    _render(summary, json_out)
     if result.exit_code == 130:
         info("lfscan: interrupted; both vehicles were returned to launch")
         return 130
@@ -471,6 +290,26 @@ def fly(
             f"{result.message} (both vehicles were sent to launch; landed: {result.summary.get('landed')})"
         )
     return 0
+
+
+def _with_lag(summary: dict[str, Any]) -> dict[str, Any]:
+    """The flight's lag from the analysis layer (the same as `lfscan latency RUN`), stored in summary.json."""
+    from lfscan_cli.analysis.run_lag import run_lag_summary
+    from lfscan_cli.flight.report import record_lag
+
+    run = summary.get("run_dir")
+    if not run or not summary.get("steps"):
+        lag: dict[str, Any] = {"latency_s": None, "why": "no mission steps flown"}
+    else:
+        lag = run_lag_summary(
+            Path(run),
+            leader_sysid=(summary.get("leader") or {}).get("sysid"),
+            follower_sysid=(summary.get("follower") or {}).get("sysid"),
+        )
+    try:
+        return {**record_lag(Path(run), lag), "run_dir": run} if run else summary
+    except OSError:
+        return {**summary, "follower_lag_s": lag.get("latency_s"), "lag": lag}
 
 
 def orbit(
@@ -487,7 +326,9 @@ def orbit(
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/orbit-...).")
     ] = None,
+    force: ForceOpt = False,
     json_out: JsonOpt = False,
+    debug: DebugOpt = False,
 ) -> int:
     """Rotate the follower around the hovering leader by N x 45 degrees along the arc.
 
@@ -502,12 +343,14 @@ def orbit(
     """
     from lfscan_cli.flight.commands import orbit as orbit_run
     from lfscan_cli.flight.relay import check_urls
+    from lfscan_cli.flight.run_folder import check_out_folder
     from lfscan_cli.world import load_world
 
     if not 1 <= steps <= 8:
         raise ConfigError(f"--steps must be 1..8 (x 45 degrees), got {steps}")
     check_urls(leader, follower)
-    _check_out(out)
+    if out is not None:
+        check_out_folder(out, force=force)
     w = load_world(world) if world is not None else None
     confirm(
         f"Fly the follower at {follower} {steps} x 45 degrees {'clockwise' if cw else 'counter-clockwise'} around the leader?",
@@ -518,7 +361,7 @@ def orbit(
         try:
             res = orbit_run(
                 leader, follower, direction=1 if cw else -1, steps=steps, run_dir=run_dir, world=w,
-                leader_sysid=leader_sysid, follower_sysid=follower_sysid, stop=stop,
+                leader_sysid=leader_sysid, follower_sysid=follower_sysid, stop=stop, force=force,
             )  # fmt: skip
         except KeyboardInterrupt:
             info("lfscan: interrupted; the follower was told to hold (BRAKE)")
@@ -554,7 +397,17 @@ def rtl(
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/rtl-...).")
     ] = None,
+    force: ForceOpt = False,
+    yes: Annotated[
+        bool,
+        typer.Option(
+            "--yes",
+            "-y",
+            help="Accepted for symmetry with fly and orbit: rtl never asks (it makes both safer).",
+        ),
+    ] = False,
     json_out: JsonOpt = False,
+    debug: DebugOpt = False,
 ) -> int:
     """Return both vehicles to launch; exit 0 only when both report RTL.
 
@@ -567,10 +420,14 @@ def rtl(
       lfscan rtl --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --wait-landed-s 120 --json
     """
     from lfscan_cli.flight.commands import rtl as rtl_run
+    from lfscan_cli.flight.relay import check_urls
+    from lfscan_cli.flight.run_folder import check_out_folder
 
-    _check_out(out)
+    check_urls(leader, follower)
+    if out is not None:
+        check_out_folder(out, force=force)
     run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")
-    with _term_as_interrupt():
+    with signals_as_interrupt():
         res = rtl_run(
             leader,
             follower,
@@ -579,6 +436,7 @@ def rtl(
             follower_sysid=follower_sysid,
             wait_landed_s=wait_landed_s,
             connect_timeout_s=connect_timeout_s,
+            force=force,
         )
     if json_out:
         print_json(res)

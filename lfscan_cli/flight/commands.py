@@ -18,8 +18,9 @@ from lfscan_cli.atomic import atomic_write_json
 from lfscan_cli.errors import FlightError, LfscanError, SafetyError
 from lfscan_cli.flight.link import DEFAULT_STREAM_HZ, LinkHub, VehicleLink, WaitCancelled
 from lfscan_cli.flight.relay import check_urls
-from lfscan_cli.flight.runlog import EventLog, TlogWriter, discard_unused_run, open_run_folder
+from lfscan_cli.flight.run_folder import RunFolder
 from lfscan_cli.flight.safety import SafetyConfig, Shield
+from lfscan_cli.flight.targets import send_checked
 from lfscan_cli.world import World
 
 
@@ -36,10 +37,6 @@ def _connect_pair(
     if leader.sysid == follower.sysid:
         raise FlightError(f"leader and follower both report system id {leader.sysid}")
     return leader, follower
-
-
-def _open(run_dir: Path) -> tuple[TlogWriter, EventLog, list[Path]]:
-    return open_run_folder(run_dir)
 
 
 def _local_shield(center_lla: tuple[float, float, float], radius_m: float, alt_m: float) -> Shield:
@@ -77,6 +74,7 @@ def orbit(
     rate_hz: float = 10.0,
     tolerance_m: float = 1.0,
     stop: threading.Event | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Fly the follower `steps` x 45 degrees around the hovering leader (+1 clockwise, -1 counter-clockwise).
 
@@ -92,10 +90,11 @@ def orbit(
         raise FlightError(f"connect timeout must be > 0 s, got {connect_timeout_s}")
     check_urls(leader_url, follower_url)
     stop = stop or threading.Event()
-    tlog, events, created = _open(run_dir)
-    hub = LinkHub(tlog, events)
+    folder = RunFolder(run_dir, force=force).open()
+    assert folder.tlog is not None and folder.events is not None
+    events = folder.events
+    hub = LinkHub(folder.tlog, events)
     t0 = time.time()
-    failed = True
     try:
         leader, follower = _connect_pair(
             hub, leader_url, follower_url, leader_sysid, follower_sysid, connect_timeout_s
@@ -165,11 +164,8 @@ def orbit(
                     raise FlightError(f"orbit step {k + 1} not completed within {step_timeout_s:g} s")
                 if s.custom_mode != 4:
                     raise FlightError(f"the follower left GUIDED (now {s.mode_name})")
-                ct = shield.check(follower.sysid, tuple(wps[i]), tuple(cur))
-                t = follower.send_target(ct)
+                send_checked(follower, shield, events, "follower_target", wps[i], cur, mode="orbit")
                 sent += 1
-                events.log("follower_target", t_unix_s=t, sysid=follower.sysid, mode="orbit", north_m=ct.north_m,
-                           east_m=ct.east_m, down_m=ct.down_m, lat_deg=ct.lat_deg, lon_deg=ct.lon_deg, alt_m=ct.alt_m)  # fmt: skip
                 follower.wait_update(period)
             events.log(
                 "orbit_step", step=k + 1, bearing_deg=math.degrees(a0 + direction * math.pi / 4) % 360.0
@@ -187,20 +183,16 @@ def orbit(
             "duration_s": time.time() - t0,
         }
         atomic_write_json(run_dir / "summary.json", result)
-        failed = False
         return result
     except KeyboardInterrupt:
         _hold(hub.links[1] if len(hub.links) > 1 else None, events)
         raise
     finally:
         hub.close()
-        if failed:
-            discard_unused_run(tlog, events, created)
-        events.close()
-        tlog.close()
+        folder.close()
 
 
-def _hold(link: VehicleLink | None, events: EventLog) -> None:
+def _hold(link: VehicleLink | None, events: Any) -> None:
     """Stop the follower where it is (BRAKE), after a stop request during an orbit."""
     if link is None:
         return
@@ -221,6 +213,7 @@ def rtl(
     connect_timeout_s: float = 15.0,
     mode_timeout_s: float = 15.0,
     wait_landed_s: float = 0.0,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Switch both vehicles to RTL (in parallel) and confirm each by the mode its heartbeat reports.
 
@@ -233,10 +226,11 @@ def rtl(
     if not (math.isfinite(wait_landed_s) and wait_landed_s >= 0):
         raise FlightError(f"wait for landing must be >= 0 s, got {wait_landed_s}")
     check_urls(leader_url, follower_url)
-    tlog, events, created = _open(run_dir)
-    hub = LinkHub(tlog, events)
+    folder = RunFolder(run_dir, force=force).open()
+    assert folder.tlog is not None and folder.events is not None
+    events = folder.events
+    hub = LinkHub(folder.tlog, events)
     t0 = time.time()
-    discard = False
     try:
         links: dict[str, VehicleLink] = {}
         errors: dict[str, str] = {}
@@ -286,7 +280,7 @@ def rtl(
             }
         hub.close()
         # Neither vehicle answered: nothing was flown or recorded, so no run folder is left behind.
-        discard = not links and tlog.records == 0
+        discard = not folder.used
         result = {
             "run_dir": None if discard else str(run_dir),
             "ok": all(out[r]["rtl_confirmed"] and out[r]["error"] is None for r in out),
@@ -298,7 +292,4 @@ def rtl(
         return result
     finally:
         hub.close()
-        if discard:
-            discard_unused_run(tlog, events, created)
-        events.close()
-        tlog.close()
+        folder.close()

@@ -15,6 +15,21 @@ from lfscan_cli.errors import ConfigError
 
 FOLLOWER_MODES = ("mirror", "predictive")
 
+# Embedded-simulator settings for `lfscan fly --sitl` (faster than ArduCopter's defaults so that a
+# whole mission fits in about three minutes); a [sim] table in --config overrides any of them.
+SITL_SIM_DEFAULTS: dict[str, Any] = {
+    "speed_m_s": 6.0,
+    "speed_up_m_s": 3.0,
+    "speed_down_m_s": 3.0,
+    "accel_m_s2": 4.0,
+    "accel_z_m_s2": 2.5,
+    "land_speed_m_s": 1.0,
+    "land_alt_low_m": 4.0,
+    "rtl_loiter_s": 1.0,
+    "land_disarm_s": 1.0,
+    "gps_warmup_s": 2.0,
+}
+
 
 def check_ranges(obj: Any, ranges: dict[str, tuple[float, float]], where: str) -> None:
     """ConfigError unless every field named in `ranges` is a finite number in [lo, hi] (None allowed
@@ -117,4 +132,3 @@ class FlightConfig:
             raise ConfigError(
                 f"flight.link_timeout_s ({self.link_timeout_s:g}) must be >= flight.link_loss_s ({self.link_loss_s:g})"
             )
-

@@ -1,77 +1,91 @@
 """Set up a flight: run folder, logs, links, optional simulator, mission; tear everything down after.
 
-`fly()` flies vehicles that are already running (real, SITL, or the embedded simulator started by
-`fly_sitl()`). `fly_sitl()` starts the embedded simulator with the pair placed in the world (the
-leader on a launch column, the follower at its formation position), or two real ArduPilot SITL
-instances with `binary`, and flies them with exactly the same code.
+`fly(request)` is the entry point (a `FlyRequest` or a resolved `FlyPlan`, see request.py): it flies
+running vehicles with `fly_vehicles()` (real, SITL, or any MAVLink endpoint), or starts simulated
+ones with `fly_sitl()`: the embedded simulator with the pair placed in the world (the leader on a
+launch column, the follower at its formation position), or two real ArduPilot SITL instances with
+`binary` - flown with exactly the same code.
 """
 
 from __future__ import annotations
 
 import math
-import shutil
 import threading
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from lfscan_cli.errors import FlightError, LfscanError
+from lfscan_cli.flight.config import SITL_SIM_DEFAULTS, FlightConfig
+from lfscan_cli.flight.launch import LaunchPlan, choose_launch, env_config_for_world
 from lfscan_cli.flight.link import LinkHub, PairLinks
-from lfscan_cli.flight.mission import (
-    FlightConfig,
-    FlightResult,
-    LaunchPlan,
-    Mission,
-    choose_launch,
-    env_config_for_world,
-)
+from lfscan_cli.flight.mission import FlightResult, Mission
 from lfscan_cli.flight.relay import check_urls
-from lfscan_cli.flight.runlog import discard_unused_run, open_run_folder
+from lfscan_cli.flight.request import FlightInputs, FlyPlan, FlyRequest, default_run_dir
+from lfscan_cli.flight.run_folder import RunFolder
 from lfscan_cli.flight.safety import SafetyConfig, Shield
 from lfscan_cli.world import World, formation_offset_vox
 
-# Embedded-simulator settings for `lfscan fly --sitl` (faster than ArduCopter's defaults so that a
-# whole mission fits in about three minutes); a [sim] table in --config overrides any of them.
-SITL_SIM_DEFAULTS: dict[str, Any] = {
-    "speed_m_s": 6.0,
-    "speed_up_m_s": 3.0,
-    "speed_down_m_s": 3.0,
-    "accel_m_s2": 4.0,
-    "accel_z_m_s2": 2.5,
-    "land_speed_m_s": 1.0,
-    "land_alt_low_m": 4.0,
-    "rtl_loiter_s": 1.0,
-    "land_disarm_s": 1.0,
-    "gps_warmup_s": 2.0,
-}
+__all__ = [
+    "SITL_SIM_DEFAULTS",
+    "FlightInputs",
+    "default_run_dir",
+    "fly",
+    "fly_sitl",
+    "fly_vehicles",
+    "sim_placement",
+    "truth_landed_at_launch",
+]
 
-
-def default_run_dir(root: str | Path = "runs") -> Path:
-    """runs/fly-YYYYmmdd-HHMMSS (with a -N suffix when taken)."""
-    base = Path(root) / time.strftime("fly-%Y%m%d-%H%M%S")
-    p, k = base, 1
-    while p.exists():
-        k += 1
-        p = Path(f"{base}-{k}")
-    return p
-
-
-@dataclass
-class FlightInputs:
-    """What to fly: the world, the policy and the environment config it was trained with."""
-
-    world: World
-    env_config: Any
-    policy: Any
-    info: dict[str, Any] = field(default_factory=dict)
-    """Recorded in summary.json (policy, world source, seed, ...)."""
+Progress = Callable[[int, int, str], None]
+OnEvent = Callable[[dict], None]
 
 
 def fly(
+    request: FlyRequest | FlyPlan,
+    *,
+    stop: threading.Event | None = None,
+    progress: Progress | None = None,
+    on_event: OnEvent | None = None,
+    step_hook: Callable[[int, Mission], None] | None = None,
+    sim_hook: Callable[[Any], None] | None = None,
+) -> FlightResult:
+    """Fly what `request` says (validated and resolved first when it is a FlyRequest)."""
+    plan = request.resolve() if isinstance(request, FlyRequest) else request
+    r = plan.request
+    common: dict[str, Any] = dict(
+        config=plan.config,
+        safety=plan.safety,
+        stop=stop,
+        step_hook=step_hook,
+        progress=progress,
+        on_event=on_event,
+        force=r.force,
+    )
+    if r.sitl:
+        return fly_sitl(
+            plan.inputs,
+            plan.run_dir,
+            seed=r.seed,
+            sim_overrides=plan.sim_overrides,
+            binary=str(r.sitl_binary) if r.sitl_binary is not None else None,
+            sim_hook=sim_hook,
+            **common,
+        )
+    return fly_vehicles(
+        plan.inputs,
+        plan.run_dir,
+        leader_url=str(r.leader_url),
+        follower_url=str(r.follower_url),
+        leader_sysid=r.leader_sysid,
+        follower_sysid=r.follower_sysid,
+        **common,
+    )
+
+
+def fly_vehicles(
     inputs: FlightInputs,
-    run_dir: Path,
+    run: RunFolder | Path,
     *,
     leader_url: str,
     follower_url: str,
@@ -82,27 +96,38 @@ def fly(
     stop: threading.Event | None = None,
     launch: LaunchPlan | None = None,
     step_hook: Callable[[int, Mission], None] | None = None,
-    progress: Callable[[int, int, str], None] | None = None,
-    on_event: Callable[[dict], None] | None = None,
+    progress: Progress | None = None,
+    on_event: OnEvent | None = None,
+    force: bool = False,
 ) -> FlightResult:
-    """Connect to both vehicles, fly the mission, return both to launch; always closes the logs."""
+    """Connect to both vehicles, fly the mission, return both to launch; always closes the logs.
+
+    `run` is an open RunFolder (the caller closes it) or a path (opened and closed here).
+    """
     cfg = config or FlightConfig()
     cfg.validate()
     check_urls(leader_url, follower_url)
-    tlog, events, created = open_run_folder(run_dir)
-    if on_event is not None:
+    own = not isinstance(run, RunFolder)
+    folder = RunFolder(run, force=force).open() if own else run  # type: ignore[arg-type]
+    assert isinstance(folder, RunFolder) and folder.tlog is not None and folder.events is not None
+    events = folder.events
+    if on_event is not None and own:
         events.add_listener(on_event)
     hub: LinkHub | None = None
-    failed = True
     try:
-        hub = LinkHub(tlog, events)
-        leader = hub.connect(leader_url, name="leader", sysid=leader_sysid, timeout_s=cfg.connect_timeout_s)
-        follower = hub.connect(
-            follower_url, name="follower", sysid=follower_sysid, timeout_s=cfg.connect_timeout_s
-        )
+        hub = LinkHub(folder.tlog, events)
+        links = []
+        for role, url, sid in (
+            ("leader", leader_url, leader_sysid),
+            ("follower", follower_url, follower_sysid),
+        ):
+            events.log("connecting", role=role, url=url, sysid=sid)
+            links.append(hub.connect(url, name=role, sysid=sid, timeout_s=cfg.connect_timeout_s))
+        leader, follower = links
         if leader.sysid == follower.sysid:
             raise FlightError(
-                f"leader and follower both report system id {leader.sysid}: give each vehicle its own SYSID_THISMAV"
+                f"leader and follower both report system id {leader.sysid}: give each vehicle its own "
+                "MAV_SYSID (SYSID_THISMAV before ArduPilot 4.7)"
             )
         events.log(
             "connected",
@@ -121,7 +146,7 @@ def fly(
             inputs.world,
             inputs.env_config,
             inputs.policy,
-            Path(run_dir),
+            folder.path,
             events,
             config=cfg,
             safety=safety,
@@ -130,18 +155,14 @@ def fly(
             info=info,
             step_hook=step_hook,
             progress=progress,
+            log_guard=folder.guard,
         )
-        result = mission.run()
-        failed = False
-        return result
+        return mission.run()
     finally:
         if hub is not None:
             hub.close()
-        if failed:
-            # A start that never heard a vehicle leaves no empty run folder behind.
-            discard_unused_run(tlog, events, created)
-        events.close()
-        tlog.close()
+        if own:
+            folder.close()
 
 
 def sim_placement(world: World, launch: LaunchPlan, spacing_vox: int) -> dict[str, Any]:
@@ -172,8 +193,9 @@ def fly_sitl(
     stop: threading.Event | None = None,
     step_hook: Callable[[int, Mission], None] | None = None,
     sim_hook: Callable[[Any], None] | None = None,
-    progress: Callable[[int, int, str], None] | None = None,
-    on_event: Callable[[dict], None] | None = None,
+    progress: Progress | None = None,
+    on_event: OnEvent | None = None,
+    force: bool = False,
 ) -> FlightResult:
     """Start two simulated copters placed in `inputs.world` and fly them (see the module docstring).
 
@@ -194,96 +216,67 @@ def fly_sitl(
         "sitl": "arducopter" if binary else "embedded",
         "launch_vox": launch.leader_vox.tolist(),
     }
-    if binary is not None:
-        from lfscan_cli.flight.sitl import ArduCopterPair
+    sim_cfg = None
+    fields: dict[str, Any] = {}
+    if binary is None:
+        fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
+        fields.update(sim_placement(world, launch, int(env_cfg.spacing_vox)))
+        fields.setdefault("logs_dir", str(run_dir / "sim-logs"))
+        fields["vehicles"] = 2
+        sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
+        sim_cfg.world = world
+    with RunFolder(run_dir, force=force) as folder:
+        assert folder.events is not None
+        if on_event is not None:
+            folder.events.add_listener(on_event)
+        flown = dict(
+            config=cfg, safety=safety, stop=stop, launch=launch, step_hook=step_hook, progress=progress
+        )
+        if binary is not None:
+            from lfscan_cli.flight.sitl import ArduCopterPair
 
-        with ArduCopterPair(binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl") as pair:
-            urls = pair.connection_urls()
-            return fly(
+            folder.events.log("sitl_starting", binary=str(binary), vehicles=2)
+            with ArduCopterPair(binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl") as pair:
+                urls = pair.connection_urls()
+                info["sitl_instances"] = list(pair.instances or ())
+                return fly_vehicles(
+                    FlightInputs(world, inputs.env_config, inputs.policy, info),
+                    folder,
+                    leader_url=urls[0],
+                    follower_url=urls[1],
+                    leader_sysid=1,
+                    follower_sysid=2,
+                    **flown,  # type: ignore[arg-type]
+                )
+        from lfscan_cli.sim.simulator import Simulator
+
+        try:
+            sim = Simulator(sim_cfg)
+            sim.start()
+        except LfscanError:
+            raise
+        except OSError as e:
+            raise FlightError(f"cannot start the embedded simulator: {e.strerror or e}") from None
+        try:
+            if sim_hook is not None:
+                sim_hook(sim)
+            urls = sim.connection_urls()
+            info["sim"] = {
+                k: v
+                for k, v in fields.items()
+                if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
+            }
+            return fly_vehicles(
                 FlightInputs(world, inputs.env_config, inputs.policy, info),
-                run_dir,
+                folder,
                 leader_url=urls[0],
                 follower_url=urls[1],
                 leader_sysid=1,
                 follower_sysid=2,
-                config=cfg,
-                safety=safety,
-                stop=stop,
-                launch=launch,
-                step_hook=step_hook,
-                progress=progress,
-                on_event=on_event,
+                **flown,  # type: ignore[arg-type]
             )
-    from lfscan_cli.sim.simulator import Simulator
-
-    fields = dict(SITL_SIM_DEFAULTS)
-    fields.update(sim_overrides or {})
-    fields.update(sim_placement(world, launch, int(env_cfg.spacing_vox)))
-    fields.setdefault("logs_dir", str(run_dir / "sim-logs"))
-    fields["vehicles"] = 2
-    world_obj = world
-    sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
-    sim_cfg.world = world_obj
-    if run_dir.exists() and not run_dir.is_dir():
-        raise FlightError(f"{run_dir} exists and is not a folder; choose another --out")
-    if (run_dir / "flight.tlog").exists():
-        raise FlightError(f"{run_dir} already holds a flight (flight.tlog); choose another --out")
-    created = []
-    p = run_dir
-    while not p.exists():
-        created.append(p)
-        p = p.parent
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        sim = Simulator(sim_cfg)
-        sim.start()
-    except LfscanError:
-        _discard_sim_run(run_dir, created)
-        raise
-    except OSError as e:
-        _discard_sim_run(run_dir, created)
-        raise FlightError(f"cannot start the embedded simulator: {e.strerror or e}") from None
-    flown = False
-    try:
-        if sim_hook is not None:
-            sim_hook(sim)
-        urls = sim.connection_urls()
-        info["sim"] = {
-            k: v
-            for k, v in fields.items()
-            if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
-        }
-        result = fly(
-            FlightInputs(world, inputs.env_config, inputs.policy, info),
-            run_dir,
-            leader_url=urls[0],
-            follower_url=urls[1],
-            leader_sysid=1,
-            follower_sysid=2,
-            config=cfg,
-            safety=safety,
-            stop=stop,
-            launch=launch,
-            step_hook=step_hook,
-            progress=progress,
-            on_event=on_event,
-        )
-        flown = True
-        return result
-    finally:
-        sim.stop()
-        if not flown and not (run_dir / "flight.tlog").exists():
-            _discard_sim_run(run_dir, created)
-
-
-def _discard_sim_run(run_dir: Path, created: list[Path]) -> None:
-    """No flight happened (no tlog): drop the simulator's logs and the folders this run created."""
-    shutil.rmtree(run_dir / "sim-logs", ignore_errors=True)
-    for d in created:  # innermost first; a folder holding anything else stays
-        try:
-            d.rmdir()
-        except OSError:
-            return
+        finally:
+            sim.stop()
 
 
 def truth_landed_at_launch(sim: Any, sysid: int, tol_m: float = 2.0) -> tuple[bool, float]:
@@ -291,6 +284,3 @@ def truth_landed_at_launch(sim: Any, sysid: int, tol_m: float = 2.0) -> tuple[bo
     tr = sim.vehicle(sysid)
     dist = math.hypot(tr.north_m - tr.home_north_m, tr.east_m - tr.home_east_m)
     return bool(tr.landed and not tr.armed and dist <= tol_m), float(dist)
-
-
-__all__ = ["FlightInputs", "default_run_dir", "fly", "fly_sitl", "sim_placement", "truth_landed_at_launch"]

@@ -28,13 +28,14 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from lfscan_cli.errors import LfscanError, SafetyError
 from lfscan_cli.flight.link import VehicleLink, VehicleState
-from lfscan_cli.flight.runlog import EventLog
 from lfscan_cli.flight.safety import Shield
+from lfscan_cli.flight.targets import send_checked
 
 
 @dataclass
@@ -138,7 +139,7 @@ class FollowerLoop:
         leader: VehicleLink,
         follower: VehicleLink,
         shield: Shield,
-        events: EventLog,
+        events: Any,
         *,
         mode: str = "mirror",
         rate_hz: float = 20.0,
@@ -325,32 +326,27 @@ class FollowerLoop:
                     # hold the end point instead of pulling the follower back to the leader.
                     target = plan_target + offset
         try:
-            ct = self.shield.check(self.follower.sysid, tuple(target), tuple(f_ned), vel)
+            _, t_send = send_checked(
+                self.follower,
+                self.shield,
+                self.events,
+                "follower_target",
+                target,
+                f_ned,
+                vel_ned_m_s=vel,
+                mode=kind,
+                leader_sample_t_unix_s=sample.t_position_unix_s,
+                leader_time_boot_ms=sample.time_boot_ms,
+                triggered=triggered,
+            )
         except SafetyError as e:
             self.stats.refused += 1
             if now - self._last_refusal_log > 1.0:
                 self._last_refusal_log = now
                 self.events.log("follower_target_refused", sysid=self.follower.sysid, reason=str(e))
             return
-        t_send = self.follower.send_target(ct)
         self.last_target_ned = np.asarray(target, dtype=np.float64)
         self.stats.sends += 1
         if triggered:
             self.stats.triggered += 1
             self.latencies_s.append(t_send - sample.t_position_unix_s)
-        self.events.log(
-            "follower_target",
-            t_unix_s=t_send,
-            sysid=self.follower.sysid,
-            mode=kind,
-            leader_sample_t_unix_s=sample.t_position_unix_s,
-            leader_time_boot_ms=sample.time_boot_ms,
-            triggered=triggered,
-            north_m=ct.north_m,
-            east_m=ct.east_m,
-            down_m=ct.down_m,
-            lat_deg=ct.lat_deg,
-            lon_deg=ct.lon_deg,
-            alt_m=ct.alt_m,
-            vel_ned_m_s=list(vel) if vel is not None else None,
-        )

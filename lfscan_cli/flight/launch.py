@@ -103,7 +103,11 @@ def launch_from_homes(
         if not (0 <= fn < nx and 0 <= fe < ny):
             continue
         u = max(int(top[lv[0], lv[1]]), int(top[fn, fe])) + start_agl_vox
-        if u < nz and shield.is_flyable(np.array([lv[0], lv[1], u])) and shield.is_flyable(np.array([fn, fe, u])):
+        if (
+            u < nz
+            and shield.is_flyable(np.array([lv[0], lv[1], u]))
+            and shield.is_flyable(np.array([fn, fe, u]))
+        ):
             return LaunchPlan(np.array([lv[0], lv[1], u]), b, np.array([fn, fe, u]))
     raise SafetyError("no flyable formation around the leader's home in this world")
 

@@ -23,140 +23,52 @@ holds (no new targets); when the link comes back within `link_timeout_s` the mis
 from __future__ import annotations
 
 import dataclasses
-import io
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from lfscan_cli.atomic import atomic_write_bytes, atomic_write_json
 from lfscan_cli.config import to_dict
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
-from lfscan_cli.errors import ConfigError, FlightError, LfscanError, SafetyError
+from lfscan_cli.errors import FlightError, LfscanError, SafetyError
+from lfscan_cli.flight.config import FlightConfig
 from lfscan_cli.flight.follower import FollowerLoop, MotionLimits
+from lfscan_cli.flight.launch import (
+    LaunchPlan,
+    choose_launch,
+    env_config_for_world,
+    escape_path,
+    launch_from_homes,
+    return_altitudes_m,
+)
 from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState, WaitCancelled
-from lfscan_cli.flight.runlog import EventLog
+from lfscan_cli.flight.report import (
+    PAPER_COMMAND_PROPAGATION_MS,
+    lag_fields,
+    write_coverage,
+    write_summary,
+)
 from lfscan_cli.flight.safety import SafetyConfig, Shield
+from lfscan_cli.flight.targets import send_checked
 from lfscan_cli.world import World, formation_offset_vox, measured_line
 
-PAPER_COMMAND_PROPAGATION_MS = 70.0
-"""The paper's measured command propagation delay (leader sample -> follower command), for comparison."""
-
-
-@dataclass
-class FlightConfig:
-    """How the pair is flown (times in seconds, distances in metres)."""
-
-    max_steps: int = 40
-    """Mission steps before both return (the policy's own step limit also applies)."""
-    follower_mode: Literal["mirror", "predictive"] = "predictive"
-    """mirror: leader position + offset (the paper); predictive: feed forward the leader's command."""
-    follower_rate_hz: float = 20.0
-    """Follower loop tick rate (at least 14 Hz); it also runs on every leader position received."""
-    stream_rate_hz: float = 20.0
-    """GLOBAL_POSITION_INT rate requested from both vehicles, Hz."""
-    start_agl_vox: int = 1
-    """Start altitude: this many voxels above the higher of the two launch columns' tops."""
-    arrive_tolerance_m: float = 1.0
-    """A vehicle has reached its target within this distance (capped at 0.3 voxel)..."""
-    arrive_speed_m_s: float = 0.5
-    """...and below this speed."""
-    step_timeout_s: float = 30.0
-    """A step whose targets are not reached in this time ends the mission (error)."""
-    resend_s: float = 0.5
-    """The leader's target is re-sent this often until reached (lossy links)."""
-    link_loss_s: float = 2.0
-    """No telemetry for this long counts as link loss: the other vehicle holds."""
-    link_timeout_s: float = 10.0
-    """Link loss longer than this ends the mission: both return to launch."""
-    battery_start_min_frac: float = 0.5
-    """Pre-flight: both batteries must report at least this charge."""
-    battery_reserve_frac: float = 0.3
-    """Both return when a battery falls below this plus the estimated charge needed to get home."""
-    rtl_stagger_m: float | None = None
-    """Vertical separation of the two return altitudes; None = one voxel."""
-    connect_timeout_s: float = 20.0
-    preflight_timeout_s: float = 60.0
-    """Time allowed for GPS fix, home and arming checks to pass."""
-    takeoff_timeout_s: float = 60.0
-    land_timeout_s: float = 240.0
-    """After RTL, time allowed for both to land and disarm."""
-    home_max_outside_m: float = 0.0
-    """How far outside the grid's horizontal extent a home may be (0 = must be inside)."""
-    seed: int = 0
-    """Seed of the fallback choice when the shield refuses the policy's action."""
-
-    def validate(self) -> None:
-        """Raise ConfigError on values no flight can use (checked before anything connects or arms)."""
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
-            raise ConfigError(f"max_steps must be a whole number >= 1, got {self.max_steps}")
-        if self.follower_mode not in ("mirror", "predictive"):
-            raise ConfigError(f"follower_mode must be mirror or predictive, got {self.follower_mode!r}")
-        if (
-            isinstance(self.start_agl_vox, bool)
-            or not isinstance(self.start_agl_vox, int)
-            or self.start_agl_vox < 0
-        ):
-            raise ConfigError(f"start_agl_vox must be a whole number >= 0, got {self.start_agl_vox}")
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ConfigError(f"{f.name} must be a finite number, got {v}")
-        if self.follower_rate_hz < 14.0:
-            raise ConfigError(
-                f"follower_rate_hz must be >= 14 (the paper's telemetry rate), got {self.follower_rate_hz}"
-            )
-        for name in (
-            "stream_rate_hz",
-            "arrive_tolerance_m",
-            "arrive_speed_m_s",
-            "step_timeout_s",
-            "resend_s",
-            "link_loss_s",
-            "link_timeout_s",
-            "connect_timeout_s",
-            "preflight_timeout_s",
-            "takeoff_timeout_s",
-            "land_timeout_s",
-        ):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.link_timeout_s < self.link_loss_s:
-            raise ConfigError(
-                f"link_timeout_s ({self.link_timeout_s}) must be >= link_loss_s ({self.link_loss_s})"
-            )
-        for name in ("battery_start_min_frac", "battery_reserve_frac"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"{name} must be in 0..1, got {getattr(self, name)}")
-        if self.rtl_stagger_m is not None and not self.rtl_stagger_m > 0:
-            raise ConfigError(f"rtl_stagger_m must be > 0, got {self.rtl_stagger_m}")
-        if self.home_max_outside_m < 0:
-            raise ConfigError(f"home_max_outside_m must be >= 0, got {self.home_max_outside_m}")
-
-
-def lag_fields(res: Any, window_unix_s: tuple[float, float]) -> dict[str, Any]:
-    """The summary's view of a LatencyResult: `latency_s` is a number only for a confident lag.
-
-    A flat MAE curve (no following visible) or a minimum on the edge of the sweep gives no lag, so
-    `latency_s` and `ci95_s` are None; the raw minimum stays in `estimate_s` with the verdict.
-    """
-    following = bool(res.following)
-    return {
-        "latency_s": float(res.latency_s) if following else None,
-        "ci95_s": [float(x) for x in res.ci95_s] if following else None,
-        "estimate_s": float(res.latency_s),
-        "verdict": res.verdict,
-        "following": following,
-        "flat": bool(res.flat),
-        "edge": bool(res.edge),
-        "window_unix_s": list(window_unix_s),
-        "compared_s": float(res.compared_s),
-    }
+# Kept importable from here (older callers and tests): the config, the launch plan, the lag view.
+__all__ = [
+    "PAPER_COMMAND_PROPAGATION_MS",
+    "FlightConfig",
+    "FlightResult",
+    "LaunchPlan",
+    "Mission",
+    "MissionEnd",
+    "choose_launch",
+    "env_config_for_world",
+    "lag_fields",
+]
 
 
 @dataclass
@@ -175,61 +87,6 @@ class FlightResult:
     summary: dict[str, Any]
     exit_code: int
     message: str = ""
-
-
-@dataclass
-class LaunchPlan:
-    """Where the pair starts: the leader's start voxel, the bearing, and both launch columns."""
-
-    leader_vox: np.ndarray
-    bearing_idx: int
-    follower_vox: np.ndarray
-
-
-def choose_launch(
-    world: World, spacing_vox: int, seed: int, shield: Shield, start_agl_vox: int = 1
-) -> LaunchPlan:
-    """A start for the embedded simulator: leader and follower columns `spacing_vox` apart, both flyable.
-
-    The start altitude is `start_agl_vox` above the higher column top; candidates at least two voxels
-    inside the grid are preferred; the pick among them is uniform with `seed`.
-    """
-    top = world.ground_top_vox()
-    nx, ny, nz = world.shape
-    cands: list[tuple[int, int, int, int]] = []
-    for b in range(8):
-        dn, de = (int(x) for x in formation_offset_vox(b, spacing_vox))
-        for n in range(nx):
-            for e in range(ny):
-                fn, fe = n + dn, e + de
-                if not (0 <= fn < nx and 0 <= fe < ny):
-                    continue
-                u = max(int(top[n, e]), int(top[fn, fe])) + start_agl_vox
-                if u >= nz:
-                    continue
-                if shield._flyable(np.array([n, e, u])) and shield._flyable(np.array([fn, fe, u])):
-                    cands.append((n, e, u, b))
-    if not cands:
-        raise SafetyError("the world has no launch spot where both vehicles can take off in formation")
-    # Prefer launch columns away from the edges and at similar ground height (not one on a roof).
-    dn_t = {b: tuple(int(x) for x in formation_offset_vox(b, spacing_vox)) for b in range(8)}
-
-    def level(c: tuple[int, int, int, int]) -> bool:
-        dn, de = dn_t[c[3]]
-        return abs(int(top[c[0], c[1]]) - int(top[c[0] + dn, c[1] + de])) <= 1
-
-    inner = [c for c in cands if 2 <= c[0] < nx - 2 and 2 <= c[1] < ny - 2]
-    pool = [c for c in inner if level(c)] or inner or cands
-    n, e, u, b = pool[int(np.random.default_rng(seed).integers(len(pool)))]
-    dn, de = (int(x) for x in formation_offset_vox(b, spacing_vox))
-    return LaunchPlan(np.array([n, e, u], dtype=np.int64), b, np.array([n + dn, e + de, u], dtype=np.int64))
-
-
-def env_config_for_world(env_config: Any, world: World) -> Any:
-    """The policy's EnvConfig with its world size, voxel and origin replaced by `world`'s (EnvError if it cannot fit)."""
-    from lfscan_cli.env.config import config_for_world
-
-    return config_for_world(env_config, world)
 
 
 @dataclass
@@ -252,7 +109,7 @@ class Mission:
         env_config: Any,
         policy: Any,
         run_dir: Path,
-        events: EventLog,
+        events: Any,
         *,
         config: FlightConfig | None = None,
         safety: SafetyConfig | None = None,
@@ -261,8 +118,11 @@ class Mission:
         info: dict[str, Any] | None = None,
         step_hook: Callable[[int, Mission], None] | None = None,
         progress: Callable[[int, int, str], None] | None = None,
+        log_guard: Any = None,
     ) -> None:
         self.links = links
+        self.log_guard = log_guard
+        """Counts failed log writes (run_folder.LogGuard); one failure ends the mission (exit 1)."""
         self.world = world
         self.env_config = env_config_for_world(env_config, world)
         self.policy = policy
@@ -326,6 +186,12 @@ class Mission:
         """Raise MissionEnd when the flight must end now (stop request, link timeout, battery, errors)."""
         if self.stop.is_set():
             raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130)
+        if self.log_guard is not None and self.log_guard.failures:
+            raise MissionEnd(
+                "log_write_failed",
+                f"writing the flight's logs failed ({self.log_guard.first_error}): both return to launch",
+                1,
+            )
         fl = self.follower_loop
         if fl is not None and fl.error is not None:
             raise fl.error
@@ -372,8 +238,16 @@ class Mission:
                 continue
             try:
                 here = self._ned(s)
-                tr.link.send_target(self.shield.check(tr.link.sysid, tuple(here), tuple(here)))
-                self.events.log("hold", sysid=tr.link.sysid, role=role, because=f"{lost_role} link lost")
+                send_checked(
+                    tr.link,
+                    self.shield,
+                    self.events,
+                    "hold",
+                    here,
+                    here,
+                    role=role,
+                    because=f"{lost_role} link lost",
+                )
             except LfscanError as e:
                 self.events.log("hold_failed", sysid=tr.link.sysid, role=role, reason=str(e))
 
@@ -429,23 +303,11 @@ class Mission:
         )
 
     def _send_leader(self, target: np.ndarray, action: str, step: int) -> float:
-        ls = self.leader.state()
-        ct = self.shield.check(self.leader.sysid, tuple(target), tuple(self._ned(ls)))
-        t = self.leader.send_target(ct)
-        self._leader_target, self._leader_target_t = target, time.monotonic()
-        self.events.log(
-            "leader_target",
-            t_unix_s=t,
-            sysid=self.leader.sysid,
-            step=step,
-            action=action,
-            north_m=ct.north_m,
-            east_m=ct.east_m,
-            down_m=ct.down_m,
-            lat_deg=ct.lat_deg,
-            lon_deg=ct.lon_deg,
-            alt_m=ct.alt_m,
+        here = self._ned(self.leader.state())
+        _, t = send_checked(
+            self.leader, self.shield, self.events, "leader_target", target, here, step=step, action=action
         )
+        self._leader_target, self._leader_target_t = target, time.monotonic()
         return t
 
     def _resend_leader(self, step: int, action: str) -> None:
@@ -522,14 +384,12 @@ class Mission:
                 pass
         self.limits = dataclasses.replace(MotionLimits(), **got)
         self.events.log("limits", **dataclasses.asdict(self.limits))
-        # Staggered return altitudes, both above the highest obstacle of the world.
-        v = self.world.voxel_m
-        top_up_m = float(self.world.ground_top_vox().max()) * v
-        stagger = v if cfg.rtl_stagger_m is None else cfg.rtl_stagger_m
-        for i, (role, tr) in enumerate(self.tracks.items()):
-            rtl_up_m = top_up_m + v + i * stagger
-            home_up_m = -tr.home_ned[2]
-            tr.rtl_alt_m = max(2.0, rtl_up_m - home_up_m)
+        # Staggered return altitudes, both above the highest obstacle of the world and inside the volume.
+        alts = return_altitudes_m(
+            self.world, self.shield, [-tr.home_ned[2] for tr in self.tracks.values()], cfg.rtl_stagger_m
+        )
+        for (role, tr), alt_m in zip(self.tracks.items(), alts, strict=True):
+            tr.rtl_alt_m = alt_m
             try:
                 tr.link.set_param("RTL_ALT", round(tr.rtl_alt_m * 100.0))
                 self.events.log("rtl_alt", sysid=tr.link.sysid, role=role, rtl_alt_m=tr.rtl_alt_m)
@@ -539,7 +399,14 @@ class Mission:
     def _takeoff(self) -> None:
         cfg = self.config
         if self.launch is None:
-            self.launch = self._launch_from_homes()
+            self.launch = launch_from_homes(
+                self.world,
+                self.shield,
+                self.tracks["leader"].home_ned,
+                self.tracks["follower"].home_ned,
+                self.spacing_vox,
+                cfg.start_agl_vox,
+            )
         lp = self.launch
         self.home_vox = lp.leader_vox.copy()
         self.bearing_idx = int(lp.bearing_idx)
@@ -576,47 +443,14 @@ class Mission:
             "both vehicles to reach the start altitude",
         )
 
-    def _launch_from_homes(self) -> LaunchPlan:
-        """Start voxel over the leader's home; the follower's bearing closest to where it stands."""
-        lh = self.tracks["leader"].home_ned
-        fh = self.tracks["follower"].home_ned
-        top = self.world.ground_top_vox()
-        lv = self._vox(lh)
-        nx, ny, nz = self.world.shape
-        lv[0], lv[1] = np.clip(lv[0], 0, nx - 1), np.clip(lv[1], 0, ny - 1)
-        want = math.atan2(fh[1] - lh[1], fh[0] - lh[0])
-        order = sorted(
-            range(8), key=lambda b: abs((b * math.pi / 4 - want + math.pi) % (2 * math.pi) - math.pi)
-        )
-        for b in order:
-            dn, de = (int(x) for x in formation_offset_vox(b, self.spacing_vox))
-            fn, fe = lv[0] + dn, lv[1] + de
-            if not (0 <= fn < nx and 0 <= fe < ny):
-                continue
-            u = max(int(top[lv[0], lv[1]]), int(top[fn, fe])) + self.config.start_agl_vox
-            if (
-                u < nz
-                and self.shield._flyable(np.array([lv[0], lv[1], u]))
-                and self.shield._flyable(np.array([fn, fe, u]))
-            ):
-                return LaunchPlan(np.array([lv[0], lv[1], u]), b, np.array([fn, fe, u]))
-        raise SafetyError("no flyable formation around the leader's home in this world")
-
     def _formation(self) -> None:
         lp = self.launch
         assert lp is not None
         lt = self._center(lp.leader_vox)
         ft = self._center(lp.follower_vox)
         self._send_leader(lt, "formation", 0)
-        fs = self.follower.state()
-        ct = self.shield.check(self.follower.sysid, tuple(ft), tuple(self._ned(fs)))
-        self.follower.send_target(ct)
-        self.events.log(
-            "formation_target",
-            sysid=self.follower.sysid,
-            north_m=ct.north_m,
-            east_m=ct.east_m,
-            down_m=ct.down_m,
+        send_checked(
+            self.follower, self.shield, self.events, "formation_target", ft, self._ned(self.follower.state())
         )
 
         def resend() -> None:
@@ -642,7 +476,7 @@ class Mission:
         self.follower_loop = fl
         fl.start()
         fl.set_formation(self._offset_ned())
-        self._measure(-1, None)
+        self._measure()
 
     def _state(self) -> Any:
         from lfscan_cli.env.state import ScanState
@@ -677,7 +511,8 @@ class Mission:
         flown = int(self.rng.choice(allowed)) if allowed else RETURN
         return flown, chosen, mask
 
-    def _measure(self, step: int, action: int | None) -> int:
+    def _measure(self) -> int:
+        """Mark the beam between the two actual positions as measured; returns the voxels new to it."""
         ls, fs = self.leader.state(), self.follower.state()
         lv, fv = self._vox(self._ned(ls)), self._vox(self._ned(fs))
         line = measured_line(self.world.occupied, lv, fv)
@@ -698,8 +533,8 @@ class Mission:
             d[1] += t.arc_cost_frac[self.bearing_idx, 0 if action == ORBIT_CW else 1]
         self.budget = np.maximum(self.budget - d, 0.0)
 
-    def _step(self, k: int) -> bool:
-        """Fly one step; False when the mission ends by the return action or the policy's budget."""
+    def _step(self, k: int) -> None:
+        """Fly step `k`; MissionEnd when the policy returns or its battery budget only covers the way home."""
         from lfscan_cli.env.observation import rtl_cost_frac
 
         state = self._state()
@@ -716,33 +551,36 @@ class Mission:
         if action == RETURN:
             self.steps.append({"step": k, "action": name, "t_unix_s": time.time(), "new_voxels": 0})
             raise MissionEnd("return_action", "the policy chose to return", 0)
-        lp, fp, new_b = self.shield.action_targets(
+        leader_path_vox, follower_path_vox, bearing_after = self.shield.action_targets(
             state.leader_vox[0], state.follower_vox[0], self.bearing_idx, self.spacing_vox, action
         )
         fl = self.follower_loop
         assert fl is not None
-        lt = self._center(lp[-1])
-        if action in (ORBIT_CW, ORBIT_CCW):
-            self.events.log("orbit", step=k, action=name, bearing_from=self.bearing_idx, bearing_to=new_b)
-            self._send_leader(lt, name, k)
-            fl.set_path([self._center(v) for v in fp[1:]])
-            ft = self._center(fp[-1])
+        leader_target_ned = self._center(leader_path_vox[-1])
+        orbit = action in (ORBIT_CW, ORBIT_CCW)
+        if orbit:
+            self.events.log(
+                "orbit", step=k, action=name, bearing_from=self.bearing_idx, bearing_to=bearing_after
+            )
+            self._send_leader(leader_target_ned, name, k)
+            fl.set_path([self._center(v) for v in follower_path_vox[1:]])
+            follower_target_ned = self._center(follower_path_vox[-1])
         else:
-            t_cmd = self._send_leader(lt, name, k)
-            fl.set_leader_plan(self._center(lp[0]), lt, t_cmd)
+            t_cmd = self._send_leader(leader_target_ned, name, k)
+            fl.set_leader_plan(self._center(leader_path_vox[0]), leader_target_ned, t_cmd)
             fl.set_formation(self._offset_ned())
-            ft = lt + self._offset_ned()
+            follower_target_ned = leader_target_ned + self._offset_ned()
         self._wait(
-            lambda ls, fs: self._arrived(ls, lt) and self._arrived(fs, ft),
+            lambda ls, fs: self._arrived(ls, leader_target_ned) and self._arrived(fs, follower_target_ned),
             self.config.step_timeout_s,
             f"step {k} ({name}) targets",
             on_tick=lambda: self._resend_leader(k, name),
         )
-        if action in (ORBIT_CW, ORBIT_CCW):
-            self.bearing_idx = new_b
+        if orbit:
+            self.bearing_idx = bearing_after
             fl.set_formation(self._offset_ned())
         self._drain(action, True)
-        new = self._measure(k, action)
+        new = self._measure()
         ls, fs = self.leader.state(), self.follower.state()
         rec = {
             "step": k,
@@ -758,6 +596,9 @@ class Mission:
         self.steps.append(rec)
         self.events.log("step", **rec)
         self._write_coverage()
+        self._write_summary(
+            {"status": "flying", "steps": len(self.steps), "coverage": self.coverage(), **self.info}
+        )
         if self.progress is not None:
             self.progress(k + 1, self.config.max_steps, f"{name} cov {self.coverage() * 100:.1f}%")
         if self.step_hook is not None:
@@ -765,44 +606,8 @@ class Mission:
         need = rtl_cost_frac(self._state().leader_vox, self.home_vox[None], self.env_config)[0]
         if np.any(self.budget < need + self.env_config.battery_reserve_frac):
             raise MissionEnd("budget", "the policy's battery budget only just covers the way home", 0)
-        return True
 
     # --- the way out ------------------------------------------------------------------------
-
-    def _column_clear(self, vox: np.ndarray, up_to_u: int) -> bool:
-        nz = self.world.shape[2]
-        n, e, u = (int(x) for x in vox)
-        top = min(up_to_u, nz - 1)
-        return u <= top and not bool(self.world.occupied[n, e, u : top + 1].any()) or u > top
-
-    def _escape_path(self, start: np.ndarray, up_to_u: int, max_nodes: int = 4000) -> list[np.ndarray] | None:
-        """Shortest 6-connected path of flyable voxels from `start` to one with a free column up to
-        `up_to_u` (RTL climbs straight up before it flies home); [] when `start` already has one."""
-        from collections import deque
-
-        start = np.asarray(start, dtype=np.int64)
-        if not bool(self.world.in_grid(start)) or self._column_clear(start, up_to_u):
-            return []
-        steps = [np.array(d) for d in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))]
-        prev: dict[tuple[int, ...], tuple[int, ...] | None] = {tuple(start.tolist()): None}
-        q = deque([start])
-        while q and len(prev) < max_nodes:
-            cur = q.popleft()
-            for d in steps:
-                nxt = cur + d
-                key = tuple(nxt.tolist())
-                if key in prev or not self.shield._flyable(nxt):
-                    continue
-                prev[key] = tuple(cur.tolist())
-                if self._column_clear(nxt, up_to_u):
-                    path = [nxt]
-                    k = prev[key]
-                    while k is not None and k != tuple(start.tolist()):
-                        path.append(np.array(k))
-                        k = prev[k]
-                    return path[::-1]
-                q.append(nxt)
-        return None
 
     def _reposition_for_rtl(self, role: str, tr: _Track) -> None:
         """Move a vehicle that has an obstacle above it (a tree crown, an overhang) to the nearest
@@ -814,7 +619,7 @@ class Mission:
             return
         v = self.world.voxel_m
         rtl_up = -tr.home_ned[2] + tr.rtl_alt_m
-        path = self._escape_path(self._vox(self._ned(s)), int(math.floor(rtl_up / v)))
+        path = escape_path(self.world, self.shield, self._vox(self._ned(s)), int(math.floor(rtl_up / v)))
         if not path:
             if path is None:
                 self.events.log("rtl_column_blocked", sysid=tr.link.sysid, role=role)
@@ -829,14 +634,8 @@ class Mission:
                     break
                 if time.monotonic() > deadline:
                     raise FlightError(f"the {role} did not reach {vox.tolist()} on its way to open sky")
-                ct = self.shield.check(tr.link.sysid, tuple(target), tuple(self._ned(cur)))
-                tr.link.send_target(ct)
-                self.events.log(
-                    "rtl_reposition_target",
-                    sysid=tr.link.sysid,
-                    north_m=ct.north_m,
-                    east_m=ct.east_m,
-                    down_m=ct.down_m,
+                send_checked(
+                    tr.link, self.shield, self.events, "rtl_reposition_target", target, self._ned(cur)
                 )
 
                 def reached(st: VehicleState, t: np.ndarray = target) -> bool:
@@ -935,8 +734,8 @@ class Mission:
         """Fly the mission and return the summary; never leaves a vehicle in the air if the link holds."""
         end = MissionEnd("max_steps", "step limit reached", 0)
         self.events.log("flight_start", follower_mode=self.config.follower_mode, **self.info)
-        self._write_summary({"status": "flying"})
         try:
+            self._write_summary({"status": "flying", **self.info})
             self._preflight()
             self._takeoff()
             self._formation()
@@ -961,86 +760,25 @@ class Mission:
             except BaseException as e:  # noqa: BLE001
                 vehicles = {"error": f"{type(e).__name__}: {e}"}
                 end = MissionEnd("error", f"return to launch failed: {e}", 1)
-        self._write_coverage()
+        if self.log_guard is not None and self.log_guard.failures and end.exit_code == 0:
+            end = MissionEnd(
+                "log_write_failed", f"writing the flight's logs failed ({self.log_guard.first_error})", 1
+            )
+        try:
+            self._write_coverage()
+        except OSError as e:
+            self.events.log("log_write_failed", what="coverage.npz", reason=e.strerror or str(e))
         summary = self._finish_summary(end, vehicles)
         return FlightResult(summary, end.exit_code, end.message)
 
     # --- outputs ------------------------------------------------------------------------------
 
-    def _tracks_arrays(self) -> dict[str, np.ndarray]:
-        out: dict[str, np.ndarray] = {}
-        for role, tr in self.tracks.items():
-            samples = list(tr.link.track)
-            if samples:
-                a = np.array(
-                    [
-                        (p.t_unix_s, p.lat_deg, p.lon_deg, p.alt_m, p.vn_m_s, p.ve_m_s, p.vd_m_s)
-                        for p in samples
-                    ]
-                )
-                n, e, d = self.world.lla_to_ned(a[:, 1], a[:, 2], a[:, 3])
-                ned = np.stack([n, e, d], axis=1)
-            else:
-                a = np.zeros((0, 7))
-                ned = np.zeros((0, 3))
-            out[f"{role}_t_unix_s"] = a[:, 0]
-            out[f"{role}_lla"] = a[:, 1:4]
-            out[f"{role}_ned_m"] = ned
-            out[f"{role}_vel_ned_m_s"] = a[:, 4:7]
-            out[f"{role}_home_ned_m"] = tr.home_ned
-        return out
-
     def _write_coverage(self) -> None:
-        buf = io.BytesIO()
-        steps = self.steps
-        arrays: dict[str, Any] = dict(
-            measured=self.measured,
-            occupied=self.world.occupied,
-            voxel_m=np.float64(self.world.voxel_m),
-            origin_lla=np.asarray(self.origin, dtype=np.float64),
-            coverage=np.float64(self.coverage()),
-            home_vox=self.home_vox,
-            step_leader_vox=np.array(
-                [s.get("leader_vox", [-1, -1, -1]) for s in steps], dtype=np.int64
-            ).reshape(-1, 3),
-            step_follower_vox=np.array(
-                [s.get("follower_vox", [-1, -1, -1]) for s in steps], dtype=np.int64
-            ).reshape(-1, 3),
-            step_action=np.array([ACTION_NAMES.index(s["action"]) for s in steps], dtype=np.int64),
-            step_t_unix_s=np.array([s["t_unix_s"] for s in steps], dtype=np.float64),
-            **self._tracks_arrays(),
-        )
-        np.savez_compressed(buf, **arrays)
-        atomic_write_bytes(self.run_dir / "coverage.npz", buf.getvalue())
+        tracks = {role: (list(tr.link.track), tr.home_ned) for role, tr in self.tracks.items()}
+        write_coverage(self.run_dir, self.world, self.measured, self.home_vox, self.steps, tracks)
 
     def _write_summary(self, summary: dict[str, Any]) -> None:
-        atomic_write_json(self.run_dir / "summary.json", {"run_dir": str(self.run_dir), **summary})
-
-    def _lag(self) -> dict[str, Any]:
-        """Follower lag over the mission steps (takeoff and return excluded) with the latency method."""
-        from lfscan_cli.analysis.latency import LatencyConfig, estimate_latency
-        from lfscan_cli.analysis.pair import load_pair
-
-        t0, t1 = self.t_mission_start, self.t_mission_end
-        if t0 is None or t1 is None or not self.steps:
-            return {"latency_s": None, "why": "no mission steps flown"}
-        try:
-            pair = load_pair(
-                [self.run_dir / "flight.tlog"],
-                leader_sysid=self.leader.sysid,
-                follower_sysid=self.follower.sysid,
-            )
-            cfg = LatencyConfig(min_compare_s=3.0, bootstrap_n=200)
-            sel = []
-            for v in (pair.leader, pair.follower):
-                m = (v.t_s >= t0) & (v.t_s <= t1)
-                sel.append((v.t_s[m], v.speed_m_s(cfg.horizontal_only)[m]))
-            res = estimate_latency(sel[0][0], sel[0][1], sel[1][0], sel[1][1], cfg)
-        except LfscanError as e:
-            return {"latency_s": None, "why": str(e)}
-        except Exception as e:  # noqa: BLE001 - the summary must be written whatever the analysis does
-            return {"latency_s": None, "why": f"{type(e).__name__}: {e}"}
-        return lag_fields(res, (t0, t1))
+        write_summary(self.run_dir, summary)
 
     def _finish_summary(self, end: MissionEnd, vehicles: dict[str, Any]) -> dict[str, Any]:
         from lfscan_cli.flight.safety import audit_tlog
@@ -1054,7 +792,6 @@ class Mission:
             audit = audit_tlog(self.run_dir / "flight.tlog", self.shield).to_dict()
         except Exception as e:  # noqa: BLE001 - the summary must be written whatever the replay does
             audit = {"error": f"{type(e).__name__}: {e}"}
-        lag = self._lag()
         loop = fl.stats.summary(fl.latencies_s) if fl is not None else {"samples": 0}
         if fl is not None and self.t_mission_start is not None and self.t_mission_end is not None:
             span = max(1e-3, self.t_mission_end - self.t_mission_start)
@@ -1076,10 +813,10 @@ class Mission:
             else 0.0,
             "landed": landed,
             "follower_mode": self.config.follower_mode,
-            "follower_lag_s": lag.get("latency_s"),
-            "follower_lag_verdict": lag.get("verdict") or lag.get("why"),
-            "follower_lag_ci95_s": lag.get("ci95_s"),
-            "lag": lag,
+            # The lag is the analysis layer's (`lfscan latency RUN`); the caller adds it (report.record_lag).
+            "follower_lag_s": None,
+            "follower_lag_verdict": "not computed by the flight (see lfscan latency RUN)",
+            "follower_lag_ci95_s": None,
             "loop_latency": loop,
             "vehicles": vehicles,
             "targets_audit": audit,
@@ -1089,5 +826,11 @@ class Mission:
             "safety_config": to_dict(self.safety),
             **self.info,
         }
-        self._write_summary(summary)
+        if self.log_guard is not None and self.log_guard.failures:
+            summary["log_write_failures"] = self.log_guard.failures
+            summary["log_write_error"] = self.log_guard.first_error
+        try:
+            self._write_summary(summary)
+        except OSError as e:
+            summary["summary_write_error"] = e.strerror or str(e)
         return {"run_dir": str(self.run_dir), **summary}

@@ -115,7 +115,9 @@ def write_parm(path: Path, params: dict[str, float]) -> None:
     path.write_text("".join(f"{k} {v:g}\n" for k, v in params.items()))
 
 
-def sitl_command(binary: str, instance: int, home: str, defaults: Path, sysid: int | None = None) -> list[str]:
+def sitl_command(
+    binary: str, instance: int, home: str, defaults: Path, sysid: int | None = None
+) -> list[str]:
     """The argv of SITL instance `instance` (system id `sysid`, default instance + 1)."""
     return [
         str(binary),
@@ -174,7 +176,12 @@ class SitlProcess:
             # Its own session: a Ctrl-C on lfscan's terminal is lfscan's to handle (it lands the
             # vehicles first), not a signal that kills the autopilot mid-air.
             self.proc = subprocess.Popen(
-                cmd, cwd=d, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True
+                cmd,
+                cwd=d,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
             )
         except OSError as e:
             raise FlightError(f"cannot start {self.binary}: {e.strerror or e}") from None
@@ -290,4 +297,3 @@ class ArduCopterPair:
         for v in self.vehicles:
             v.stop()
         self.vehicles = []
-

@@ -16,7 +16,7 @@ from lfscan_cli.world import World
 
 def test_sitl_command_and_homes(tmp_path) -> None:
     cmd = sitl_command("/opt/arducopter", 1, "47.1,8.2,500.00,0", tmp_path / "p.parm")
-    assert cmd[:3] == ["/opt/arducopter", "--model", "quad"]
+    assert cmd[:3] == ["/opt/arducopter", "--model", "x"]  # X-frame physics for FRAME_TYPE 1
     assert cmd[cmd.index("-I") + 1] == "1" and cmd[cmd.index("--sysid") + 1] == "2"
     assert cmd[cmd.index("--home") + 1] == "47.1,8.2,500.00,0"
     occ = np.zeros((8, 8, 6), dtype=bool)

@@ -1,0 +1,152 @@
+"""What a flight leaves in its run folder besides the logs: coverage.npz and summary.json.
+
+- `tracks_arrays` / `write_coverage`: the measured and occupied grids, both trajectories (NED and
+  WGS84, only positions with a GPS fix: the link drops lat = lon = 0), the step record.
+- `write_summary`: summary.json, atomically. A flight writes `"status": "flying"` with its process id
+  when it starts and after every step, and `"status": "done"` at the end; `run_status()` tells a
+  live flight from a killed one (`"killed"`: status flying, process gone).
+- `record_lag`: the flight package does not compute the lag (that is the analysis layer's, once, as
+  `lfscan latency RUN` does); the caller stores it here.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfscan_cli.atomic import atomic_write_bytes, atomic_write_json
+from lfscan_cli.env.actions import ACTION_NAMES
+from lfscan_cli.world import World
+
+PAPER_COMMAND_PROPAGATION_MS = 70.0
+"""The paper's measured command propagation delay (leader sample -> follower command), for comparison."""
+
+
+def lag_fields(res: Any, window_unix_s: tuple[float, float]) -> dict[str, Any]:
+    """The summary's view of a LatencyResult: `latency_s` is a number only for a confident lag.
+
+    A flat MAE curve (no following visible) or a minimum on the edge of the sweep gives no lag, so
+    `latency_s` and `ci95_s` are None; the raw minimum stays in `estimate_s` with the verdict.
+    """
+    following = bool(res.following)
+    return {
+        "latency_s": float(res.latency_s) if following else None,
+        "ci95_s": [float(x) for x in res.ci95_s] if following else None,
+        "estimate_s": float(res.latency_s),
+        "verdict": res.verdict,
+        "following": following,
+        "flat": bool(res.flat),
+        "edge": bool(res.edge),
+        "window_unix_s": list(window_unix_s),
+        "compared_s": float(res.compared_s),
+    }
+
+
+def tracks_arrays(world: World, tracks: dict[str, tuple[list[Any], np.ndarray]]) -> dict[str, np.ndarray]:
+    """Per role: reception times, WGS84, NED (from the world origin), NED velocity, home NED."""
+    out: dict[str, np.ndarray] = {}
+    for role, (samples, home_ned) in tracks.items():
+        if samples:
+            a = np.array(
+                [(p.t_unix_s, p.lat_deg, p.lon_deg, p.alt_m, p.vn_m_s, p.ve_m_s, p.vd_m_s) for p in samples]
+            )
+            n, e, d = world.lla_to_ned(a[:, 1], a[:, 2], a[:, 3])
+            ned = np.stack([n, e, d], axis=1)
+        else:
+            a = np.zeros((0, 7))
+            ned = np.zeros((0, 3))
+        out[f"{role}_t_unix_s"] = a[:, 0]
+        out[f"{role}_lla"] = a[:, 1:4]
+        out[f"{role}_ned_m"] = ned
+        out[f"{role}_vel_ned_m_s"] = a[:, 4:7]
+        out[f"{role}_home_ned_m"] = np.asarray(home_ned, dtype=np.float64)
+    return out
+
+
+def write_coverage(
+    run_dir: Path,
+    world: World,
+    measured: np.ndarray,
+    home_vox: np.ndarray,
+    steps: list[dict[str, Any]],
+    tracks: dict[str, tuple[list[Any], np.ndarray]],
+) -> None:
+    """coverage.npz (atomically): grids, voxel size, origin, coverage, the step record and the tracks."""
+    free = max(1, world.free_count)
+    arrays: dict[str, Any] = dict(
+        measured=measured,
+        occupied=world.occupied,
+        voxel_m=np.float64(world.voxel_m),
+        origin_lla=np.asarray(world.origin_lla, dtype=np.float64),
+        coverage=np.float64(np.count_nonzero(measured & ~world.occupied) / free),
+        home_vox=home_vox,
+        step_leader_vox=np.array([s.get("leader_vox", [-1, -1, -1]) for s in steps], dtype=np.int64).reshape(
+            -1, 3
+        ),
+        step_follower_vox=np.array(
+            [s.get("follower_vox", [-1, -1, -1]) for s in steps], dtype=np.int64
+        ).reshape(-1, 3),
+        step_action=np.array([ACTION_NAMES.index(s["action"]) for s in steps], dtype=np.int64),
+        step_t_unix_s=np.array([s["t_unix_s"] for s in steps], dtype=np.float64),
+        **tracks_arrays(world, tracks),
+    )
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(Path(run_dir) / "coverage.npz", buf.getvalue())
+
+
+def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
+    """summary.json (atomically), `run_dir` first; a `"flying"` one carries this process's id."""
+    doc: dict[str, Any] = {"run_dir": str(run_dir), **summary}
+    if doc.get("status") == "flying":
+        doc.setdefault("pid", os.getpid())
+        doc.setdefault("host", socket.gethostname())
+        doc["updated_unix_s"] = time.time()
+    atomic_write_json(Path(run_dir) / "summary.json", doc)
+
+
+def read_summary(run_dir: Path) -> dict[str, Any] | None:
+    """summary.json of a run folder, or None when it is missing or not a JSON object."""
+    try:
+        doc = json.loads((Path(run_dir) / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def run_status(run_dir: Path) -> str:
+    """'done', 'flying' (its process is alive), 'killed' (it says flying, its process is gone) or 'unknown'."""
+    from lfscan_cli.flight.run_folder import pid_alive
+
+    doc = read_summary(run_dir)
+    if doc is None:
+        return "unknown"
+    status = doc.get("status")
+    if status != "flying":
+        return str(status) if isinstance(status, str) else "unknown"
+    pid, host = doc.get("pid"), doc.get("host")
+    if isinstance(pid, int) and host == socket.gethostname() and not pid_alive(pid):
+        return "killed"
+    return "flying"
+
+
+def record_lag(run_dir: Path, lag: dict[str, Any]) -> dict[str, Any]:
+    """Store a lag (the analysis layer's summary view of it) in summary.json; returns the new summary."""
+    doc = read_summary(run_dir) or {"run_dir": str(run_dir)}
+    doc.update(
+        {
+            "follower_lag_s": lag.get("latency_s"),
+            "follower_lag_verdict": lag.get("verdict") or lag.get("why"),
+            "follower_lag_ci95_s": lag.get("ci95_s"),
+            "lag": lag,
+        }
+    )
+    atomic_write_json(Path(run_dir) / "summary.json", doc)
+    return doc
