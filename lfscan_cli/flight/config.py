@@ -1,17 +1,17 @@
 """How a flight is flown: `FlightConfig` (the `[flight]` table), every field with its allowed range.
 
-A value outside its range (NaN and infinities included) is a one-line ConfigError naming the key and
-the range, raised before anything connects or arms.
+Written in the project's config convention (lfscan_cli/config.py): a value outside its range (NaN
+and infinities included) is a one-line ConfigFieldError naming the key and the range
+(`flight.follower_rate_hz must be ... in [14, 200], got 1e+09`), raised when the config is built,
+before anything connects or arms.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
-from lfscan_cli.errors import ConfigError
+from lfscan_cli.config import check, invalid, setting
 
 FOLLOWER_MODES = ("mirror", "predictive")
 
@@ -31,104 +31,62 @@ SITL_SIM_DEFAULTS: dict[str, Any] = {
 }
 
 
-def check_ranges(obj: Any, ranges: dict[str, tuple[float, float]], where: str) -> None:
-    """ConfigError unless every field named in `ranges` is a finite number in [lo, hi] (None allowed
-    for optional fields); the message names `where.key` and the range."""
-    for name, (lo, hi) in ranges.items():
-        v = getattr(obj, name)
-        if v is None and _optional(obj, name):
-            continue
-        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and lo <= v <= hi
-        if not ok:
-            raise ConfigError(f"{where}.{name} must be a number in {lo:g}..{hi:g}, got {v!r}")
-
-
-def _optional(obj: Any, name: str) -> bool:
-    f = next(f for f in dataclasses.fields(obj) if f.name == name)
-    return "None" in str(f.type)
-
-
 @dataclass
 class FlightConfig:
     """How the pair is flown (times in seconds, distances in metres)."""
 
-    max_steps: int = 40
+    TABLE: ClassVar[str] = "flight"
+
+    max_steps: int = setting(40, ge=1, le=1_000_000)
     """Mission steps before both return (the policy's own step limit also applies)."""
     follower_mode: Literal["mirror", "predictive"] = "predictive"
     """mirror: leader position + offset (the paper); predictive: feed forward the leader's command."""
-    follower_rate_hz: float = 20.0
-    """Follower loop tick rate (at least 14 Hz); it also runs on every leader position received."""
-    stream_rate_hz: float = 20.0
+    follower_rate_hz: float = setting(20.0, ge=14.0, le=200.0)
+    """Follower loop tick rate (at least 14 Hz, the paper's); it also runs on every leader position received."""
+    stream_rate_hz: float = setting(20.0, ge=1.0, le=100.0)
     """GLOBAL_POSITION_INT rate requested from both vehicles, Hz."""
-    start_agl_vox: int = 1
+    start_agl_vox: int = setting(1, ge=0, le=1000)
     """Start altitude: this many voxels above the higher of the two launch columns' tops."""
-    arrive_tolerance_m: float = 1.0
+    arrive_tolerance_m: float = setting(1.0, ge=0.01, le=100.0)
     """A vehicle has reached its target within this distance (capped at 0.3 voxel)..."""
-    arrive_speed_m_s: float = 0.5
+    arrive_speed_m_s: float = setting(0.5, ge=0.01, le=50.0)
     """...and below this speed."""
-    step_timeout_s: float = 30.0
+    step_timeout_s: float = setting(30.0, ge=0.1, le=3600.0)
     """A step whose targets are not reached in this time ends the mission (error)."""
-    resend_s: float = 0.5
+    resend_s: float = setting(0.5, ge=0.05, le=60.0)
     """The leader's target is re-sent this often until reached (lossy links)."""
-    link_loss_s: float = 2.0
+    link_loss_s: float = setting(2.0, ge=0.1, le=600.0)
     """No telemetry for this long counts as link loss: the other vehicle holds."""
-    link_timeout_s: float = 10.0
+    link_timeout_s: float = setting(10.0, ge=0.1, le=3600.0)
     """Link loss longer than this ends the mission: both return to launch."""
-    battery_start_min_frac: float = 0.5
+    battery_start_min_frac: float = setting(0.5, ge=0.0, le=1.0)
     """Pre-flight: both batteries must report at least this charge."""
-    battery_reserve_frac: float = 0.3
+    battery_reserve_frac: float = setting(0.3, ge=0.0, le=1.0)
     """Both return when a battery falls below this plus the estimated charge needed to get home."""
-    rtl_stagger_m: float | None = None
-    """Vertical separation of the two return altitudes; None = one voxel (both must stay inside the world)."""
-    connect_timeout_s: float = 20.0
+    rtl_stagger_m: float | None = setting(None, ge=0.5, le=100.0)
+    """Vertical separation of the two return altitudes; None = one voxel (both must fit in the world)."""
+    connect_timeout_s: float = setting(20.0, ge=0.1, le=600.0)
     """Time allowed to hear each vehicle's first heartbeat."""
-    preflight_timeout_s: float = 120.0
+    preflight_timeout_s: float = setting(120.0, ge=0.1, le=3600.0)
     """Time allowed for GPS fix, EKF, home and pre-arm checks to pass (ArduPilot SITL: ~45 s cold)."""
-    takeoff_timeout_s: float = 60.0
+    takeoff_timeout_s: float = setting(60.0, ge=0.1, le=3600.0)
     """Time allowed for both to reach the start altitude."""
-    land_timeout_s: float = 240.0
+    land_timeout_s: float = setting(240.0, ge=0.1, le=7200.0)
     """After RTL, time allowed for both to land and disarm."""
-    home_max_outside_m: float = 0.0
+    home_max_outside_m: float = setting(0.0, ge=0.0, le=100_000.0)
     """How far outside the grid's horizontal extent a home may be (0 = must be inside)."""
-    seed: int = 0
+    seed: int = setting(0, ge=0, le=2**62)
     """Seed of the fallback choice when the shield refuses the policy's action."""
 
-    RANGES = {
-        "max_steps": (1, 1_000_000),
-        "follower_rate_hz": (14.0, 200.0),
-        "stream_rate_hz": (1.0, 100.0),
-        "start_agl_vox": (0, 1000),
-        "arrive_tolerance_m": (0.01, 100.0),
-        "arrive_speed_m_s": (0.01, 50.0),
-        "step_timeout_s": (0.1, 3600.0),
-        "resend_s": (0.05, 60.0),
-        "link_loss_s": (0.1, 600.0),
-        "link_timeout_s": (0.1, 3600.0),
-        "battery_start_min_frac": (0.0, 1.0),
-        "battery_reserve_frac": (0.0, 1.0),
-        "rtl_stagger_m": (0.5, 100.0),
-        "connect_timeout_s": (0.1, 600.0),
-        "preflight_timeout_s": (0.1, 3600.0),
-        "takeoff_timeout_s": (0.1, 3600.0),
-        "land_timeout_s": (0.1, 7200.0),
-        "home_max_outside_m": (0.0, 100_000.0),
-        "seed": (0, 2**63 - 1),
-    }
-    """Allowed range of each numeric field (inclusive)."""
+    def __post_init__(self) -> None:
+        check(self)
+        if self.link_timeout_s < self.link_loss_s:
+            raise invalid(
+                self,
+                "link_timeout_s",
+                f"must be >= link_loss_s ({self.link_loss_s:g}), got {self.link_timeout_s:g}",
+            )
 
     def validate(self) -> None:
-        """Raise ConfigError on values no flight can use (checked before anything connects or arms)."""
-        for name in ("max_steps", "start_agl_vox", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int):
-                lo, hi = self.RANGES[name]
-                raise ConfigError(f"flight.{name} must be a whole number in {lo:g}..{hi:g}, got {v!r}")
-        if self.follower_mode not in FOLLOWER_MODES:
-            raise ConfigError(
-                f"flight.follower_mode must be one of {', '.join(FOLLOWER_MODES)}, got {self.follower_mode!r}"
-            )
-        check_ranges(self, self.RANGES, "flight")
-        if self.link_timeout_s < self.link_loss_s:
-            raise ConfigError(
-                f"flight.link_timeout_s ({self.link_timeout_s:g}) must be >= flight.link_loss_s ({self.link_loss_s:g})"
-            )
+        """Check again (after fields were assigned); ConfigError naming the key and its range."""
+        self.__post_init__()

@@ -35,6 +35,8 @@ import numpy as np
 
 from lfscan_cli.config import to_dict
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
+from lfscan_cli.env.battery import rtl_cost_frac, step_drain_frac
+from lfscan_cli.env.tables import make_tables
 from lfscan_cli.errors import FlightError, LfscanError, SafetyError
 from lfscan_cli.flight.config import FlightConfig
 from lfscan_cli.flight.follower import FollowerLoop, MotionLimits
@@ -145,6 +147,7 @@ class Mission:
         self.bearing_idx = 0
         self.home_vox = np.zeros(3, dtype=np.int64)
         self.budget = np.asarray(self.env_config.battery_start_frac, dtype=np.float64).copy()
+        self.env_tables = make_tables(self.env_config)
         self.steps: list[dict[str, Any]] = []
         self.follower_loop: FollowerLoop | None = None
         self.t_start = time.time()
@@ -522,21 +525,16 @@ class Mission:
         new = int(np.count_nonzero(self.measured)) - before
         return new
 
-    def _drain(self, action: int, moved: bool) -> None:
-        from lfscan_cli.env.observation import make_tables
-
-        t = make_tables(self.env_config)
-        d = t.hover_frac.astype(np.float64).copy()
-        if moved and action < 6:
-            d += t.move_cost_frac[:, action]
-        if moved and action in (ORBIT_CW, ORBIT_CCW):
-            d[1] += t.arc_cost_frac[self.bearing_idx, 0 if action == ORBIT_CW else 1]
-        self.budget = np.maximum(self.budget - d, 0.0)
+    def _drain(self, action: int, happened: bool, bearing_before: int, leader_vox: np.ndarray) -> None:
+        """Spend the policy's battery budget for one step by the environment's own rule (env.battery)."""
+        home_cost = rtl_cost_frac(np.asarray(leader_vox)[None], self.home_vox[None], self.env_config)
+        drain = step_drain_frac(
+            self.env_tables, np.array([action]), np.array([happened]), np.array([bearing_before]), home_cost
+        )[0]
+        self.budget = np.maximum(self.budget - drain, 0.0)
 
     def _step(self, k: int) -> None:
         """Fly step `k`; MissionEnd when the policy returns or its battery budget only covers the way home."""
-        from lfscan_cli.env.observation import rtl_cost_frac
-
         state = self._state()
         action, chosen, mask = self._choose(state)
         if action != chosen:
@@ -576,10 +574,10 @@ class Mission:
             f"step {k} ({name}) targets",
             on_tick=lambda: self._resend_leader(k, name),
         )
+        self._drain(action, True, self.bearing_idx, state.leader_vox[0])
         if orbit:
             self.bearing_idx = bearing_after
             fl.set_formation(self._offset_ned())
-        self._drain(action, True)
         new = self._measure()
         ls, fs = self.leader.state(), self.follower.state()
         rec = {

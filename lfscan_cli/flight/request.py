@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lfscan_cli.config import field_range
 from lfscan_cli.errors import ConfigError, PolicyError
 from lfscan_cli.flight.config import FOLLOWER_MODES, SITL_SIM_DEFAULTS, FlightConfig
 from lfscan_cli.flight.run_folder import check_out_folder
@@ -131,15 +132,10 @@ class FlyRequest:
         if self.response_delay_s is not None and (not self.sitl or self.sitl_binary is not None):
             raise ConfigError("--response-delay-s applies to the embedded simulator (--sitl) only")
         if self.max_steps is not None:
-            lo, hi = FlightConfig.RANGES["max_steps"]
-            if (
-                isinstance(self.max_steps, bool)
-                or not isinstance(self.max_steps, int)
-                or not lo <= self.max_steps <= hi
-            ):
-                raise ConfigError(
-                    f"--max-steps must be a whole number in {lo:g}..{hi:g} (>= 1), got {self.max_steps}"
-                )
+            rng = field_range(FlightConfig, "max_steps")
+            ms = self.max_steps
+            if isinstance(ms, bool) or not isinstance(ms, int) or ms not in rng:  # type: ignore[operator]
+                raise ConfigError(f"--max-steps must be a whole number in {rng}, got {ms}")
         if self.response_delay_s is not None and not (
             math.isfinite(self.response_delay_s) and 0 <= self.response_delay_s <= 60
         ):
@@ -183,15 +179,12 @@ class FlyRequest:
         self.validate()
         doc = self._tables()
         fcfg = from_dict(FlightConfig, doc.get("flight"), where="flight")
-        fcfg.validate()
         fcfg = replace(
             fcfg,
             {"max_steps": self.max_steps, "follower_mode": self.follower_mode, "seed": self.seed},
             where="flight",
         )
-        fcfg.validate()
         scfg = from_dict(SafetyConfig, doc.get("safety"), where="safety")
-        scfg.validate()
         sim_over: dict[str, Any] = {}
         if self.sitl and self.sitl_binary is None:
             sim_over = dict(doc.get("sim") or {})

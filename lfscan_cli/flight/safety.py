@@ -25,9 +25,11 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from lfscan_cli.config import check, setting
 from lfscan_cli.env.actions import (
     ACTION_BEARING_STEP,
     ACTION_DELTA_VOX,
@@ -48,28 +50,23 @@ SEND_TOL_M = 0.05
 class SafetyConfig:
     """Mission-volume bounds the shield enforces on every target."""
 
-    geofence_margin_m: float = 1.0
+    TABLE: ClassVar[str] = "safety"
+
+    geofence_margin_m: float = setting(1.0, ge=0.0, le=10_000.0)
     """Targets stay at least this far inside the grid's north/east faces, metres."""
-    min_up_m: float | None = None
+    min_up_m: float | None = setting(None, ge=-10_000.0, le=100_000.0)
     """Lowest allowed target height above the world origin, metres; None = one voxel."""
-    max_up_m: float | None = None
+    max_up_m: float | None = setting(None, ge=-10_000.0, le=100_000.0)
     """Highest allowed target height above the world origin, metres; None = grid top minus the margin."""
-    max_target_age_s: float = 2.0
+    max_target_age_s: float = setting(2.0, ge=0.01, le=10.0)
     """A checked target older than this is refused by the link (its path check is stale), seconds."""
 
-    RANGES = {
-        "geofence_margin_m": (0.0, 10_000.0),
-        "min_up_m": (-10_000.0, 100_000.0),
-        "max_up_m": (-10_000.0, 100_000.0),
-        "max_target_age_s": (0.01, 10.0),
-    }
-    """Allowed range of each field (inclusive); None keeps the world-derived default."""
+    def __post_init__(self) -> None:
+        check(self)
 
     def validate(self) -> None:
-        """ConfigError naming the key and its range for a value out of range (NaN and inf included)."""
-        from lfscan_cli.flight.config import check_ranges
-
-        check_ranges(self, self.RANGES, "safety")
+        """Check again (after fields were assigned); ConfigError naming the key and its range."""
+        check(self)
 
 
 @dataclass(frozen=True)
