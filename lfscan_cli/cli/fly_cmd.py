@@ -6,6 +6,7 @@ Thin: parse the options into a `FlyRequest` (lfscan_cli/flight/request.py checks
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,9 +17,9 @@ from typing import Annotated, Any
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, confirm, info, is_terminal, print_json, print_kv, progress
+from lfscan_cli.cli.signals import on_signals, sigterm_as_interrupt
 from lfscan_cli.errors import ConfigError, FlightError
 from lfscan_cli.flight.request import BASELINES, default_policy_dir  # noqa: F401 - re-exported for callers
-from lfscan_cli.signals import signals_as_interrupt, stop_on_signals
 
 
 class FollowerMode(StrEnum):
@@ -36,16 +37,18 @@ ForceOpt = Annotated[
 
 
 @contextmanager
-def _safe_stop() -> Iterator[Any]:
+def _safe_stop() -> Iterator[threading.Event]:
     """Ctrl-C or SIGTERM sets the event (the flight returns both vehicles, then exits 130) instead of killing it."""
+    stop = threading.Event()
 
-    def say(count: int) -> None:
-        if count == 1:
+    def handler(signum: int) -> None:
+        if not stop.is_set():
             info("lfscan: stopping - both vehicles return to launch and land (this takes a moment)")
         else:
             info("lfscan: already returning to launch; waiting for both vehicles to land")
+        stop.set()
 
-    with stop_on_signals(say) as stop:
+    with on_signals(handler):
         yield stop
 
 
@@ -427,7 +430,7 @@ def rtl(
     if out is not None:
         check_out_folder(out, force=force)
     run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")
-    with signals_as_interrupt():
+    with sigterm_as_interrupt():
         res = rtl_run(
             leader,
             follower,

@@ -220,6 +220,9 @@ def fly_sitl(
     fields: dict[str, Any] = {}
     if binary is None:
         fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
+        if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
+            # Two free UDP ports from 14540 up, so that flights (and `lfscan sim`) can run side by side.
+            fields["udp_port_base"] = free_udp_base(14540, 2)
         fields.update(sim_placement(world, launch, int(env_cfg.spacing_vox)))
         fields.setdefault("logs_dir", str(run_dir / "sim-logs"))
         fields["vehicles"] = 2
@@ -277,6 +280,26 @@ def fly_sitl(
             )
         finally:
             sim.stop()
+
+
+def free_udp_base(start: int, count: int) -> int:
+    """The first port P >= `start` with P .. P + count - 1 free for UDP on every address."""
+    import socket
+
+    for base in range(start, 65535 - count):
+        socks = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("0.0.0.0", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise FlightError(f"no {count} free UDP ports from {start} up")
 
 
 def truth_landed_at_launch(sim: Any, sysid: int, tol_m: float = 2.0) -> tuple[bool, float]:

@@ -137,12 +137,18 @@ def return_altitudes_m(
     return out
 
 
-def column_clear(world: World, vox: np.ndarray, up_to_u: int) -> bool:
-    """Whether the column above voxel `vox` is free up to layer `up_to_u` (or the grid top)."""
-    nz = world.shape[2]
+def column_clear(world: World, vox: np.ndarray, up_to_u: int, ring_vox: int = 1) -> bool:
+    """Whether the columns above voxel `vox` are free from its layer up to `up_to_u` (or the grid top),
+    its own and those within `ring_vox` horizontally: RTL climbs straight up, and a vehicle that stopped
+    off its voxel's centre or drifts while climbing must not meet an obstacle beside its column."""
+    nx, ny, nz = world.shape
     n, e, u = (int(x) for x in vox)
     top = min(up_to_u, nz - 1)
-    return u > top or not bool(world.occupied[n, e, u : top + 1].any())
+    if u > top:
+        return True
+    n0, n1 = max(0, n - ring_vox), min(nx, n + ring_vox + 1)
+    e0, e1 = max(0, e - ring_vox), min(ny, e + ring_vox + 1)
+    return not bool(world.occupied[n0:n1, e0:e1, u : top + 1].any())
 
 
 def escape_path(
