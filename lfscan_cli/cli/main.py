@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import sys
 import traceback
+import warnings
 
 import typer
 
@@ -72,7 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from lfscan_cli.cli.help_conventions import command
 
-        rv = command(app)(args=args, prog_name="lfscan", standalone_mode=False)
+        with warnings.catch_warnings():
+            # A library's warning is one line like every other message, not file:line plus source.
+            warnings.showwarning = _show_warning
+            rv = command(app)(args=args, prog_name="lfscan", standalone_mode=False)
         return int(rv) if isinstance(rv, int) else 0
     except LfscanError as e:
         if debug:
@@ -109,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         hint = "" if debug else " (rerun with --debug)"
         sys.stderr.write(f"lfscan: internal error: {type(e).__name__}: {_one_line(str(e))}{hint}\n")
         return 1
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    sys.stderr.write(f"lfscan: warning: {_one_line(str(message))}\n")
 
 
 def _one_line(msg: str) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,7 +66,11 @@ def read_footprints(
     if not Path(path).exists():
         raise SiteError(f"--buildings {path}: file not found")
     try:
-        gdf = gpd.read_file(path)
+        with warnings.catch_warnings():
+            # GDAL's complaints about a damaged feature ("Unsupported geometry type") come back as
+            # the SiteError below or as features without shapes; they are not a second stderr line.
+            warnings.simplefilter("ignore", RuntimeWarning)
+            gdf = gpd.read_file(path)
     except Exception as e:  # noqa: BLE001 - pyogrio/GDAL raise several types for unreadable files
         raise SiteError(f"--buildings {path} is not a vector file GDAL can read: {_one_line(e)}") from None
     n_features = len(gdf)
