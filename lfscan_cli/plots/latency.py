@@ -163,7 +163,7 @@ def _draw_mae(plt: Any, res: Any, title: str | None, path: Path) -> None:
             color="#8a2b00",
             bbox=dict(boxstyle="round", fc="#fff3e0", ec="#e0a060"),
         )
-    ax.legend(loc="lower right")
+    ax.legend(loc="best")
     save(fig, path)
 
 
