@@ -188,6 +188,23 @@ class SwarmScanEnv:
         self._win_occ = np.lib.stride_tricks.as_strided(
             occ_flat, shape=(m * p - self._span + 1, w, w, w), strides=(1, s0, s1, 1), writeable=False
         )
+        # Each padded (n, e) column packed into one word (bit u set = occupied / measured): a window is
+        # then W x W words, shifted by its lowest u and expanded to bytes through a table of all W-bit
+        # patterns (16-byte rows: a fixed-size copy each), much faster than a byte gather of W^2 rows.
+        self._bits_dtype = np.uint32 if zp <= 32 else (np.uint64 if zp <= 64 else None)
+        self._use_bits = self._bits_dtype is not None and w <= 13
+        self._ncol = xp * yp
+        if self._use_bits:
+            bd = self._bits_dtype
+            self._bit_of_u = np.ones(1, dtype=bd) << np.arange(zp, dtype=bd)
+            self._pool_bits = (occ_pad.astype(bd) * self._bit_of_u).sum(axis=3, dtype=bd).reshape(-1)
+            ii, jj = np.meshgrid(np.arange(w), np.arange(w), indexing="ij")
+            self._win_cols = (ii * yp + jj).reshape(-1).astype(np.int64)
+            pat = np.arange(1 << w, dtype=np.int64)
+            lut = np.zeros((1 << w, 16), dtype=np.uint8)
+            lut[:, :w] = (pat[:, None] >> np.arange(w)[None, :]) & 1
+            self._lut16 = lut.view(np.dtype((np.void, 16))).reshape(-1)
+            self._bits_mask = bd((1 << w) - 1)
         st = self._strides
         self._delta_flat = ACTION_DELTA_VOX @ st
         self._form_flat = t.formation @ st
@@ -266,6 +283,8 @@ class SwarmScanEnv:
             strides=(1, s0, s1, 1),
             writeable=False,
         )
+        if self._use_bits:
+            self._meas_bits = np.zeros(n * self._ncol, dtype=self._bits_dtype)
         self.row_world = np.repeat(np.arange(n, dtype=np.int64), kk)
         self.row_pair = np.tile(np.arange(kk, dtype=np.int64), n)
         self._rows = np.arange(r, dtype=np.int64)
@@ -295,6 +314,14 @@ class SwarmScanEnv:
             "vec": np.zeros((r, vec_size(cfg)), dtype=np.float32),
         }
         self._map_flat = self.obs["map"].reshape(-1)
+        if self._use_bits:
+            self._win_dst = np.ndarray(
+                shape=(r, 2 * w * w),
+                dtype=np.dtype((np.void, 16)),
+                buffer=self.obs["map"],
+                offset=0,
+                strides=(self.obs["map"].strides[0], w),
+            )
         self._map_base = np.arange(r, dtype=np.int64) * (c * w**3)
         self.final_obs = {k: np.zeros_like(v) for k, v in self.obs.items()}
         self.final_mask = np.zeros(r, dtype=bool)
@@ -545,16 +572,14 @@ class SwarmScanEnv:
         prop[rows] = np.stack([new_l, new_l + t.formation[new_b]], axis=1)
         present = self.live.copy()
         present[rows[is_ret]] = False  # flying home: out of the volume
-        cur4 = cur.reshape(n, kk, 2, 3)
-        prop4 = prop.reshape(n, kk, 2, 3)
-        s2 = self.config.separation_vox**2
-        # (N, K, K', 2, 2): pair k's proposed UAVs against pair k''s current and proposed UAVs.
-        d_cur = prop4[:, :, None, :, None, :] - cur4[:, None, :, None, :, :]
-        d_pro = prop4[:, :, None, :, None, :] - prop4[:, None, :, None, :, :]
-        close = (
-            (np.einsum("...i,...i->...", d_cur, d_cur) < s2)
-            | (np.einsum("...i,...i->...", d_pro, d_pro) < s2)
-        ).any(axis=(3, 4))
+        # int16 voxel indices (grids are at most 1024 voxels a side): a quarter of the memory traffic.
+        prop4 = prop.reshape(n, kk, 2, 3).astype(np.int16)
+        both = np.concatenate([cur.reshape(n, kk, 2, 3).astype(np.int16), prop4], axis=2)  # (N, K, 4, 3)
+        # (N, K, K', 2, 4): pair k's proposed UAVs against pair k''s current and proposed UAVs.
+        d = prop4[:, :, None, :, None, :] - both[:, None, :, None, :, :]
+        d = d.astype(np.int32)
+        d *= d
+        close = (d.sum(axis=-1) < self.config.separation_vox**2).any(axis=(3, 4))
         close &= present.reshape(n, 1, kk) & ~np.eye(kk, dtype=bool)[None]
         blocked = close.any(axis=2).reshape(-1)[rows]
         return blocked & (move_ok | orbit_ok)
@@ -579,6 +604,10 @@ class SwarmScanEnv:
             first.sort()
             hit, hit_row = hit[first], hit_row[first]
         self._meas_flat[hit] = True
+        if self._use_bits and len(hit):
+            zp = self._pshape[2]
+            col = hit // zp  # world row * ncol + padded column (the world's block of P is ncol columns)
+            np.bitwise_or.at(self._meas_bits, col, self._bit_of_u[hit - col * zp])
         count = np.bincount(hit_row, minlength=len(rows)).astype(np.int64)
         hw = wrow[hit_row]
         self._meas_count += np.bincount(hw, minlength=self.num_worlds)
@@ -646,6 +675,14 @@ class SwarmScanEnv:
             self._meas_count[wr] = m.reshape(nw, -1).sum(axis=1)
         else:
             self._meas_count[wr] = 0
+        if self._use_bits:
+            bits = self._meas_bits.reshape(self.num_worlds, self._ncol)
+            if measured is not None:
+                bits[wr] = (self._meas_pad[wr].astype(self._bits_dtype) * self._bit_of_u).sum(
+                    axis=3, dtype=self._bits_dtype
+                ).reshape(nw, -1)
+            else:
+                bits[wr] = 0
         if self._nb:
             unm = self._pool_block_free[widx].copy()
             if measured is not None:
@@ -728,9 +765,33 @@ class SwarmScanEnv:
         wrow = self.row_world[rows]
         start = self._lflat[rows] - self._corner
         m = self.obs["map"]
-        m[rows, 0] = self._win_occ[self.world_idx[wrow] * self._psize + start]
-        m[rows, 1] = self._win_meas[wrow * self._psize + start]
-        m[rows, 2] = 0
+        if self._use_bits:
+            k = len(rows)
+            zp = self._pshape[2]
+            col = start // zp
+            u0 = (start - col * zp).astype(self._bits_dtype)[:, None]
+            idx = np.empty((k, 2, w * w), dtype=np.int64)
+            for c, (words, base) in enumerate(
+                ((self._pool_bits, self.world_idx[wrow] * self._ncol), (self._meas_bits, wrow * self._ncol))
+            ):
+                g = words[(base + col)[:, None] + self._win_cols]
+                np.right_shift(g, u0, out=g)
+                np.bitwise_and(g, self._bits_mask, out=idx[:, c])
+            rows16 = np.take(self._lut16, idx.reshape(k, -1))
+            # Onto 16-byte items at stride W: each row written carries 16 - W zero bytes into the next
+            # one, which the copy (in row order) overwrites next; the last row's spill lands in the
+            # follower channel, rewritten below.
+            if k == self.num_envs:
+                np.copyto(self._win_dst, rows16)
+            else:
+                self._win_dst[rows] = rows16
+        else:
+            m[rows, 0] = self._win_occ[self.world_idx[wrow] * self._psize + start]
+            m[rows, 1] = self._win_meas[wrow * self._psize + start]
+        if len(rows) == self.num_envs:
+            m[:, 2] = 0
+        else:
+            m[rows, 2] = 0
         self._map_flat[self._map_base[rows] + 2 * w**3 + self._follower_pos[self.bearing_idx[rows]]] = 1
         if self.pairs > 1:
             self._write_others(rows)
