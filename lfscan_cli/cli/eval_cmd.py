@@ -36,6 +36,11 @@ def eval_(
     episodes: Annotated[int, typer.Option(help="Held-out episodes.")] = 100,
     seed: Annotated[int, typer.Option(help="Evaluation seed (worlds never used in training).")] = 0,
     world: Annotated[Path | None, typer.Option(help="Fly every episode on this world .npz.")] = None,
+    sorties: Annotated[
+        int | None,
+        typer.Option(help="Campaign: this many sorties per held-out world, the map carried over."),
+    ] = None,
+    pairs: Annotated[int, typer.Option(help="Leader-follower pairs flying each world together.")] = 1,
     json_out: JsonOpt = False,
 ) -> None:
     """Evaluate a policy or a baseline on held-out worlds.
@@ -50,6 +55,11 @@ def eval_(
       lfscan eval policies/default --episodes 100
       lfscan eval --baseline lawnmower --episodes 100 --json
       lfscan eval runs/default/policy --world examples/world.npz
+      lfscan eval policies/default --sorties 10 --episodes 20 --json
+      lfscan eval --baseline lawnmower --sorties 5 --pairs 2 --episodes 20
+
+    With --sorties or --pairs, --episodes is the number of held-out worlds: each is flown SORTIES
+    times (fresh batteries, the same launch, the measured map carried over) by PAIRS pairs.
     """
     from lfscan_cli.rl.evaluate import check_eval_args, evaluate
     from lfscan_cli.rl.policy import load_policy, make_baseline
@@ -66,6 +76,13 @@ def eval_(
     else:
         env_config = load_train_config(config).env
         pol = make_baseline(str(baseline), env_config, seed)
+    if sorties is not None or pairs != 1:
+        if world is not None:
+            raise ConfigError(
+                "--world cannot be combined with --sorties/--pairs (campaigns fly held-out worlds)"
+            )
+        _campaign(pol, env_config, 1 if sorties is None else sorties, pairs, episodes, seed, json_out)
+        return
     w = None
     if world is not None:
         from lfscan_cli.world import load_world
@@ -82,6 +99,44 @@ def eval_(
         rows.append((label, *fmt_mean_ci(s[mk], *s[ck])))
     where = f"on {world}" if world is not None else "held-out"
     print_table(f"{pol.name}: {episodes} {where} episodes (seed {seed})", ["metric", "mean", "95% CI"], rows)
+
+
+def _campaign(pol, env_config, sorties: int, pairs: int, worlds: int, seed: int, json_out: bool) -> None:
+    from lfscan_cli.rl.campaign import check_campaign_args, evaluate_campaign
+
+    check_campaign_args(sorties, pairs)
+    with progress(f"campaign {pol.name}", sorties, "sorties") as update:
+        result = evaluate_campaign(
+            pol, env_config, sorties=sorties, worlds=worlds, seed=seed, pairs=pairs, on_progress=update
+        )
+    s = result.summary()
+    if json_out:
+        print_json(s)
+        return
+    rows = [
+        (f"coverage after sortie {r['sortie']}", *fmt_mean_ci(r["mean"], *r["ci95"]))
+        for r in s["coverage_by_sortie"]
+    ]
+    for key, v in s["sorties_to"].items():
+        mean = "-" if v["mean"] is None else f"{v['mean']:.2f}"
+        rows.append(
+            (
+                f"sorties to {key} ({v['reached']}/{v['of']} worlds)",
+                mean,
+                "-" if v["median"] is None else f"median {v['median']:g}",
+            )
+        )
+    for key, v in s["mission_steps_to"].items():
+        mean = "-" if v["mean"] is None else f"{v['mean']:.0f}"
+        rows.append(
+            (
+                f"mission steps to {key} ({v['reached']}/{v['of']})",
+                mean,
+                "-" if v["median"] is None else f"median {v['median']:g}",
+            )
+        )
+    title = f"{pol.name}: {sorties} sorties x {pairs} pair(s) on {worlds} held-out worlds (seed {seed})"
+    print_table(title, ["metric", "mean", "95% CI / median"], rows)
 
 
 def register(app: typer.Typer) -> None:

@@ -678,9 +678,11 @@ class SwarmScanEnv:
         if self._use_bits:
             bits = self._meas_bits.reshape(self.num_worlds, self._ncol)
             if measured is not None:
-                bits[wr] = (self._meas_pad[wr].astype(self._bits_dtype) * self._bit_of_u).sum(
-                    axis=3, dtype=self._bits_dtype
-                ).reshape(nw, -1)
+                bits[wr] = (
+                    (self._meas_pad[wr].astype(self._bits_dtype) * self._bit_of_u)
+                    .sum(axis=3, dtype=self._bits_dtype)
+                    .reshape(nw, -1)
+                )
             else:
                 bits[wr] = 0
         if self._nb:

@@ -154,6 +154,8 @@ class LawnmowerPolicy:
         self.env_config = env_config
         self.band = env_config.spacing_vox + 1
         self.n = -1
+        self.n_bounds: np.ndarray | None = None
+        """(N, 2) north range [lo, hi) each pair sweeps (several pairs: its strip); None = the grid."""
 
     def _alloc(self, state: ScanState) -> None:
         n = state.num
@@ -179,7 +181,8 @@ class LawnmowerPolicy:
             f = self.fresh
             # Sweep away from the nearer east/west edge and toward the farther north/south side.
             self.sweep_e[f] = np.where(state.leader_vox[f, 1] < shape[1] / 2, 1, -1)
-            self.row_n[f] = np.where(state.leader_vox[f, 0] < shape[0] / 2, 1, -1)
+            mid_n = shape[0] / 2 if self.n_bounds is None else self.n_bounds[f].mean(axis=1)
+            self.row_n[f] = np.where(state.leader_vox[f, 0] < mid_n, 1, -1)
             self.rows_left[f] = 0
             self.layer_u[f] = state.leader_vox[f, 2]
             self.prev[f] = -1
@@ -192,6 +195,10 @@ class LawnmowerPolicy:
             d = ACTION_DELTA_VOX[a]
             ok_l = np.all((lead + d >= 0) & (lead + d < shape), axis=-1)
             ok_f = np.all((foll + d >= 0) & (foll + d < shape), axis=-1)
+            if self.n_bounds is not None:
+                lo, hi = self.n_bounds[:, 0], self.n_bounds[:, 1]
+                ok_l &= (lead[:, 0] + d[..., 0] >= lo) & (lead[:, 0] + d[..., 0] < hi)
+                ok_f &= (foll[:, 0] + d[..., 0] >= lo) & (foll[:, 0] + d[..., 0] < hi)
             return ok_l & ok_f
 
         sweep_a = np.where(self.sweep_e > 0, EAST, WEST)

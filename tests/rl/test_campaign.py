@@ -1,0 +1,63 @@
+"""Campaign evaluation: sortie 1 is `lfscan eval`, the map carries over, sorties_to, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from lfscan_cli.rl.baselines import make_baseline
+from lfscan_cli.rl.campaign import evaluate_campaign
+from lfscan_cli.rl.evaluate import evaluate
+from tests.rl.conftest import tiny_env_config
+
+
+@pytest.mark.parametrize("name", ["greedy", "lawnmower"])
+def test_first_sortie_is_the_eval_episode_and_the_map_carries_over(name: str) -> None:
+    cfg = tiny_env_config()
+    camp = evaluate_campaign(make_baseline(name, cfg), cfg, sorties=3, worlds=4, seed=0)
+    one = evaluate(make_baseline(name, cfg), cfg, episodes=4, seed=0)
+    np.testing.assert_array_equal(camp.coverage[:, 0], one.per_episode["coverage"])
+    assert np.all(np.diff(camp.coverage, axis=1) >= 0)
+    if name == "greedy":  # it reads the shared map, so every later sortie adds to it
+        assert np.all(camp.coverage[:, 1] > camp.coverage[:, 0])
+    s = camp.summary()
+    assert [r["sortie"] for r in s["coverage_by_sortie"]] == [1, 2, 3]
+    for key, t in (("25%", 0.25), ("50%", 0.5), ("75%", 0.75)):
+        reached = camp.coverage.max(axis=1) >= t
+        assert s["sorties_to"][key]["reached"] == int(reached.sum())
+        first = camp.sorties_to(t)
+        assert np.all(camp.coverage[reached, first[reached] - 1] >= t)
+
+
+def test_two_pairs_cover_more_per_sortie_than_one() -> None:
+    cfg = tiny_env_config(world=tiny_env_config().world.__class__(size_n_vox=16, size_e_vox=12, size_u_vox=6))
+    one = evaluate_campaign(make_baseline("greedy", cfg), cfg, sorties=1, worlds=4, seed=1)
+    two = evaluate_campaign(make_baseline("greedy", cfg), cfg, sorties=1, worlds=4, seed=1, pairs=2)
+    assert two.coverage.mean() > one.coverage.mean()
+
+
+def test_eval_cli_campaign_json(tmp_path) -> None:
+    from lfscan_cli.cli.main import app
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        "[env]\nwindow_vox = 5\nspacing_vox = 2\nmax_steps = 30\ncoarse_blocks = [2, 2, 1]\n"
+        "[env.world]\nsize_n_vox = 10\nsize_e_vox = 10\nsize_u_vox = 6\nclear_top_vox = 2\n"
+    )
+    r = CliRunner().invoke(
+        app, ["eval", "--baseline", "greedy", "-c", str(cfg), "--sorties", "2", "--episodes", "3", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert len(doc["coverage_by_sortie"]) == 2 and set(doc["sorties_to"]) == {"25%", "50%", "75%"}
+
+
+def test_eval_cli_refuses_a_bad_sortie_count(capsys) -> None:
+    from lfscan_cli.cli.main import main
+
+    assert main(["eval", "--baseline", "greedy", "--sorties", "0"]) == 1
+    err = capsys.readouterr().err
+    assert "--sorties must be in 1..100" in err and "Traceback" not in err
