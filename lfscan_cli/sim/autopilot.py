@@ -29,6 +29,7 @@ from lfscan_cli.ardupilot import (
 )
 from lfscan_cli.sim.clock import SimClock
 from lfscan_cli.sim.config import FaultConfig, SimConfig
+from lfscan_cli.sim.geo import NedToLla, exact_lla
 from lfscan_cli.sim.physics import G_M_S2, Battery, Copter, Limits, Ned, Terrain
 from lfscan_cli.sim.vehicle_log import VehicleLog
 
@@ -105,7 +106,9 @@ class Autopilot:
         off_n, off_e = config.offset_of(sysid)
         ground_d = terrain.ground_down_m(off_n, off_e)
         self.home_ned_m: Ned = (off_n, off_e, ground_d)
-        self.home_lla = _lla(self.home_ned_m, origin_lla)
+        self.home_lla = exact_lla(self.home_ned_m, origin_lla)
+        self.to_lla = NedToLla(origin_lla)
+        """The vehicle's own positions (truth, estimate, GPS) to WGS84."""
         self.copter = Copter(
             off_n, off_e, ground_d, config.seed * 31 + sysid, config.wind_gust_m_s, config.wind_tau_s
         )
@@ -190,7 +193,7 @@ class Autopilot:
         now = self.clock.now
         if c is not None and c[0] == now:
             return c[1]
-        val = _lla(self.copter.position_ned_m, self.origin_lla)
+        val = self.to_lla(*self.copter.position_ned_m)
         self._lla_cache = (now, val)
         return val
 
@@ -242,7 +245,7 @@ class Autopilot:
     def set_home(self, ned: Ned | None) -> None:
         """New home at a point (None: where the vehicle is)."""
         self.home_ned_m = self.copter.position_ned_m if ned is None else ned
-        self.home_lla = _lla(self.home_ned_m, self.origin_lla)
+        self.home_lla = exact_lla(self.home_ned_m, self.origin_lla)
 
     # == arming ==========================================================================================
     def arm_command(self, now: float, arm: bool, magic: float) -> int:
@@ -671,8 +674,3 @@ class Autopilot:
             self.say(Severity.CRITICAL, "Fence breach: returning to launch")
             self.set_mode(now, RTL, ModeReason.FENCE_BREACHED)
             self.log.error(now, LogErrorSubsystem.FAILSAFE_FENCE, LogErrorCode.OCCURRED)
-
-
-def _lla(ned: Ned, origin_lla: tuple[float, float, float]) -> tuple[float, float, float]:
-    lat, lon, alt = pymap3d.ned2geodetic(*ned, *origin_lla)
-    return float(lat), float(lon), float(alt)

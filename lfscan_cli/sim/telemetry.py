@@ -11,13 +11,13 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.ardupilot import firmware_version
 from lfscan_cli.sim.autopilot import AUTO, GUIDED, LAND, RTL, Autopilot
 from lfscan_cli.sim.clock import SimClock
 from lfscan_cli.sim.config import SimConfig
+from lfscan_cli.sim.geo import exact_lla
 
 _S = mav  # sensor bit names are long
 SENSORS = (
@@ -240,7 +240,7 @@ class Telemetry:
         if not ap.ekf_ready(self.clock.now):
             return  # no EKF origin yet: ArduPilot sends no global position
         n, e, d = ap.est_position()
-        lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *ap.origin_lla)
+        lat, lon, alt = ap.to_lla(n, e, d)
         vn, ve, vd = ap.copter.velocity_ned
         hdg = int(math.degrees(ap.copter.yaw_rad) * 100) % 36000
         self.mav.global_position_int_send(
@@ -308,7 +308,7 @@ class Telemetry:
             self.mav.gps_raw_int_send(tus, mav.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 65535, 0)
             return
         n, e, d = ap.gps_reading()
-        lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *ap.origin_lla)
+        lat, lon, alt = ap.to_lla(n, e, d)
         speed = math.hypot(vn, ve)
         cog = int(math.degrees(math.atan2(ve, vn)) * 100) % 36000 if speed > COG_MIN_SPEED_M_S else 0
         self.mav.gps_raw_int_send(
@@ -324,7 +324,7 @@ class Telemetry:
         ap = self.ap
         if ap.mode != GUIDED or ap.target_ned_m is None or not ap.armed:
             return
-        lat, lon, alt = pymap3d.ned2geodetic(*ap.target_ned_m, *ap.origin_lla)
+        lat, lon, alt = exact_lla(ap.target_ned_m, ap.origin_lla)
         v = ap.target_vel_m_s or (0.0, 0.0, 0.0)
         mask = _TARGET_MASK_POS | (IGNORE_VEL if ap.target_vel_m_s is None else 0)
         self.mav.position_target_global_int_send(

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.ardupilot import STATUSTEXT_MAX_CHARS, ModeReason, copter_mode_name
@@ -287,7 +286,7 @@ class SimVehicle:
     def truth(self, now: float) -> VehicleTruth:
         ap = self.autopilot
         c = ap.copter
-        lat, lon, alt = _lla(c.position_ned_m, ap.origin_lla)
+        lat, lon, alt = ap.to_lla(*c.position_ned_m)
         vn, ve, vd = c.velocity_ned
         h = ap.home_ned_m
         return VehicleTruth(
@@ -300,11 +299,6 @@ class SimVehicle:
             home_lat_deg=ap.home_lla[0], home_lon_deg=ap.home_lla[1], home_alt_m=ap.home_lla[2],
             gps_ok=ap.gps_ok, collisions=ap.collisions, commands=ap.commands, target_ned_m=ap.target_ned_m,
         )  # fmt: skip
-
-
-def _lla(ned: tuple[float, float, float], origin: tuple[float, float, float]) -> tuple[float, float, float]:
-    lat, lon, alt = pymap3d.ned2geodetic(*ned, *origin)
-    return float(lat), float(lon), float(alt)
 
 
 def _reset_parser(parser: Any) -> None:

@@ -13,8 +13,6 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-import pymap3d
-
 from lfscan_cli.ardupilot import (
     LogErrorCode,
     LogErrorSubsystem,
@@ -155,7 +153,7 @@ class VehicleLog:
                 "XKF1", tus, 1, roll, pitch, yaw, vn + g(0, sv), ve + g(0, sv), vd + g(0, sv), vd,
                 en - h[0] + g(0, sn), ee - h[1] + g(0, se), ed - h[2] + g(0, sd), 0, 0, 0, 0,
             )  # fmt: skip
-            lat, lon, alt = pymap3d.ned2geodetic(en, ee, ed, *ap.origin_lla)
+            lat, lon, alt = ap.to_lla(en, ee, ed)
             df.write_row("POS", tus, lat, lon, alt, h[2] - ed, h[2] - ed)
             b = ap.battery
             df.write_row(
@@ -166,7 +164,7 @@ class VehicleLog:
             week, gms = unix_to_gps(unix)
             if ap.gps_ok:
                 gn, ge, gd = ap.gps_reading()
-                glat, glon, galt = pymap3d.ned2geodetic(gn, ge, gd, *ap.origin_lla)
+                glat, glon, galt = ap.to_lla(gn, ge, gd)
                 speed = math.hypot(vn, ve)
                 crs = math.degrees(math.atan2(ve, vn)) % 360.0 if speed > 0.2 else 0.0
                 df.write_row("GPS", tus, 0, 3, gms, week, 12, 0.8, glat, glon, galt, speed, crs, vd, 0.0, 1)
