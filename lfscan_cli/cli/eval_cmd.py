@@ -55,8 +55,8 @@ def eval_(
       lfscan eval policies/default --episodes 100
       lfscan eval --baseline lawnmower --episodes 100 --json
       lfscan eval runs/default/policy --world examples/world.npz
-      lfscan eval policies/default --sorties 10 --episodes 20 --json
-      lfscan eval --baseline lawnmower --sorties 5 --pairs 2 --episodes 20
+      lfscan eval policies/default --sorties 3 --episodes 20 --json
+      lfscan eval --baseline greedy --sorties 2 --pairs 2 --episodes 20
 
     With --sorties or --pairs, --episodes is the number of held-out worlds: each is flown SORTIES
     times (fresh batteries, the same launch, the measured map carried over) by PAIRS pairs.
