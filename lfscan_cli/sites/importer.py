@@ -253,6 +253,8 @@ def _check_size(x: int, y: int, z: int, config: ImportConfig, *, early: bool) ->
         raise SiteError(
             f"the grid would be {what}; each axis needs at least {MIN_AXIS_VOX} voxels: use a larger box"
         )
+    if z < MIN_AXIS_VOX:
+        raise SiteError(f"the grid would be {what}; up needs at least {MIN_AXIS_VOX} voxels: raise --top-m")
 
 
 def _ground_from_points(pts, box: Box, v: float, config: ImportConfig, paths) -> np.ndarray:

@@ -150,6 +150,13 @@ BAD = {
         lambda t: ["--dem", str(geodata("opengeos-lidar_dem.tif")), "--max-voxels", "60000"],
         "the grid would be 50 x 60 x",
     ),
+    "too little airspace": (
+        lambda t: (
+            ["--dem", str(geodata("opengeos-lidar_dem.tif")), "--center", "46.50604,-93.91951"]
+            + ["--size-m", "20,20", "--voxel-m", "4", "--top-m", "1"]
+        ),
+        "raise --top-m",
+    ),
     "bad --crs": (lambda t: ["--dem", str(_no_crs_raster(t / "n.tif")), "--crs", "EPSG:999999"], "--crs"),
     "no terrain source": (
         lambda t: ["--buildings", str(geodata("osgearth_dcbuildings.shp"))],
