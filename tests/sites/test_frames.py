@@ -94,3 +94,29 @@ def test_bbox_and_center_boxes() -> None:
     assert n[0] == pytest.approx(100.0, abs=0.01) and e[0] == pytest.approx(
         150.0, abs=0.01
     )  # two tangent planes
+
+
+def test_height_attribute_parsing() -> None:
+    from lfscan_cli.sites.footprints import parse_length_m
+
+    assert parse_length_m(12) == 12.0 and parse_length_m("12.5") == 12.5 and parse_length_m("12 m") == 12.0
+    assert parse_length_m("40 ft") == pytest.approx(12.192) and parse_length_m("40'") == pytest.approx(12.192)
+    for bad in (None, "", "tall", -3, 0, float("nan"), True, "12 storeys"):
+        assert parse_length_m(bad) is None
+
+
+def test_solid_below_fills_under_obstacles_and_can_be_turned_off() -> None:
+    from tests.sites.conftest import geodata
+
+    path = geodata("laspy_autzen_trim.laz")
+    box = Box.from_center(44.05073, -123.07119, 150.0, 300.0)
+    solid = import_site(box, ImportConfig(voxel_m=2.0), points=[path]).world
+    hollow = import_site(box, ImportConfig(voxel_m=2.0, solid_below=False), points=[path]).world
+    assert solid.shape == hollow.shape and solid.origin_lla == hollow.origin_lla
+    # Same tops (the highest obstacle voxel of a column is occupied either way), more solid below.
+    assert np.array_equal(solid.ground_top_vox(), hollow.ground_top_vox())
+    assert (solid.occupied | hollow.occupied == solid.occupied).all()
+    assert solid.occupied.sum() > hollow.occupied.sum()
+    # Hollow columns: a free voxel with an occupied one right above it (under a crown or a roof).
+    assert (~hollow.occupied[:, :, :-1] & hollow.occupied[:, :, 1:]).any()
+    assert not (~solid.occupied[:, :, :-1] & solid.occupied[:, :, 1:]).any()
