@@ -454,7 +454,7 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     if stats.stamp_outliers:
         warnings.append(
             f"{path.name}: left out {stats.stamp_outliers} records whose time stamps break the log's time "
-            "order (damaged stamps)"
+            "order (damaged stamps" + ("" if types is None else "; judged among the decoded types") + ")"
         )
     if stats.time_jumps:
         warnings.append(f"{path.name}: boot time steps backwards {stats.time_jumps} times")

@@ -151,8 +151,15 @@ def summarize_log(path: str | Path) -> LogSummary:
         "damaged_records": bs.damaged_records,
         "unknown_types": bs.unknown_types,
         "time_jumps": bs.time_jumps,
+        "stamp_outliers": bs.stamp_outliers,
         "records": bs.records,
     }
     kind = vehicle_kind(b.vehicle)
     vehicle = Vehicle(b.sysid, kind, "ArduPilot" if b.vehicle else None, b.vehicle)
-    return LogSummary(path, "bin", size, b.time_source, t0, t1, t1 - t0, [vehicle], msgs, damage, b.warnings)
+    warnings = list(b.warnings)
+    if b.sitl and b.time_source == "gps":
+        warnings.append(
+            f"{path.name} is an ArduPilot SITL log: its GPS time is per instance, not comparable with "
+            "another log's clock (lfscan latency --clock-tlog aligns them)"
+        )
+    return LogSummary(path, "bin", size, b.time_source, t0, t1, t1 - t0, [vehicle], msgs, damage, warnings)

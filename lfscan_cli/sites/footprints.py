@@ -77,7 +77,7 @@ def read_footprints(
     if "geometry" not in gdf or gdf.geometry.isna().all():
         raise SiteError(f"--buildings {path} has no geometry ({n_features} features without shapes)")
     geom = gdf.geometry
-    poly = geom.notna() & ~geom.is_empty & geom.geom_type.isin(["Polygon", "MultiPolygon"])
+    poly = ~geom.isna() & ~geom.is_empty & geom.geom_type.isin(["Polygon", "MultiPolygon"])  # notna() warns
     if not poly.any():
         kinds = sorted({str(t) for t in geom.geom_type.dropna().unique()})
         raise SiteError(

@@ -84,3 +84,15 @@ def test_short_and_repeated_column_names_still_decode(tmp_path: Path) -> None:
     d = read_bin(p)
     assert d.get("ODD")["_2"].tolist() == [0, -1, -2, -3, -4]
     assert d.get("DUP")["A_2"].tolist() == [0, 2, 4, 6, 8] and d.stats.damaged_bytes == 0
+
+
+@pytest.mark.slow  # ~5 s: DFReader walks both logs in Python
+@pytest.mark.parametrize("name", ["macs_uavcybersim_s1_00000020.BIN", "flightcoach_real_pilot_0004.BIN"])
+def test_real_logs_count_every_type_like_dfreader(real_logs: Path, name: str) -> None:
+    path = real_logs / name
+    d = read_bin(path)
+    clock, ref = _dfreader(path)
+    assert clock == "DFReaderClock_usec"
+    assert d.counts == {k: len(v) for k, v in ref.items()}
+    assert d.stats.stamp_outliers == 0 and d.stats.damaged_bytes == 0
+    np.testing.assert_allclose(d.get("GPS")["time_unix_s"], [m._timestamp for m in ref["GPS"]], atol=2e-3)
