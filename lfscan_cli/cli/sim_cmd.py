@@ -14,50 +14,6 @@ from lfscan_cli.cli.signals import sigterm_as_interrupt
 from lfscan_cli.errors import ConfigError
 
 
-def _floats(text: str, n: int | None, what: str) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise ConfigError(f"{what}: expected comma-separated numbers, got {text!r}") from None
-    if n is not None and len(vals) != n:
-        raise ConfigError(f"{what}: expected {n} numbers, got {text!r}")
-    return vals
-
-
-def _per_vehicle(text: str | None, vehicles: int, what: str) -> list[float] | None:
-    """One value for all vehicles or one per vehicle (comma-separated)."""
-    if text is None:
-        return None
-    vals = _floats(text, None, what)
-    if len(vals) == 1:
-        return vals * vehicles
-    if len(vals) != vehicles:
-        raise ConfigError(f"{what}: give one value or {vehicles} (one per vehicle), got {text!r}")
-    return vals
-
-
-def _timed(
-    specs: list[str], vehicles: int, what: str, sizes: tuple[int, ...]
-) -> list[tuple[int, list[float]]]:
-    """Parse SYSID:A:B[:C] specs."""
-    out = []
-    for s in specs:
-        parts = s.split(":")
-        try:
-            k = int(parts[0])
-            vals = [float(x) for x in parts[1:]]
-        except (ValueError, IndexError):
-            raise ConfigError(f"{what}: expected SYSID:{':'.join(['X'] * sizes[0])}, got {s!r}") from None
-        if len(vals) not in sizes:
-            raise ConfigError(
-                f"{what}: expected SYSID followed by {' or '.join(map(str, sizes))} numbers, got {s!r}"
-            )
-        if not 1 <= k <= vehicles:
-            raise ConfigError(f"{what}: system id {k} is not one of the {vehicles} vehicles")
-        out.append((k, vals))
-    return out
-
-
 def sim(
     vehicles: Annotated[
         int, typer.Option("--vehicles", "-n", help="Number of copters (system ids 1..N).")
@@ -161,63 +117,35 @@ def sim(
       mavproxy.py --master udpin:0.0.0.0:14540     # in another terminal
     """
     from lfscan_cli.mavlink_signing import resolve_key
-    from lfscan_cli.sim import FaultConfig, SimConfig
+    from lfscan_cli.sim.options import SimOptions
 
-    if world is not None and seed is not None:
-        raise ConfigError("give --world or --seed, not both")
-    if vehicles < 1:
-        raise ConfigError(f"--vehicles must be >= 1, got {vehicles}")
     if duration_s is not None and not duration_s > 0:
         raise ConfigError(f"--duration-s must be > 0, got {duration_s}")
-    w = None
-    if world is not None:
-        from lfscan_cli.world.grid import load_world
-
-        w = load_world(world)
-    elif seed is not None:
-        from lfscan_cli.world.grid import WorldConfig, generate_world
-
-        w = generate_world(WorldConfig(), seed)
-    kw: dict = {}
-    if home is not None:
-        lat, lon, alt = _floats(home, 3, "--home")
-        kw.update(home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
-    offsets = tuple(tuple(_floats(o, 2, "--offset-m")) for o in (offset_m or []))
-    faults = [FaultConfig() for _ in range(vehicles)]
-    for name, text in (("packet_loss_pct", loss_pct), ("extra_latency_s", latency_s), ("jitter_s", jitter_s)):
-        vals = _per_vehicle(text, vehicles, "--" + name.replace("_", "-"))
-        for f, v in zip(faults, vals or [], strict=False):
-            setattr(f, name, v)
-    for k, (start, dur) in _timed(outage or [], vehicles, "--outage", (2,)):
-        faults[k - 1].outage_start_s, faults[k - 1].outage_duration_s = start, dur
-    for k, (at, frac) in _timed(battery_failure or [], vehicles, "--battery-failure", (2,)):
-        faults[k - 1].battery_failure_at_s, faults[k - 1].capacity_after_frac = at, frac
-    for k, vals in _timed(gps_loss or [], vehicles, "--gps-loss", (1, 2)):
-        faults[k - 1].gps_loss_at_s = vals[0]
-        faults[k - 1].gps_loss_duration_s = vals[1] if len(vals) > 1 else None
-    if port_base is not None:
-        kw["tcp_port_base" if tcp else "udp_port_base"] = port_base
-    if host is not None:
-        kw["tcp_host" if tcp else "udp_host"] = host
-    if speed_m_s is not None:
-        kw["speed_m_s"] = speed_m_s
-    cfg = SimConfig(
+    cfg = SimOptions(
         vehicles=vehicles,
-        transport="tcp" if tcp else "udp",
-        offsets_m=offsets,  # type: ignore[arg-type]
+        tcp=tcp,
+        port_base=port_base,
+        host=host,
+        world=world,
+        seed=seed,
+        home=home,
+        offset_m=offset_m or [],
         response_delay_s=response_delay_s,
+        speed_m_s=speed_m_s,
         gps_warmup_s=gps_warmup_s,
         wind_gust_m_s=wind_gust_m_s,
-        seed=seed or 0,
-        logs_dir=None if no_logs else str(logs),
-        world=w,
-        faults=tuple(faults),
+        loss_pct=loss_pct,
+        latency_s=latency_s,
+        jitter_s=jitter_s,
+        outage=outage or [],
+        battery_failure=battery_failure or [],
+        gps_loss=gps_loss or [],
         fs_gcs_enable=fs_gcs_enable,
         fs_gcs_timeout_s=fs_gcs_timeout_s,
         signing_key=resolve_key(signing_key),
         stream_unasked=unasked_telemetry,
-        **kw,
-    )
+        logs=None if no_logs else logs,
+    ).to_config()
     stop = threading.Event()
     # SIGTERM (a process manager, `kill`) stops as cleanly as Ctrl-C: logs closed, exit 130.
     with sigterm_as_interrupt():
