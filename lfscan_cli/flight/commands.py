@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from lfscan_cli.ardupilot import CopterMode
 from lfscan_cli.atomic import atomic_write_json
 from lfscan_cli.errors import FlightError, LfscanError, SafetyError
 from lfscan_cli.flight.link import DEFAULT_STREAM_HZ, LinkHub, VehicleLink, WaitCancelled
@@ -108,7 +109,7 @@ def orbit(
             lambda s: s.has_position and s.t_heartbeat_unix_s > 0, 10.0, "follower telemetry"
         )
         for name, s in (("leader", ls), ("follower", fs)):
-            if not s.armed or s.on_ground or s.custom_mode != 4:
+            if not s.armed or s.on_ground or s.custom_mode != CopterMode.GUIDED:
                 raise FlightError(
                     f"the {name} must be flying in GUIDED (it is {s.mode_name}, armed {s.armed}, on ground {s.on_ground})"
                 )
@@ -162,7 +163,7 @@ def orbit(
                     break
                 if time.monotonic() > deadline:
                     raise FlightError(f"orbit step {k + 1} not completed within {step_timeout_s:g} s")
-                if s.custom_mode != 4:
+                if s.custom_mode != CopterMode.GUIDED:
                     raise FlightError(f"the follower left GUIDED (now {s.mode_name})")
                 send_checked(follower, shield, events, "follower_target", wps[i], cur, mode="orbit")
                 sent += 1

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from lfscan_cli.ardupilot import CopterMode
 from lfscan_cli.config import to_dict
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
 from lfscan_cli.env.battery import rtl_cost_frac, step_drain_frac
@@ -224,7 +225,7 @@ class Mission:
                     fl.resume()
             if self.t_mission_start is not None and s.has_position:
                 self._check_battery(role, tr, s)
-                if s.custom_mode != 4:
+                if s.custom_mode != CopterMode.GUIDED:
                     raise MissionEnd(
                         "mode_change",
                         f"the {role} left GUIDED (now {s.mode_name}): the vehicle or its pilot took over",
@@ -237,7 +238,7 @@ class Mission:
             if role == lost_role or tr.lost_since is not None:
                 continue
             s = tr.link.state()
-            if not (s.has_position and s.armed and not s.on_ground and s.custom_mode == 4):
+            if not (s.has_position and s.armed and not s.on_ground and s.custom_mode == CopterMode.GUIDED):
                 continue
             try:
                 here = self._ned(s)
@@ -611,7 +612,7 @@ class Mission:
         """Move a vehicle that has an obstacle above it (a tree crown, an overhang) to the nearest
         voxel with open sky up to its return altitude, through shield-checked targets."""
         s = tr.link.state()
-        if not (s.armed and not s.on_ground and s.custom_mode == 4 and s.has_position):
+        if not (s.armed and not s.on_ground and s.custom_mode == CopterMode.GUIDED and s.has_position):
             return
         if s.age_s() > self.config.link_loss_s:
             return
