@@ -40,6 +40,7 @@ COMMAND_MODULES = [
     "lfscan_cli.cli.eval_cmd",
     "lfscan_cli.cli.sweep_cmd",
     "lfscan_cli.cli.fly_cmd",
+    "lfscan_cli.cli.gas_cmd",
 ]
 
 

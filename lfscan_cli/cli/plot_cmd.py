@@ -20,13 +20,14 @@ FIGURES: dict[str, str] = {
     "latency": "lfscan_cli.plots.latency:plot_latency",
     "trajectory": "lfscan_cli.plots.flight:plot_trajectory",
     "coverage": "lfscan_cli.plots.flight:plot_coverage",
+    "gas": "lfscan_cli.plots.gas:plot_gas",
 }
 
 
 def figures_for_run(run: Path) -> list[str]:
     """The figures a run folder supports: a flight folder (flight.tlog) or a training run (metrics)."""
     if (run / "flight.tlog").exists():
-        return ["trajectory", "coverage", "latency"]
+        return ["trajectory", "coverage", "latency"] + (["gas"] if (run / "beams.csv").exists() else [])
     if (run / "metrics.csv").exists() or (run / "metrics.jsonl").exists():
         return ["training"]
     raise ConfigError(f"{run} is neither a flight run folder (flight.tlog) nor a training run (metrics.csv)")

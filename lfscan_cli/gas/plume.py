@@ -137,7 +137,10 @@ class Plume:
         base = np.full(np.shape(t_s), self.config.wind.from_deg, dtype=np.float64)
         if self._meander is None or t_s is None:
             return base
-        return base + self.config.turbulence.meander_deg * self._meander(np.asarray(t_s, dtype=np.float64))
+        t = np.asarray(t_s, dtype=np.float64)
+        # Callers pass one time per beam or per field, repeated over many points: evaluate each once.
+        tu, inv = np.unique(t, return_inverse=True)
+        return base + self.config.turbulence.meander_deg * self._meander(tu)[inv].reshape(t.shape)
 
     def excess_g_m3(self, north_m, east_m, up_m, t_s=None) -> np.ndarray:
         """Excess concentration over background at points (and times), g/m3."""

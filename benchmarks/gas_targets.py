@@ -1,0 +1,313 @@
+"""Issue 11 targets: emission-rate error and reconstruction correlation over seeded plumes, per policy.
+
+    .venv/bin/python benchmarks/gas_targets.py [--cases 24] [--sorties 2] [--policies default,lawnmower]
+
+Each case is a held-out world (world seed 1e9 + k, never a training world) with one seeded plume:
+stability C, D or E, wind 2-8 m/s from any direction, rate 0.1-5 g/s (log-uniform), the source on the
+ground (0.5-2 m up) in the middle 60 % of the world, meandering 5 deg and puffs 0.3 (so the plume the
+beams see is not the model the inversion fits). Each policy flies `--sorties` episodes of the env in
+that world (different spawns); the beams are taken along every step's motion at the sensor's rate
+(step time = voxel edge / `--speed-mps`; the follower flies an orbit's arc), with the sensor model of
+`[gas.sensor]` (1 ppm*m + 2 %, 5 ppm*m floor) and only where the line of sight is clear. Then
+`lfscan gas reconstruct` and `lfscan gas flux` (wind speed and direction given, stability fitted)
+run on those beams. Printed: per case and per policy the relative emission error of both methods and
+the field's correlation with the truth (the time-averaged plume on the voxels the beams crossed);
+then the medians. The same campaign machinery writes the example files with `--write-examples DIR`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from lfscan_cli.gas.beams import BeamSimulator  # noqa: E402
+from lfscan_cli.gas.config import GasConfig, SourceConfig, TurbulenceConfig, WindConfig  # noqa: E402
+
+
+def fly_campaign(
+    policy, env_config, world, *, sorties: int, seed: int, speed_mps: float, rate_hz: float, t0: float
+):
+    """(t_s, leader_m, follower_m): positions at the sensor's rate along `sorties` env episodes."""
+    from lfscan_cli.env import BatchedScanEnv
+    from lfscan_cli.env.config import config_for_world
+
+    cfg = config_for_world(env_config, world)
+    env = BatchedScanEnv(cfg, num_envs=sorties, seed=seed, world=world)
+    obs = env.reset(seed=seed)
+    policy.reset(np.ones(sorties, dtype=bool))
+    vm = world.voxel_m
+    step_s = vm / speed_mps
+    k = max(int(round(step_s * rate_hz)), 1)
+    frac = (np.arange(k) + 1) / k
+    st = env.state
+    active = np.ones(sorties, dtype=bool)
+    ts, ls, fs = [], [], []
+    step = 0
+    while active.any():
+        l0 = st.leader_vox.copy()
+        f0 = st.follower_vox.copy()
+        actions = policy.act(obs, st)
+        obs, _, term, trunc = env.step(actions)
+        done = term | trunc
+        l1 = st.leader_vox.copy()
+        f1 = st.follower_vox.copy()
+        rows = np.flatnonzero(active & ~done & (actions != 8))  # 8 = return: the pair flies home
+        for i in rows:
+            a0 = (l0[i] + 0.5) * vm
+            a1 = (l1[i] + 0.5) * vm
+            b0 = (f0[i] + 0.5) * vm
+            b1 = (f1[i] + 0.5) * vm
+            lead = a0[None] + frac[:, None] * (a1 - a0)[None]
+            if np.array_equal(l0[i], l1[i]) and not np.array_equal(f0[i], f1[i]):
+                # orbit: the follower flies the arc around the hovering leader
+                r0, r1 = b0 - a0, b1 - a0
+                ang0, ang1 = math.atan2(r0[1], r0[0]), math.atan2(r1[1], r1[0])
+                d = (ang1 - ang0 + math.pi) % (2 * math.pi) - math.pi
+                rad = np.hypot(r0[0], r0[1])
+                ang = ang0 + frac * d
+                fol = np.stack([a0[0] + rad * np.cos(ang), a0[1] + rad * np.sin(ang), np.full(k, a0[2])], 1)
+            else:
+                fol = b0[None] + frac[:, None] * (b1 - b0)[None]
+            ts.append(t0 + i * 1e4 + step * step_s + frac * step_s)
+            ls.append(lead)
+            fs.append(fol)
+        active &= ~done
+        step += 1
+    if not ts:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(ts), np.concatenate(ls), np.concatenate(fs)
+
+
+def make_case(k: int, world):
+    """The seeded plume of case k in `world` (see the module docstring)."""
+    rng = np.random.default_rng([11, k])
+    x, y, _ = world.shape
+    vm = world.voxel_m
+    ground = world.ground_top_vox()
+    for _ in range(100):
+        n = rng.uniform(0.2, 0.8) * x * vm
+        e = rng.uniform(0.2, 0.8) * y * vm
+        if ground[int(n // vm), int(e // vm)] < world.shape[2] - 4:
+            break
+    src = SourceConfig(
+        north_m=n,
+        east_m=e,
+        height_m=float(rng.uniform(0.5, 2.0)),
+        rate_g_s=float(np.exp(rng.uniform(np.log(0.1), np.log(5.0)))),
+    )
+    wind = WindConfig(
+        speed_mps=float(rng.uniform(2.0, 8.0)),
+        from_deg=float(rng.uniform(0, 360)),
+        stability=str(rng.choice(["C", "D", "E"])),
+    )
+    return GasConfig(
+        sources=(src,),
+        wind=wind,
+        turbulence=TurbulenceConfig(meander_deg=5.0, meander_tau_s=60.0, puff_rel=0.3),
+        seed=k,
+    )
+
+
+def to_lla(world, p_m: np.ndarray) -> np.ndarray:
+    import pymap3d
+
+    lat0, lon0, alt0 = world.origin_lla
+    lat, lon, alt = pymap3d.ned2geodetic(p_m[:, 0], p_m[:, 1], -p_m[:, 2], lat0, lon0, alt0)
+    return np.stack([lat, lon, alt], 1)
+
+
+def simulate_beams(gas: GasConfig, world, t, lead, fol):
+    from lfscan_cli.gas.beamsfile import Beams
+    from lfscan_cli.gas.plume import Plume
+
+    sim = BeamSimulator(Plume(gas, world), world)
+    y, ok = sim.measure(t, lead, fol)
+    return Beams(t[ok], to_lla(world, lead[ok]), to_lla(world, fol[ok]), y[ok])
+
+
+def evaluate_case(beams, gas: GasConfig, world) -> dict:
+    from lfscan_cli.errors import GasError
+    from lfscan_cli.gas.analysis import truth_field
+    from lfscan_cli.gas.flux import invert_source, mass_balance
+    from lfscan_cli.gas.reconstruct import ReconstructConfig, build_system, reconstruct_system, truth_metrics
+
+    q = gas.sources[0].rate_g_s
+    out = {"beams": len(beams)}
+    try:
+        rc = ReconstructConfig()
+        system = build_system(beams, world, dilate_vox=rc.support_vox)
+        rec = reconstruct_system(system, world, rc)
+    except GasError as e:
+        out["error"] = str(e)
+        return out
+    plume, true = truth_field(gas, world, beams.t_unix_s)
+    m = truth_metrics(rec, true, world.voxel_m, plume.ppm_per_g_m3)
+    out["correlation"] = m["correlation"]
+    out["mass_recovery"] = m["mass_recovery"]
+    mean_wind = dataclasses.replace(gas.wind, stability="D")  # the stability is not given to the fit
+    mb = mass_balance(rec, world, mean_wind, plume.ppm_per_g_m3)
+    inv = invert_source(system, world, gas, mean_wind, stability=None)
+    out["inversion_g_s"] = inv["emission_g_s"]
+    out["mass_balance_g_s"] = mb["emission_g_s"]
+    out["inversion_err"] = (inv["emission_g_s"] - q) / q
+    out["mass_balance_err"] = (
+        (mb["emission_g_s"] - q) / q if math.isfinite(mb["emission_g_s"]) else float("nan")
+    )
+    s = plume.sources[0]
+    out["source_offset_m"] = float(
+        np.hypot(inv["source_north_m"] - s.north_m, inv["source_east_m"] - s.east_m)
+    )
+    out["stability_fit"] = inv["stability"]
+    return out
+
+
+def load_policy_by_name(name: str, env_config):
+    from lfscan_cli.rl.policy import load_policy, make_baseline
+
+    if name in ("random", "lawnmower", "greedy"):
+        return make_baseline(name, env_config, 0)
+    return load_policy(REPO / "policies" / name if not Path(name).exists() else name)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", type=int, default=24)
+    ap.add_argument("--first-case", type=int, default=0)
+    ap.add_argument("--sorties", type=int, default=2)
+    ap.add_argument("--policies", default="default,lawnmower")
+    ap.add_argument("--speed-mps", type=float, default=4.0)
+    ap.add_argument("--rate-hz", type=float, default=5.0)
+    ap.add_argument("--json", type=Path, default=None, help="write every case's numbers here")
+    ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
+    args = ap.parse_args()
+
+    from lfscan_cli.rl.policy import load_policy
+    from lfscan_cli.world.grid import generate_world
+
+    pol0 = load_policy(REPO / "policies" / "default")
+    env_config = pol0.env_config
+    if args.write_examples is not None:
+        return write_examples(args, env_config)
+    names = args.policies.split(",")
+    rows = []
+    for k in range(args.first_case, args.first_case + args.cases):
+        world = generate_world(env_config.world, int(1e9) + k)
+        gas = make_case(k, world)
+        for name in names:
+            pol = load_policy_by_name(name, env_config)
+            t0 = time.perf_counter()
+            t, lead, fol = fly_campaign(
+                pol,
+                env_config,
+                world,
+                sorties=args.sorties,
+                seed=k,
+                speed_mps=args.speed_mps,
+                rate_hz=args.rate_hz,
+                t0=1.7e9 + k * 1e5,
+            )
+            beams = simulate_beams(gas, world, t, lead, fol)
+            r = evaluate_case(beams, gas, world)
+            r.update(
+                case=k,
+                policy=name,
+                rate_g_s=gas.sources[0].rate_g_s,
+                wind_mps=gas.wind.speed_mps,
+                stability=gas.wind.stability,
+                seconds=time.perf_counter() - t0,
+            )
+            rows.append(r)
+            print(
+                json.dumps({kk: (round(v, 4) if isinstance(v, float) else v) for kk, v in r.items()}),
+                flush=True,
+            )
+    print()
+    print(
+        "| policy | cases | beams (median) | inversion: median abs error | mass balance: median abs error | correlation: median | correlation >= 0.8 |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name in names:
+        rr = [r for r in rows if r["policy"] == name]
+        ok = [r for r in rr if "error" not in r]
+        inv = np.array([abs(r["inversion_err"]) for r in ok])
+        mb = np.array([abs(r["mass_balance_err"]) for r in ok if math.isfinite(r["mass_balance_err"])])
+        corr = np.array([r["correlation"] for r in ok if math.isfinite(r["correlation"])])
+        failed = len(rr) - len(ok)
+        print(
+            f"| {name} | {len(rr)} ({failed} without a usable plume) | {np.median([r['beams'] for r in rr]):.0f} | "
+            f"{np.median(inv) * 100 if len(inv) else float('nan'):.1f} % | {np.median(mb) * 100 if len(mb) else float('nan'):.1f} % | "
+            f"{np.median(corr) if len(corr) else float('nan'):.3f} | {np.mean(corr >= 0.8) * 100 if len(corr) else 0:.0f} % |"
+        )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+def write_examples(args, env_config) -> int:
+    """examples/gas: beams.csv of a lawnmower campaign in examples/world.npz with examples/plume.toml,
+    and a synthetic real flight (flight.tlog at 5 Hz, the follower 1 s behind) with its sensor log."""
+    from lfscan_cli.gas.beamsfile import write_beams
+    from lfscan_cli.gas.config import load_gas_config
+    from lfscan_cli.gas.plume import Plume
+    from lfscan_cli.logs.tlog_writer import TlogWriter
+    from lfscan_cli.world.grid import load_world
+
+    out = args.write_examples
+    out.mkdir(parents=True, exist_ok=True)
+    world = load_world(REPO / "examples" / "world.npz")
+    gas = load_gas_config(REPO / "examples" / "plume.toml")
+    pol = load_policy_by_name("lawnmower", env_config)
+    t, lead, fol = fly_campaign(
+        pol, env_config, world, sorties=1, seed=3, speed_mps=4.0, rate_hz=5.0, t0=1.76e9
+    )
+    beams = simulate_beams(gas, world, t, lead, fol)
+    write_beams(out / "beams.csv", beams)
+    # A 'real' flight: the leader's path from the same campaign (first 150 s), the follower 1 s late.
+    sel = t < t[0] + 150.0
+    tt, la, fo = t[sel], lead[sel], fol[sel]
+    tl = np.arange(tt[0], tt[-1], 0.2)
+    la_i = np.stack([np.interp(tl, tt, la[:, j]) for j in range(3)], 1)
+    fo_i = np.stack([np.interp(tl - 1.0, tt, fo[:, j]) for j in range(3)], 1)
+    lla_l, lla_f = to_lla(world, la_i), to_lla(world, fo_i)
+    with TlogWriter(out / "flight.tlog") as w:
+        for i, ti in enumerate(tl):
+            for sid, lla in ((1, lla_l[i]), (2, lla_f[i])):
+                msg = w.mav(sid).global_position_int_encode(
+                    int((ti - tl[0]) * 1000),
+                    int(lla[0] * 1e7),
+                    int(lla[1] * 1e7),
+                    int(lla[2] * 1000),
+                    int((lla[2] - world.origin_lla[2]) * 1000),
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+                w.send(float(ti) + 0.001 * sid, msg, sysid=sid)
+    ts = np.arange(tl[0] + 3.0, tl[-1] - 3.0, 0.1)
+    li = np.stack([np.interp(ts, tl, la_i[:, j]) for j in range(3)], 1)
+    fi = np.stack([np.interp(ts, tl, fo_i[:, j]) for j in range(3)], 1)
+    y, ok = BeamSimulator(Plume(gas, world), world).measure(ts, li, fi)
+    offset = 2.5  # the sensor's clock is 2.5 s behind the tlog's
+    lines = ["t_unix_s,ppm_m"] + [
+        f"{a - offset:.3f},{b:.3f}" if o else f"{a - offset:.3f}," for a, b, o in zip(ts, y, ok, strict=True)
+    ]
+    (out / "sensor.csv").write_text("\n".join(lines) + "\n")
+    print(
+        f"wrote {out}/beams.csv ({len(beams)} beams), flight.tlog, sensor.csv ({len(ts)} readings, offset {offset} s)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,244 @@
+"""`lfscan gas reconstruct | flux | ingest`: the methane field, the emission rate, real sensor logs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lfscan_cli.cli.common import JsonOpt, info, print_json, print_kv
+
+gas_app = typer.Typer(
+    help="Methane from the pair's laser beams: reconstruct the 3D field, estimate the emission rate, "
+    "turn a real sensor log into beams.\n\n"
+    "\b\nExample:\n  lfscan gas reconstruct examples/gas/beams.csv --world examples/world.npz "
+    "--truth examples/plume.toml",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
+
+InputArg = Annotated[Path, typer.Argument(help="A run folder (its beams.csv) or a beams.csv file.")]
+WorldOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--world", help="World .npz the beams were flown in (default: the run folder's coverage.npz)."
+    ),
+]
+
+
+def _fmt_lla(lla) -> str:
+    return f"{lla[0]:.6f}, {lla[1]:.6f}, {lla[2]:.1f} m"
+
+
+@gas_app.command("reconstruct")
+def reconstruct(
+    beams: InputArg,
+    world: WorldOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the field here (.npz).")] = None,
+    truth: Annotated[
+        Path | None,
+        typer.Option(help="The true plume ([gas] TOML): adds rmse_ppm, correlation, mass_recovery."),
+    ] = None,
+    smooth: Annotated[float, typer.Option(help="Smoothness weight (relative to the data weight).")] = 0.3,
+    sparsity_sigma: Annotated[float, typer.Option(help="L1 weight in noise sigmas (keeps noise out).")] = 1.5,
+    noise_ppm_m: Annotated[
+        float | None, typer.Option(help="Beam noise, ppm*m (default: estimated from the beams).")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Reconstruct the 3D excess-methane field on the world's voxels from all beams.
+
+    A regularised inverse problem (non-negative field, smoothness, background estimated with it) on
+    the voxels the beams cross and their neighbours. A run folder's field goes to RUN/field.npz
+    unless -o says otherwise; for a beams file only with -o.
+
+    \b
+    Examples:
+      lfscan gas reconstruct examples/gas/beams.csv --world examples/world.npz --truth examples/plume.toml
+      lfscan gas reconstruct examples/gas/beams.csv --world examples/world.npz -o field.npz --json
+    """
+    from lfscan_cli.config import from_dict
+    from lfscan_cli.gas.analysis import reconstruct_beams
+    from lfscan_cli.gas.reconstruct import ReconstructConfig
+
+    cfg = from_dict(
+        ReconstructConfig,
+        {"smooth": smooth, "sparsity_sigma": sparsity_sigma, "noise_ppm_m": noise_ppm_m},
+        where="gas reconstruct",
+    )
+    if out is None and beams.is_dir():
+        out = beams / "field.npz"
+    s = reconstruct_beams(beams, world_path=world, truth_path=truth, out=out, config=cfg)
+    if json_out:
+        print_json(s)
+        return
+    rows = [
+        ("background", f"{s['background_ppm']:.4f} ppm"),
+        ("peak excess", f"{s['peak_ppm']:.3f} ppm"),
+        ("peak at", _fmt_lla(s["peak_lla"])),
+        ("beams used", s["beams_used"]),
+        ("beams dropped (outside / blocked)", f"{s['beams_outside']} / {s['beams_blocked']}"),
+        ("residual rms", f"{s['residual_rms_ppm_m']:.3f} ppm*m"),
+        ("voxels crossed / solved", f"{s['observed_voxels']} / {s['unknown_voxels']}"),
+        ("solve time", f"{s['solve_s']:.2f} s"),
+    ]
+    if "correlation" in s:
+        rows += [
+            ("rmse vs truth", f"{s['rmse_ppm']:.4f} ppm"),
+            ("correlation vs truth", s["correlation"]),
+            ("mass recovery", s["mass_recovery"]),
+        ]
+    print_kv("gas field", rows)
+    if "field_file" in s:
+        info(f"wrote {s['field_file']}")
+
+
+@gas_app.command("flux")
+def flux(
+    beams: InputArg,
+    wind_speed_mps: Annotated[float, typer.Option(help="Mean wind speed at the reference height, m/s.")],
+    wind_from_deg: Annotated[float, typer.Option(help="Direction the wind blows FROM, degrees from north.")],
+    world: WorldOpt = None,
+    reference_height_m: Annotated[float, typer.Option(help="Height of the wind measurement, m.")] = 10.0,
+    stability: Annotated[
+        str | None, typer.Option(help="Pasquill-Gifford class A-F (default: chosen by the inversion's fit).")
+    ] = None,
+    terrain: Annotated[str, typer.Option(help="Dispersion coefficients: rural or urban.")] = "rural",
+    method: Annotated[str, typer.Option(help="Headline estimate: inversion or mass-balance.")] = "inversion",
+    truth: Annotated[
+        Path | None, typer.Option(help="The true plume ([gas] TOML): adds each method's relative error.")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Emission rate of the plume the beams saw: mass balance and source inversion.
+
+    Mass balance: the flux (wind x excess) through the cross-sections downwind of the plume's peak
+    that the beams span. Inversion: source position and rate by least squares on the Gaussian plume
+    with this wind. Both are shown; --method picks the headline (emission_g_s, ci95_g_s).
+
+    \b
+    Examples:
+      lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-speed-mps 4 --wind-from-deg 270
+      lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-speed-mps 4 --wind-from-deg 270 --stability D --json
+    """
+    from lfscan_cli.config import from_dict
+    from lfscan_cli.errors import ConfigError, GasError
+    from lfscan_cli.gas.analysis import emission
+    from lfscan_cli.gas.config import WindConfig
+
+    if not wind_speed_mps > 0:
+        raise GasError(
+            f"--wind-speed-mps must be > 0 (a mass balance and a plume need wind), got {wind_speed_mps:g}"
+        )
+    if method not in ("inversion", "mass-balance"):
+        raise ConfigError(f"--method must be inversion or mass-balance, got {method!r}")
+    table = {
+        "speed_mps": wind_speed_mps,
+        "from_deg": wind_from_deg,
+        "reference_height_m": reference_height_m,
+        "terrain": terrain,
+    }
+    if stability is not None:
+        table["stability"] = stability.upper()
+    wind = from_dict(WindConfig, table, where="wind")
+    s = emission(
+        beams,
+        world_path=world,
+        wind=wind,
+        method="inversion" if method == "inversion" else "mass_balance",
+        stability_known=stability is not None,
+        truth_path=truth,
+    )
+    if json_out:
+        print_json(s)
+        return
+    inv, mb = s["estimates"]["inversion"], s["estimates"]["mass_balance"]
+
+    def ci(c) -> str:
+        return "-" if c[0] is None else f"[{c[0]:.3g}, {c[1]:.3g}]"
+
+    rows = [
+        ("inversion", f"{inv['emission_g_s']:.4g} g/s", ci(inv["ci95_g_s"])),
+        ("mass balance", f"{mb['emission_g_s']:.4g} g/s", ci(mb["ci95_g_s"])),
+    ]
+    if truth is not None:
+        rows.append(("truth", f"{s['true_emission_g_s']:.4g} g/s", ""))
+    from lfscan_cli.cli.common import print_table
+
+    print_table("emission rate", ["method", "estimate", "95% CI"], rows)
+    print_kv(
+        None,
+        [
+            ("source (inversion)", _fmt_lla(s["source_lla"])),
+            ("source height above ground", f"{s['source_height_m']:.1f} m"),
+            ("stability", s["stability"]),
+            ("cross-sections used (mass balance)", mb["slabs_used"]),
+            ("beams used", s["beams_used"]),
+        ],
+    )
+
+
+@gas_app.command("ingest")
+def ingest(
+    sensor: Annotated[Path, typer.Argument(help="Sensor log CSV with columns t_unix_s and ppm_m.")],
+    run: Annotated[Path, typer.Argument(help="The flight's run folder (its flight.tlog), or a tlog file.")],
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Beams file (default RUN/beams.csv).")
+    ] = None,
+    clock_offset_s: Annotated[
+        float | None, typer.Option(help="Tlog time minus sensor time, s (default: estimated).")
+    ] = None,
+    max_offset_s: Annotated[float, typer.Option(help="Largest clock offset the estimate tries, s.")] = 30.0,
+    leader_sysid: Annotated[int | None, typer.Option(help="Leader system id (default: the lower).")] = None,
+    follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing beams file.")] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Join a real sensor log with the vehicles' positions from the run's tlog into beams.csv.
+
+    Each reading gets both vehicles' positions (GLOBAL_POSITION_INT, interpolated) at its time on
+    the tlog's clock. The sensor's clock offset is given, or estimated from the readings' following
+    of the beam length (background air reads background ppm x length).
+
+    \b
+    Examples:
+      lfscan gas ingest examples/gas/sensor.csv examples/gas/flight.tlog -o beams.csv
+      lfscan gas ingest examples/gas/sensor.csv examples/gas/flight.tlog -o beams.csv --clock-offset-s 2.5 --json
+    """
+    from lfscan_cli.gas.analysis import ingest_run
+
+    s = ingest_run(
+        sensor,
+        run,
+        out=out,
+        force=force,
+        clock_offset_s=clock_offset_s,
+        max_offset_s=max_offset_s,
+        leader_sysid=leader_sysid,
+        follower_sysid=follower_sysid,
+    )
+    if json_out:
+        print_json(s)
+        return
+    how = "estimated" if s["clock_offset_estimated"] else "given"
+    extra = f" (correlation {s['clock_offset_correlation']:.2f})" if s["clock_offset_estimated"] else ""
+    print_kv(
+        "ingest",
+        [
+            ("beams written", s["beams"]),
+            ("sensor readings", s["readings"]),
+            (
+                "dropped: invalid / outside the flight",
+                f"{s['dropped_invalid']} / {s['dropped_outside_flight']}",
+            ),
+            ("clock offset", f"{s['clock_offset_s']:+.3f} s {how}{extra}"),
+            ("leader / follower system", f"{s['leader_sysid']} / {s['follower_sysid']}"),
+        ],
+    )
+    info(f"wrote {s['beams_file']}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `gas` command group to the lfscan app."""
+    app.add_typer(gas_app, name="gas")

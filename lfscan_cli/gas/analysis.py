@@ -1,0 +1,208 @@
+"""The gas commands' work, as library calls returning plain summaries (the CLI only parses and renders).
+
+    reconstruct_beams(input, world=..., truth=..., out=...)  -> dict (lfscan gas reconstruct)
+    emission(input, world=..., wind=..., method=...)         -> dict (lfscan gas flux)
+    ingest_run(sensor, run, ...)                              -> dict (lfscan gas ingest)
+
+`input` is a run folder (its beams.csv) or a beams file; the world is a world file, or for a flight
+run folder its coverage.npz (the world it flew).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from lfscan_cli.errors import GasError
+from lfscan_cli.gas.beamsfile import read_beams, resolve_beams_path, write_beams
+from lfscan_cli.gas.config import GasConfig, WindConfig, load_gas_config
+from lfscan_cli.gas.flux import FluxConfig, invert_source, mass_balance
+from lfscan_cli.gas.plume import Plume, voxel_mean_excess_ppm
+from lfscan_cli.gas.reconstruct import (
+    ReconstructConfig,
+    build_system,
+    peak,
+    reconstruct_system,
+    save_field,
+    truth_metrics,
+)
+
+
+def load_world_for(input_path: str | Path, world_path: str | Path | None):
+    """The world to analyse `input_path` on: `world_path`, else a run folder's coverage.npz."""
+    from lfscan_cli.world.grid import World, load_world
+
+    if world_path is not None:
+        return load_world(world_path)
+    p = Path(input_path)
+    cov = p / "coverage.npz" if p.is_dir() else p.parent / "coverage.npz"
+    if cov.is_file():
+        try:
+            with np.load(cov, allow_pickle=False) as z:
+                return World(
+                    occupied=np.ascontiguousarray(z["occupied"]).astype(bool),
+                    voxel_m=float(z["voxel_m"]),
+                    origin_lla=tuple(np.asarray(z["origin_lla"], dtype=float).tolist()),
+                )
+        except (KeyError, ValueError, OSError) as e:
+            raise GasError(f"cannot read the flight's world from {cov}: {e}; give --world") from None
+    raise GasError(f"give --world: {p} is not a flight run folder with a coverage.npz")
+
+
+def truth_field(plume_cfg: GasConfig, world, t_unix_s: np.ndarray | None) -> tuple[Plume, np.ndarray]:
+    """(plume, true voxel-mean excess ppm): the plume averaged over the beams' time span.
+
+    The meander is averaged over 24 times spread over the span (the directions this campaign's air
+    really took); the puffs are left out, their factor has mean 1 by construction."""
+    plume = Plume(plume_cfg, world)
+    turb = plume_cfg.turbulence
+    times = None
+    mean_cfg = dataclasses.replace(plume_cfg, turbulence=dataclasses.replace(turb, puff_rel=0.0))
+    if t_unix_s is not None and len(t_unix_s) and turb.meander_deg > 0:
+        times = np.linspace(float(np.min(t_unix_s)), float(np.max(t_unix_s)), 24)
+    return plume, voxel_mean_excess_ppm(Plume(mean_cfg, world), world, points=3, times_s=times)
+
+
+def reconstruct_beams(
+    input_path: str | Path,
+    *,
+    world_path: str | Path | None = None,
+    truth_path: str | Path | None = None,
+    out: str | Path | None = None,
+    config: ReconstructConfig | None = None,
+) -> dict:
+    """Reconstruct the field of a run's or a file's beams; with a truth plume, the error metrics."""
+    config = config or ReconstructConfig()
+    world = load_world_for(input_path, world_path)
+    beams = read_beams(input_path)
+    truth_cfg = load_gas_config(truth_path) if truth_path is not None else None
+    system = build_system(beams, world, dilate_vox=config.support_vox)
+    rec = reconstruct_system(system, world, config)
+    pk, pk_lla = peak(rec, world)
+    summary: dict = {
+        "beams_file": str(resolve_beams_path(input_path)),
+        "background_ppm": rec.background_ppm,
+        "peak_ppm": pk,
+        "peak_lla": list(pk_lla),
+        "beams_used": rec.beams_used,
+        "beams_outside": rec.beams_outside,
+        "beams_blocked": rec.beams_blocked,
+        "residual_rms_ppm_m": rec.residual_rms_ppm_m,
+        "observed_voxels": int(rec.observed.sum()),
+        "unknown_voxels": int(rec.support.sum()),
+        "solve_s": rec.solve_s,
+        "iterations": rec.iterations,
+    }
+    extra: dict = {}
+    if truth_cfg is not None:
+        plume, true = truth_field(truth_cfg, world, beams.t_unix_s)
+        m = truth_metrics(rec, true, world.voxel_m, plume.ppm_per_g_m3)
+        summary.update(
+            rmse_ppm=m["rmse_ppm"],
+            correlation=m["correlation"],
+            mass_recovery=m["mass_recovery"],
+            truth_background_ppm=truth_cfg.background_ppm,
+        )
+        extra["true_excess_ppm"] = true.astype(np.float32)
+        extra["sources_m"] = np.array([[s.north_m, s.east_m, s.up_m] for s in plume.sources])
+        extra["sources_rate_g_s"] = np.array([s.rate_g_s for s in plume.sources])
+    if out is not None:
+        summary["field_file"] = str(save_field(out, rec, world, extra=extra))
+    return summary
+
+
+def emission(
+    input_path: str | Path,
+    *,
+    world_path: str | Path | None = None,
+    wind: WindConfig,
+    method: Literal["inversion", "mass_balance"] = "inversion",
+    stability_known: bool = False,
+    truth_path: str | Path | None = None,
+    gas: GasConfig | None = None,
+    rconfig: ReconstructConfig | None = None,
+    fconfig: FluxConfig | None = None,
+) -> dict:
+    """Emission rate by both methods; the top-level numbers are those of `method`."""
+    if not (math.isfinite(wind.speed_mps) and wind.speed_mps > 0):
+        raise GasError("wind speed must be > 0 m/s")
+    world = load_world_for(input_path, world_path)
+    beams = read_beams(input_path)
+    rconfig = rconfig or ReconstructConfig()
+    gas = dataclasses.replace(gas or GasConfig(), wind=wind)
+    system = build_system(beams, world, dilate_vox=rconfig.support_vox)
+    rec = reconstruct_system(system, world, rconfig)
+    mb = mass_balance(rec, world, wind, gas.ppm_per_g_m3, fconfig)
+    inv = invert_source(
+        system, world, gas, wind, stability=wind.stability if stability_known else None, cfg=fconfig
+    )
+    chosen = inv if method == "inversion" else mb
+    out = {
+        "emission_g_s": chosen["emission_g_s"],
+        "ci95_g_s": chosen["ci95_g_s"],
+        "method": method,
+        "source_lla": inv["source_lla"],
+        "source_north_m": inv["source_north_m"],
+        "source_east_m": inv["source_east_m"],
+        "source_height_m": inv["source_height_m"],
+        "stability": inv["stability"],
+        "beams_used": rec.beams_used,
+        "background_ppm": rec.background_ppm,
+        "estimates": {"inversion": inv, "mass_balance": mb},
+    }
+    if truth_path is not None:
+        truth = load_gas_config(truth_path)
+        q = sum(s.rate_g_s for s in truth.sources)
+        out["true_emission_g_s"] = q
+        for k in ("inversion", "mass_balance"):
+            e = out["estimates"][k]["emission_g_s"]
+            out["estimates"][k]["relative_error"] = (e - q) / q if math.isfinite(e) else None
+    return out
+
+
+def ingest_run(
+    sensor_path: str | Path,
+    run: str | Path,
+    *,
+    out: str | Path | None = None,
+    force: bool = False,
+    clock_offset_s: float | None = None,
+    max_offset_s: float = 30.0,
+    leader_sysid: int | None = None,
+    follower_sysid: int | None = None,
+) -> dict:
+    """A sensor log joined with a run's (or a tlog's) positions, written as beams.csv."""
+    from lfscan_cli.gas.ingest import ingest
+
+    r = Path(run)
+    tlog = r / "flight.tlog" if r.is_dir() else r
+    if not tlog.is_file():
+        raise GasError(f"{r} is neither a run folder with a flight.tlog nor a tlog file")
+    target = Path(out) if out is not None else (r if r.is_dir() else r.parent) / "beams.csv"
+    if target.exists() and not force:
+        raise GasError(f"{target} exists; give -o for another file or --force to replace it")
+    res = ingest(
+        sensor_path,
+        tlog,
+        clock_offset_s=clock_offset_s,
+        max_offset_s=max_offset_s,
+        leader_sysid=leader_sysid,
+        follower_sysid=follower_sysid,
+    )
+    write_beams(target, res.beams)
+    return {
+        "beams_file": str(target),
+        "beams": len(res.beams),
+        "readings": res.readings,
+        "dropped_invalid": res.dropped_invalid,
+        "dropped_outside_flight": res.dropped_outside,
+        "clock_offset_s": res.clock_offset_s,
+        "clock_offset_estimated": res.offset_estimated,
+        "clock_offset_correlation": res.offset_correlation,
+        "leader_sysid": res.leader_sysid,
+        "follower_sysid": res.follower_sysid,
+    }
