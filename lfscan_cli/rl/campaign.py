@@ -248,6 +248,7 @@ class ResumingLawnmower:
                 (d[:, 1] > 0, A.EAST),
                 (d[:, 1] < 0, A.WEST),
                 (d[:, 2] < 0, A.DOWN),
+                (d.any(axis=1), A.UP),  # blocked on the way: climb over it
             )
             for cond, act in rules:
                 pick = (choice < 0) & cond & mask[:, act]
