@@ -65,27 +65,25 @@ class ClockMonitor:
         factor = min(self.real_time_factor, self.telemetry_factor)
         if factor < SLOW_BELOW and not self.slow:
             self.slow = True
-            return {
-                "event": "sim_clock_slow",
-                "real_time_factor": round(self.real_time_factor, 3),
-                "telemetry_factor": round(self.telemetry_factor, 3),
-                "vehicles": self.vehicles,
-                "message": (
-                    f"the simulator falls behind real time with {self.vehicles} vehicles: "
-                    f"{self.real_time_factor:.2f} s simulated per second, telemetry at "
-                    f"{self.telemetry_factor:.0%} of its rates; use fewer vehicles or lower rates"
-                ),
-            }
+            return self._event(
+                "sim_clock_slow",
+                f"the simulator falls behind real time with {self.vehicles} vehicles: "
+                f"{self.real_time_factor:.2f} s simulated per second, telemetry at "
+                f"{self.telemetry_factor:.0%} of its rates; use fewer vehicles or lower rates",
+            )
         if factor >= RECOVERED_ABOVE and self.slow:
             self.slow = False
-            return {
-                "event": "sim_clock_ok",
-                "real_time_factor": round(self.real_time_factor, 3),
-                "telemetry_factor": round(self.telemetry_factor, 3),
-                "vehicles": self.vehicles,
-                "message": "the simulator keeps real time again",
-            }
+            return self._event("sim_clock_ok", "the simulator keeps real time again")
         return None
+
+    def _event(self, name: str, message: str) -> dict[str, Any]:
+        return {
+            "event": name,
+            "real_time_factor": round(self.real_time_factor, 3),
+            "telemetry_factor": round(self.telemetry_factor, 3),
+            "vehicles": self.vehicles,
+            "message": message,
+        }
 
 
 class Simulator:
