@@ -257,11 +257,20 @@ class SimVehicle:
 
     def send_due(self, now: float) -> None:
         self.clock.now = now
+        self._signing_clock(now)
         self.telemetry.send_due(now)
+
+    def _signing_clock(self, now: float) -> None:
+        if self.signing is not None:
+            # pymavlink only adds 1 per frame: keep our timestamps on the clock (as ArduPilot does from
+            # GPS time), or a receiver that joins later refuses them as over a minute old.
+            sig = self.mav.signing
+            sig.timestamp = max(sig.timestamp, signing_timestamp(self.clock.unix_s(now)))
 
     def greet(self, now: float) -> None:
         """A heartbeat at once for a new client (MAVSDK treats a system as GENERIC until one arrives)."""
         self.clock.now = now
+        self._signing_clock(now)
         self.telemetry.heartbeat(now)
 
     def log_due(self, now: float) -> None:

@@ -231,3 +231,17 @@ def test_clock_monitor_warns_when_the_simulator_falls_behind() -> None:
     m2 = ClockMonitor(0.0, 8)
     m2.stepped(2.0)
     assert m2.observe(5.0, 10, 0)["event"] == "sim_clock_slow"
+
+
+def test_signed_frames_carry_the_clock_so_late_joiners_accept_them() -> None:
+    from lfscan_cli.mavlink_signing import SignedLink, Verdict
+
+    with Simulator(fast_config(signing_key=KEY)) as sim:
+        v = sim.vehicles[1]
+        # As if the vehicle had sent frames for hours without its clock moving: pymavlink's count only.
+        v.mav.signing.timestamp = signing_timestamp(time.time() - 3600)
+        c = Client(sim.config.udp_port_base)
+        c.wait_link()
+        hb = c.wait_heartbeat()
+        assert SignedLink(KEY).verify(bytes(hb.get_msgbuf())) is Verdict.OK
+        c.close()
