@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.ardupilot import STATUSTEXT_MAX_CHARS, ModeReason, copter_mode_name
@@ -258,11 +257,20 @@ class SimVehicle:
 
     def send_due(self, now: float) -> None:
         self.clock.now = now
+        self._signing_clock(now)
         self.telemetry.send_due(now)
+
+    def _signing_clock(self, now: float) -> None:
+        if self.signing is not None:
+            # pymavlink only adds 1 per frame: keep our timestamps on the clock (as ArduPilot does from
+            # GPS time), or a receiver that joins later refuses them as over a minute old.
+            sig = self.mav.signing
+            sig.timestamp = max(sig.timestamp, signing_timestamp(self.clock.unix_s(now)))
 
     def greet(self, now: float) -> None:
         """A heartbeat at once for a new client (MAVSDK treats a system as GENERIC until one arrives)."""
         self.clock.now = now
+        self._signing_clock(now)
         self.telemetry.heartbeat(now)
 
     def log_due(self, now: float) -> None:
@@ -287,7 +295,7 @@ class SimVehicle:
     def truth(self, now: float) -> VehicleTruth:
         ap = self.autopilot
         c = ap.copter
-        lat, lon, alt = _lla(c.position_ned_m, ap.origin_lla)
+        lat, lon, alt = ap.to_lla(*c.position_ned_m)
         vn, ve, vd = c.velocity_ned
         h = ap.home_ned_m
         return VehicleTruth(
@@ -300,11 +308,6 @@ class SimVehicle:
             home_lat_deg=ap.home_lla[0], home_lon_deg=ap.home_lla[1], home_alt_m=ap.home_lla[2],
             gps_ok=ap.gps_ok, collisions=ap.collisions, commands=ap.commands, target_ned_m=ap.target_ned_m,
         )  # fmt: skip
-
-
-def _lla(ned: tuple[float, float, float], origin: tuple[float, float, float]) -> tuple[float, float, float]:
-    lat, lon, alt = pymap3d.ned2geodetic(*ned, *origin)
-    return float(lat), float(lon), float(alt)
 
 
 def _reset_parser(parser: Any) -> None:
