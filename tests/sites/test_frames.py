@@ -120,3 +120,59 @@ def test_solid_below_fills_under_obstacles_and_can_be_turned_off() -> None:
     # Hollow columns: a free voxel with an occupied one right above it (under a crown or a roof).
     assert (~hollow.occupied[:, :, :-1] & hollow.occupied[:, :, 1:]).any()
     assert not (~solid.occupied[:, :, :-1] & solid.occupied[:, :, 1:]).any()
+
+
+def _hole_raster(path, hole_px: int, crs: str | None = "EPSG:32632"):
+    t = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    cx, cy = t.transform(9.0, 47.0)
+    n = 200
+    h = np.full((n, n), 300.0, dtype=np.float32)
+    a = n // 2 - hole_px // 2
+    h[a : a + hole_px, a : a + hole_px] = -9999.0
+    kw = {"crs": crs} if crs else {}
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        width=n,
+        height=n,
+        count=1,
+        dtype="float32",
+        nodata=-9999.0,
+        transform=from_origin(cx - n / 2, cy + n / 2, 1.0, 1.0),
+        **kw,
+    ) as ds:
+        ds.write(h, 1)
+    return path
+
+
+def test_nodata_hole_filled_or_refused(tmp_path) -> None:
+    from lfscan_cli.sites import SiteError
+
+    box = Box.from_center(47.0, 9.0, 120.0, 120.0)
+    small = _hole_raster(tmp_path / "small.tif", 10)
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=small)
+    assert res.sources[0]["pixels_filled"] == 100
+    assert np.abs(surface_alt_m(res.world) - 300.0).max() <= 2.0
+    big = _hole_raster(tmp_path / "big.tif", 80)
+    with pytest.raises(SiteError, match=r"no height under \d+ of 900 columns"):
+        import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0, fill_m=10.0), dem=big)
+    # A wider fill reaches the middle of the hole.
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0, fill_m=60.0), dem=big)
+    assert res.sources[0]["pixels_filled"] == 6400
+
+
+def test_crs_option_only_for_files_without_one(tmp_path) -> None:
+    from pyproj import CRS
+
+    from lfscan_cli.sites import SiteError
+
+    box = Box.from_center(47.0, 9.0, 60.0, 60.0)
+    bare = _hole_raster(tmp_path / "bare.tif", 0, crs=None)
+    with pytest.raises(SiteError, match="--crs"):
+        import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=bare)
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=bare, crs_option=CRS.from_epsg(32632))
+    assert res.sources[0]["crs_from"] == "--crs" and res.sources[0]["crs"].startswith("EPSG:32632")
+    own = _hole_raster(tmp_path / "own.tif", 0)
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=own, crs_option=CRS.from_epsg(4326))
+    assert res.sources[0]["crs_from"] == "file"
