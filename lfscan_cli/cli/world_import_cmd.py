@@ -28,11 +28,16 @@ def import_cmd(
         Path | None, typer.Option("--dem", help="Elevation raster (GeoTIFF DEM or DSM, one band).")
     ] = None,
     points: Annotated[
-        list[Path] | None, typer.Option("--points", help="LiDAR point cloud (LAS/LAZ); repeat for several.")
+        list[Path] | None,
+        typer.Option("--points", metavar="PATH", help="LiDAR point cloud (LAS/LAZ); repeat for several."),
     ] = None,
     buildings: Annotated[
         list[Path] | None,
-        typer.Option("--buildings", help="Building footprints (GeoJSON, GeoPackage, shapefile); repeatable."),
+        typer.Option(
+            "--buildings",
+            metavar="PATH",
+            help="Building footprints (GeoJSON, GeoPackage, shapefile); repeatable.",
+        ),
     ] = None,
     bbox: Annotated[str | None, typer.Option("--bbox", help="Box as S,W,N,E degrees (WGS 84).")] = None,
     center: Annotated[
@@ -139,14 +144,16 @@ def import_cmd(
         return
     _print_summary(summary)
     rows = []
-    for s in result.sources:
-        used = s.get("pixels_read", s.get("points_in_box", s.get("footprints_in_box")))
-        w, so, e, n = s["bounds_lonlat"]
-        rows.append(
-            (s["kind"], s["path"], s["crs"], used, f"{w:.5f},{so:.5f} .. {e:.5f},{n:.5f}", s["used_for"])
-        )
+    for src in result.sources:
+        if src["kind"] == "dem":
+            used = f"{src['pixels_read']:,} pixels ({src['pixels_filled']:,} filled)"
+        elif src["kind"] == "points":
+            used = f"{src['points_in_box']:,} of {src['points_in_file']:,} points"
+        else:
+            used = f"{src['footprints_in_box']:,} of {src['features_in_file']:,} footprints"
+        rows.append((src["kind"], Path(src["path"]).name, src["crs"], used, src["used_for"]))
     print_table(
-        "sources", ["kind", "path", "crs", "pixels/points/footprints", "lon,lat bounds", "used for"], rows
+        "sources (lon/lat bounds in --json)", ["kind", "file", "crs", "read in the box", "used for"], rows
     )
 
 

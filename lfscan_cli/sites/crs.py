@@ -32,7 +32,7 @@ _UNIT_M = {
     "foot us": 1200.0 / 3937.0,
 }
 # GeoTIFF VerticalUnitsGeoKey / ProjLinearUnitsGeoKey codes (EPSG unit of measure).
-_EPSG_UNIT_M = {9001: 1.0, 9002: 0.3048, 9003: 1200.0 / 3937.0}
+EPSG_UNIT_M = {9001: 1.0, 9002: 0.3048, 9003: 1200.0 / 3937.0}
 _WGS84 = "EPSG:4326"
 
 

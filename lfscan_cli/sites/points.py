@@ -127,7 +127,7 @@ def _vertical_unit(header) -> float | None:
     for vlr in header.vlrs:
         for key in getattr(vlr, "geo_keys", ()) or ():
             if key.id == _VERTICAL_UNITS_KEY and key.tiff_tag_location == 0:
-                return crsmod._EPSG_UNIT_M.get(int(key.value_offset))
+                return crsmod.EPSG_UNIT_M.get(int(key.value_offset))
     return None
 
 
