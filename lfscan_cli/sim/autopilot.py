@@ -274,6 +274,8 @@ class Autopilot:
             return "PreArm: EKF3 waiting for GPS config data"
         if self.gps_lost:
             return "PreArm: GPS 1: Bad fix"
+        if self.gcs_failsafe:
+            return "PreArm: GCS failsafe on"  # as the real SITL says while its GCS is silent
         if self.mode not in ARMABLE_MODES:
             return "Arm: Mode not armable"
         if self.battery.remaining_frac * self.battery.capacity_mah <= self.batt_low_mah or self.batt_fs:

@@ -97,6 +97,9 @@ def test_gcs_failsafe_as_arducopter_on_the_ground_and_when_off() -> None:
         sim.wait_vehicle(1, lambda v: not v.armed, 4)
         beats.stop()
         assert "GCS Failsafe - Disarming" in _texts(c)
+        # While the GCS stays silent, arming is refused (the real 4.7 SITL: "PreArm: GCS failsafe on").
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
+        assert "PreArm: GCS failsafe on" in _texts(c)
     # Off (FS_GCS_ENABLE 0, ArduCopter's default), or a GCS never heard: nothing happens.
     with Simulator(fast_config(vehicles=1, fs_gcs_enable=0, fs_gcs_timeout_s=2.0)) as sim:
         c = _gcs(sim)
