@@ -16,6 +16,15 @@ def train(
     config: Annotated[
         Path | None, typer.Option("--config", "-c", help="TOML with [world] [env] [ppo] [network] [train].")
     ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help="Base recipe [fast|paper]: fast = the shipped policy's (lr 1e-3 annealed, 1024 worlds; "
+            "the default without --config), paper = the paper's hyperparameters (lr 1e-4; the base "
+            "of a --config file unless --preset is given).",
+            show_default=False,
+        ),
+    ] = None,
     episodes: Annotated[int | None, typer.Option(help="Budget in finished episodes (default 3000).")] = None,
     env_steps: Annotated[int | None, typer.Option(help="Budget in env steps (instead of episodes).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of init, sampling and training worlds.")] = None,
@@ -35,16 +44,20 @@ def train(
 ) -> None:
     """Train the leader's coverage policy with PPO.
 
-    Writes RUN/config.json, RUN/metrics.csv (one row per episode), RUN/checkpoint.safetensors and,
-    when the budget is spent, RUN/policy/ for lfscan eval and lfscan fly. Ctrl-C writes a
-    checkpoint and exits with 130; --resume RUN continues exactly where it stopped (a larger
-    --episodes or --env-steps extends the budget).
+    Writes RUN/config.json, RUN/metrics.csv (one row per episode), RUN/updates.csv and RUN/tb/
+    (PPO health per update: losses, approx_kl, clipfrac, explained variance, learning rate;
+    view with tensorboard --logdir RUN), RUN/checkpoint.safetensors and RUN/policy/ for lfscan
+    eval and lfscan fly (both written after the first update and then every minute). The budget
+    (--episodes or --env-steps) is checked after every env step. Ctrl-C writes a checkpoint and
+    exits with 130; --resume RUN continues exactly where it stopped (a larger --episodes or
+    --env-steps extends the budget).
 
     \b
     Examples:
-      lfscan train --config examples/train.toml --episodes 3000 --out runs/default
-      lfscan train --episodes 200 --gamma 0.95 --lr 5e-4 --depth 3 --json
-      lfscan train --resume runs/default
+      lfscan train --env-steps 1000000 --out runs/fast
+      lfscan train --preset paper --episodes 3000 --out runs/paper
+      lfscan train --config examples/train.toml --episodes 200 --lr 5e-4 --json
+      lfscan train --resume runs/fast
     """
     from lfscan_cli.rl import run as runs
 
@@ -52,7 +65,15 @@ def train(
         raise ConfigError("give either --episodes or --env-steps, not both")
     if resume is not None:
         others = dict(
-            config=config, seed=seed, out=out, gamma=gamma, lr=lr, clip=clip, depth=depth, num_envs=num_envs
+            config=config,
+            preset=preset,
+            seed=seed,
+            out=out,
+            gamma=gamma,
+            lr=lr,
+            clip=clip,
+            depth=depth,
+            num_envs=num_envs,
         )
         given = [k.replace("_", "-") for k, v in others.items() if v is not None]
         if given:
@@ -63,7 +84,7 @@ def train(
         )
     else:
         cfg = runs.with_overrides(
-            runs.load_train_config(config),
+            runs.load_train_config(config, preset if preset is not None or config is not None else "fast"),
             episodes=episodes,
             env_steps=env_steps,
             seed=seed,
@@ -92,11 +113,7 @@ def train(
 
             def on_progress(p) -> None:
                 done = p.env_steps if ts.env_steps is not None else p.episodes
-                update(
-                    min(done, total),
-                    status=f"ep {p.episodes}  reward {p.reward_mean:.1f}  cov {p.coverage_mean:.3f}  "
-                    f"{p.env_steps_per_s:,.0f} steps/s",
-                )
+                update(done, status=runs.progress_status(p))
 
             result = runs.run_training(
                 cfg,
@@ -109,7 +126,7 @@ def train(
         signal.signal(signal.SIGINT, previous)
     summary = runs.summary(result)
     if result.interrupted:
-        info(f"interrupted: checkpoint written; continue with: lfscan train --resume {run_dir}")
+        info(runs.interrupted_message(result, run_dir))
         if json_out:
             print_json(summary)
         raise typer.Exit(130)

@@ -19,7 +19,8 @@ import numpy as np
 
 from lfscan_cli.env import EnvConfig
 from lfscan_cli.env.actions import NUM_ACTIONS
-from lfscan_cli.env.battery import worst_step_cost_frac
+from lfscan_cli.env.battery import rtl_cost_frac, worst_step_cost_frac
+from lfscan_cli.env.lookahead import new_voxels_after
 from lfscan_cli.env.state import ScanState
 
 BATTERY_STEPS_SCALE = 20.0
@@ -45,15 +46,11 @@ def policy_vec(
     """
     parts = [np.asarray(vec, dtype=np.float32)]
     if lookahead:
-        from lfscan_cli.rl.baselines import new_voxels_after
-
         gains = new_voxels_after(state, env_config, mask).astype(np.float32)
         parts.append(
             np.where(gains < 0, -1.0, gains / np.float32(env_config.spacing_vox + 1)).astype(np.float32)
         )
     if battery_steps:
-        from lfscan_cli.env import rtl_cost_frac
-
         margin = state.battery_frac - rtl_cost_frac(state.leader_vox, state.home_vox, env_config)
         margin = margin - env_config.battery_reserve_frac
         steps = margin / (worst_step_cost_frac(env_config)[None, :] * BATTERY_STEPS_SCALE)
@@ -71,7 +68,6 @@ def return_shield(mask: np.ndarray, state: ScanState, env_config: EnvConfig, ste
     like the flight safety's low-battery return, not something the network has to discover from
     the rare steps where returning pays). `steps <= 0` turns it off. Returns a new array.
     """
-    from lfscan_cli.env import rtl_cost_frac
     from lfscan_cli.env.actions import RETURN
 
     out = np.array(mask, dtype=bool, copy=True)

@@ -14,7 +14,6 @@ current observation; continuing from it gives the same numbers as a run that nev
 from __future__ import annotations
 
 import csv
-import io
 import time
 from collections import deque
 from collections.abc import Callable
@@ -27,6 +26,7 @@ import torch
 
 from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
+from lfscan_cli.env.actions import NUM_ACTIONS
 from lfscan_cli.env.config import EVAL_WORLD_SEED
 from lfscan_cli.errors import TrainError
 from lfscan_cli.rl.features import extra_vec_size, policy_vec, return_shield
@@ -98,6 +98,11 @@ class TrainSettings:
     """Seed of the network init, the action sampling and the training worlds."""
     torch_threads: int = setting(1, ge=1, le=256)
     """torch intra-op threads (1 is robust on a shared 2-core machine)."""
+    policy_return_shield_steps: float | None = setting(None, ge=0.0, le=1000.0)
+    """`network.return_shield_steps` of the policy folders the run writes (None = the training value):
+    the shipped recipe trains without the return shield and flies with it (1.5)."""
+    tensorboard: bool = True
+    """Write TensorBoard event files of the training health to RUN/tb (view: tensorboard --logdir RUN)."""
     checkpoint_every_s: float = setting(60.0, ge=0.0, le=1e6)
     """Wall seconds between checkpoints (0 = after every update; one is also written after the first
     update and at the end)."""
@@ -169,6 +174,65 @@ class TrainResult:
 
 
 METRIC_COLUMNS = ("episode", "env_steps", "reward", "coverage", "length", "collisions", "returned")
+"""Columns of metrics.csv, one row per finished episode (env_steps: when it finished)."""
+
+UPDATE_COLUMNS = (
+    "update",
+    "env_steps",
+    "episodes",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "old_approx_kl",
+    "clipfrac",
+    "explained_variance",
+    "learning_rate",
+    "epochs",
+    "rollout_steps",
+    "steps_per_s",
+    "wall_s",
+)
+"""Columns of updates.csv, one row per PPO update (the health CleanRL logs, plus where it happened)."""
+
+
+@dataclass
+class UpdateStats:
+    """The health of one PPO update: losses and statistics averaged over its minibatches."""
+
+    update: int
+    """1-based update number."""
+    env_steps: int
+    """Env steps (all environments) when the update ran."""
+    episodes: int
+    """Episodes finished when the update ran."""
+    policy_loss: float
+    """Clipped surrogate loss."""
+    value_loss: float
+    """0.5 x squared error of the value head (scaled rewards)."""
+    entropy: float
+    """Mean policy entropy over the valid actions, nats."""
+    approx_kl: float
+    """KL(old || new) estimate ((r - 1) - log r), the one target_kl watches."""
+    old_approx_kl: float
+    """The plain estimate -log r, for comparison."""
+    clipfrac: float
+    """Fraction of samples whose ratio left [1 - clip, 1 + clip]."""
+    explained_variance: float
+    """1 - Var(returns - values) / Var(returns) of the rollout (1 = the value head explains all)."""
+    learning_rate: float
+    """Adam's learning rate during the update."""
+    epochs: int
+    """Epochs run (fewer than update_epochs when target_kl stopped the update)."""
+    rollout_steps: int
+    """Steps per environment in this rollout (the last one may be cut at the budget)."""
+    steps_per_s: float
+    """Env steps per wall second since the run (or resume) started."""
+    wall_s: float
+    """Wall seconds of the run so far (resumed runs included)."""
+
+    def row(self) -> list[Any]:
+        return [_fmt(getattr(self, c)) for c in UPDATE_COLUMNS]
 
 
 @dataclass
@@ -182,6 +246,8 @@ class Progress:
     env_steps_per_s: float
     model: ActorCritic | None = None
     """The live network (evaluate it in eval mode, hand it back in train mode)."""
+    update: UpdateStats | None = None
+    """The health of the update that just ran."""
 
 
 def budget_done(settings: TrainSettings, episodes: int, env_steps: int) -> bool:
@@ -214,13 +280,20 @@ def train(
     resume: bool = False,
     on_progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    on_checkpoint: Callable[[ActorCritic, dict[str, Any]], None] | None = None,
 ) -> TrainResult:
     """Train an actor-critic with PPO on `envs` until the budget in `config.train` is spent.
 
-    With `run_dir`, per-episode metrics go to `run_dir/metrics.csv` and checkpoints to
-    `run_dir/checkpoint.safetensors` (atomically); `resume=True` continues from that checkpoint.
-    `should_stop` is polled between updates; when it returns True a checkpoint is written and the
-    result comes back with `interrupted=True`.
+    The budget is checked after every env step: a step budget ends at the first batch step that
+    reaches it (at most num_envs - 1 steps past it), an episode budget at the step where the
+    episodes finished reach it (at most num_envs - 1 past it); the rollout cut there still gets its
+    update. With `run_dir`, per-episode metrics go to `run_dir/metrics.csv`, per-update health to
+    `run_dir/updates.csv` and (with `train.tensorboard`) TensorBoard event files in `run_dir/tb/`;
+    checkpoints to `run_dir/checkpoint.safetensors` (atomically: after the first update, every
+    `checkpoint_every_s`, and at the end), each followed by `on_checkpoint(model, counters)`.
+    `resume=True` continues from the checkpoint. `should_stop` is polled between updates; when it
+    returns True a checkpoint is written and the result comes back with `interrupted=True`.
+    A write that fails (a full disk) is a TrainError; the previous checkpoint stays intact.
     """
     from lfscan_cli.rl import checkpoint as ckpt
 
@@ -230,7 +303,6 @@ def train(
     batch = n * t_steps
     if batch % pc.minibatches:
         raise TrainError(f"rollout_steps*num_envs ({batch}) must divide into {pc.minibatches} minibatches")
-    mb_size = batch // pc.minibatches
 
     torch.manual_seed(ts.seed)
     model = make_model(config, envs)
@@ -240,7 +312,7 @@ def train(
     recent_reward: deque[float] = deque(maxlen=100)
     recent_cov: deque[float] = deque(maxlen=100)
     wall_before = 0.0
-    metrics_path = run_dir / "metrics.csv" if run_dir is not None else None
+    log = _RunLog(run_dir, ts.tensorboard) if run_dir is not None else None
     if resume:
         if run_dir is None:
             raise TrainError("resume needs a run folder")
@@ -249,17 +321,15 @@ def train(
         wall_before = saved["wall_s"]
         recent_reward.extend(saved["recent_reward"])
         recent_cov.extend(saved["recent_coverage"])
-        obs = saved["obs"]
-        if metrics_path is not None:
-            _truncate_metrics(metrics_path, episodes)
+        obs = envs.obs
     else:
         obs = envs.reset(seed=ts.seed)
-        if metrics_path is not None:
-            metrics_path.parent.mkdir(parents=True, exist_ok=True)
-            metrics_path.write_text(",".join(METRIC_COLUMNS) + "\n")
+    if log is not None:
+        log.open(resume, episodes, updates, env_steps)
 
     lookahead, battery_steps = config.network.lookahead, config.network.battery_steps
     shield_steps = config.network.return_shield_steps
+    budget_steps, budget_episodes = ts.env_steps, (ts.episodes if ts.env_steps is None else None)
 
     def obs_tensors(o: dict[str, np.ndarray], mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         # The map goes through the encoder's weight-free part here, once per sample, so the update
@@ -271,15 +341,14 @@ def train(
     enc0, vec0 = obs_tensors(obs, envs.action_masks())
     store_enc = torch.zeros((t_steps, *enc0.shape), dtype=torch.float32)
     store_vec = torch.zeros((t_steps, *vec0.shape), dtype=torch.float32)
-    store_mask = torch.zeros((t_steps, n, 9), dtype=torch.bool)
+    store_mask = torch.zeros((t_steps, n, NUM_ACTIONS), dtype=torch.bool)
     store_act = torch.zeros((t_steps, n), dtype=torch.int64)
     store_logp = torch.zeros((t_steps, n))
     store_rew = torch.zeros((t_steps, n))
     store_done = torch.zeros((t_steps, n))
     store_val = torch.zeros((t_steps, n))
+    finished_at = np.zeros(t_steps, dtype=np.int64)  # episodes that ended at each rollout step
 
-    metrics_file = metrics_path.open("a", newline="") if metrics_path is not None else None
-    writer = csv.writer(metrics_file) if metrics_file is not None else None
     t0 = time.perf_counter()
     steps_at_start = env_steps
     last_ckpt = t0
@@ -291,23 +360,24 @@ def train(
     def save() -> None:
         if run_dir is None:
             return
-        if metrics_file is not None:
-            metrics_file.flush()
-        ckpt.save_checkpoint(
-            run_dir / ckpt.CHECKPOINT_NAME,
-            model,
-            optimizer,
-            envs,
-            obs,
-            dict(
-                episodes=episodes,
-                env_steps=env_steps,
-                updates=updates,
-                wall_s=wall(),
-                recent_reward=list(recent_reward),
-                recent_coverage=list(recent_cov),
-            ),
+        counters = dict(
+            episodes=episodes,
+            env_steps=env_steps,
+            updates=updates,
+            wall_s=wall(),
+            recent_reward=list(recent_reward),
+            recent_coverage=list(recent_cov),
         )
+        path = run_dir / ckpt.CHECKPOINT_NAME
+        try:
+            if log is not None:
+                log.flush()
+            ckpt.save_checkpoint(path, model, optimizer, envs, counters)
+            if on_checkpoint is not None:
+                on_checkpoint(model, counters)
+        except OSError as e:
+            kept = f"; the checkpoint of an earlier update in {path} is intact" if path.is_file() else ""
+            raise TrainError(f"cannot write to the run folder {run_dir}: {e.strerror or e}{kept}") from None
 
     try:
         while not budget_done(ts, episodes, env_steps):
@@ -317,7 +387,9 @@ def train(
             if pc.lr_anneal:  # the fraction of the budget left when this rollout starts
                 for group in optimizer.param_groups:
                     group["lr"] = pc.lr * (1.0 - budget_fraction(ts, episodes, env_steps))
-            # --- rollout -------------------------------------------------------------------
+            # --- rollout (cut at the step where the budget is reached) -------------------------
+            steps = t_steps
+            finished = 0
             for t in range(t_steps):
                 mask = envs.action_masks()
                 e, v = obs_tensors(obs, mask)
@@ -335,43 +407,46 @@ def train(
                 store_logp[t] = logp_all.gather(1, action[:, None]).squeeze(-1)
                 store_val[t] = value
                 obs, reward, terminated, truncated = envs.step(action.numpy())
+                done = terminated | truncated
                 store_rew[t].copy_(torch.from_numpy(reward.astype(np.float32) * np.float32(pc.reward_scale)))
-                store_done[t].copy_(torch.from_numpy((terminated | truncated).astype(np.float32)))
-            env_steps += batch
+                store_done[t].copy_(torch.from_numpy(done.astype(np.float32)))
+                finished_at[t] = np.count_nonzero(done)
+                finished += int(finished_at[t])
+                if (budget_steps is not None and env_steps + (t + 1) * n >= budget_steps) or (
+                    budget_episodes is not None and episodes + finished >= budget_episodes
+                ):
+                    steps = t + 1
+                    break
             stats = envs.pop_episode_stats()
-            k = len(stats["reward"])
-            for i in range(k):
+            ended_at = env_steps + n * np.repeat(np.arange(1, steps + 1), finished_at[:steps])
+            env_steps += steps * n
+            for i in range(len(stats["reward"])):
                 episodes += 1
                 recent_reward.append(float(stats["reward"][i]))
                 recent_cov.append(float(stats["coverage"][i]))
-                if writer is not None:
-                    writer.writerow(
-                        [
-                            episodes,
-                            env_steps,
-                            f"{float(stats['reward'][i]):.6g}",
-                            f"{float(stats['coverage'][i]):.6g}",
-                            int(stats["steps"][i]),
-                            int(stats["collisions"][i]),
-                            int(bool(stats["returned_home"][i])),
-                        ]
-                    )
+                if log is not None:
+                    log.episode(episodes, int(ended_at[i]), stats, i)
             # --- advantages ----------------------------------------------------------------
             with torch.inference_mode():
                 e, v = obs_tensors(obs, envs.action_masks())
                 _, last_val = model.forward_encoded(e, v)
-            adv, ret = compute_gae(store_rew, store_val, store_done, last_val, pc.gamma, pc.gae_lambda)
+            adv, ret = compute_gae(
+                store_rew[:steps], store_val[:steps], store_done[:steps], last_val, pc.gamma, pc.gae_lambda
+            )
             # --- update --------------------------------------------------------------------
-            b_enc = store_enc.reshape(batch, *store_enc.shape[2:])
-            b_vec = store_vec.reshape(batch, -1)
-            b_mask = store_mask.reshape(batch, -1)
-            b_act, b_logp = store_act.reshape(-1), store_logp.reshape(-1)
-            b_adv, b_ret, b_val = adv.reshape(-1), ret.reshape(-1), store_val.reshape(-1)
+            size = steps * n
+            b_enc = store_enc[:steps].reshape(size, *store_enc.shape[2:])
+            b_vec = store_vec[:steps].reshape(size, -1)
+            b_mask = store_mask[:steps].reshape(size, -1)
+            b_act, b_logp = store_act[:steps].reshape(-1), store_logp[:steps].reshape(-1)
+            b_adv, b_ret, b_val = adv.reshape(-1), ret.reshape(-1), store_val[:steps].reshape(-1)
+            sums: dict[str, float] = {}
+            count = epochs = 0
             for _ in range(pc.update_epochs):
-                perm = torch.randperm(batch)
-                for start in range(0, batch, mb_size):
-                    idx = perm[start : start + mb_size]
-                    loss, _ = ppo_loss(
+                perm = torch.randperm(size)
+                epoch_kl = []
+                for idx in torch.tensor_split(perm, min(pc.minibatches, size)):
+                    loss, info = ppo_loss(
                         model,
                         b_enc[idx],
                         b_vec[idx],
@@ -387,8 +462,35 @@ def train(
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), pc.max_grad_norm)
                     optimizer.step()
+                    for k, x in info.items():
+                        sums[k] = sums.get(k, 0.0) + x
+                    count += 1
+                    epoch_kl.append(info["approx_kl"])
+                epochs += 1
+                if pc.target_kl is not None and float(np.mean(epoch_kl)) > pc.target_kl:
+                    break  # CleanRL's early stop: the policy moved far enough for this rollout
             updates += 1
             now = time.perf_counter()
+            rate = (env_steps - steps_at_start) / max(now - t0, 1e-9)
+            health = UpdateStats(
+                update=updates,
+                env_steps=env_steps,
+                episodes=episodes,
+                policy_loss=sums["policy_loss"] / count,
+                value_loss=sums["value_loss"] / count,
+                entropy=sums["entropy"] / count,
+                approx_kl=sums["approx_kl"] / count,
+                old_approx_kl=sums["old_approx_kl"] / count,
+                clipfrac=sums["clipfrac"] / count,
+                explained_variance=explained_variance(b_val, b_ret),
+                learning_rate=float(optimizer.param_groups[0]["lr"]),
+                epochs=epochs,
+                rollout_steps=steps,
+                steps_per_s=rate,
+                wall_s=wall(),
+            )
+            if log is not None:
+                log.update(health)
             if on_progress is not None:
                 on_progress(
                     Progress(
@@ -396,17 +498,21 @@ def train(
                         env_steps=env_steps,
                         reward_mean=_mean(recent_reward),
                         coverage_mean=_mean(recent_cov),
-                        env_steps_per_s=(env_steps - steps_at_start) / max(now - t0, 1e-9),
+                        env_steps_per_s=rate,
                         model=model,
+                        update=health,
                     )
                 )
-            if run_dir is not None and now - last_ckpt >= ts.checkpoint_every_s:
+            # The first checkpoint right after the first update: a run stopped early can be resumed.
+            if run_dir is not None and (updates == 1 or now - last_ckpt >= ts.checkpoint_every_s):
                 save()
                 last_ckpt = now
         save()
+    except OSError as e:
+        raise TrainError(f"cannot write to the run folder {run_dir}: {e.strerror or e}") from None
     finally:
-        if metrics_file is not None:
-            metrics_file.close()
+        if log is not None:
+            log.close()
     elapsed = time.perf_counter() - t0
     return TrainResult(
         model=model,
@@ -420,6 +526,14 @@ def train(
         interrupted=interrupted,
         run_dir=run_dir,
     )
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """1 - Var(returns - values) / Var(returns); NaN when the returns do not vary."""
+    var = float(returns.var()) if returns.numel() > 1 else 0.0
+    if var == 0.0:
+        return float("nan")
+    return 1.0 - float((returns - values).var()) / var
 
 
 def ppo_loss(
@@ -436,7 +550,8 @@ def ppo_loss(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The PPO objective on one minibatch: clipped surrogate + vf_coef * value loss - ent_coef * entropy.
 
-    `enc_in` is `model.encode_input(map)` of the minibatch's observations.
+    `enc_in` is `model.encode_input(map)` of the minibatch's observations. The dict holds the
+    minibatch's policy_loss, value_loss, entropy, approx_kl, old_approx_kl and clipfrac.
     """
     logits, values = model.forward_encoded(enc_in, vec_obs)
     logp_all = torch.log_softmax(masked_logits(logits, mask), dim=-1)
@@ -448,7 +563,20 @@ def ppo_loss(
     pg = clipped_surrogate(new_logp, old_logp, advantages, pc.clip_coef)
     vl = value_loss(values, old_values, returns, pc.clip_coef if pc.clip_vloss else None)
     loss = pg + pc.vf_coef * vl - pc.ent_coef * entropy
-    return loss, {"policy_loss": pg.item(), "value_loss": vl.item(), "entropy": entropy.item()}
+    with torch.no_grad():
+        log_ratio = new_logp - old_logp
+        ratio = log_ratio.exp()
+        approx_kl = ((ratio - 1) - log_ratio).mean()
+        old_approx_kl = (-log_ratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > pc.clip_coef).float().mean()
+    return loss, {
+        "policy_loss": pg.item(),
+        "value_loss": vl.item(),
+        "entropy": entropy.item(),
+        "approx_kl": approx_kl.item(),
+        "old_approx_kl": old_approx_kl.item(),
+        "clipfrac": clipfrac.item(),
+    }
 
 
 def clipped_surrogate(
@@ -474,11 +602,97 @@ def _mean(xs: Any) -> float:
     return float(np.mean(list(xs))) if len(xs) else float("nan")
 
 
-def _truncate_metrics(path: Path, episodes: int) -> None:
-    """Drop metric rows written after the checkpoint, so a resumed run appends where it stopped."""
+def _fmt(x: Any) -> Any:
+    return f"{x:.6g}" if isinstance(x, float) else x
+
+
+class _RunLog:
+    """The run folder's logs: metrics.csv (episodes), updates.csv (updates), TensorBoard events.
+
+    CSV files are written with one kind of line end ("\\n"). On resume each is cut back to what the
+    checkpoint had seen, so a resumed run continues them where it stopped (TensorBoard: purge_step).
+    """
+
+    def __init__(self, run_dir: Path, tensorboard: bool) -> None:
+        self.run_dir = run_dir
+        self.tensorboard = tensorboard
+        self._files: list[Any] = []
+        self._tb: Any = None
+
+    def open(self, resume: bool, episodes: int, updates: int, env_steps: int) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._metrics = self._csv("metrics.csv", METRIC_COLUMNS, episodes if resume else None)
+        self._updates = self._csv("updates.csv", UPDATE_COLUMNS, updates if resume else None)
+        if self.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(
+                log_dir=str(self.run_dir / "tb"), purge_step=env_steps if resume else None, flush_secs=30
+            )
+
+    def _csv(self, name: str, columns: tuple[str, ...], keep_rows: int | None) -> Any:
+        path = self.run_dir / name
+        if keep_rows is None:
+            path.write_text(",".join(columns) + "\n")
+        else:
+            _truncate_csv(path, keep_rows, columns)
+        f = path.open("a", newline="")
+        self._files.append(f)
+        return csv.writer(f, lineterminator="\n")
+
+    def episode(self, number: int, env_steps: int, stats: dict[str, np.ndarray], i: int) -> None:
+        reward, coverage = float(stats["reward"][i]), float(stats["coverage"][i])
+        self._metrics.writerow(
+            [
+                number,
+                env_steps,
+                f"{reward:.6g}",
+                f"{coverage:.6g}",
+                int(stats["steps"][i]),
+                int(stats["collisions"][i]),
+                int(bool(stats["returned_home"][i])),
+            ]
+        )
+        if self._tb is not None:
+            self._tb.add_scalar("charts/episodic_return", reward, env_steps)
+            self._tb.add_scalar("charts/coverage", coverage, env_steps)
+            self._tb.add_scalar("charts/episodic_length", int(stats["steps"][i]), env_steps)
+
+    def update(self, u: UpdateStats) -> None:
+        self._updates.writerow(u.row())
+        if self._tb is not None:
+            for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac"):
+                self._tb.add_scalar(f"losses/{key}", getattr(u, key), u.env_steps)
+            self._tb.add_scalar("losses/explained_variance", u.explained_variance, u.env_steps)
+            self._tb.add_scalar("charts/learning_rate", u.learning_rate, u.env_steps)
+            self._tb.add_scalar("charts/SPS", u.steps_per_s, u.env_steps)
+            self._tb.add_scalar("charts/epochs", u.epochs, u.env_steps)
+
+    def flush(self) -> None:
+        for f in self._files:
+            f.flush()
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        for f in self._files:
+            try:
+                f.close()
+            except OSError:
+                pass  # a full disk: the error that matters was raised already
+        if self._tb is not None:
+            try:
+                self._tb.close()
+            except OSError:
+                pass
+
+
+def _truncate_csv(path: Path, rows: int, columns: tuple[str, ...]) -> None:
+    """Keep the header and the first `rows` rows, so a resumed run appends where it stopped."""
     if not path.exists():
-        raise TrainError(f"{path} is missing; cannot resume this run")
-    lines = path.read_text().splitlines(keepends=True)
-    buf = io.StringIO()
-    buf.writelines(lines[: episodes + 1])
-    path.write_text(buf.getvalue())
+        if path.name == "metrics.csv":
+            raise TrainError(f"{path} is missing; cannot resume this run")
+        path.write_text(",".join(columns) + "\n")  # a run from before updates.csv existed
+        return
+    lines = path.read_text().splitlines()
+    path.write_text("".join(line + "\n" for line in lines[: rows + 1]))

@@ -1,8 +1,10 @@
 """Training runs on disk: config from TOML + overrides, the run folder, resume, the final policy.
 
 A run folder holds `config.json` (the full TrainConfig it ran with), `metrics.csv` (one row per
-finished episode), `checkpoint.safetensors` (latest checkpoint, written atomically) and, when the
-budget is spent, `policy/` (a policy folder for `lfscan eval` and `lfscan fly`) and `summary.json`.
+finished episode), `updates.csv` (one row per PPO update: losses, KL, clip fraction, ...), `tb/`
+(the same as TensorBoard event files), `checkpoint.safetensors` (latest checkpoint, written
+atomically) with `policy/` beside it (a policy folder for `lfscan eval` and `lfscan fly`, rewritten
+with every checkpoint) and, when the budget is spent, `summary.json`.
 """
 
 from __future__ import annotations
@@ -56,9 +58,14 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
     return TrainConfig(env=env, **tables)
 
 
-def load_train_config(path: str | Path | None) -> TrainConfig:
-    """TrainConfig from a TOML file, or the defaults when `path` is None."""
-    return TrainConfig() if path is None else train_config_from_dict(load_toml(path))
+def load_train_config(path: str | Path | None, preset: str | None = None) -> TrainConfig:
+    """TrainConfig from a TOML file over a preset's tables (`rl/presets.py`; None = the defaults)."""
+    from lfscan_cli.rl.presets import merge_tables, preset_tables
+
+    base = preset_tables(preset) if preset is not None else {}
+    if path is None:
+        return train_config_from_dict(base)
+    return train_config_from_dict(merge_tables(base, load_toml(path)))
 
 
 def with_overrides(config: TrainConfig, **overrides: Any) -> TrainConfig:
@@ -119,7 +126,9 @@ def check_run_dir(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise TrainError(f"run folder {out} exists and is a file, not a folder")
     if out.is_dir() and any(out.iterdir()):
-        raise TrainError(f"run folder {out} exists and is not empty (use --resume {out} to continue it)")
+        if (out / "config.json").is_file():
+            raise TrainError(f"run folder {out} already holds a run (continue it with --resume {out})")
+        raise TrainError(f"run folder {out} exists and is not empty (give --out a new or empty folder)")
     for parent in out.parents:
         if parent.exists():
             if not parent.is_dir():
@@ -132,9 +141,16 @@ def read_run_config(run_dir: Path) -> TrainConfig:
     if not p.is_file():
         raise TrainError(f"{run_dir} is not a training run folder (config.json missing)")
     try:
-        return train_config_from_dict(json.loads(p.read_text()))
-    except json.JSONDecodeError as e:
+        data = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise TrainError(f"{p} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise TrainError(f"{p} nests too deeply to be a run config") from None
+    except OSError as e:
+        raise TrainError(f"cannot read {p}: {e.strerror}") from None
+    if not isinstance(data, dict):
+        raise TrainError(f"{p} must hold a JSON object of config tables")
+    return train_config_from_dict(data)
 
 
 def run_training(
@@ -145,34 +161,67 @@ def run_training(
     on_progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
-    """Train in `run_dir` (fresh or resumed); writes the policy folder and summary.json when done."""
+    """Train in `run_dir` (fresh or resumed); every checkpoint also writes `run_dir/policy/`.
+
+    So an interrupted run can be evaluated and flown as it stands (its policy.json says how far it
+    got: `trained.complete`). A run folder stopped before its first checkpoint holds nothing to
+    continue; resuming it starts it again from the beginning with its config. summary.json is
+    written when the budget is spent.
+    """
     from lfscan_cli.env import BatchedScanEnv
+    from lfscan_cli.rl.ppo import budget_done
 
     if resume and not (run_dir / CHECKPOINT_NAME).is_file():
-        raise TrainError(f"{run_dir} has no {CHECKPOINT_NAME} to resume from")
-    atomic_write_json(run_dir / "config.json", config_to_dict(config))
+        resume = False  # stopped before its first checkpoint: nothing to continue, start again
+    try:
+        atomic_write_json(run_dir / "config.json", config_to_dict(config))
+    except OSError as e:
+        raise TrainError(f"cannot write to the run folder {run_dir}: {e.strerror or e}") from None
     envs = BatchedScanEnv(config.env, config.train.num_envs, config.train.seed)
-    result = train(
-        config, envs, run_dir=run_dir, resume=resume, on_progress=on_progress, should_stop=should_stop
+
+    shield = config.train.policy_return_shield_steps
+    policy_network = (
+        config.network if shield is None else dataclasses.replace(config.network, return_shield_steps=shield)
     )
-    if not result.interrupted:
+
+    def write_policy(model, counters: dict[str, Any]) -> None:
         save_policy(
             run_dir / "policy",
-            result.model,
+            model,
             config.env,
-            config.network,
+            policy_network,
             trained={
-                "episodes": result.episodes,
-                "env_steps": result.env_steps,
-                "wall_s": round(result.wall_s, 1),
+                "complete": budget_done(config.train, counters["episodes"], counters["env_steps"]),
+                "episodes": counters["episodes"],
+                "env_steps": counters["env_steps"],
+                "updates": counters["updates"],
+                "wall_s": round(counters["wall_s"], 1),
                 "seed": config.train.seed,
                 "ppo": to_dict(config.ppo),
-                "final_reward_mean": result.final_reward_mean,
-                "final_coverage_mean": result.final_coverage_mean,
+                "final_reward_mean": _mean_or_none(counters["recent_reward"]),
+                "final_coverage_mean": _mean_or_none(counters["recent_coverage"]),
             },
         )
-        atomic_write_json(run_dir / "summary.json", summary(result))
+
+    result = train(
+        config,
+        envs,
+        run_dir=run_dir,
+        resume=resume,
+        on_progress=on_progress,
+        should_stop=should_stop,
+        on_checkpoint=write_policy,
+    )
+    if not result.interrupted:
+        try:
+            atomic_write_json(run_dir / "summary.json", summary(result))
+        except OSError as e:
+            raise TrainError(f"cannot write to the run folder {run_dir}: {e.strerror or e}") from None
     return result
+
+
+def _mean_or_none(xs: list[float]) -> float | None:
+    return float(sum(xs) / len(xs)) if xs else None
 
 
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
@@ -199,5 +248,32 @@ def summary(result: TrainResult) -> dict[str, Any]:
         "final_reward_mean": result.final_reward_mean,
         "final_coverage_mean": result.final_coverage_mean,
         "interrupted": result.interrupted,
-        "policy_dir": str(result.run_dir / "policy") if result.run_dir and not result.interrupted else None,
+        "policy_dir": str(result.run_dir / "policy") if result.run_dir and result.updates else None,
     }
+
+
+def progress_status(p: Progress) -> str:
+    """The training bar's status (at most 24 characters, so the bar fits 80 columns): the 100-episode
+    means of coverage and reward, and env steps/s."""
+    return f"cov {p.coverage_mean:.3f} r {p.reward_mean:.0f} {_short_count(p.env_steps_per_s)}/s"[:24]
+
+
+def _short_count(x: float) -> str:
+    if x >= 1e6:
+        return f"{x / 1e6:.1f}M"
+    if x >= 1e4:
+        return f"{x / 1e3:.0f}k"
+    return f"{x:,.0f}"
+
+
+def interrupted_message(result: TrainResult, run_dir: Path) -> str:
+    """What a Ctrl-C'd run left behind and the two commands that carry on from it."""
+    if not result.updates:
+        return (
+            f"interrupted before the first update: nothing trained yet; start it again with: "
+            f"lfscan train --resume {run_dir}"
+        )
+    return (
+        f"interrupted after {result.episodes:,} episodes ({result.env_steps:,} env steps): checkpoint and "
+        f"policy written; evaluate: lfscan eval {run_dir / 'policy'}; continue: lfscan train --resume {run_dir}"
+    )

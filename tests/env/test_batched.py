@@ -117,8 +117,10 @@ def _drain(cfg, action, moved=True, bearing_idx=0):
 def test_reward_decomposition_scan_and_energy(flat_env) -> None:
     env, cfg = flat_env, flat_env.config
     env.place(0, [5, 4, 2], 2, home_vox=[5, 4, 2], battery_frac=[1.0, 1.0])
-    env._meas_pad[:] = False  # a clean slate for counting
-    env._meas_count[:] = 0
+    env._measured_padded[:] = False
+    if env._bit_windows is not None:
+        env._bit_windows.measured_words[:] = 0  # a clean slate for counting
+    env._measured_count[:] = 0
     _, rew, term, trunc = env.step(np.array([A.NORTH]))
     dl, df = _drain(cfg, A.NORTH)
     # Beam east from (6,4,2) to (6,7,2): 4 new voxels.
@@ -287,7 +289,7 @@ def test_episode_stats_and_coverage() -> None:
         env.step(rng.integers(0, 9, size=16))
         s = env.pop_episode_stats()
         total += len(s["coverage"])
-        np.testing.assert_allclose(s["coverage"], s["measured_vox"] / env._pool_free[s["world_idx"]])
+        np.testing.assert_allclose(s["coverage"], s["measured_vox"] / env.pool.free_count[s["world_idx"]])
         assert ((s["coverage"] >= 0) & (s["coverage"] <= 1)).all()
     assert total > 16
     assert (env.battery_frac >= 0).all() and (env.battery_frac <= 1).all()
@@ -359,7 +361,7 @@ def test_byte_gather_fallback_matches_pure_function() -> None:
     # window 15 > 13 disables the bit-packed window path; both paths must give the same observation.
     cfg = small_config(window_vox=15)
     env = BatchedScanEnv(cfg, num_envs=4, seed=6)
-    assert not env._use_bits
+    assert env._bit_windows is None
     env.reset()
     rng = np.random.default_rng(3)
     for _ in range(15):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lfscan_cli.env import batched as batched_mod
+from lfscan_cli.env import windows as windows_mod
 from lfscan_cli.env.batched import BatchedScanEnv
 from lfscan_cli.env.observation import build_observation
 from lfscan_cli.world.grid import WorldConfig
@@ -44,7 +44,7 @@ def _place_turned(env, rows):
         lv = env.leader_vox[r].copy()
         for db in (1, 2, 3, 4, 5, 6, 7, 0):
             b = (int(env.bearing_idx[r]) + db) % 8
-            fv = lv + env._tables.formation[b]
+            fv = lv + env.pool.tables.formation[b]
             if (
                 np.all((fv >= 0) & (fv < env.state.occupied.shape[1:]))
                 and not env.state.occupied[r][tuple(fv)]
@@ -61,11 +61,11 @@ def _check(env):
 @pytest.mark.parametrize(("w", "s", "shape"), CASES)
 def test_window_rows_equal_direct_slicing(w, s, shape, monkeypatch) -> None:
     # A chunk of 3 pairs puts chunk boundaries inside the batch of 7 (and a short last chunk).
-    monkeypatch.setattr(batched_mod, "_WIN_CHUNK", 3)
+    monkeypatch.setattr(windows_mod, "WINDOW_CHUNK", 3)
     n = 7
     env = BatchedScanEnv(_config(w, s, shape), num_envs=n, seed=w)
-    assert env._use_bits  # the path under test
-    assert env._win_chunk == 3
+    assert env._bit_windows is not None  # the path under test
+    assert env._bit_windows.chunk == 3
     env.reset()
     _check(env)
     rng = np.random.default_rng(w)
@@ -86,7 +86,7 @@ def test_window_rows_equal_direct_slicing(w, s, shape, monkeypatch) -> None:
 def test_window_rows_single_pair_and_whole_batch_chunk() -> None:
     for n in (1, 2):
         env = BatchedScanEnv(_config(11, 3, (16, 16, 10)), num_envs=n, seed=1)
-        assert env._win_chunk == n
+        assert env._bit_windows.chunk == n
         env.reset()
         rng = np.random.default_rng(n)
         for _ in range(15):

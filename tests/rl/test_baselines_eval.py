@@ -7,8 +7,9 @@ import pytest
 
 from lfscan_cli.env import BatchedScanEnv, valid_action_mask
 from lfscan_cli.env.actions import RETURN
+from lfscan_cli.env.lookahead import new_voxels_after
 from lfscan_cli.errors import ConfigError
-from lfscan_cli.rl.baselines import BASELINES, new_voxels_after
+from lfscan_cli.rl.baselines import BASELINES
 from lfscan_cli.rl.evaluate import EVAL_WORLD_SEED, eval_world_seeds, evaluate, mean_ci95, wilson_ci95
 from lfscan_cli.rl.policy import Policy, make_baseline
 from tests.rl.conftest import tiny_env_config

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lfscan_cli.env import BatchedScanEnv, rtl_cost_frac, valid_action_mask
-from lfscan_cli.rl.baselines import new_voxels_after
+from lfscan_cli.env.lookahead import new_voxels_after
 from lfscan_cli.rl.features import BATTERY_STEPS_SCALE, extra_vec_size, policy_vec, worst_step_cost_frac
 from tests.rl.conftest import tiny_env_config
 

@@ -119,7 +119,8 @@ def test_non_empty_run_folder_is_refused_not_overwritten(run_cli, tmp_path) -> N
     run.mkdir()
     (run / "notes.txt").write_text("mine")
     err = _one_line_error(run_cli("train", "-o", run, "--episodes", "1"))
-    assert "not empty" in err and "--resume" in err
+    # Not a run folder: --resume would not help, so the message does not offer it.
+    assert "not empty" in err and "--resume" not in err
     assert sorted(p.name for p in run.iterdir()) == ["notes.txt"]
 
 
