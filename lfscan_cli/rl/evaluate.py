@@ -145,14 +145,15 @@ def evaluate(
             env: BatchedScanEnv | _WorldBatch = BatchedScanEnv(env_config, n, env_seed, world=world)
         else:
             env = _WorldBatch(env_config, seeds[done_total : done_total + n], env_seed)
-        part = _run_first_episodes(policy, env, env_seed)
+        base = done_total
+        part = _run_first_episodes(
+            policy, env, env_seed, None if on_progress is None else (lambda k, b=base: on_progress(b + k))
+        )
         if world is None:
             part["world_idx"] = np.asarray(seeds[done_total : done_total + n], dtype=np.int64)
         for k, v in part.items():
             collected.setdefault(k, []).append(v)
         done_total += n
-        if on_progress is not None:
-            on_progress(done_total)
     per_episode = {k: np.concatenate(v) for k, v in collected.items()}
     return EvalResult(policy=policy.name, episodes=episodes, seed=seed, per_episode=per_episode)
 
@@ -236,7 +237,10 @@ class _WorldBatch:
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
-def _run_first_episodes(policy: Policy, env, seed: int) -> dict[str, np.ndarray]:
+def _run_first_episodes(
+    policy: Policy, env, seed: int, on_finished: Callable[[int], None] | None = None
+) -> dict[str, np.ndarray]:
+    """The first episode of every pair of `env`; `on_finished(k)` whenever k of them have ended."""
     n = env.num_envs
     obs = env.reset(seed=seed)
     policy.reset(np.ones(n, dtype=bool))
@@ -256,4 +260,6 @@ def _run_first_episodes(policy: Policy, env, seed: int) -> dict[str, np.ndarray]
                 out[k][idx[first]] = v[first]
             finished[idx] = True
             policy.reset(done)
+            if on_finished is not None:
+                on_finished(int(finished.sum()))
     return out

@@ -29,6 +29,8 @@ from lfscan_cli.rl.network import ActorCritic, NetworkConfig, masked_logits
 POLICY_FORMAT_VERSION = 1
 WEIGHTS_NAME = "policy.safetensors"
 META_NAME = "policy.json"
+MAX_META_BYTES = 1 << 20
+"""Largest policy.json (and safetensors header) read; a real one is about 3 kB."""
 
 
 @runtime_checkable
@@ -133,9 +135,15 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
         if not p.is_file():
             raise PolicyError(f"{folder} is not a policy folder: {p.name} is missing")
     try:
+        if meta_path.stat().st_size > MAX_META_BYTES:
+            raise PolicyError(f"{meta_path} is larger than {MAX_META_BYTES:,} bytes; it is not a policy.json")
         meta = json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise PolicyError(f"{meta_path} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise PolicyError(f"{meta_path} nests too deeply to be a policy.json") from None
+    except OSError as e:
+        raise PolicyError(f"cannot read {meta_path}: {e.strerror}") from None
     if not isinstance(meta, dict):
         raise PolicyError(f"{meta_path} must hold a JSON object")
     if meta.get("format_version") != POLICY_FORMAT_VERSION:
@@ -150,7 +158,7 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
         vec_dim = int(meta["obs_shapes"]["vec"][0])
     except KeyError as e:
         raise PolicyError(f"{meta_path} lacks the field {e}") from None
-    except (ConfigError, TypeError, ValueError, IndexError) as e:
+    except (ConfigError, TypeError, ValueError, IndexError, OverflowError) as e:
         raise PolicyError(f"{meta_path} has an invalid config: {e}") from None
     expected = expected_obs_shapes(env_config)
     expected_vec = expected["vec"][0] + extra_vec_size(net_config.lookahead, net_config.battery_steps)
@@ -159,15 +167,23 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
             f"{meta_path}: observation shapes map {map_shape} vec {vec_dim} do not match its env config "
             f"and network config (map {expected['map']} vec {expected_vec})"
         )
-    try:
-        tensors = load_file(str(weights_path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise PolicyError(f"{weights_path} is not a readable safetensors file: {e}") from None
+    # The network is built from a config whose sizes are capped (NetworkConfig's ranges), and the
+    # weights file may not be larger than that network: nothing big is allocated from a small file.
     try:
         model = ActorCritic(map_shape, vec_dim, net_config)
     except (ValueError, RuntimeError) as e:
         raise PolicyError(f"{meta_path}: cannot build the network: {e}") from None
     want = model.state_dict()
+    want_bytes = sum(v.numel() * v.element_size() for v in want.values())
+    if weights_path.stat().st_size > want_bytes + MAX_META_BYTES:
+        raise PolicyError(
+            f"{weights_path} holds {weights_path.stat().st_size:,} bytes, more than its network config needs "
+            f"({want_bytes:,} bytes of weights)"
+        )
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise PolicyError(f"{weights_path} is not a readable safetensors file: {e}") from None
     missing = sorted(set(want) - set(tensors))
     extra = sorted(set(tensors) - set(want))
     if missing or extra:
@@ -176,6 +192,11 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
             f"(missing {', '.join(missing[:3]) or 'none'}; unexpected {', '.join(extra[:3]) or 'none'})"
         )
     for k, v in want.items():
+        if tensors[k].dtype != v.dtype:
+            raise PolicyError(
+                f"{weights_path}: tensor {k} is {str(tensors[k].dtype).removeprefix('torch.')}, "
+                f"the network needs {str(v.dtype).removeprefix('torch.')}"
+            )
         if tuple(tensors[k].shape) != tuple(v.shape):
             raise PolicyError(
                 f"{weights_path}: tensor {k} has shape {tuple(tensors[k].shape)}, "

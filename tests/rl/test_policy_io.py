@@ -135,3 +135,52 @@ def test_cli_eval_bad_policy_is_one_line(run_cli, policy_dir) -> None:
     r = run_cli("eval", str(folder), "--episodes", "2")
     assert r.code == 1
     assert r.err.startswith("lfscan: error:") and len(r.err.strip().splitlines()) == 1
+
+
+def test_weights_of_another_dtype_are_refused(policy_dir) -> None:
+    from safetensors.torch import load_file, save_file
+
+    folder, _, _ = policy_dir
+    tensors = load_file(str(folder / "policy.safetensors"))
+    # The same bytes read as int32 (what flew with exit 0 before): refused by name and dtype.
+    save_file({k: v.view(torch.int32) for k, v in tensors.items()}, str(folder / "policy.safetensors"))
+    with pytest.raises(PolicyError, match=r"is int32, the network needs float32") as e:
+        load_policy(folder)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "needle"),
+    [
+        ("depth", 1_000_000, "network_config.depth must be an integer in [1, 16]"),
+        ("hidden", 30_000, "network_config.hidden must be an integer in [1, 4096]"),
+        ("return_shield_steps", float("nan"), "return_shield_steps must be a finite number"),
+    ],
+)
+def test_absurd_network_sizes_are_refused_before_allocating(policy_dir, key, value, needle) -> None:
+    folder, _, _ = policy_dir
+    meta = json.loads((folder / "policy.json").read_text())
+    meta["network_config"][key] = value
+    (folder / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(PolicyError, match=needle.replace("[", r"\[").replace("]", r"\]")):
+        load_policy(folder)
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value"),
+    [("env_config", "r_scan", float("nan")), ("env_config", "leader_horizontal_frac_per_vox", float("inf"))],
+)
+def test_non_finite_env_values_in_a_policy_are_refused(policy_dir, table, key, value) -> None:
+    folder, _, _ = policy_dir
+    meta = json.loads((folder / "policy.json").read_text())
+    meta[table][key] = value
+    (folder / "policy.json").write_text(json.dumps(meta))  # Python writes NaN / Infinity
+    with pytest.raises(PolicyError, match=f"{key} must be a finite number"):
+        load_policy(folder)
+
+
+def test_deeply_nested_policy_json_is_one_line(policy_dir) -> None:
+    folder, _, _ = policy_dir
+    (folder / "policy.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(PolicyError, match="nests too deeply"):
+        load_policy(folder)

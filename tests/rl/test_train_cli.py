@@ -142,7 +142,12 @@ def test_ctrl_c_writes_checkpoint_and_exits_130(tiny_toml, tmp_path, run_cli) ->
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "--resume" in err and "Traceback" not in err
-    assert (run / "checkpoint.safetensors").is_file() and not (run / "policy").exists()
+    # The interrupted run can be evaluated as it stands, and the message says how.
+    assert f"lfscan eval {run / 'policy'}" in err
+    assert (run / "checkpoint.safetensors").is_file() and (run / "policy" / "policy.json").is_file()
+    assert json.loads((run / "policy" / "policy.json").read_text())["trained"]["complete"] is False
+    r = run_cli("eval", run / "policy", "--episodes", "3", "--json")
+    assert r.code == 0, r.err
     with (run / "metrics.csv").open() as f:
         episodes = len(list(csv.DictReader(f)))
     r = run_cli("train", "--resume", run, "--env-steps", "4096", "--json")
