@@ -29,14 +29,18 @@ def latency(
             "or LEADER,FOLLOWER like xkf1,gpi. Default: xkf1 for .bin, gpi for tlogs."
         ),
     ] = None,
-    resample_dt: Annotated[float, typer.Option("--resample-dt", help="Spline resampling step, s.")] = 0.02,
+    resample_dt: Annotated[
+        float, typer.Option("--resample-dt-s", "--resample-dt", help="Spline resampling step, s.")
+    ] = 0.02,
     min_shift: Annotated[
-        float, typer.Option("--min-shift", help="First follower shift of the sweep, s.")
+        float, typer.Option("--min-shift-s", "--min-shift", help="First follower shift of the sweep, s.")
     ] = 0.0,
     max_shift: Annotated[
-        float, typer.Option("--max-shift", help="Last follower shift of the sweep, s.")
+        float, typer.Option("--max-shift-s", "--max-shift", help="Last follower shift of the sweep, s.")
     ] = 3.0,
-    shift_step: Annotated[float, typer.Option("--shift-step", help="Shift sweep step, s.")] = 0.005,
+    shift_step: Annotated[
+        float, typer.Option("--shift-step-s", "--shift-step", help="Shift sweep step, s.")
+    ] = 0.005,
     refine: Annotated[
         bool, typer.Option("--refine/--no-refine", help="Parabolic sub-step refinement.")
     ] = True,
@@ -44,15 +48,15 @@ def latency(
         bool, typer.Option("--horizontal/--3d", help="Speed from north/east only, or the 3D norm.")
     ] = False,
     max_gap: Annotated[
-        float, typer.Option("--max-gap", help="Leave out sample gaps longer than this, s.")
+        float, typer.Option("--max-gap-s", "--max-gap", help="Leave out sample gaps longer than this, s.")
     ] = 1.0,
     min_compare: Annotated[
-        float, typer.Option("--min-compare", help="Least span compared at every shift, s.")
+        float, typer.Option("--min-compare-s", "--min-compare", help="Least span compared at every shift, s.")
     ] = 5.0,
     bootstrap: Annotated[
         int, typer.Option("--bootstrap", help="Bootstrap replicates for the CI (0: off).")
     ] = 400,
-    block: Annotated[float, typer.Option("--block", help="Bootstrap block length, s.")] = 5.0,
+    block: Annotated[float, typer.Option("--block-s", "--block", help="Bootstrap block length, s.")] = 5.0,
     seed: Annotated[int, typer.Option("--seed", help="Bootstrap random seed.")] = 0,
     flat_depth: Annotated[
         float, typer.Option("--flat-depth", help="Flag flat below this depth 1-min/median.")
@@ -61,17 +65,37 @@ def latency(
         float, typer.Option("--flat-nmae", help="Flag flat above this MAE_min/MAD(leader).")
     ] = 1.0,
     flat_ci: Annotated[
-        float, typer.Option("--flat-ci", help="Flag flat when the CI is wider than this, s.")
+        float, typer.Option("--flat-ci-s", "--flat-ci", help="Flag flat when the CI is wider than this, s.")
     ] = 0.5,
     events: Annotated[
         Path | None, typer.Option(help="events.jsonl for the propagation (default: the run folder's).")
     ] = None,
     target_change: Annotated[
-        float, typer.Option("--target-change", help="Propagation: follower target moved this far, m.")
+        float,
+        typer.Option(
+            "--target-change-m", "--target-change", help="Propagation: follower target moved this far, m."
+        ),
     ] = 0.15,
     act_speed: Annotated[
-        float, typer.Option("--act-speed", help="Propagation: follower acts at this velocity rise, m/s.")
+        float,
+        typer.Option(
+            "--act-speed-m-s", "--act-speed", help="Propagation: follower acts at this velocity rise, m/s."
+        ),
     ] = 0.15,
+    offset_s: Annotated[
+        float | None,
+        typer.Option(
+            "--offset-s",
+            help="Add this many seconds to the follower's times (its clock runs behind the leader's).",
+        ),
+    ] = None,
+    clock_tlog: Annotated[
+        Path | None,
+        typer.Option(
+            "--clock-tlog",
+            help="A tlog of the same flight: put DataFlash logs on its clock (SITL GPS time is per instance).",
+        ),
+    ] = None,
     whole_flight: Annotated[
         bool,
         typer.Option(
@@ -90,10 +114,11 @@ def latency(
 
     \b
     Examples:
-      lfscan latency runs/fly-2026-01-01T12-00-00
+      lfscan latency runs/fly-20261213-165029
       lfscan latency flight.tlog --leader-sysid 1 --follower-sysid 2
       lfscan latency leader.bin follower.bin --json
-      lfscan latency leader.bin follower.tlog --source xkf1,gpi --max-shift 5
+      lfscan latency leader.bin follower.tlog --source xkf1,gpi --max-shift-s 5
+      lfscan latency sitl0.BIN sitl1.BIN --clock-tlog flight.tlog
     """
     from lfscan_cli.analysis.latency import LatencyConfig, latency_from_logs
     from lfscan_cli.analysis.propagation import PropagationConfig
@@ -124,9 +149,15 @@ def latency(
         events=events,
         propagation_config=pcfg,
         mission_only=not whole_flight,
+        offset_s=offset_s,
+        clock_tlog=clock_tlog,
     )
     if json_out:
-        print_json(res.to_dict())
+        doc = res.to_dict()
+        mode = _follower_mode(logs)
+        if mode is not None:
+            doc["follower_mode"] = mode
+        print_json(doc)
         return
     lo, hi = res.ci95_s
     ci = f"{lo:.3f} .. {hi:.3f} s" if math.isfinite(lo) else "-"
@@ -193,20 +224,73 @@ def latency(
             ],
         )
     if res.composition is not None:
-        print_table(
-            "lag composition",
-            ["part", "time", "share"],
-            [
-                (
-                    c["part"],
-                    _ms(c["seconds"]),
-                    f"{c['share'] * 100:.0f} %" if math.isfinite(c["share"]) else "-",
-                )
-                for c in res.composition
-            ],
-        )
+        title, rows, note = composition_rows(res, _follower_mode(logs))
+        print_table(title, ["part", "time", "share"], rows)
+        if note:
+            info(note)
     for w in res.warnings:
         info(f"warning: {w}")
+
+
+def _follower_mode(logs: list[Path]) -> str | None:
+    """The follower mode of a flight run folder (its summary.json), None for bare logs."""
+    import json
+
+    if len(logs) != 1 or not logs[0].is_dir():
+        return None
+    try:
+        mode = json.loads((logs[0] / "summary.json").read_text()).get("follower_mode")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return mode if isinstance(mode, str) else None
+
+
+def composition_rows(res: object, mode: str | None) -> tuple[str, list[tuple[str, str, str]], str]:
+    """The lag composition as (title, rows, note) for the table.
+
+    A mirroring follower starts only after the leader's motion shows in its telemetry, so command
+    propagation and the leader's update interval are in series with the lag and the remainder is
+    the follower's own response. A predictive follower is commanded from the leader's target when
+    the leader is (feed-forward): its command path runs in parallel with the leader's, so the lag is
+    the difference of the two paths (plus dynamics), and "total minus propagation" would come out
+    negative. That case gets its own rows, built from the same measurements.
+    """
+    comp = res.composition  # type: ignore[attr-defined]
+    total = float(comp[0]["seconds"])
+
+    def share(v: float) -> str:
+        return f"{v / total * 100:.0f} %" if math.isfinite(v) and total > 0 else "-"
+
+    prop = res.propagation  # type: ignore[attr-defined]
+    if mode == "predictive" and prop is not None:
+        follower_s = float(prop["command_to_act"]["median_s"])
+        leader_s = float(prop["leader_reaction"]["median_s"])
+        diff = follower_s - leader_s
+        rest = total - diff if math.isfinite(diff) else float("nan")
+        rows = [
+            (comp[0]["part"], _ms(total), share(total)),
+            ("follower: command sent -> acts (median)", _ms(follower_s), "parallel"),
+            ("leader: command sent -> acts (median)", _ms(leader_s), "parallel"),
+            ("follower path minus leader path", _ms(diff), "-"),
+            ("remainder (flight dynamics)", _ms(rest), "-"),
+        ]
+        note = (
+            "note: predictive follower - its commands are sent with the leader's, so propagation and "
+            "the leader's update interval are not in series with the lag; the lag is the difference "
+            "of the two command paths plus dynamics (a mirror-mode breakdown would leave a negative "
+            "'unexplained')"
+        )
+        return "lag composition (predictive follower: parallel command paths)", rows, note
+    rows = [(c["part"], _ms(c["seconds"]), share(float(c["seconds"]))) for c in comp]
+    note = ""
+    unexplained = float(comp[-1]["seconds"])
+    if math.isfinite(unexplained) and unexplained < 0:
+        note = (
+            "note: 'unexplained' is negative - the measured parts add up to more than the lag, so they "
+            "overlap rather than follow each other (a follower commanded ahead of the leader's "
+            "telemetry, e.g. predictive mode, or a propagation measured on other moves than the lag)"
+        )
+    return "lag composition", rows, note
 
 
 def _num(v: float, digits: int = 1) -> str:

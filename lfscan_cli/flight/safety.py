@@ -25,9 +25,11 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from lfscan_cli.config import check, setting
 from lfscan_cli.env.actions import (
     ACTION_BEARING_STEP,
     ACTION_DELTA_VOX,
@@ -48,14 +50,23 @@ SEND_TOL_M = 0.05
 class SafetyConfig:
     """Mission-volume bounds the shield enforces on every target."""
 
-    geofence_margin_m: float = 1.0
+    TABLE: ClassVar[str] = "safety"
+
+    geofence_margin_m: float = setting(1.0, ge=0.0, le=10_000.0)
     """Targets stay at least this far inside the grid's north/east faces, metres."""
-    min_up_m: float | None = None
+    min_up_m: float | None = setting(None, ge=-10_000.0, le=100_000.0)
     """Lowest allowed target height above the world origin, metres; None = one voxel."""
-    max_up_m: float | None = None
+    max_up_m: float | None = setting(None, ge=-10_000.0, le=100_000.0)
     """Highest allowed target height above the world origin, metres; None = grid top minus the margin."""
-    max_target_age_s: float = 2.0
+    max_target_age_s: float = setting(2.0, ge=0.01, le=10.0)
     """A checked target older than this is refused by the link (its path check is stale), seconds."""
+
+    def __post_init__(self) -> None:
+        check(self)
+
+    def validate(self) -> None:
+        """Check again (after fields were assigned); ConfigError naming the key and its range."""
+        check(self)
 
 
 @dataclass(frozen=True)
@@ -72,6 +83,8 @@ class CheckedTarget:
     vel_ned_m_s: tuple[float, float, float] | None
     """Velocity feed-forward (north, east, down) m/s, or None for a position-only target."""
     t_check_unix_s: float
+    max_age_s: float = 2.0
+    """The link refuses to send this target once it is older than this (SafetyConfig.max_target_age_s)."""
     _token: object = field(repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
@@ -79,13 +92,13 @@ class CheckedTarget:
             raise SafetyError("a CheckedTarget can only be made by the safety shield")
 
 
-def verify_checked(target: object, sysid: int, max_age_s: float = 2.0) -> None:
+def verify_checked(target: object, sysid: int, max_age_s: float | None = None) -> None:
     """Raise SafetyError unless `target` is a fresh CheckedTarget made by the shield for `sysid`."""
     if not isinstance(target, CheckedTarget) or target._token is not _TOKEN:
         raise SafetyError("refusing to send a position target that the safety shield did not check")
     if target.sysid != sysid:
         raise SafetyError(f"target checked for system {target.sysid} cannot be sent to system {sysid}")
-    if time.time() - target.t_check_unix_s > max_age_s:
+    if time.time() - target.t_check_unix_s > (target.max_age_s if max_age_s is None else max_age_s):
         raise SafetyError(f"target checked {time.time() - target.t_check_unix_s:.1f} s ago is stale")
 
 
@@ -129,6 +142,7 @@ class Shield:
         self.world = world
         self.config = config or SafetyConfig()
         c = self.config
+        c.validate()
         v = world.voxel_m
         nx, ny, nz = world.shape
         if c.geofence_margin_m < 0:
@@ -243,6 +257,7 @@ class Shield:
             alt_m=float(alt),
             vel_ned_m_s=vel,  # type: ignore[arg-type]
             t_check_unix_s=time.time(),
+            max_age_s=float(self.config.max_target_age_s),
             _token=_TOKEN,
         )
 
@@ -257,12 +272,13 @@ class Shield:
         """Both voxels flyable and the straight path between their centres through free voxels only."""
         a = np.asarray(a_vox, dtype=np.int64)
         b = np.asarray(b_vox, dtype=np.int64)
-        if not (self._flyable(b) and bool(self.world.is_free(a))):
+        if not (self.is_flyable(b) and bool(self.world.is_free(a))):
             return False
         path = segment_voxels(a + 0.5, b + 0.5)
         return bool(self.world.is_free(path).all())
 
-    def _flyable(self, vox: np.ndarray) -> bool:
+    def is_flyable(self, vox: np.ndarray) -> bool:
+        """Whether voxel `vox` (n, e, u) is in the grid, free, and its centre inside the mission volume."""
         vox = np.asarray(vox, dtype=np.int64)
         if not bool(self.world.in_grid(vox)):
             return False
@@ -308,7 +324,7 @@ class Shield:
             ok = all(self.voxel_path_ok(lp[i], lp[i + 1]) for i in range(len(lp) - 1))
             ok = ok and all(self.voxel_path_ok(fp[i], fp[i + 1]) for i in range(len(fp) - 1))
             if len(fp) > 1:
-                ok = ok and self._flyable(fp[-1])
+                ok = ok and self.is_flyable(fp[-1])
             mask[a] = ok
         return mask
 
