@@ -54,10 +54,10 @@ def train(
 
     \b
     Examples:
-      lfscan train --env-steps 1000000 --out runs/fast
+      lfscan train --env-steps 1000000 --out runs/default
       lfscan train --preset paper --episodes 3000 --out runs/paper
       lfscan train --config examples/train.toml --episodes 200 --lr 5e-4 --json
-      lfscan train --resume runs/fast
+      lfscan train --resume runs/default
     """
     from lfscan_cli.rl import run as runs
 

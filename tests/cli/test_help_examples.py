@@ -137,7 +137,10 @@ def _kind(args: list[str]) -> str:
 
 
 # Runs that stay long even on the budget (measured): the shipped config builds its 1024-world pool (18 s).
-SLOW_EXAMPLES = ("lfscan sweep --budget-env-steps 200000 --workers 2 --config policies/default/train.toml",)
+SLOW_EXAMPLES = (
+    "lfscan sweep --budget-env-steps 200000 --workers 2 --config policies/default/train.toml",
+    "lfscan train --env-steps 1000000 --out runs/default",  # the fast preset: the same 1024 worlds
+)
 
 
 def _params(id_: str, kind: str):
