@@ -1,4 +1,4 @@
-"""The learning curve of a training run: episodic reward (raw and smoothed) and coverage."""
+"""The learning curve of a training run: reward and coverage against env steps and episodes, update marks."""
 
 from __future__ import annotations
 
@@ -71,11 +71,31 @@ def plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[
         return _plot_training(inputs, out, **options)
 
 
-def _plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[Path]:
-    """Draw one learning curve per run (several runs overlay on one figure when `out` is a file).
+def read_updates(run: Path) -> dict[str, np.ndarray] | None:
+    """`env_steps` and `episodes` of each PPO update from `run/updates.csv` (None if there is none)."""
+    path = (run if run.is_dir() else run.parent) / "updates.csv"
+    if not path.is_file():
+        return None  # a run from before updates.csv existed: the curves are drawn without marks
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+        return {k: np.array([float(r[k]) for r in rows]) for k in ("env_steps", "episodes")}
+    except (UnicodeDecodeError, csv.Error, KeyError, TypeError, ValueError, OSError):
+        return None  # the marks are an extra; a damaged updates.csv does not stop the curve
 
-    Left axis: episodic reward per episode (faint) and its moving average over `smooth` episodes;
-    right axis: smoothed coverage (fraction of free voxels measured). Returns the files written.
+
+MAX_UPDATE_MARKS = 400
+"""More updates than this are marked every k-th, so the marks stay a readable rug."""
+
+
+def _plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list[Path]:
+    """Draw the learning curves of one or more runs against env steps (left) and episodes (right).
+
+    Each panel: episodic reward per episode (faint) and its moving average over `smooth` episodes
+    (left axis), smoothed coverage (share of free voxels measured, right axis, dashed), and a rug of
+    ticks at the bottom where PPO updates happened (from updates.csv). Against env steps the curve
+    shows what the training cost; against episodes, where short early episodes crowd the start, the
+    rise of the first episodes is partly those finishing first. Returns the files written.
     """
     from lfscan_cli.plots import style
 
@@ -85,34 +105,64 @@ def _plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list
     if window < 1:
         raise ConfigError(f"--smooth must be at least 1 episode, got {window}")
     target = _target(inputs, out, style.default_ext(options))
-    fig, ax = plt.subplots(figsize=(style.COLUMN_IN * 1.25, style.COLUMN_IN * 0.75))
-    ax2 = ax.twinx()
+    runs = [(run, read_metrics(run), read_updates(run)) for run in inputs]
+    fig, axes = plt.subplots(1, 2, figsize=(style.PAGE_IN, style.COLUMN_IN * 0.8), sharey=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    handles = []
-    cov_max = 0.0
-    for i, run in enumerate(inputs):
-        m = read_metrics(run)
-        # One run: reward black, coverage the measured-voxel green (blue/vermillion mean leader/follower).
-        c = style.NEUTRAL_COLOR if len(inputs) == 1 else colors[i % len(colors)]
-        label = run.name if len(inputs) > 1 else "reward"
-        ax.plot(m["episode"], m["reward"], color=c, alpha=0.18, lw=0.7)
-        (h,) = ax.plot(
-            m["episode"], smooth(m["reward"], window), color=c, lw=1.2, label=f"{label} ({window}-ep mean)"
-        )
-        cov = smooth(m["coverage"], window)
-        cov_max = max(cov_max, float(np.max(cov)))
-        # One run: coverage in its own colour; several: the run's colour, dashed.
-        c2 = style.MEASURED_COLOR if len(inputs) == 1 else c
-        (h2,) = ax2.plot(m["episode"], cov, color=c2, lw=1.2, ls="--", label=f"coverage ({window}-ep mean)")
-        handles += [h, h2]
-    ax.set_xlabel("episode")
-    ax.set_ylabel("episodic reward")
-    ax2.set_ylabel("coverage (share of free voxels)")
-    ax2.set_ylim(0, max(cov_max * 1.15, 1e-3))
-    ax.grid(alpha=0.3)
+    cov_max = max(float(np.max(smooth(m["coverage"], window))) for _, m, _ in runs)
+    handles: list[Any] = []
+    twins = []
+    for panel, (ax, xkey, xlabel) in enumerate(
+        zip(axes, ("env_steps", "episode"), ("env steps (all environments)", "episode"), strict=True)
+    ):
+        ax2 = ax.twinx()
+        twins.append(ax2)
+        for i, (run, m, ups) in enumerate(runs):
+            # One run: reward black, coverage the measured-voxel green (blue/vermillion mean leader/follower).
+            c = style.NEUTRAL_COLOR if len(runs) == 1 else colors[i % len(colors)]
+            label = run.name if len(runs) > 1 else "reward"
+            x = m[xkey]
+            ax.plot(x, m["reward"], color=c, alpha=0.18, lw=0.7)
+            (h,) = ax.plot(
+                x, smooth(m["reward"], window), color=c, lw=1.2, label=f"{label} ({window}-ep mean)"
+            )
+            c2 = style.MEASURED_COLOR if len(runs) == 1 else c
+            (h2,) = ax2.plot(
+                x,
+                smooth(m["coverage"], window),
+                color=c2,
+                lw=1.2,
+                ls="--",
+                label=f"coverage ({window}-ep mean)",
+            )
+            if panel == 0:
+                handles += [h, h2]
+            if ups is not None and len(ups["env_steps"]):
+                ux = ups["env_steps" if xkey == "env_steps" else "episodes"]
+                every = -(-len(ux) // MAX_UPDATE_MARKS)
+                (hm,) = ax.plot(
+                    ux[::every],
+                    np.full(len(ux[::every]), 0.02),  # just above the axis, in axes units
+                    "|",
+                    color=c,
+                    alpha=0.5,
+                    ms=5,
+                    mew=0.6,
+                    transform=ax.get_xaxis_transform(),
+                    clip_on=False,
+                    label="PPO update" if every == 1 else f"PPO update (every {every}th)",
+                )
+                if panel == 0 and i == 0:
+                    handles.append(hm)
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+        ax.set_xlim(left=0)
+        ax2.set_ylim(0, max(cov_max * 1.15, 1e-3))
+    axes[0].set_ylabel("episodic reward")
+    twins[1].set_ylabel("coverage (share of free voxels)")
+    twins[0].tick_params(right=False, labelright=False)
     if options.get("title"):  # no run-folder title unless asked
-        ax.set_title(str(options["title"]))
-    ax.legend(handles=handles, loc="upper left", frameon=False)
+        fig.suptitle(str(options["title"]))
+    axes[0].legend(handles=handles, loc="upper left", frameon=False)
     fig.tight_layout()
     return [style.save(fig, target)]
 
