@@ -27,7 +27,7 @@ def eval_(
     ] = None,
     baseline: Annotated[
         str | None,
-        typer.Option(metavar="[random|lawnmower|greedy]", help="Evaluate a baseline instead of a policy."),
+        typer.Option(metavar="<random|lawnmower|greedy>", help="Evaluate a baseline instead of a policy."),
     ] = None,
     config: Annotated[
         Path | None,

@@ -140,7 +140,7 @@ def plot(
         str,
         typer.Option(
             "--format",
-            metavar="[png|svg|pdf]",
+            metavar="<png|svg|pdf>",
             help="Format of the files lfscan names (into a run folder or an -o folder).",
         ),
     ] = "png",

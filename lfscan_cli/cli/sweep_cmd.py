@@ -35,7 +35,7 @@ def _check_csv_target(path: Path) -> None:
 
 def sweep(
     backend: Annotated[
-        str, typer.Option(metavar="[local|ray]", help="local (process pool) or ray (Ray Tune).")
+        str, typer.Option(metavar="<local|ray>", help="local (process pool) or ray (Ray Tune).")
     ] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster to join (ray backend), e.g. auto.")] = None,
     gammas: Annotated[str, typer.Option(help="Discount factors, comma-separated.")] = "0.9,0.95,0.99",

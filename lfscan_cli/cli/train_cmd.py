@@ -19,6 +19,7 @@ def train(
     preset: Annotated[
         str | None,
         typer.Option(
+            metavar="<fast|paper>",
             help="Base recipe [fast|paper]: fast = the shipped policy's (lr 1e-3 annealed, 1024 worlds; "
             "the default without --config), paper = the paper's hyperparameters (lr 1e-4; the base "
             "of a --config file unless --preset is given).",
