@@ -179,8 +179,6 @@ class WorldPool:
     @classmethod
     def build(cls, config: EnvConfig, worlds: list[World]) -> WorldPool:
         """Precompute every table for `worlds` (all of `config.world.shape`)."""
-        from lfscan_cli.env.windows import bits_dtype_for
-
         t = make_tables(config)
         w = config.window_vox
         h = w // 2
@@ -291,6 +289,18 @@ class WorldPool:
             if isinstance(v, np.ndarray) and v.flags.writeable:
                 v.setflags(write=False)
         return pool
+
+
+def bits_dtype_for(config: EnvConfig) -> type | None:
+    """Word type of the padded columns for `config`, or None when the bit-word window builder
+    (`env/windows.py`) cannot run."""
+    w = config.window_vox
+    zp = config.world.size_u_vox + 2 * (w // 2)
+    bd = np.uint32 if zp <= 32 else (np.int64 if zp <= 63 else None)
+    # w <= 13 keeps the lookup table small; 16 - w <= w^3 is what the 16-byte rows need.
+    if bd is None or w > 13 or 16 - w > w**3:
+        return None
+    return bd
 
 
 def _step_tables(

@@ -22,24 +22,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from lfscan_cli.env.config import EnvConfig
 from lfscan_cli.env.pool import WorldPool
 
 WINDOW_CHUNK = 128
 """Pairs per chunk of the window build, so its temporaries stay in the core's cache (for all 1024
 pairs at once they are 6 MB, and step time grows with the traffic)."""
 _V16 = np.dtype((np.void, 16))  # alignment 1, so it may sit at any byte offset of the map buffer
-
-
-def bits_dtype_for(config: EnvConfig) -> type | None:
-    """Word type of the padded columns for `config`, or None when the bit-word builder cannot run."""
-    w = config.window_vox
-    zp = config.world.size_u_vox + 2 * (w // 2)
-    bd = np.uint32 if zp <= 32 else (np.int64 if zp <= 63 else None)
-    # w <= 13 keeps the lookup table small; 16 - w <= w^3 is what the 16-byte rows need.
-    if bd is None or w > 13 or 16 - w > w**3:
-        return None
-    return bd
 
 
 def row_words(words: np.ndarray, w: int) -> np.ndarray:

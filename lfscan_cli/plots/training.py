@@ -84,7 +84,7 @@ def read_updates(run: Path) -> dict[str, np.ndarray] | None:
         return None  # the marks are an extra; a damaged updates.csv does not stop the curve
 
 
-MAX_UPDATE_MARKS = 400
+MAX_UPDATE_MARKS = 120
 """More updates than this are marked every k-th, so the marks stay a readable rug."""
 
 
@@ -149,7 +149,7 @@ def _plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list
                     mew=0.6,
                     transform=ax.get_xaxis_transform(),
                     clip_on=False,
-                    label="PPO update" if every == 1 else f"PPO update (every {every}th)",
+                    label="PPO update" if every == 1 else f"PPO update (1 in {every} shown)",
                 )
                 if panel == 0 and i == 0:
                     handles.append(hm)
@@ -159,12 +159,26 @@ def _plot_training(inputs: list[Path], out: Path | None, **options: Any) -> list
         ax2.set_ylim(0, max(cov_max * 1.15, 1e-3))
     axes[0].set_ylabel("episodic reward")
     twins[1].set_ylabel("coverage (share of free voxels)")
-    twins[0].tick_params(right=False, labelright=False)
+    axes[0].xaxis.set_major_formatter(_count_formatter())
     if options.get("title"):  # no run-folder title unless asked
         fig.suptitle(str(options["title"]))
-    axes[0].legend(handles=handles, loc="upper left", frameon=False)
+    axes[0].legend(handles=handles, loc="lower right", frameon=False)
     fig.tight_layout()
     return [style.save(fig, target)]
+
+
+def _count_formatter() -> Any:
+    """Tick labels 0, 250k, 1.5M instead of a 1e6 offset."""
+    from matplotlib.ticker import FuncFormatter
+
+    def fmt(x: float, _pos: int) -> str:
+        if abs(x) >= 1e6:
+            return f"{x / 1e6:g}M"
+        if abs(x) >= 1e3:
+            return f"{x / 1e3:g}k"
+        return f"{x:g}"
+
+    return FuncFormatter(fmt)
 
 
 def _target(inputs: list[Path], out: Path | None, ext: str = ".png") -> Path:
