@@ -449,7 +449,8 @@ class BatchedScanEnv:
 
     def snapshot(self) -> dict[str, Any]:
         """Copies of everything that changes while the env runs: arrays by name, plus "obs.map",
-        "obs.vec" and the scalar "seeded". `restore(snapshot)` puts them back exactly."""
+        "obs.vec" and the scalar "seeded". `restore(snapshot)` puts them back exactly. Not in it:
+        the queue of finished episodes' stats (pop them first, as training does before a checkpoint)."""
         out: dict[str, Any] = {name: getattr(self, name).copy() for name in self._STATE_ARRAYS}
         if self._bit_windows is not None:
             out["_measured_words"] = self._bit_windows.measured_words.copy()

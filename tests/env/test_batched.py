@@ -406,3 +406,35 @@ def test_battery_accounting_over_a_random_flight() -> None:
             want[i] -= (lh, fh)
     np.testing.assert_allclose(env.battery_frac, want, atol=2e-5)
     assert (want[:, 1] < want[:, 0]).all()  # the follower pays more on this pair
+
+
+def test_snapshot_restore_replays_exactly_and_refuses_another_env() -> None:
+    from lfscan_cli.errors import EnvError
+
+    env = BatchedScanEnv(small_config(max_steps=30), num_envs=6, seed=3)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for a in rng.integers(0, 9, size=(10, 6)):
+        env.step(a)
+    env.pop_episode_stats()  # a snapshot holds state, not the queue of finished episodes
+    snap = env.snapshot()
+    actions = rng.integers(0, 9, size=(25, 6))
+
+    def run():
+        out = []
+        for a in actions:
+            obs, rew, term, trunc = env.step(a)
+            out.append((obs["map"].copy(), obs["vec"].copy(), rew.copy(), term.copy(), trunc.copy()))
+        return out, env.pop_episode_stats()
+
+    first, stats1 = run()
+    env.restore(snap)
+    second, stats2 = run()
+    for x, y in zip(first, second, strict=True):
+        for a, b in zip(x, y, strict=True):
+            np.testing.assert_array_equal(a, b)
+    for k in stats1:
+        np.testing.assert_array_equal(stats1[k], stats2[k])
+    other = BatchedScanEnv(small_config(max_steps=30), num_envs=5, seed=3)
+    with pytest.raises(EnvError, match="leader_vox"):
+        other.restore(snap)
