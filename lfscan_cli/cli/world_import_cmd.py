@@ -10,6 +10,18 @@ import typer
 from lfscan_cli.cli.common import JsonOpt, print_json, print_table
 from lfscan_cli.errors import ConfigError
 
+_OPTION = {
+    "voxel_m": "--voxel-m",
+    "top_m": "--top-m",
+    "min_points_per_voxel": "--min-points",
+    "min_agl_m": "--min-agl-m",
+    "default_building_height_m": "--building-height-m",
+    "level_m": "--level-m",
+    "fill_m": "--fill-m",
+    "flat_ground_m": "--ground-alt-m",
+    "max_voxels": "--max-voxels",
+}
+
 
 def _floats(text: str, n: int, option: str, shape: str) -> list[float]:
     parts = text.split(",")
@@ -114,18 +126,24 @@ def import_cmd(
         box = Box.from_bbox(*_floats(bbox or "", 4, "--bbox", "S,W,N,E degrees"))
     if out.is_dir():
         raise ConfigError(f"--out {out} is a directory; give a .npz file name")
-    config = ImportConfig(
-        voxel_m=voxel_m,
-        top_m=top_m,
-        min_points_per_voxel=min_points,
-        min_agl_m=min_agl_m,
-        default_building_height_m=building_height_m,
-        level_m=level_m,
-        fill_m=fill_m,
-        solid_below=solid_below,
-        flat_ground_m=ground_alt_m,
-        max_voxels=MAX_VOXELS if max_voxels is None else max_voxels,
-    )
+    from lfscan_cli.config import ConfigFieldError
+
+    try:
+        config = ImportConfig(
+            voxel_m=voxel_m,
+            top_m=top_m,
+            min_points_per_voxel=min_points,
+            min_agl_m=min_agl_m,
+            default_building_height_m=building_height_m,
+            level_m=level_m,
+            fill_m=fill_m,
+            solid_below=solid_below,
+            flat_ground_m=ground_alt_m,
+            max_voxels=MAX_VOXELS if max_voxels is None else max_voxels,
+        )
+    except ConfigFieldError as e:
+        # Name the option the user typed, not the config field behind it.
+        raise ConfigError(f"{_OPTION.get(e.key, e.key)} {e.problem}") from None
     result = import_site(
         box,
         config,

@@ -20,9 +20,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from lfscan_cli.config import check, setting
 from lfscan_cli.sites.box import Box
 from lfscan_cli.sites.errors import SiteError
 from lfscan_cli.world.grid import MAX_VOXELS, World
@@ -35,54 +37,42 @@ MIN_AXIS_VOX = 4
 
 @dataclass
 class ImportConfig:
-    """How inputs become voxels (lengths in metres)."""
+    """How inputs become voxels (lengths in metres); the `[site]` table of a TOML file."""
 
-    voxel_m: float = 4.0
+    TABLE: ClassVar[str] = "site"
+
+    voxel_m: float = setting(4.0, gt=0, le=1000)
     """Voxel edge, metres."""
-    top_m: float = 60.0
+    top_m: float = setting(60.0, gt=0, le=10_000)
     """Airspace above the highest ground or obstacle in the box, metres."""
-    min_points_per_voxel: int = 2
+    min_points_per_voxel: int = setting(2, ge=1, le=1_000_000)
     """Obstacle points a voxel needs to count as occupied (against stray returns)."""
-    min_agl_m: float = 1.0
+    min_agl_m: float = setting(1.0, ge=0, le=1000)
     """Points lower than this above the ground are ground clutter, not obstacles, metres."""
-    default_building_height_m: float = 10.0
+    default_building_height_m: float = setting(10.0, gt=0, le=1000)
     """Height of a footprint with neither `height` nor `building:levels`, metres."""
-    level_m: float = 3.0
+    level_m: float = setting(3.0, gt=0, le=100)
     """Height of one storey for `building:levels`, metres."""
-    fill_m: float = 20.0
+    fill_m: float = setting(20.0, ge=0, le=100_000)
     """Farthest a nodata pixel or an empty ground column is filled from its neighbours, metres."""
     solid_below: bool = True
     """Fill each column from the ground up to its highest obstacle voxel."""
-    flat_ground_m: float | None = None
+    flat_ground_m: float | None = setting(None, ge=-500, le=9000)
     """Flat ground at this altitude (metres AMSL) when neither a DEM nor LiDAR ground is used."""
-    max_voxels: int = MAX_VOXELS
+    max_voxels: int = setting(MAX_VOXELS, ge=1, le=1 << 34)
     """Refuse grids with more voxels than this."""
-    ground_classes: tuple[int, ...] = (2, 9, 11)
+    ground_classes: tuple[int, ...] = setting((2, 9, 11), ge=0, le=255)
     """ASPRS classes that are the surface (ground, water, road surface), never obstacles."""
-    noise_classes: tuple[int, ...] = (7, 18)
+    noise_classes: tuple[int, ...] = setting((7, 18), ge=0, le=255)
     """ASPRS classes dropped (low and high noise)."""
 
     def __post_init__(self) -> None:
-        for name in ("voxel_m", "top_m", "min_agl_m", "default_building_height_m", "level_m", "fill_m"):
+        # The bad inputs a user types most, in the words of the command's options; then the rest.
+        for name, option in (("voxel_m", "--voxel-m"), ("top_m", "--top-m")):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise SiteError(f"{name} must be a finite number, got {v!r}")
-        if not self.voxel_m > 0:
-            raise SiteError(f"--voxel-m must be a positive length, got {self.voxel_m:g}")
-        if self.top_m <= 0:
-            raise SiteError(
-                f"--top-m must be positive (airspace above the highest obstacle), got {self.top_m:g}"
-            )
-        if self.min_points_per_voxel < 1:
-            raise SiteError(f"--min-points must be at least 1, got {self.min_points_per_voxel}")
-        if self.default_building_height_m <= 0 or self.level_m <= 0:
-            raise SiteError("--building-height-m and --level-m must be positive")
-        if self.fill_m < 0 or self.min_agl_m < 0:
-            raise SiteError("--fill-m and --min-agl-m must be >= 0")
-        if self.flat_ground_m is not None and not math.isfinite(self.flat_ground_m):
-            raise SiteError(f"--ground-alt-m must be a finite altitude, got {self.flat_ground_m!r}")
-        if self.max_voxels < 1:
-            raise SiteError("--max-voxels must be positive")
+            if isinstance(v, int | float) and not isinstance(v, bool) and not (math.isfinite(v) and v > 0):
+                raise SiteError(f"{option} must be a positive length in metres, got {v:g}")
+        check(self)
 
 
 @dataclass
