@@ -34,15 +34,19 @@ def nebraska_world():
     ).world
 
 
-def test_eval_baseline_and_policy_on_an_imported_world(run_cli, mn_world) -> None:
+def test_eval_baseline_on_an_imported_world(run_cli, mn_world) -> None:
     _, p = mn_world
     r = run_cli("eval", "--baseline", "lawnmower", "--episodes", "2", "--world", str(p), "--json")
     assert r.code == 0, r.err
-    s = r.json()
-    assert 0 < s["coverage_mean"] <= 1
+    assert 0 < r.json()["coverage_mean"] <= 1
+
+
+@pytest.mark.slow
+def test_eval_shipped_policy_on_an_imported_world(run_cli, mn_world) -> None:
+    _, p = mn_world
     r = run_cli("eval", "policies/default", "--episodes", "2", "--world", str(p), "--json")
     assert r.code == 0, r.err
-    assert 0 <= r.json()["coverage_mean"] <= 1
+    assert 0 < r.json()["coverage_mean"] <= 1
 
 
 def test_shield_refuses_terrain_buildings_and_outside(nebraska_world) -> None:
