@@ -232,6 +232,13 @@ def fly(
             "are refused (they apply with --baseline).",
         ),
     ] = None,
+    pairs: Annotated[
+        int,
+        typer.Option(
+            "--pairs",
+            help="With --sitl: fly this many pairs at once on one shared map (leader of pair p = system 2p-1).",
+        ),
+    ] = 1,
     json_out: JsonOpt = False,
     debug: DebugOpt = False,
 ) -> int:
@@ -248,6 +255,7 @@ def fly(
       lfscan fly --sitl --baseline lawnmower --max-steps 20 --follower-mode mirror
       lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
+      lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
@@ -270,8 +278,14 @@ def fly(
         response_delay_s=response_delay_s,
         config_file=config,
     )
+    if pairs != 1 and not (sitl and sitl_binary is None):
+        raise ConfigError(
+            "--pairs needs --sitl (the embedded simulator); real vehicles fly one pair per command"
+        )
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
+    if pairs != 1:
+        return _fly_pairs(plan, pairs, json_out)
     if not sitl:
         confirm(plan.describe(), yes)
     steps = plan.config.max_steps
@@ -291,6 +305,60 @@ def fly(
     if result.exit_code != 0:
         raise FlightError(
             f"{result.message} (both vehicles were sent to launch; landed: {result.summary.get('landed')})"
+        )
+    return 0
+
+
+def _fly_pairs(plan: Any, pairs: int, json_out: bool) -> int:
+    """`fly --sitl --pairs K`: the swarm flight of flight/swarm.py, rendered."""
+    from lfscan_cli.flight.swarm import fly_swarm_sitl
+
+    r = plan.request
+    with _safe_stop() as stop:
+        summary = fly_swarm_sitl(
+            plan.inputs,
+            plan.run_dir,
+            pairs,
+            seed=r.seed,
+            sim_overrides=plan.sim_overrides,
+            config=plan.config,
+            safety=plan.safety,
+            stop=stop,
+            force=r.force,
+        )
+    if json_out:
+        print_json(summary)
+    else:
+        sep = summary.get("separation") or {}
+        rows = [
+            ("run folder", summary["run_dir"]),
+            ("pairs", f"{pairs} ({2 * pairs} vehicles)"),
+            ("coverage", f"{summary['coverage'] * 100:.1f} %"),
+            ("steps (all pairs)", str(summary["steps"])),
+            ("mission time", f"{summary['mission_s']:.1f} s"),
+            (
+                "min separation (tlog)",
+                "-"
+                if sep.get("min_m") is None
+                else f"{sep['min_m']:.1f} m (limit {summary['separation_m']:g} m)",
+            ),
+            ("all landed", str(summary["landed"])),
+        ]
+        for pp in summary["per_pair"]:
+            rows.append(
+                (
+                    f"pair {pp.get('pair')}",
+                    f"{pp.get('end_reason')}: {pp.get('steps')} steps, landed {pp.get('landed')}",
+                )
+            )
+        print_kv("lfscan fly --pairs", rows)
+    code = int(summary.get("exit_code", 1))
+    if code == 130:
+        info("lfscan: interrupted; every vehicle was returned to launch")
+        return 130
+    if code != 0:
+        raise FlightError(
+            f"{summary.get('message')} (every vehicle was sent to launch; landed: {summary.get('landed')})"
         )
     return 0
 

@@ -113,7 +113,7 @@ def launch_from_homes(
 
 
 def return_altitudes_m(
-    world: World, shield: Shield, homes_up_m: list[float], stagger_m: float | None
+    world: World, shield: Shield, homes_up_m: list[float], stagger_m: float | None, first_index: int = 0
 ) -> list[float]:
     """RTL altitude above each home (metres), vehicle i at one stagger above vehicle i-1.
 
@@ -125,7 +125,8 @@ def return_altitudes_m(
     top_up_m = float(world.ground_top_vox().max()) * v
     stagger = v if stagger_m is None else float(stagger_m)
     out = []
-    for i, home_up_m in enumerate(homes_up_m):
+    # first_index: several pairs share the stagger (pair p's vehicles are 2p-2 and 2p-1).
+    for i, home_up_m in enumerate(homes_up_m, start=first_index):
         rtl_up_m = top_up_m + v + i * stagger
         if rtl_up_m > shield.max_up_m + 1e-9:
             raise SafetyError(

@@ -159,6 +159,8 @@ class Mission:
         self.limits = MotionLimits()
         v = world.voxel_m
         self.tol_m = min(self.config.arrive_tolerance_m, 0.3 * v)
+        self.rtl_slot = 0
+        """Index of this pair's leader in the staggered return altitudes (several pairs: 2 * (p - 1))."""
         self._leader_target: np.ndarray | None = None
         self._leader_target_t = 0.0
 
@@ -390,7 +392,11 @@ class Mission:
         self.events.log("limits", **dataclasses.asdict(self.limits))
         # Staggered return altitudes, both above the highest obstacle of the world and inside the volume.
         alts = return_altitudes_m(
-            self.world, self.shield, [-tr.home_ned[2] for tr in self.tracks.values()], cfg.rtl_stagger_m
+            self.world,
+            self.shield,
+            [-tr.home_ned[2] for tr in self.tracks.values()],
+            cfg.rtl_stagger_m,
+            self.rtl_slot,
         )
         for (role, tr), alt_m in zip(self.tracks.items(), alts, strict=True):
             tr.rtl_alt_m = alt_m
