@@ -51,10 +51,11 @@ _OCCUPIED, _OUTSIDE = 1, 2
 
 def _pool_helpers():
     # The world pool, the reset streams and the spawn rule are the single-pair env's, so that K = 1
-    # reproduces it exactly (imported late: env/batched.py is being split into smaller modules).
-    from lfscan_cli.env import batched as b
+    # reproduces it exactly (env/pool.py, env/rng.py).
+    from lfscan_cli.env.pool import spawn_candidates, world_pool
+    from lfscan_cli.env.rng import stream_keys, uniform
 
-    return b.world_pool, b.env_keys, b._uniform, b._spawn_candidates
+    return world_pool, stream_keys, uniform, spawn_candidates
 
 
 def strip_bounds(size_n_vox: int, pairs: int, pair_idx: int, separation_vox: int) -> tuple[int, int]:
