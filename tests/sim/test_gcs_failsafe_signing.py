@@ -248,3 +248,20 @@ def test_signed_frames_carry_the_clock_so_late_joiners_accept_them() -> None:
         hb = c.wait_heartbeat()
         assert SignedLink(KEY).verify(bytes(hb.get_msgbuf())) is Verdict.OK
         c.close()
+
+
+def test_lfscan_signing_module_and_the_simulator_understand_each_other() -> None:
+    # What the flight relay does on MAVSDK's behalf: sign raw frames going out, verify raw frames coming in.
+    from lfscan_cli.mavlink_signing import SignedLink, Verdict
+
+    with Simulator(fast_config(signing_key=KEY)) as sim:
+        sim.wait_vehicle(1, lambda v: v.gps_ok, 5)
+        c = _gcs(sim)
+        link = SignedLink(KEY, link_id=4)
+        enc = mav.MAVLink(None, GCS, 190)
+        cmd = enc.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0).pack(enc)
+        c.conn.write(link.sign(cmd))
+        ack = c.recv("COMMAND_ACK", 3, lambda m: m.command == mav.MAV_CMD_DO_SET_MODE)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED and sim.vehicle(1).mode_name == "GUIDED"
+        assert link.verify(bytes(ack.get_msgbuf())) is Verdict.OK
+        c.close()
