@@ -119,9 +119,10 @@ def test_simulator_answers_like_the_real_sitl(tmp_path: Path) -> None:
         s0 = _connect(url)
         got_sim = _answers(s0, s0)
         s0.close()
-    # Nothing but heartbeats (and the odd TIMESYNC/STATUSTEXT) until asked, in both.
+    # Nothing but heartbeats (and the odd TIMESYNC, STATUSTEXT, a PARAM_VALUE the firmware changed at
+    # boot) until asked, in both.
     chatter = {"HEARTBEAT", "TIMESYNC", "STATUSTEXT"}
-    assert "HEARTBEAT" in got_real["unasked"] and got_real["unasked"] <= chatter | {"BAD_DATA"}
+    assert "HEARTBEAT" in got_real["unasked"] and got_real["unasked"] <= chatter | {"BAD_DATA", "PARAM_VALUE"}
     assert "HEARTBEAT" in got_sim["unasked"] and got_sim["unasked"] <= chatter
     assert got_sim["names"] == got_real["names"] == dict.fromkeys(got_real["names"], True)
     assert got_sim["fence_bits"] == got_real["fence_bits"] == (True, False, True)
