@@ -10,6 +10,18 @@ import typer
 from lfscan_cli.cli.common import JsonOpt, print_json, print_table
 from lfscan_cli.errors import ConfigError
 
+_OPTION = {
+    "voxel_m": "--voxel-m",
+    "top_m": "--top-m",
+    "min_points_per_voxel": "--min-points",
+    "min_agl_m": "--min-agl-m",
+    "default_building_height_m": "--building-height-m",
+    "level_m": "--level-m",
+    "fill_m": "--fill-m",
+    "flat_ground_m": "--ground-alt-m",
+    "max_voxels": "--max-voxels",
+}
+
 
 def _floats(text: str, n: int, option: str, shape: str) -> list[float]:
     parts = text.split(",")
@@ -28,11 +40,16 @@ def import_cmd(
         Path | None, typer.Option("--dem", help="Elevation raster (GeoTIFF DEM or DSM, one band).")
     ] = None,
     points: Annotated[
-        list[Path] | None, typer.Option("--points", help="LiDAR point cloud (LAS/LAZ); repeat for several.")
+        list[Path] | None,
+        typer.Option("--points", metavar="PATH", help="LiDAR point cloud (LAS/LAZ); repeat for several."),
     ] = None,
     buildings: Annotated[
         list[Path] | None,
-        typer.Option("--buildings", help="Building footprints (GeoJSON, GeoPackage, shapefile); repeatable."),
+        typer.Option(
+            "--buildings",
+            metavar="PATH",
+            help="Building footprints (GeoJSON, GeoPackage, shapefile); repeatable.",
+        ),
     ] = None,
     bbox: Annotated[str | None, typer.Option("--bbox", help="Box as S,W,N,E degrees (WGS 84).")] = None,
     center: Annotated[
@@ -109,18 +126,24 @@ def import_cmd(
         box = Box.from_bbox(*_floats(bbox or "", 4, "--bbox", "S,W,N,E degrees"))
     if out.is_dir():
         raise ConfigError(f"--out {out} is a directory; give a .npz file name")
-    config = ImportConfig(
-        voxel_m=voxel_m,
-        top_m=top_m,
-        min_points_per_voxel=min_points,
-        min_agl_m=min_agl_m,
-        default_building_height_m=building_height_m,
-        level_m=level_m,
-        fill_m=fill_m,
-        solid_below=solid_below,
-        flat_ground_m=ground_alt_m,
-        max_voxels=MAX_VOXELS if max_voxels is None else max_voxels,
-    )
+    from lfscan_cli.config import ConfigFieldError
+
+    try:
+        config = ImportConfig(
+            voxel_m=voxel_m,
+            top_m=top_m,
+            min_points_per_voxel=min_points,
+            min_agl_m=min_agl_m,
+            default_building_height_m=building_height_m,
+            level_m=level_m,
+            fill_m=fill_m,
+            solid_below=solid_below,
+            flat_ground_m=ground_alt_m,
+            max_voxels=MAX_VOXELS if max_voxels is None else max_voxels,
+        )
+    except ConfigFieldError as e:
+        # Name the option the user typed, not the config field behind it.
+        raise ConfigError(f"{_OPTION.get(e.key, e.key)} {e.problem}") from None
     result = import_site(
         box,
         config,
@@ -139,14 +162,16 @@ def import_cmd(
         return
     _print_summary(summary)
     rows = []
-    for s in result.sources:
-        used = s.get("pixels_read", s.get("points_in_box", s.get("footprints_in_box")))
-        w, so, e, n = s["bounds_lonlat"]
-        rows.append(
-            (s["kind"], s["path"], s["crs"], used, f"{w:.5f},{so:.5f} .. {e:.5f},{n:.5f}", s["used_for"])
-        )
+    for src in result.sources:
+        if src["kind"] == "dem":
+            used = f"{src['pixels_read']:,} pixels ({src['pixels_filled']:,} filled)"
+        elif src["kind"] == "points":
+            used = f"{src['points_in_box']:,} of {src['points_in_file']:,} points"
+        else:
+            used = f"{src['footprints_in_box']:,} of {src['features_in_file']:,} footprints"
+        rows.append((src["kind"], Path(src["path"]).name, src["crs"], used, src["used_for"]))
     print_table(
-        "sources", ["kind", "path", "crs", "pixels/points/footprints", "lon,lat bounds", "used for"], rows
+        "sources (lon/lat bounds in --json)", ["kind", "file", "crs", "read in the box", "used for"], rows
     )
 
 
