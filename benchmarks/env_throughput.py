@@ -11,6 +11,12 @@ the slower case, closer to a policy that mostly flies.
 
     .venv/bin/python benchmarks/env_throughput.py [--sizes 1,64,256,1024] [--steps 200] [--repeats 5]
         [--mix uniform|moves]
+
+`--pairs K` (K > 1): pair-steps/s of SwarmScanEnv with N worlds x K pairs (one shared map per world,
+separation checks) against the same work as K single-pair BatchedScanEnvs of N stepped in turn
+(`--sizes` are then world counts; the repeats of the two alternate).
+
+    .venv/bin/python benchmarks/env_throughput.py --pairs 4 --sizes 256
 """
 
 from __future__ import annotations
@@ -72,6 +78,58 @@ def bench_sync(cfg: EnvConfig, n: int, steps: int, repeats: int, mix: str = "uni
     return statistics.median(rates), statistics.median(cpu_rates)
 
 
+def bench_pairs(cfg: EnvConfig, n: int, k: int, steps: int, repeats: int, mix: str) -> tuple[list, list]:
+    """Median (wall, cpu) pair-steps/s of SwarmScanEnv(n worlds x k pairs) and of k BatchedScanEnv(n) in turn."""
+    from lfscan_cli.env.swarm import SwarmScanEnv
+
+    swarm = SwarmScanEnv(cfg, n, k, seed=0)
+    swarm.reset()
+    singles = [BatchedScanEnv(cfg, num_envs=n, seed=1 + j) for j in range(k)]
+    for e in singles:
+        e.reset()
+    acts = sample_actions(n * k, steps, 1, mix)
+    for a in acts[: min(20, steps)]:
+        swarm.step(a)
+        for j, e in enumerate(singles):
+            e.step(a[j::k])
+    out: dict[str, list[tuple[float, float]]] = {"swarm": [], "singles": []}
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for a in acts:
+            swarm.step(a)
+        out["swarm"].append(
+            (n * k * steps / (time.perf_counter() - t0), n * k * steps / (time.process_time() - c0))
+        )
+        swarm.pop_episode_stats()
+        t0, c0 = time.perf_counter(), time.process_time()
+        for a in acts:
+            for j, e in enumerate(singles):
+                e.step(a[j::k])
+        out["singles"].append(
+            (n * k * steps / (time.perf_counter() - t0), n * k * steps / (time.process_time() - c0))
+        )
+        for e in singles:
+            e.pop_episode_stats()
+    med = {key: [statistics.median(x[i] for x in v) for i in range(2)] for key, v in out.items()}
+    return med["swarm"], med["singles"]
+
+
+def main_pairs(args: argparse.Namespace) -> None:
+    cfg = EnvConfig()
+    k = args.pairs
+    print(
+        f"config: world {cfg.world.shape}, window {cfg.window_vox}, {k} pairs per world, actions {args.mix}"
+    )
+    print(f"load average before: {_load()}")
+    print(
+        f"{'worlds':>6} {'swarm pair-steps/s':>19} {'(cpu)':>11} {'K singles in turn/s':>20} {'(cpu)':>11} {'ratio':>7}"
+    )
+    for n in (int(x) for x in args.sizes.split(",")):
+        (sw, swc), (si, sic) = bench_pairs(cfg, n, k, args.steps, args.repeats, args.mix)
+        print(f"{n:>6} {sw:>19,.0f} {swc:>11,.0f} {si:>20,.0f} {sic:>11,.0f} {sw / si:>6.2f}x", flush=True)
+    print(f"load average after: {_load()}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1,64,256,1024")
@@ -79,7 +137,11 @@ def main() -> None:
     ap.add_argument("--sync-steps", type=int, default=20, help="steps per repeat (SyncVectorEnv)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--mix", choices=("uniform", "moves"), default="uniform", help="action mix (see above)")
+    ap.add_argument("--pairs", type=int, default=1, help="K > 1: the several-pairs env (see above)")
     args = ap.parse_args()
+    if args.pairs > 1:
+        main_pairs(args)
+        return
     cfg = EnvConfig()
     print(
         f"config: world {cfg.world.shape}, window {cfg.window_vox}, pool {cfg.world_pool_size}, actions {args.mix}"

@@ -216,6 +216,7 @@ class ResumingLawnmower:
         self.saved: dict[str, np.ndarray] | None = None
         self.target: np.ndarray | None = None  # (N, 3) voxel to transit to, or -1
         self.model = None
+        self.recorded = np.zeros(0, dtype=bool)
 
     _STATE = ("sweep_e", "row_n", "rows_left", "layer_u")
 
@@ -223,6 +224,7 @@ class ResumingLawnmower:
         done = np.asarray(done_mask, dtype=bool)
         if self.saved is not None and self.target is not None and done.all():
             self.target[:] = self.saved["at"]  # a new sortie: transit to where the last one left
+            self.recorded[:] = False
         self.inner.reset(done_mask)
 
     def act(self, obs: dict[str, np.ndarray], state) -> np.ndarray:
@@ -235,6 +237,7 @@ class ResumingLawnmower:
             self.saved = {k: np.zeros(n, dtype=np.int64) for k in self._STATE}
             self.saved["at"] = np.full((n, 3), -1, dtype=np.int64)
             self.target = np.full((n, 3), -1, dtype=np.int64)
+            self.recorded = np.zeros(n, dtype=bool)
         assert self.target is not None
         transit = self.target[:, 0] >= 0
         if transit.any():
@@ -263,7 +266,10 @@ class ResumingLawnmower:
             going = transit & ~arrived & ~stuck & ~(a == A.RETURN)
             a = np.where(going, choice, a)
         # Where the sweep turns home (not in transit): note the place and state for the next sortie.
-        home = (a == A.RETURN) & (self.target[:, 0] < 0)
+        # Only the sortie's first return counts: a pair that landed stays idle while the others fly,
+        # and the policy still answers for it (the env ignores those actions).
+        home = (a == A.RETURN) & (self.target[:, 0] < 0) & ~self.recorded
+        self.recorded |= a == A.RETURN
         if home.any():
             self.saved["at"][home] = state.leader_vox[home]
             for k in self._STATE:
