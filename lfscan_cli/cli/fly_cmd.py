@@ -232,6 +232,13 @@ def fly(
             "are refused (they apply with --baseline).",
         ),
     ] = None,
+    continue_run: Annotated[
+        Path | None,
+        typer.Option(
+            "--continue",
+            help="Campaign: start from this earlier run's measured voxels (same world); the new run names it.",
+        ),
+    ] = None,
     pairs: Annotated[
         int,
         typer.Option(
@@ -256,6 +263,7 @@ def fly(
       lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
       lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
+      lfscan fly --sitl --continue runs/fly-20261213-165029
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
@@ -284,6 +292,12 @@ def fly(
         )
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
+    if continue_run is not None:
+        from lfscan_cli.flight.report import load_campaign_map
+
+        plan.inputs.measured, plan.inputs.info["continues"] = load_campaign_map(
+            continue_run, plan.inputs.world
+        )
     if pairs != 1:
         return _fly_pairs(plan, pairs, json_out)
     if not sitl:
@@ -383,6 +397,24 @@ def _with_lag(summary: dict[str, Any]) -> dict[str, Any]:
         return {**summary, "follower_lag_s": lag.get("latency_s"), "lag": lag}
 
 
+def _pair_sysids(pair: int | None, leader_sysid: int | None, follower_sysid: int | None) -> tuple:
+    """--pair P as system ids (2P-1, 2P); refused next to explicit ones that differ."""
+    if pair is None:
+        return leader_sysid, follower_sysid
+    from lfscan_cli.flight.swarm import MAX_PAIRS, pair_sysids
+
+    if not 1 <= pair <= MAX_PAIRS:
+        raise ConfigError(f"--pair must be in 1..{MAX_PAIRS}, got {pair}")
+    lid, fid = pair_sysids(pair)
+    for name, given, want in (
+        ("--leader-sysid", leader_sysid, lid),
+        ("--follower-sysid", follower_sysid, fid),
+    ):
+        if given is not None and given != want:
+            raise ConfigError(f"{name} {given} contradicts --pair {pair} (system {want})")
+    return lid, fid
+
+
 def orbit(
     cw: Annotated[bool, typer.Option("--cw/--ccw", help="Clockwise or counter-clockwise (seen from above).")],
     leader: Annotated[str, typer.Option("--leader", help="Leader connection URL.")],
@@ -393,6 +425,10 @@ def orbit(
     ] = None,
     leader_sysid: Annotated[int | None, typer.Option(help="Leader system id.")] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    pair: Annotated[
+        int | None,
+        typer.Option("--pair", help="Pair P of a several-pair flight: leader system id 2P-1, follower 2P."),
+    ] = None,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/orbit-...).")
@@ -419,6 +455,7 @@ def orbit(
 
     if not 1 <= steps <= 8:
         raise ConfigError(f"--steps must be 1..8 (x 45 degrees), got {steps}")
+    leader_sysid, follower_sysid = _pair_sysids(pair, leader_sysid, follower_sysid)
     check_urls(leader, follower)
     if out is not None:
         check_out_folder(out, force=force)
@@ -459,6 +496,10 @@ def rtl(
     follower: Annotated[str, typer.Option("--follower", help="Follower connection URL.")],
     leader_sysid: Annotated[int | None, typer.Option(help="Leader system id.")] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    pair: Annotated[
+        int | None,
+        typer.Option("--pair", help="Pair P of a several-pair flight: leader system id 2P-1, follower 2P."),
+    ] = None,
     wait_landed_s: Annotated[
         float, typer.Option("--wait-landed-s", help="Also wait this long for both to land and disarm.")
     ] = 0.0,
@@ -489,12 +530,14 @@ def rtl(
     Examples:
       lfscan rtl --leader udpin://0.0.0.0:14540 --follower udpin://0.0.0.0:14541
       lfscan rtl --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --wait-landed-s 120 --json
+      lfscan rtl --pair 2 --leader udpin://0.0.0.0:14542 --follower udpin://0.0.0.0:14543
     """
     from lfscan_cli.flight.commands import rtl as rtl_run
     from lfscan_cli.flight.relay import check_urls
     from lfscan_cli.flight.run_folder import check_out_folder
 
     check_urls(leader, follower)
+    leader_sysid, follower_sysid = _pair_sysids(pair, leader_sysid, follower_sysid)
     if out is not None:
         check_out_folder(out, force=force)
     run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")

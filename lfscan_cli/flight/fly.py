@@ -15,6 +15,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from lfscan_cli.errors import FlightError, LfscanError
 from lfscan_cli.flight.config import SITL_SIM_DEFAULTS, FlightConfig
 from lfscan_cli.flight.launch import LaunchPlan, choose_launch, env_config_for_world
@@ -157,6 +159,8 @@ def fly_vehicles(
             progress=progress,
             log_guard=folder.guard,
         )
+        if inputs.measured is not None:  # a campaign's next sortie starts from the map so far
+            mission.measured = np.array(inputs.measured, dtype=bool, copy=True)
         return mission.run()
     finally:
         if hub is not None:
@@ -243,7 +247,7 @@ def fly_sitl(
                 urls = pair.connection_urls()
                 info["sitl_instances"] = list(pair.instances or ())
                 return fly_vehicles(
-                    FlightInputs(world, inputs.env_config, inputs.policy, info),
+                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
                     folder,
                     leader_url=urls[0],
                     follower_url=urls[1],
@@ -270,7 +274,7 @@ def fly_sitl(
                 if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
             }
             return fly_vehicles(
-                FlightInputs(world, inputs.env_config, inputs.policy, info),
+                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
                 folder,
                 leader_url=urls[0],
                 follower_url=urls[1],

@@ -150,3 +150,42 @@ def record_lag(run_dir: Path, lag: dict[str, Any]) -> dict[str, Any]:
     )
     atomic_write_json(Path(run_dir) / "summary.json", doc)
     return doc
+
+
+def load_campaign_map(run_dir: Path, world: World) -> tuple[np.ndarray, dict[str, Any]]:
+    """(measured voxels, predecessor record) of an earlier run, for `fly --continue RUN`.
+
+    The run must have flown this world (same grid and occupancy): FlightError otherwise. The record
+    (run folder, its coverage, and its own predecessor's record) goes into the new summary.json.
+    """
+    import json
+
+    from lfscan_cli.errors import FlightError
+
+    run_dir = Path(run_dir)
+    path = run_dir / "coverage.npz"
+    try:
+        with np.load(path) as z:
+            measured = np.asarray(z["measured"], dtype=bool)
+            occupied = np.asarray(z["occupied"], dtype=bool)
+    except FileNotFoundError:
+        raise FlightError(f"--continue {run_dir}: no coverage.npz there (not a flight run folder?)") from None
+    except (OSError, KeyError, ValueError) as e:
+        raise FlightError(f"--continue {run_dir}: cannot read coverage.npz ({e})") from None
+    if occupied.shape != world.shape or not np.array_equal(occupied, world.occupied):
+        raise FlightError(
+            f"--continue {run_dir}: that run flew another world ({occupied.shape[0]} x {occupied.shape[1]} x "
+            f"{occupied.shape[2]}); give the same --world / --seed"
+        )
+    before: dict[str, Any] = {}
+    try:
+        before = json.loads((run_dir / "summary.json").read_text()).get("continues") or {}
+    except (OSError, ValueError):
+        pass
+    free = max(1, world.free_count)
+    record = {
+        "run_dir": str(run_dir),
+        "coverage": float(np.count_nonzero(measured & ~world.occupied) / free),
+        "continues": before or None,
+    }
+    return measured & ~world.occupied, record

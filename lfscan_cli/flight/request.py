@@ -59,6 +59,8 @@ class FlightInputs:
     policy: Any
     info: dict[str, Any] = field(default_factory=dict)
     """Recorded in summary.json (policy, world source, seed, ...)."""
+    measured: Any = None
+    """(X, Y, Z) bool voxels measured before this flight (`fly --continue RUN`), or None."""
 
 
 @dataclass

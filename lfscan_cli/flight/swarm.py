@@ -254,7 +254,9 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
     assert events is not None and folder.tlog is not None
     separation_m = float(env_cfg.separation_vox) * world.voxel_m
     sep = Separation(world, separation_m)
-    measured = np.zeros(world.shape, dtype=bool)
+    measured = (
+        np.zeros(world.shape, dtype=bool) if inputs.measured is None else np.array(inputs.measured, bool)
+    )
     hub = LinkHub(folder.tlog, events)
     missions: list[Mission] = []
     results: list[Any] = [None] * pairs
@@ -329,6 +331,8 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
     for p, m in enumerate(missions, start=1):
         for role, tr in m.tracks.items():
             tracks[f"{role}{p}"] = (list(tr.link.track), tr.home_ned)
+            if p == 1:  # the single-pair keys too, so the single-pair figures still read the run
+                tracks[role] = tracks[f"{role}{p}"]
     if missions:
         write_coverage(folder.path, world, measured, missions[0].home_vox, steps, tracks)
     codes = {int(s.get("exit_code", 1)) for s in per_pair}

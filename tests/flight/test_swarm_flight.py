@@ -79,3 +79,21 @@ def test_two_pairs_fly_on_the_embedded_simulator(tmp_path) -> None:
             alts.append((ev["sysid"], ev["rtl_alt_m"]))
     assert sorted(s for s, _ in alts) == [1, 2, 3, 4]
     assert len({round(a, 1) for _, a in alts}) == 4
+
+
+def test_continue_reads_an_earlier_runs_map_and_refuses_another_world(tmp_path) -> None:
+    from lfscan_cli.errors import FlightError
+    from lfscan_cli.flight.report import load_campaign_map, write_coverage
+    from lfscan_cli.world import generate_world
+
+    wc, world = _world()
+    measured = np.zeros(world.shape, dtype=bool)
+    measured[2:5, 3, 6] = True
+    write_coverage(tmp_path, world, measured, np.array([1, 1, 6]), [], {})
+    got, record = load_campaign_map(tmp_path, world)
+    np.testing.assert_array_equal(got, measured & ~world.occupied)
+    assert record["run_dir"] == str(tmp_path) and record["coverage"] > 0
+    with pytest.raises(FlightError, match="another world"):
+        load_campaign_map(tmp_path, generate_world(wc, 1))
+    with pytest.raises(FlightError, match="no coverage.npz"):
+        load_campaign_map(tmp_path / "nope", world)
