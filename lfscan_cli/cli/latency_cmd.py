@@ -140,6 +140,7 @@ def latency(
         flat_ci_width_max_s=flat_ci,
     )
     pcfg = PropagationConfig(target_change_m=target_change, act_speed_m_s=act_speed)
+    _check_options(cfg, pcfg)
     res = latency_from_logs(
         list(logs),
         leader_sysid=leader_sysid,
@@ -230,6 +231,39 @@ def latency(
             info(note)
     for w in res.warnings:
         info(f"warning: {w}")
+
+
+# Config field -> the option a user types, so a bad value is named as it was typed.
+OPTION_OF_FIELD = {
+    "resample_dt_s": "--resample-dt-s",
+    "min_shift_s": "--min-shift-s",
+    "max_shift_s": "--max-shift-s",
+    "shift_step_s": "--shift-step-s",
+    "max_gap_s": "--max-gap-s",
+    "min_compare_s": "--min-compare-s",
+    "bootstrap_n": "--bootstrap",
+    "bootstrap_block_s": "--block-s",
+    "bootstrap_seed": "--seed",
+    "flat_depth_min": "--flat-depth",
+    "flat_nmae_max": "--flat-nmae",
+    "flat_ci_width_max_s": "--flat-ci-s",
+    "target_change_m": "--target-change-m",
+    "act_speed_m_s": "--act-speed-m-s",
+}
+
+
+def _check_options(*configs: object) -> None:
+    """Validate the configs built from the options; errors name the options, not the fields."""
+    import re
+
+    from lfscan_cli.errors import ConfigError
+
+    for c in configs:
+        try:
+            c.validate()  # type: ignore[attr-defined]
+        except ConfigError as e:
+            msg = re.sub(r"\b(" + "|".join(OPTION_OF_FIELD) + r")\b", lambda m: OPTION_OF_FIELD[m[1]], str(e))
+            raise ConfigError(msg) from None
 
 
 def _follower_mode(logs: list[Path]) -> str | None:
