@@ -232,6 +232,20 @@ def fly(
             "are refused (they apply with --baseline).",
         ),
     ] = None,
+    continue_run: Annotated[
+        Path | None,
+        typer.Option(
+            "--continue",
+            help="Campaign: start from this earlier run's measured voxels (same world); the new run names it.",
+        ),
+    ] = None,
+    pairs: Annotated[
+        int,
+        typer.Option(
+            "--pairs",
+            help="With --sitl: fly this many pairs at once on one shared map (leader of pair p = system 2p-1).",
+        ),
+    ] = 1,
     json_out: JsonOpt = False,
     debug: DebugOpt = False,
 ) -> int:
@@ -248,6 +262,8 @@ def fly(
       lfscan fly --sitl --baseline lawnmower --max-steps 20 --follower-mode mirror
       lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
+      lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
+      lfscan fly --sitl --continue runs/fly-20261213-165029
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
@@ -270,8 +286,20 @@ def fly(
         response_delay_s=response_delay_s,
         config_file=config,
     )
+    if pairs != 1 and not (sitl and sitl_binary is None):
+        raise ConfigError(
+            "--pairs needs --sitl (the embedded simulator); real vehicles fly one pair per command"
+        )
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
+    if continue_run is not None:
+        from lfscan_cli.flight.report import load_campaign_map
+
+        plan.inputs.measured, plan.inputs.info["continues"] = load_campaign_map(
+            continue_run, plan.inputs.world
+        )
+    if pairs != 1:
+        return _fly_pairs(plan, pairs, json_out)
     if not sitl:
         confirm(plan.describe(), yes)
     steps = plan.config.max_steps
@@ -291,6 +319,60 @@ def fly(
     if result.exit_code != 0:
         raise FlightError(
             f"{result.message} (both vehicles were sent to launch; landed: {result.summary.get('landed')})"
+        )
+    return 0
+
+
+def _fly_pairs(plan: Any, pairs: int, json_out: bool) -> int:
+    """`fly --sitl --pairs K`: the swarm flight of flight/swarm.py, rendered."""
+    from lfscan_cli.flight.swarm import fly_swarm_sitl
+
+    r = plan.request
+    with _safe_stop() as stop:
+        summary = fly_swarm_sitl(
+            plan.inputs,
+            plan.run_dir,
+            pairs,
+            seed=r.seed,
+            sim_overrides=plan.sim_overrides,
+            config=plan.config,
+            safety=plan.safety,
+            stop=stop,
+            force=r.force,
+        )
+    if json_out:
+        print_json(summary)
+    else:
+        sep = summary.get("separation") or {}
+        rows = [
+            ("run folder", summary["run_dir"]),
+            ("pairs", f"{pairs} ({2 * pairs} vehicles)"),
+            ("coverage", f"{summary['coverage'] * 100:.1f} %"),
+            ("steps (all pairs)", str(summary["steps"])),
+            ("mission time", f"{summary['mission_s']:.1f} s"),
+            (
+                "min separation (tlog)",
+                "-"
+                if sep.get("min_m") is None
+                else f"{sep['min_m']:.1f} m (limit {summary['separation_m']:g} m)",
+            ),
+            ("all landed", str(summary["landed"])),
+        ]
+        for pp in summary["per_pair"]:
+            rows.append(
+                (
+                    f"pair {pp.get('pair')}",
+                    f"{pp.get('end_reason')}: {pp.get('steps')} steps, landed {pp.get('landed')}",
+                )
+            )
+        print_kv("lfscan fly --pairs", rows)
+    code = int(summary.get("exit_code", 1))
+    if code == 130:
+        info("lfscan: interrupted; every vehicle was returned to launch")
+        return 130
+    if code != 0:
+        raise FlightError(
+            f"{summary.get('message')} (every vehicle was sent to launch; landed: {summary.get('landed')})"
         )
     return 0
 
@@ -315,6 +397,24 @@ def _with_lag(summary: dict[str, Any]) -> dict[str, Any]:
         return {**summary, "follower_lag_s": lag.get("latency_s"), "lag": lag}
 
 
+def _pair_sysids(pair: int | None, leader_sysid: int | None, follower_sysid: int | None) -> tuple:
+    """--pair P as system ids (2P-1, 2P); refused next to explicit ones that differ."""
+    if pair is None:
+        return leader_sysid, follower_sysid
+    from lfscan_cli.flight.swarm import MAX_PAIRS, pair_sysids
+
+    if not 1 <= pair <= MAX_PAIRS:
+        raise ConfigError(f"--pair must be in 1..{MAX_PAIRS}, got {pair}")
+    lid, fid = pair_sysids(pair)
+    for name, given, want in (
+        ("--leader-sysid", leader_sysid, lid),
+        ("--follower-sysid", follower_sysid, fid),
+    ):
+        if given is not None and given != want:
+            raise ConfigError(f"{name} {given} contradicts --pair {pair} (system {want})")
+    return lid, fid
+
+
 def orbit(
     cw: Annotated[bool, typer.Option("--cw/--ccw", help="Clockwise or counter-clockwise (seen from above).")],
     leader: Annotated[str, typer.Option("--leader", help="Leader connection URL.")],
@@ -325,6 +425,10 @@ def orbit(
     ] = None,
     leader_sysid: Annotated[int | None, typer.Option(help="Leader system id.")] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    pair: Annotated[
+        int | None,
+        typer.Option("--pair", help="Pair P of a several-pair flight: leader system id 2P-1, follower 2P."),
+    ] = None,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/orbit-...).")
@@ -351,6 +455,7 @@ def orbit(
 
     if not 1 <= steps <= 8:
         raise ConfigError(f"--steps must be 1..8 (x 45 degrees), got {steps}")
+    leader_sysid, follower_sysid = _pair_sysids(pair, leader_sysid, follower_sysid)
     check_urls(leader, follower)
     if out is not None:
         check_out_folder(out, force=force)
@@ -391,6 +496,10 @@ def rtl(
     follower: Annotated[str, typer.Option("--follower", help="Follower connection URL.")],
     leader_sysid: Annotated[int | None, typer.Option(help="Leader system id.")] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    pair: Annotated[
+        int | None,
+        typer.Option("--pair", help="Pair P of a several-pair flight: leader system id 2P-1, follower 2P."),
+    ] = None,
     wait_landed_s: Annotated[
         float, typer.Option("--wait-landed-s", help="Also wait this long for both to land and disarm.")
     ] = 0.0,
@@ -421,12 +530,14 @@ def rtl(
     Examples:
       lfscan rtl --leader udpin://0.0.0.0:14540 --follower udpin://0.0.0.0:14541
       lfscan rtl --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --wait-landed-s 120 --json
+      lfscan rtl --pair 2 --leader udpin://0.0.0.0:14542 --follower udpin://0.0.0.0:14543
     """
     from lfscan_cli.flight.commands import rtl as rtl_run
     from lfscan_cli.flight.relay import check_urls
     from lfscan_cli.flight.run_folder import check_out_folder
 
     check_urls(leader, follower)
+    leader_sysid, follower_sysid = _pair_sysids(pair, leader_sysid, follower_sysid)
     if out is not None:
         check_out_folder(out, force=force)
     run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")
