@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tests.fuzz import mutate as mu
-from tests.fuzz.conftest import EXAMPLES, TRIED, check_call
+from tests.fuzz.conftest import EXAMPLES, ROOT, TRIED, check_call
 
 FUZZ = settings(
     max_examples=EXAMPLES,
@@ -71,6 +71,10 @@ def seeds(tmp_path_factory, cli_worker) -> dict[str, Path]:
     s["toml"] = d / "tiny.toml"
     (d / "b.geojson").write_text(json.dumps(GEOJSON))
     s["geojson"] = d / "b.geojson"
+    beams = ROOT / "examples" / "gas" / "beams.csv"
+    if beams.exists():  # the first 60 beams: parsing and checks, not the (slow) plume solver
+        (d / "beams.csv").write_text("".join(beams.read_text().splitlines(keepends=True)[:61]))
+        s["beams"] = d / "beams.csv"
     r = cli_worker.run("train", "-c", s["toml"], "--episodes", "4", "--num-envs", "2", "-o", d / "train")
     assert r.code == 0, r.err
     s["train"], s["policy"] = d / "train", d / "train" / "policy"
@@ -271,4 +275,35 @@ def test_geojson(cli_worker, seeds, scratch, tree, edits, raw_bytes) -> None:
             "-o",
             d / "site.npz",
         )  # fmt: skip
+    )
+
+
+CSV_CELLS = ["", "nan", "inf", "-inf", "1e308", "-1e308", "-1", "0", "91", "-181", "1e9", "x", '"a,b"', "1,2"]
+
+
+@FUZZ
+@given(
+    edits=mu.EDITS,
+    mode=st.sampled_from(["cell", "cell", "bytes", "header"]),
+    which=st.integers(0, 10**6),
+    cell=st.sampled_from(CSV_CELLS),
+)
+def test_beams_csv(cli_worker, seeds, scratch, edits, mode, which, cell) -> None:
+    if "beams" not in seeds:
+        pytest.skip("no examples/gas/beams.csv to start from")
+    TRIED["beams.csv"] += 1
+    f = _fresh(scratch) / "beams.csv"
+    raw = seeds["beams"].read_text()
+    lines = raw.splitlines()
+    if mode == "bytes":
+        f.write_bytes(mu.apply_edits(raw.encode(), edits))
+    else:
+        row = 0 if mode == "header" else 1 + which % (len(lines) - 1)
+        cells = lines[row].split(",")
+        cells[which % len(cells)] = cell if mode == "cell" else cell + "_col"
+        lines[row] = ",".join(cells)
+        f.write_text("\n".join(lines) + "\n")
+    world = ROOT / "examples" / "world.npz"
+    check_call(
+        cli_worker.run("gas", "flux", f, "--world", world, "--wind-speed-mps", "4", "--wind-from-deg", "270")
     )
