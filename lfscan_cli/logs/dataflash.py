@@ -337,6 +337,9 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     buf = read_bytes(path)
     if buf.size == 0:
         raise LogFormatError(f"{path} is empty")
+    text_note = None
+    if _looks_like_text_log(bytes(buf[:64])):
+        buf, text_note = _text_to_binary(buf, path)
     fmts, _conflicts = _parse_fmts(buf)
     if not fmts:
         raise LogFormatError(
@@ -447,6 +450,8 @@ def read_bin(path: str | Path, types: Iterable[str] | None = None) -> BinData:
     for cols in series.values():
         if "time_boot_s" in cols and "time_unix_s" not in cols:
             cols["time_unix_s"] = cols["time_boot_s"] + (offset if offset is not None else 0.0)
+    if text_note:
+        warnings.append(text_note)
     if stats.damaged_records:
         warnings.append(
             f"{path.name}: skipped {stats.damaged_bytes} damaged bytes in {stats.damaged_records} stretch(es)"
@@ -538,11 +543,92 @@ def _gps_interpolated(
     return np.where(x > pos[-1], unix[-1] + (x - pos[-1]) * rate, t)
 
 
+def _looks_like_text_log(head: bytes) -> bool:
+    """A DataFlash text log (what Mission Planner and pymavlink's DFReader_text read) starts with FMT lines."""
+    return head.lstrip(b"\xef\xbb\xbf").startswith(b"FMT, ")
+
+
+_SCALE_CHARS = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
+
+
+def _text_to_binary(buf: np.ndarray, path: Path) -> tuple[np.ndarray, str | None]:
+    """The records of a DataFlash text log (`NAME, v1, v2, ...` lines, values in physical units) as
+    the binary records they stand for, so one reader serves both; a note on unreadable lines."""
+    import struct
+
+    from lfscan_cli.logs.dataflash_writer import STRUCT_CHARS
+
+    text = bytes(buf).decode("utf-8", errors="replace")
+    formats: dict[str, tuple[int, str, struct.Struct]] = {}
+    out = bytearray()
+    bad = 0
+    for line in text.splitlines():
+        el = line.rstrip().split(", ")
+        if len(el) < 2:
+            continue
+        if el[0] == "FMT":
+            try:
+                tid, name, fmt = int(el[1]), el[3], el[4]
+                cols = ",".join(el[5:]) if len(el) > 5 else ""
+                st = struct.Struct("<" + "".join(STRUCT_CHARS[c] for c in fmt))
+                if not 0 <= tid < 256 or len(name) > 4 or len(fmt) > 16:
+                    raise ValueError(name)
+            except (ValueError, IndexError, KeyError, struct.error):
+                bad += 1
+                continue
+            if name == "FMT":
+                continue  # the FMT-of-FMT is fixed
+            formats[name] = (tid, fmt, st)
+            out += struct.pack(
+                "<BBBBB4s16s64s", HEAD1, HEAD2, FMT_TYPE, tid, st.size + 3, name.encode(), fmt.encode(),
+                cols.encode()[:64],
+            )  # fmt: skip
+            continue
+        f = formats.get(el[0])
+        if f is None:
+            bad += 1
+            continue
+        tid, fmt, st = f
+        vals = el[1:]
+        if len(vals) > len(fmt) and fmt and fmt[-1] in "NZ":
+            vals = [*vals[: len(fmt) - 1], ", ".join(vals[len(fmt) - 1 :])]  # a text column with ", " in it
+        if len(vals) != len(fmt) or "a" in fmt:
+            bad += 1
+            continue
+        try:
+            row = []
+            for c, v in zip(fmt, vals, strict=True):
+                if c in "nNZ":
+                    row.append(v.encode("utf-8"))
+                elif c in _SCALE_CHARS:
+                    row.append(int(round(float(v) * _SCALE_CHARS[c])))
+                elif c in "fd":
+                    row.append(float(v))
+                else:
+                    row.append(int(float(v)) if ("." in v or "e" in v.lower()) else int(v))
+            out += bytes((HEAD1, HEAD2, tid)) + st.pack(*row)
+        except (ValueError, OverflowError, struct.error):
+            bad += 1
+    fmt_of_fmt = struct.pack(
+        "<BBBBB4s16s64s",
+        HEAD1,
+        HEAD2,
+        FMT_TYPE,
+        FMT_TYPE,
+        FMT_LEN,
+        b"FMT",
+        b"BBnNZ",
+        b"Type,Length,Name,Format,Columns",
+    )
+    note = f"{path.name}: a DataFlash text log" + (f"; {bad} unreadable lines skipped" if bad else "")
+    return np.frombuffer(bytes(fmt_of_fmt + out), dtype=np.uint8), note
+
+
 def is_dataflash(path: str | Path) -> bool:
     """Cheap sniff: the file starts with a DataFlash header (ArduPilot logs start with FMT records)."""
     try:
         with open(path, "rb") as f:
-            head = f.read(3)
+            head = f.read(64)
     except OSError:
         return False
-    return len(head) == 3 and head[0] == HEAD1 and head[1] == HEAD2
+    return (len(head) >= 3 and head[0] == HEAD1 and head[1] == HEAD2) or _looks_like_text_log(head)

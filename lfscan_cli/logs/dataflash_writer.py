@@ -17,7 +17,8 @@ from typing import Any, BinaryIO
 
 from lfscan_cli.errors import LogError
 
-_STRUCT = {
+# DataFlash format char -> Python struct code (little-endian when prefixed with "<").
+STRUCT_CHARS = {
     "a": "32h",
     "b": "b",
     "B": "B",
@@ -102,14 +103,14 @@ class DataFlashWriter:
                 f"DataFlash format {name!r} too long (name <= 4, format <= 16, columns <= 64 chars)"
             )
         cols = columns.split(",")
-        if len(cols) != len(fmt) or any(ch not in _STRUCT for ch in fmt):
+        if len(cols) != len(fmt) or any(ch not in STRUCT_CHARS for ch in fmt):
             raise LogError(f"DataFlash format {name!r}: {fmt!r} does not fit columns {columns!r}")
         if type_id is None:
             used = {v[0] for v in self._formats.values()}
             while self._next_id in used or self._next_id == 0x80:
                 self._next_id += 1
             type_id = self._next_id
-        st = struct.Struct("<" + "".join(_STRUCT[ch] for ch in fmt))
+        st = struct.Struct("<" + "".join(STRUCT_CHARS[ch] for ch in fmt))
         self._formats[name] = (type_id, fmt, cols, st)
         self._write_fmt(type_id, st.size + 3, name, fmt, columns)
         return type_id

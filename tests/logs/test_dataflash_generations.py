@@ -96,3 +96,61 @@ def test_real_logs_count_every_type_like_dfreader(real_logs: Path, name: str) ->
     assert d.counts == {k: len(v) for k, v in ref.items()}
     assert d.stats.stamp_outliers == 0 and d.stats.damaged_bytes == 0
     np.testing.assert_allclose(d.get("GPS")["time_unix_s"], [m._timestamp for m in ref["GPS"]], atol=2e-3)
+
+
+def _as_text_log(binary: Path, out: Path) -> Path:
+    """The text form of a binary log, line by line from DFReader (what 'convert .bin to .log' writes)."""
+    from pymavlink import DFReader
+
+    r = DFReader.DFReader_binary(str(binary))
+    lines = []
+    while (m := r.recv_match()) is not None:
+        # FMT: every element (a 3.1 FMT-of-FMT names only 4 columns, but each FMT record holds 5)
+        raw = list(m._elements) if m.get_type() == "FMT" else [getattr(m, c) for c in m.get_fieldnames()]
+        vals = [v.split(b"\0")[0].decode("latin-1") if isinstance(v, bytes) else str(v) for v in raw]
+        lines.append(", ".join([m.get_type(), *vals]))
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+@pytest.mark.parametrize("gen", ["modern", "ac31"])
+def test_text_logs_read_like_their_binary_and_dfreader_text(tmp_path: Path, gen: str) -> None:
+    from pymavlink import DFReader
+
+    from tests.logs.synth import T0_UNIX_S, make_pair, write_bin
+
+    if gen == "modern":
+        p = make_pair(9, 0.5, duration_s=20, rate_hz=10)
+        binary = write_bin(tmp_path / "v.bin", p.leader_t, p.leader_vel, sysid=4, boot_unix_s=T0_UNIX_S - 30)
+    else:
+        binary = write_old_bin(tmp_path / "ac31.bin", "ac31")
+    text = _as_text_log(binary, tmp_path / "v.log")
+    b, t = read_bin(binary), read_bin(text)
+    assert t.counts == b.counts and t.sysid == b.sysid and t.vehicle == b.vehicle
+    assert t.unix_offset_s == pytest.approx(b.unix_offset_s, abs=1e-3)
+    for name in ("XKF1", "EKF1", "GPS"):
+        if name in b.series:
+            np.testing.assert_allclose(
+                t.series[name]["time_unix_s"], b.series[name]["time_unix_s"], atol=1e-3
+            )
+            for c in ("VN", "Lat", "C"):
+                if c in b.series[name]:
+                    np.testing.assert_allclose(t.series[name][c], b.series[name][c], rtol=1e-6, atol=1e-6)
+    assert any("text log" in w for w in t.warnings) and not any("unreadable" in w for w in t.warnings)
+    r = DFReader.DFReader_text(str(text))
+    n = {}
+    while (m := r.recv_match()) is not None:
+        n[m.get_type()] = n.get(m.get_type(), 0) + 1
+    assert {k: v for k, v in n.items()} == t.counts
+
+
+def test_text_log_damage_is_skipped_lines(tmp_path: Path, run_cli) -> None:
+    text = _as_text_log(write_old_bin(tmp_path / "ac32.bin", "ac32"), tmp_path / "v.log")
+    lines = text.read_text().splitlines()
+    lines[50] = "EKF1, not, numbers"
+    lines[60] = "NOPE, 1, 2"
+    text.write_text("\n".join(lines) + "\n")
+    d = read_bin(text)
+    assert any("2 unreadable lines skipped" in w for w in d.warnings)
+    r = run_cli("logs", text, "--json")
+    assert r.code == 0 and r.json()["logs"][0]["format"] == "bin"
