@@ -62,7 +62,7 @@ def load_run(run: Path) -> RunData:
                 occupied=occ, voxel_m=float(z["voxel_m"]), origin_lla=tuple(z["origin_lla"].tolist())
             )
             tracks = {
-                r: np.asarray(z[f"{r}_lla"], dtype=np.float64)
+                r: _with_fix(np.asarray(z[f"{r}_lla"], dtype=np.float64))
                 for r in ("leader", "follower")
                 if f"{r}_lla" in z.files
             }
@@ -73,6 +73,14 @@ def load_run(run: Path) -> RunData:
     if measured.shape != occ.shape:
         raise SiteError(f"{f}: measured {measured.shape} and occupied {occ.shape} differ in shape")
     return RunData(world=world, measured=measured, tracks_lla=tracks)
+
+
+def _with_fix(lla: np.ndarray) -> np.ndarray:
+    """Track samples that have a position: ArduPilot reports lat = lon = 0 until its GPS has a fix."""
+    if lla.ndim != 2 or lla.shape[1] != 3:
+        raise SiteError(f"a track must be (T, 3) lat, lon, alt, got shape {lla.shape}")
+    ok = np.isfinite(lla).all(axis=1) & ~((lla[:, 0] == 0.0) & (lla[:, 1] == 0.0))
+    return lla[ok]
 
 
 def utm_crs(lat_deg: float, lon_deg: float):

@@ -109,6 +109,25 @@ def test_export_files_open_back(run_cli, run_dir) -> None:
     assert mesh.volume == pytest.approx(w.occupied.sum() * w.voxel_m**3, rel=0.01)
 
 
+def test_tracks_leave_out_samples_before_the_gps_fix(run_cli, run_dir, tmp_path) -> None:
+    """Real ArduPilot reports lat = lon = 0 until its GPS has a fix: those samples are no track."""
+    import geopandas as gpd
+
+    d, w, _, tracks = run_dir
+    with np.load(d / "coverage.npz") as z:
+        members = {k: z[k] for k in z.files}
+    for role in ("leader", "follower"):
+        members[f"{role}_lla"] = np.concatenate([np.zeros((5, 3)), members[f"{role}_lla"]])
+    run = tmp_path / "run"
+    run.mkdir()
+    np.savez(run / "coverage.npz", **members)
+    assert run_cli("export", str(run)).code == 0
+    g = gpd.read_file(run / "export" / "tracks.geojson")
+    lead = g[g["name"] == "leader track"].geometry.iloc[0]
+    assert len(lead.coords) == len(tracks["leader_lla"])
+    assert min(c[1] for c in lead.coords) > 46
+
+
 def test_export_obj_and_bad_run(run_cli, run_dir, tmp_path) -> None:
     import trimesh
 
