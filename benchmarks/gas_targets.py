@@ -3,14 +3,16 @@
     .venv/bin/python benchmarks/gas_targets.py [--cases 24] [--sorties 2] [--policies default,lawnmower]
 
 Each case is a held-out world (world seed 1e9 + k, never a training world) with one seeded plume:
-stability C, D or E, wind 2-8 m/s from any direction, rate 0.1-5 g/s (log-uniform), the source on the
-ground (0.5-2 m up) in the middle 60 % of the world, meandering 5 deg and puffs 0.3 (so the plume the
+stability C, D or E, wind 2-8 m/s from any direction, rate 0.1-5 g/s (log-uniform), the source
+0.5-2 m above the ground 32-51 m upwind of the world's centre (+-19 m across the wind: a campaign is
+planned around where the release is, so its plume crosses the surveyed area; the policies do not
+know where it is), meandering 5 deg and puffs 0.3 (so the plume the
 beams see is not the model the inversion fits). Each policy flies `--sorties` episodes of the env in
 that world (different spawns); the beams are taken along every step's motion at the sensor's rate
 (step time = voxel edge / `--speed-mps`; the follower flies an orbit's arc), with the sensor model of
 `[gas.sensor]` (1 ppm*m + 2 %, 5 ppm*m floor) and only where the line of sight is clear. Then
-`lfscan gas reconstruct` and `lfscan gas flux` (wind speed and direction given, stability fitted)
-run on those beams. Printed: per case and per policy the relative emission error of both methods and
+`lfscan gas reconstruct` and `lfscan gas flux` (the mean wind given: speed, direction and class, as a
+met station reads them; `--fit-stability` also lets the fit choose the class) run on those beams. Printed: per case and per policy the relative emission error of both methods and
 the field's correlation with the truth (the time-averaged plume on the voxels the beams crossed);
 then the medians. The same campaign machinery writes the example files with `--write-examples DIR`.
 """
@@ -90,32 +92,35 @@ def fly_campaign(
 
 def make_case(k: int, world):
     """The seeded plume of case k in `world` (see the module docstring)."""
+    from lfscan_cli.gas.plume import wind_to_unit
+
     rng = np.random.default_rng([11, k])
-    x, y, _ = world.shape
+    x, y, z = world.shape
     vm = world.voxel_m
     ground = world.ground_top_vox()
-    for _ in range(100):
-        n = rng.uniform(0.2, 0.8) * x * vm
-        e = rng.uniform(0.2, 0.8) * y * vm
-        if ground[int(n // vm), int(e // vm)] < world.shape[2] - 4:
-            break
-    src = SourceConfig(
-        north_m=n,
-        east_m=e,
-        height_m=float(rng.uniform(0.5, 2.0)),
-        rate_g_s=float(np.exp(rng.uniform(np.log(0.1), np.log(5.0)))),
-    )
     wind = WindConfig(
         speed_mps=float(rng.uniform(2.0, 8.0)),
         from_deg=float(rng.uniform(0, 360)),
         stability=str(rng.choice(["C", "D", "E"])),
     )
-    return GasConfig(
-        sources=(src,),
-        wind=wind,
-        turbulence=TurbulenceConfig(meander_deg=5.0, meander_tau_s=60.0, puff_rel=0.3),
-        seed=k,
+    wn, we = wind_to_unit(wind.from_deg)
+    # As a campaign is planned: the release upwind of the surveyed area, so its plume crosses it.
+    for _ in range(200):
+        up = rng.uniform(0.25, 0.4) * min(x, y) * vm
+        side = rng.uniform(-0.15, 0.15) * min(x, y) * vm
+        n = 0.5 * x * vm - up * wn - side * we
+        e = 0.5 * y * vm - up * we + side * wn
+        i, j = int(n // vm), int(e // vm)
+        if 0 <= i < x and 0 <= j < y and ground[i, j] < z - 4:
+            break
+    src = SourceConfig(
+        north_m=float(n),
+        east_m=float(e),
+        height_m=float(rng.uniform(0.5, 2.0)),
+        rate_g_s=float(np.exp(rng.uniform(np.log(0.1), np.log(5.0)))),
     )
+    turb = TurbulenceConfig(meander_deg=5.0, meander_tau_s=60.0, puff_rel=0.3)
+    return GasConfig(sources=(src,), wind=wind, turbulence=turb, seed=k)
 
 
 def to_lla(world, p_m: np.ndarray) -> np.ndarray:
@@ -135,7 +140,7 @@ def simulate_beams(gas: GasConfig, world, t, lead, fol):
     return Beams(t[ok], to_lla(world, lead[ok]), to_lla(world, fol[ok]), y[ok])
 
 
-def evaluate_case(beams, gas: GasConfig, world) -> dict:
+def evaluate_case(beams, gas: GasConfig, world, *, fit_stability: bool = False) -> dict:
     from lfscan_cli.errors import GasError
     from lfscan_cli.gas.analysis import truth_field
     from lfscan_cli.gas.flux import invert_source, mass_balance
@@ -188,6 +193,7 @@ def main() -> int:
     ap.add_argument("--speed-mps", type=float, default=4.0)
     ap.add_argument("--rate-hz", type=float, default=5.0)
     ap.add_argument("--json", type=Path, default=None, help="write every case's numbers here")
+    ap.add_argument("--fit-stability", action="store_true", help="also invert with the class left to the fit")
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
     args = ap.parse_args()
 
@@ -217,7 +223,7 @@ def main() -> int:
                 t0=1.7e9 + k * 1e5,
             )
             beams = simulate_beams(gas, world, t, lead, fol)
-            r = evaluate_case(beams, gas, world)
+            r = evaluate_case(beams, gas, world, fit_stability=args.fit_stability)
             r.update(
                 case=k,
                 policy=name,
@@ -243,10 +249,12 @@ def main() -> int:
         mb = np.array([abs(r["mass_balance_err"]) for r in ok if math.isfinite(r["mass_balance_err"])])
         corr = np.array([r["correlation"] for r in ok if math.isfinite(r["correlation"])])
         failed = len(rr) - len(ok)
+        fit = np.array([abs(r["inversion_fit_err"]) for r in ok if "inversion_fit_err" in r])
+        fit_s = f"{np.median(fit) * 100:.1f} %" if len(fit) else "-"
         print(
             f"| {name} | {len(rr)} ({failed} without a usable plume) | {np.median([r['beams'] for r in rr]):.0f} | "
             f"{np.median(inv) * 100 if len(inv) else float('nan'):.1f} % | {np.median(mb) * 100 if len(mb) else float('nan'):.1f} % | "
-            f"{np.median(corr) if len(corr) else float('nan'):.3f} | {np.mean(corr >= 0.8) * 100 if len(corr) else 0:.0f} % |"
+            f"{np.median(corr) if len(corr) else float('nan'):.3f} | {np.mean(corr >= 0.8) * 100 if len(corr) else 0:.0f} % | {fit_s} |"
         )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

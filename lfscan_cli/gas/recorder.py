@@ -1,0 +1,117 @@
+"""Beams while flying: sample both vehicles at the sensor's rate and append to the run's beams.csv.
+
+`GasRecorder(config, world, run_dir)` owns a thread that, every 1 / `sensor.rate_hz` seconds, asks
+`states()` for the leader's and the follower's latest telemetry (objects with `lat_deg`, `lon_deg`,
+`alt_m` AMSL, `vn_m_s`, `ve_m_s`, `vd_m_s` and `t_position_unix_s`, as the flight link's
+VehicleState), carries each position forward to the sample time with its velocity (telemetry is up
+to one update old), and measures the simulated beam between them at that UNIX time (the plume's
+clock): the exact path integral with the sensor model, only when the line of sight is clear. Each
+beam is appended and flushed at once, so a flight that ends any way leaves every beam measured.
+Positions older than `max_age_s` are not used (a silent link measures nothing).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfscan_cli.gas.beams import BeamSimulator
+from lfscan_cli.gas.beamsfile import BeamsWriter
+from lfscan_cli.gas.config import GasConfig
+from lfscan_cli.gas.plume import Plume
+
+
+class GasRecorder:
+    """Simulated open-path laser on a flying pair (see the module docstring)."""
+
+    def __init__(self, config: GasConfig, world, run_dir: str | Path, *, max_age_s: float = 1.0) -> None:
+        self.config = config
+        self.world = world
+        self.path = Path(run_dir) / "beams.csv"
+        self.sim = BeamSimulator(Plume(config, world), world)
+        self.max_age_s = max_age_s
+        self.period_s = 1.0 / config.sensor.rate_hz
+        self.samples = 0
+        self.beams = 0
+        self.blocked = 0
+        self.stale = 0
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._writer: BeamsWriter | None = None
+
+    def start(self, states: Callable[[], tuple[Any, Any]]) -> None:
+        """Start sampling; `states()` returns (leader_state, follower_state)."""
+        self._writer = BeamsWriter(self.path)
+        self._thread = threading.Thread(target=self._run, args=(states,), name="gas-beams", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> dict[str, Any]:
+        """Stop, close the file, and return what was recorded (for the flight's summary)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        if self._writer is not None:
+            self._writer.close()
+        return {
+            "beams_file": str(self.path),
+            "beams": self.beams,
+            "samples": self.samples,
+            "blocked_or_out_of_range": self.blocked,
+            "stale_positions": self.stale,
+            "rate_hz": self.config.sensor.rate_hz,
+            "error": self.error,
+        }
+
+    def _local(self, s: Any, t: float) -> np.ndarray | None:
+        vals = (s.lat_deg, s.lon_deg, s.alt_m)
+        if not all(isinstance(v, float | int) and math.isfinite(v) for v in vals):
+            return None
+        if t - s.t_position_unix_s > self.max_age_s:
+            return None
+        n, e, d = self.world.lla_to_ned(s.lat_deg, s.lon_deg, s.alt_m)
+        p = np.array([float(n), float(e), -float(d)])
+        dt = max(t - s.t_position_unix_s, 0.0)
+        v = np.array([s.vn_m_s, s.ve_m_s, -s.vd_m_s], dtype=np.float64)
+        if np.all(np.isfinite(v)):
+            p = p + v * dt
+        return p
+
+    def _run(self, states: Callable[[], tuple[Any, Any]]) -> None:
+        import pymap3d
+
+        lat0, lon0, alt0 = self.world.origin_lla
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += self.period_s
+            delay = next_t - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                break
+            if delay < -self.period_s:  # fell behind (a busy machine): skip, do not burst
+                next_t = time.monotonic()
+            try:
+                t = time.time()
+                lead, fol = states()
+                a, b = self._local(lead, t), self._local(fol, t)
+                self.samples += 1
+                if a is None or b is None:
+                    self.stale += 1
+                    continue
+                y, ok = self.sim.measure(np.array([t]), a[None], b[None])
+                if not ok[0]:
+                    self.blocked += 1
+                    continue
+                la = pymap3d.ned2geodetic(a[0], a[1], -a[2], lat0, lon0, alt0)
+                fo = pymap3d.ned2geodetic(b[0], b[1], -b[2], lat0, lon0, alt0)
+                assert self._writer is not None
+                self._writer.write([t], [la], [fo], y)
+                self.beams += 1
+            except Exception as e:  # noqa: BLE001 - the recorder must never take the flight down
+                self.error = f"{type(e).__name__}: {e}"
+                return
