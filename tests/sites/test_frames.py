@@ -94,3 +94,85 @@ def test_bbox_and_center_boxes() -> None:
     assert n[0] == pytest.approx(100.0, abs=0.01) and e[0] == pytest.approx(
         150.0, abs=0.01
     )  # two tangent planes
+
+
+def test_height_attribute_parsing() -> None:
+    from lfscan_cli.sites.footprints import parse_length_m
+
+    assert parse_length_m(12) == 12.0 and parse_length_m("12.5") == 12.5 and parse_length_m("12 m") == 12.0
+    assert parse_length_m("40 ft") == pytest.approx(12.192) and parse_length_m("40'") == pytest.approx(12.192)
+    for bad in (None, "", "tall", -3, 0, float("nan"), True, "12 storeys"):
+        assert parse_length_m(bad) is None
+
+
+def test_solid_below_fills_under_obstacles_and_can_be_turned_off() -> None:
+    from tests.sites.conftest import geodata
+
+    path = geodata("laspy_autzen_trim.laz")
+    box = Box.from_center(44.05073, -123.07119, 150.0, 300.0)
+    solid = import_site(box, ImportConfig(voxel_m=2.0), points=[path]).world
+    hollow = import_site(box, ImportConfig(voxel_m=2.0, solid_below=False), points=[path]).world
+    assert solid.shape == hollow.shape and solid.origin_lla == hollow.origin_lla
+    # Same tops (the highest obstacle voxel of a column is occupied either way), more solid below.
+    assert np.array_equal(solid.ground_top_vox(), hollow.ground_top_vox())
+    assert (solid.occupied | hollow.occupied == solid.occupied).all()
+    assert solid.occupied.sum() > hollow.occupied.sum()
+    # Hollow columns: a free voxel with an occupied one right above it (under a crown or a roof).
+    assert (~hollow.occupied[:, :, :-1] & hollow.occupied[:, :, 1:]).any()
+    assert not (~solid.occupied[:, :, :-1] & solid.occupied[:, :, 1:]).any()
+
+
+def _hole_raster(path, hole_px: int, crs: str | None = "EPSG:32632"):
+    t = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    cx, cy = t.transform(9.0, 47.0)
+    n = 200
+    h = np.full((n, n), 300.0, dtype=np.float32)
+    a = n // 2 - hole_px // 2
+    h[a : a + hole_px, a : a + hole_px] = -9999.0
+    kw = {"crs": crs} if crs else {}
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        width=n,
+        height=n,
+        count=1,
+        dtype="float32",
+        nodata=-9999.0,
+        transform=from_origin(cx - n / 2, cy + n / 2, 1.0, 1.0),
+        **kw,
+    ) as ds:
+        ds.write(h, 1)
+    return path
+
+
+def test_nodata_hole_filled_or_refused(tmp_path) -> None:
+    from lfscan_cli.sites import SiteError
+
+    box = Box.from_center(47.0, 9.0, 120.0, 120.0)
+    small = _hole_raster(tmp_path / "small.tif", 10)
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=small)
+    assert res.sources[0]["pixels_filled"] == 100
+    assert np.abs(surface_alt_m(res.world) - 300.0).max() <= 2.0
+    big = _hole_raster(tmp_path / "big.tif", 80)
+    with pytest.raises(SiteError, match=r"no height under \d+ of 900 columns"):
+        import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0, fill_m=10.0), dem=big)
+    # A wider fill reaches the middle of the hole.
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0, fill_m=60.0), dem=big)
+    assert res.sources[0]["pixels_filled"] == 6400
+
+
+def test_crs_option_only_for_files_without_one(tmp_path) -> None:
+    from pyproj import CRS
+
+    from lfscan_cli.sites import SiteError
+
+    box = Box.from_center(47.0, 9.0, 60.0, 60.0)
+    bare = _hole_raster(tmp_path / "bare.tif", 0, crs=None)
+    with pytest.raises(SiteError, match="--crs"):
+        import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=bare)
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=bare, crs_option=CRS.from_epsg(32632))
+    assert res.sources[0]["crs_from"] == "--crs" and res.sources[0]["crs"].startswith("EPSG:32632")
+    own = _hole_raster(tmp_path / "own.tif", 0)
+    res = import_site(box, ImportConfig(voxel_m=4.0, top_m=12.0), dem=own, crs_option=CRS.from_epsg(4326))
+    assert res.sources[0]["crs_from"] == "file"
