@@ -239,6 +239,12 @@ def fly(
             help="Campaign: start from this earlier run's measured voxels (same world); the new run names it.",
         ),
     ] = None,
+    gas: Annotated[
+        Path | None,
+        typer.Option(
+            "--gas", help="Plume TOML ([gas], examples/plume.toml): write the laser's beams.csv as it flies."
+        ),
+    ] = None,
     pairs: Annotated[
         int,
         typer.Option(
@@ -264,6 +270,7 @@ def fly(
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
       lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
       lfscan fly --sitl --continue runs/fly-20261213-165029
+      lfscan fly --sitl --gas examples/plume.toml --baseline lawnmower --max-steps 20
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
@@ -285,7 +292,10 @@ def fly(
         follower_mode=follower_mode.value if follower_mode is not None else None,
         response_delay_s=response_delay_s,
         config_file=config,
+        gas_file=gas,
     )
+    if gas is not None and pairs != 1:
+        raise ConfigError("--gas flies one pair (the beams file is one pair's); leave out --pairs")
     if pairs != 1 and not (sitl and sitl_binary is None):
         raise ConfigError(
             "--pairs needs --sitl (the embedded simulator); real vehicles fly one pair per command"

@@ -35,6 +35,7 @@ _STAT_DTYPES = {
     "returned_home": np.bool_,
     "truncated": np.bool_,
     "measured_vox": np.int64,
+    "gas_excess_ppm_m": np.float64,
 }
 EPISODE_STAT_KEYS = tuple(_STAT_DTYPES)
 
@@ -159,6 +160,11 @@ class BatchedScanEnv:
         self.num_envs = int(num_envs)
         self.pool: WorldPool = pool
         self.worlds = list(pool.worlds)
+        self._gas = None
+        if cfg.gas is not None:  # [gas]: the plume rides along (lfscan_cli/gas/envplume.py)
+            from lfscan_cli.gas.envplume import EnvPlume
+
+            self._gas = EnvPlume(cfg.gas, self.worlds)
         self._procedural = cfg.procedural and pool.size > 1
         self._alloc(self.num_envs)
         self._make_spaces()
@@ -197,6 +203,9 @@ class BatchedScanEnv:
         self._episode_reward = np.zeros((n,), dtype=np.float64)
         self._episode_collisions = np.zeros((n,), dtype=np.int64)
         self._episode_boundary_hits = np.zeros((n,), dtype=np.int64)
+        self.beam_ppm_m = np.full((n,), np.nan)
+        """[gas] only: each pair's beam reading this step (background included), ppm*m; NaN: no clear beam."""
+        self._episode_gas = np.zeros((n,), dtype=np.float64)
         self._stream_keys = np.zeros((n,), dtype=np.uint64)
         self._episode_counter = np.zeros((n,), dtype=np.uint64)
         self.obs: dict[str, np.ndarray] = {
@@ -341,6 +350,7 @@ class BatchedScanEnv:
 
         # Beam measurement from the new positions (not on return: the pair is flying home).
         new_vox, hits = self._measure(self._rows, world_base, skip=is_ret)
+        gas_ppm_m = self._gas_step(world_base, is_ret) if self._gas is not None else 0.0
 
         # Batteries: depleted when below the cost home (plus the reserve); on return, when below zero.
         self._home_cost_frac[:] = rtl_cost_frac_from_rates(self.leader_vox, self.home_vox, pool.tables.rates)
@@ -358,6 +368,8 @@ class BatchedScanEnv:
             - cfg.r_energy * (drain[:, 0] + drain[:, 1])  # = drain.sum(axis=1), two terms
             + cfg.r_return * (is_ret & ~depleted)
         )
+        if self._gas is not None:
+            rew = rew + cfg.gas.r_gas_per_ppm_m * gas_ppm_m
         self.reward[:] = rew
         self.step_idx += 1
         np.logical_or(is_ret, depleted, out=self.terminated)
@@ -556,6 +568,24 @@ class BatchedScanEnv:
                 self._unmeasured_by_block[rows] -= np.bincount(ids, minlength=k * (nb + 1)).reshape(k, nb + 1)
         return count, hits
 
+    def _gas_step(self, world_base: np.ndarray, skip: np.ndarray) -> np.ndarray:
+        """[gas]: each pair's beam this step (`beam_ppm_m`); returns the excess over background, ppm*m."""
+        assert self._gas is not None
+        pool = self.pool
+        clear = (
+            pool.beam_clear[world_base + self._leader_flat] >> self.bearing_idx.astype(np.uint8)
+        ) & np.uint8(1)
+        rows = np.flatnonzero(clear.view(bool) & ~skip)
+        excess = np.zeros(self.num_envs)
+        self.beam_ppm_m[:] = np.nan
+        if rows.size:
+            lv, fv = self.leader_vox[rows], self.follower_vox[rows]
+            excess[rows] = self._gas.excess_ppm_m(self.world_idx[rows], lv, fv)
+            length_m = np.linalg.norm((fv - lv).astype(np.float64), axis=1) * self._gas.voxel_m
+            self.beam_ppm_m[rows] = self.config.gas.background_ppm * length_m + excess[rows]
+        self._episode_gas += excess
+        return excess
+
     def _reset_rows(self, rows: np.ndarray) -> None:
         pool = self.pool
         keys = self._stream_keys[rows]
@@ -590,6 +620,7 @@ class BatchedScanEnv:
             self._unmeasured_by_block[rows, :nb] = pool.block_free[widx]
             self._unmeasured_by_block[rows, nb] = 0.0
         self._episode_reward[rows] = 0.0
+        self._episode_gas[rows] = 0.0
         self._episode_collisions[rows] = 0
         self._episode_boundary_hits[rows] = 0
         # The beam is on from the start: the spawn line counts for coverage (no reward).
@@ -611,6 +642,7 @@ class BatchedScanEnv:
                 "returned_home": returned.copy(),
                 "truncated": self.truncated[rows].copy(),
                 "measured_vox": self._measured_count[rows].copy(),
+                "gas_excess_ppm_m": self._episode_gas[rows].copy(),
             }
         )
 

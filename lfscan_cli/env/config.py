@@ -13,6 +13,7 @@ from typing import Any, ClassVar
 
 from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.errors import EnvError
+from lfscan_cli.gas.config import GasConfig
 from lfscan_cli.world.grid import World, WorldConfig
 
 ENV_VERSION = 0
@@ -64,6 +65,8 @@ class EnvConfig:
     """Penalty per unit of battery fraction drained (both UAVs summed), incl. the trip home."""
     r_return: float = setting(0.0, ge=0.0, le=MAX_REWARD)
     """Bonus for ending the episode by a safe return to launch (0 = the paper's reward)."""
+    gas: GasConfig | None = None
+    """A methane plume the beam reads (`[gas]` of a training config: lfscan_cli/gas); None = no gas."""
 
     battery_start_frac: tuple[float, float] = setting((1.0, 1.0), gt=0.0, le=1.0)
     """Leader and follower battery at spawn, fraction of full."""

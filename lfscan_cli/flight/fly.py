@@ -161,7 +161,20 @@ def fly_vehicles(
         )
         if inputs.measured is not None:  # a campaign's next sortie starts from the map so far
             mission.measured = np.array(inputs.measured, dtype=bool, copy=True)
-        return mission.run()
+        if inputs.gas is None:
+            return mission.run()
+        from lfscan_cli.flight.report import write_summary
+        from lfscan_cli.gas.recorder import GasRecorder
+
+        recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
+        recorder.start(lambda: (leader.state(), follower.state()))
+        try:
+            result = mission.run()
+        finally:
+            gas_summary = recorder.stop()
+        result.summary["gas"] = gas_summary
+        write_summary(folder.path, result.summary)
+        return result
     finally:
         if hub is not None:
             hub.close()
@@ -247,7 +260,7 @@ def fly_sitl(
                 urls = pair.connection_urls()
                 info["sitl_instances"] = list(pair.instances or ())
                 return fly_vehicles(
-                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
+                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured, inputs.gas),
                     folder,
                     leader_url=urls[0],
                     follower_url=urls[1],
@@ -274,7 +287,7 @@ def fly_sitl(
                 if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
             }
             return fly_vehicles(
-                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
+                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured, inputs.gas),
                 folder,
                 leader_url=urls[0],
                 follower_url=urls[1],

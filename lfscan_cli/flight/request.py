@@ -61,6 +61,8 @@ class FlightInputs:
     """Recorded in summary.json (policy, world source, seed, ...)."""
     measured: Any = None
     """(X, Y, Z) bool voxels measured before this flight (`fly --continue RUN`), or None."""
+    gas: Any = None
+    """A GasConfig (`fly --gas PLUME.toml`): simulated beams are recorded to beams.csv while flying."""
 
 
 @dataclass
@@ -101,6 +103,8 @@ class FlyRequest:
     """TOML with [flight], [safety], [sim], [env], [world] tables."""
     tables: dict[str, Any] | None = None
     """The same tables as a dict (a Python caller's alternative to `config_file`)."""
+    gas_file: Path | None = None
+    """A plume TOML ([gas], examples/plume.toml): record the simulated laser's beams while flying."""
 
     OPTIONS = {
         "sitl": "--sitl",
@@ -119,6 +123,7 @@ class FlyRequest:
         "follower_mode": "--follower-mode",
         "response_delay_s": "--response-delay-s",
         "config_file": "--config",
+        "gas_file": "--gas",
     }
     """The command-line option of each field (errors name these)."""
 
@@ -196,12 +201,18 @@ class FlyRequest:
         policy, env_cfg, pinfo = self._policy_and_env(doc)
         world, winfo = self._world(env_cfg)
         run_dir = Path(self.out) if self.out is not None else default_run_dir()
+        gas = None
+        if self.gas_file is not None:
+            from lfscan_cli.gas.config import load_gas_config
+
+            gas = load_gas_config(self.gas_file)
+            winfo["gas"] = str(self.gas_file)
         return FlyPlan(
             request=self,
             config=fcfg,
             safety=scfg,
             sim_overrides=sim_over,
-            inputs=FlightInputs(world, env_cfg, policy, {**pinfo, **winfo}),
+            inputs=FlightInputs(world, env_cfg, policy, {**pinfo, **winfo}, gas=gas),
             run_dir=run_dir,
         )
 

@@ -73,9 +73,11 @@ def beam_excess_ppm_m(
     rel_tol: float = REL_TOL,
     initial_pieces: int = 4,
     max_rounds: int = 40,
+    ground_up_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Integral of the excess (ppm) along M segments a -> b (local metres), ppm*m, and its error estimate.
 
+    `ground_up_m` (M, S): per beam, each source's ground (see `Plume.excess_g_m3`).
     Returns (value (M,), error_estimate (M,)).
     """
     a = np.asarray(a_m, dtype=np.float64).reshape(-1, 3)
@@ -99,7 +101,8 @@ def beam_excess_ppm_m(
         s = mid[:, None] + half[:, None] * _NODES[None, :]
         p = a[beam][:, None, :] + s[:, :, None] * (b - a)[beam][:, None, :]
         t = None if t_all is None else np.broadcast_to(t_all[beam][:, None], s.shape)
-        f = plume.excess_ppm(p[..., 0], p[..., 1], p[..., 2], t)
+        g = None if ground_up_m is None else ground_up_m[beam][:, None, :]
+        f = plume.excess_ppm(p[..., 0], p[..., 1], p[..., 2], t, g)
         scale = half * length[beam]
         kv = (f @ _WK15) * scale
         gv = (f @ _WG15) * scale

@@ -142,8 +142,11 @@ class Plume:
         tu, inv = np.unique(t, return_inverse=True)
         return base + self.config.turbulence.meander_deg * self._meander(tu)[inv].reshape(t.shape)
 
-    def excess_g_m3(self, north_m, east_m, up_m, t_s=None) -> np.ndarray:
-        """Excess concentration over background at points (and times), g/m3."""
+    def excess_g_m3(self, north_m, east_m, up_m, t_s=None, ground_up_m=None) -> np.ndarray:
+        """Excess concentration over background at points (and times), g/m3.
+
+        `ground_up_m` (..., S), broadcastable to the points with a last axis per source, replaces each
+        source's ground (the env evaluates one plume config over many worlds at once)."""
         cfg = self.config
         arrays = [np.asarray(v, dtype=np.float64) for v in (north_m, east_m, up_m)]
         if t_s is not None:
@@ -162,7 +165,7 @@ class Plume:
             de = e - src.east_m
             x = dn * wn + de * we
             y = -dn * we + de * wn
-            z = u - src.ground_up_m
+            z = u - (src.ground_up_m if ground_up_m is None else ground_up_m[..., k])
             ok = (x > 0) & (z >= 0)
             if not ok.any():
                 continue
@@ -187,9 +190,9 @@ class Plume:
             out += np.where(ok, c, 0.0)
         return out
 
-    def excess_ppm(self, north_m, east_m, up_m, t_s=None) -> np.ndarray:
+    def excess_ppm(self, north_m, east_m, up_m, t_s=None, ground_up_m=None) -> np.ndarray:
         """Excess mole fraction over background at points (and times), ppm."""
-        return self.excess_g_m3(north_m, east_m, up_m, t_s) * self.ppm_per_g_m3
+        return self.excess_g_m3(north_m, east_m, up_m, t_s, ground_up_m) * self.ppm_per_g_m3
 
     def total_ppm(self, north_m, east_m, up_m, t_s=None) -> np.ndarray:
         """Background plus excess, ppm."""

@@ -26,7 +26,7 @@ from lfscan_cli.rl.network import NetworkConfig
 from lfscan_cli.rl.policy import save_policy
 from lfscan_cli.rl.ppo import PPOConfig, Progress, TrainConfig, TrainResult, TrainSettings, train
 
-TABLES = ("world", "env", "ppo", "network", "train")
+TABLES = ("world", "env", "ppo", "network", "train", "gas")
 
 
 def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
@@ -48,6 +48,8 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
             raise ConfigError("[world] must be a table")
         from_dict(WorldConfig, data["world"], where="world")  # errors name [world], as written
         env_table = {**env_table, "world": data["world"]}
+    if "gas" in data:  # [gas]: the env carries a plume (lfscan_cli/gas/envplume.py)
+        env_table = {**env_table, "gas": data["gas"]}
     env = from_dict(EnvConfig, env_table, where="env")
     tables: dict[str, Any] = {}
     for name, cls in (("ppo", PPOConfig), ("network", NetworkConfig), ("train", TrainSettings)):
@@ -229,10 +231,13 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     d = to_dict(config)
     env = d.pop("env")
     world = env.pop("world", None)
+    gas = env.pop("gas", None)
     out: dict[str, Any] = {}
     if world is not None:
         out["world"] = world
     out["env"] = env
+    if gas is not None:
+        out["gas"] = gas
     out.update(d)
     return out
 
