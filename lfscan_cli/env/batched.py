@@ -35,7 +35,6 @@ _STAT_DTYPES = {
     "returned_home": np.bool_,
     "truncated": np.bool_,
     "measured_vox": np.int64,
-    "gas_excess_ppm_m": np.float64,
 }
 EPISODE_STAT_KEYS = tuple(_STAT_DTYPES)
 
@@ -391,15 +390,18 @@ class BatchedScanEnv:
         return self.obs, self.reward, self.terminated, self.truncated
 
     def pop_episode_stats(self) -> dict[str, np.ndarray]:
-        """Metrics of the episodes finished since the last call (arrays keyed by EPISODE_STAT_KEYS).
+        """Metrics of the episodes finished since the last call (arrays keyed by EPISODE_STAT_KEYS, and
+        with [gas] also `gas_excess_ppm_m`, the episode's summed beam excess over background, ppm*m).
 
         coverage = measured free voxels / free voxels of the world; batteries are what was left;
         returned_home = ended by return to launch without depletion. Order: by finishing step, then env.
         """
+        keys = EPISODE_STAT_KEYS + (("gas_excess_ppm_m",) if self._gas is not None else ())
         if not self._stats:
-            out: dict[str, np.ndarray] = {k: np.zeros((0,), dtype=dt) for k, dt in _STAT_DTYPES.items()}
+            dtypes = {**_STAT_DTYPES, "gas_excess_ppm_m": np.float64}
+            out: dict[str, np.ndarray] = {k: np.zeros((0,), dtype=dtypes[k]) for k in keys}
         else:
-            out = {k: np.concatenate([s[k] for s in self._stats]) for k in EPISODE_STAT_KEYS}
+            out = {k: np.concatenate([s[k] for s in self._stats]) for k in keys}
         self._stats.clear()
         return out
 
@@ -642,9 +644,10 @@ class BatchedScanEnv:
                 "returned_home": returned.copy(),
                 "truncated": self.truncated[rows].copy(),
                 "measured_vox": self._measured_count[rows].copy(),
-                "gas_excess_ppm_m": self._episode_gas[rows].copy(),
             }
         )
+        if self._gas is not None:  # [gas]: the episode's summed beam excess over background
+            self._stats[-1]["gas_excess_ppm_m"] = self._episode_gas[rows].copy()
 
     def _write_obs(self, rows: np.ndarray | None, *, hits: _Hits | None = None) -> None:
         """Fill the observation buffers for `rows` (None = all) from the current state.

@@ -7,7 +7,6 @@ import pytest
 
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
 from lfscan_cli.gas.beams import BeamSimulator
-from lfscan_cli.gas.config import GasConfig, SourceConfig, WindConfig
 from lfscan_cli.gas.plume import Plume
 
 
@@ -42,7 +41,9 @@ def test_env_carries_the_plume_and_rewards_it(tmp_path):
         for i in np.flatnonzero(ok & ~env.final_mask)[:3]:  # finished pairs were reset after their beam
             w = env.worlds[widx[i]]
             sim = BeamSimulator(Plume(cfg.env.gas, w), None)
-            ref = sim.true_ppm_m(None, (env.leader_vox[i] + 0.5) * w.voxel_m, (env.follower_vox[i] + 0.5) * w.voxel_m)[0]
+            ref = sim.true_ppm_m(
+                None, (env.leader_vox[i] + 0.5) * w.voxel_m, (env.follower_vox[i] + 0.5) * w.voxel_m
+            )[0]
             assert env.beam_ppm_m[i] == pytest.approx(ref, rel=1e-3, abs=1e-2)
         # ... and the reward is the coverage reward plus r_gas times the excess.
         excess = np.where(ok, env.beam_ppm_m - 1.9 * 4.0 * np.linalg.norm(fv - lv, axis=1), 0.0)
@@ -52,4 +53,4 @@ def test_env_carries_the_plume_and_rewards_it(tmp_path):
     assert seen > 1.0  # some beams crossed the plume
     stats = env.pop_episode_stats()
     assert "gas_excess_ppm_m" in stats and stats["gas_excess_ppm_m"].sum() > 0
-    assert plain.pop_episode_stats()["gas_excess_ppm_m"].sum() == 0
+    assert "gas_excess_ppm_m" not in plain.pop_episode_stats()

@@ -58,4 +58,3 @@ def test_recorder_writes_exact_beams_at_the_rate(tmp_path):
     assert ref.min() > 12 * 1.9 + 1.0  # the beam crosses the plume 20-32 m downwind of the source
     np.testing.assert_allclose(np.linalg.norm(b - a, axis=1), 12.0, atol=0.01)
     assert s["error"] is None
-
