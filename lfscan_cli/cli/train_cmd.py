@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -12,16 +13,23 @@ from lfscan_cli.cli.common import JsonOpt, info, print_json, print_kv, progress
 from lfscan_cli.errors import ConfigError
 
 
+class Preset(StrEnum):
+    """The recipes of lfscan_cli/rl/presets.py."""
+
+    fast = "fast"
+    paper = "paper"
+
+
 def train(
     config: Annotated[
         Path | None, typer.Option("--config", "-c", help="TOML with [world] [env] [ppo] [network] [train].")
     ] = None,
     preset: Annotated[
-        str | None,
+        Preset | None,
         typer.Option(
-            help="Base recipe [fast|paper]: fast = the shipped policy's (lr 1e-3 annealed, 1024 worlds; "
-            "the default without --config), paper = the paper's hyperparameters (lr 1e-4; the base "
-            "of a --config file unless --preset is given).",
+            help="Base recipe: fast = the shipped policy's (lr 1e-3 annealed, 1024 worlds; the default "
+            "without --config), paper = the paper's hyperparameters (lr 1e-4; the base of a --config "
+            "file unless --preset is given).",
             show_default=False,
         ),
     ] = None,
@@ -33,7 +41,9 @@ def train(
     ] = None,
     resume: Annotated[Path | None, typer.Option(help="Continue the run in this folder exactly.")] = None,
     gamma: Annotated[float | None, typer.Option(help="Discount factor (default 0.9).")] = None,
-    lr: Annotated[float | None, typer.Option(help="Learning rate (default 1e-4).")] = None,
+    lr: Annotated[
+        float | None, typer.Option(help="Learning rate (fast: 1e-3 decayed to 0; paper: 1e-4).")
+    ] = None,
     clip: Annotated[float | None, typer.Option(help="PPO clip range (default 0.2).")] = None,
     depth: Annotated[
         int | None, typer.Option(help="Hidden layers after the map encoder (default 2).")
@@ -84,7 +94,7 @@ def train(
         )
     else:
         cfg = runs.with_overrides(
-            runs.load_train_config(config, preset if preset is not None or config is not None else "fast"),
+            runs.load_train_config(config, _preset_name(preset, config)),
             episodes=episodes,
             env_steps=env_steps,
             seed=seed,
@@ -134,6 +144,13 @@ def train(
         print_json(summary)
     else:
         print_kv(f"Training run {run_dir}", list(summary.items()))
+
+
+def _preset_name(preset: Preset | None, config: Path | None) -> str | None:
+    """The preset to start from: the one given, else fast without --config (the file's own base)."""
+    if preset is not None:
+        return preset.value
+    return None if config is not None else Preset.fast.value
 
 
 def register(app: typer.Typer) -> None:

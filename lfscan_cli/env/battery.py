@@ -19,6 +19,11 @@ from lfscan_cli.env.actions import ORBIT_CCW, ORBIT_CW, RETURN
 from lfscan_cli.env.config import EnvConfig
 from lfscan_cli.env.tables import Tables, make_tables
 
+_ACTIONS = np.arange(9)
+_IS_ORBIT = (_ACTIONS == ORBIT_CW) | (_ACTIONS == ORBIT_CCW)
+_ORBIT_DIR = (_ACTIONS == ORBIT_CCW).astype(np.int64)  # 0 clockwise (and every other action), 1 ccw
+_IS_RETURN = _ACTIONS == RETURN
+
 
 def step_drain_frac(
     tables: Tables | EnvConfig,
@@ -38,11 +43,10 @@ def step_drain_frac(
     action = np.asarray(action, dtype=np.int64)
     happened = np.asarray(happened, dtype=bool)
     drain = t.step_drain_frac[action * 2 + happened]
-    orbit = (action == ORBIT_CW) | (action == ORBIT_CCW)
-    ccw = (action == ORBIT_CCW).astype(np.int64)
     # + 0.0 where no orbit happened: the same float sum for every row.
-    drain[:, 1] += t.arc_cost_frac[np.asarray(bearing_idx, dtype=np.int64), ccw] * (orbit & happened)
-    np.copyto(drain, home_cost_frac, where=(action == RETURN)[:, None])
+    arc = t.arc_cost_frac[np.asarray(bearing_idx, dtype=np.int64), _ORBIT_DIR[action]]
+    drain[:, 1] += arc * (_IS_ORBIT[action] & happened)
+    np.copyto(drain, home_cost_frac, where=_IS_RETURN[action][:, None])
     return drain
 
 
