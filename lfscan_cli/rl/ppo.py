@@ -618,6 +618,7 @@ class _RunLog:
         self.tensorboard = tensorboard
         self._files: list[Any] = []
         self._tb: Any = None
+        self._rollout: list[tuple[float, float, int]] = []
 
     def open(self, resume: bool, episodes: int, updates: int, env_steps: int) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -653,13 +654,18 @@ class _RunLog:
                 int(bool(stats["returned_home"][i])),
             ]
         )
-        if self._tb is not None:
-            self._tb.add_scalar("charts/episodic_return", reward, env_steps)
-            self._tb.add_scalar("charts/coverage", coverage, env_steps)
-            self._tb.add_scalar("charts/episodic_length", int(stats["steps"][i]), env_steps)
+        self._rollout.append((reward, coverage, int(stats["steps"][i])))
 
     def update(self, u: UpdateStats) -> None:
         self._updates.writerow(u.row())
+        if self._tb is not None and self._rollout:
+            # Episodes as the means of those that ended in this rollout (a scalar per episode costs
+            # ~90 us, which early in training, with many short episodes, is several % of the run).
+            for k, name in enumerate(("episodic_return", "coverage", "episodic_length")):
+                self._tb.add_scalar(
+                    f"charts/{name}", float(np.mean([e[k] for e in self._rollout])), u.env_steps
+                )
+        self._rollout.clear()
         if self._tb is not None:
             for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac"):
                 self._tb.add_scalar(f"losses/{key}", getattr(u, key), u.env_steps)
