@@ -121,3 +121,43 @@ def test_fly_on_imported_world_then_plot_and_export(run_cli, mn_world, tmp_path)
     g = gpd.read_file(out / "export" / "tracks.geojson")
     lead = g[g["name"] == "leader track"].geometry.iloc[0]
     assert len(lead.coords) == n_track
+
+
+def _arducopter() -> str | None:
+    import os
+    import shutil
+
+    return os.environ.get("LFSCAN_ARDUCOPTER") or shutil.which("arducopter")
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+@pytest.mark.skipif(
+    _arducopter() is None, reason="no arducopter binary (set LFSCAN_ARDUCOPTER or put arducopter on PATH)"
+)
+def test_fly_imported_world_on_arducopter_sitl(run_cli, tmp_path) -> None:
+    """Real ArduPilot SITL over the imported Minnesota DEM: homes on the terrain of the launch columns."""
+    import json
+
+    import pymap3d
+
+    dem = geodata("opengeos-lidar_dem.tif")
+    w = import_site(
+        Box.from_center(46.50604, -93.91951, 300.0, 300.0), ImportConfig(voxel_m=4.0, top_m=40.0), dem=dem
+    ).world
+    p = tmp_path / "mn.npz"
+    save_world(w, p)
+    out = tmp_path / "run"
+    r = run_cli("fly", "--sitl", "--sitl-binary", _arducopter(), "--baseline", "greedy", "--world", str(p),
+                "--max-steps", "3", "--out", str(out), "--json")  # fmt: skip
+    assert r.code == 0, r.err
+    s = r.json()
+    assert s["landed"] and s["steps"] == 3
+    assert s["targets_audit"]["outside_volume"] == 0 and s["targets_audit"]["in_occupied"] == 0
+    # The leader's --home is its launch column's centre at the imported terrain's altitude.
+    cmd = (out / "sitl" / "instance0" / "command.txt").read_text()
+    lat, lon, alt = (float(x) for x in cmd.split("--home ")[1].split()[0].split(",")[:3])
+    n, e, d = pymap3d.geodetic2ned(lat, lon, alt, *w.origin_lla)
+    i, j = int(n // w.voxel_m), int(e // w.voxel_m)
+    assert abs(-d - w.ground_top_vox()[i, j] * w.voxel_m) < 0.05
+    assert json.loads((out / "summary.json").read_text())["launch_vox"][:2] == [i, j]
