@@ -96,10 +96,13 @@ def _sysids_from_events(events: Path) -> tuple[int | None, int | None]:
 
     lead = foll = None
     for e in read_events(events):
-        if e.get("kind") == "leader_target" and lead is None and "sysid" in e:
-            lead = int(e["sysid"])
-        elif e.get("kind") == "follower_target" and foll is None and "sysid" in e:
-            foll = int(e["sysid"])
+        sid = e.get("sysid")
+        if not (isinstance(sid, int) and not isinstance(sid, bool) and 0 < sid < 256):
+            continue  # a damaged or hand-edited event names no vehicle
+        if e.get("kind") == "leader_target" and lead is None:
+            lead = sid
+        elif e.get("kind") == "follower_target" and foll is None:
+            foll = sid
         if lead is not None and foll is not None:
             break
     return lead, foll

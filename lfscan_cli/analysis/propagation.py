@@ -97,10 +97,18 @@ class PropagationResult:
 
 
 def _ned(e: dict[str, Any]) -> np.ndarray | None:
+    p = np.array([_float(e.get("north_m")), _float(e.get("east_m")), _float(e.get("down_m"))])
+    return p if np.isfinite(p).all() else None
+
+
+def _float(v: Any) -> float:
+    """An event field as a number; NaN for anything else (a hand-edited or damaged events.jsonl)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return float("nan")
     try:
-        return np.array([float(e["north_m"]), float(e["east_m"]), float(e["down_m"])])
-    except (KeyError, TypeError, ValueError):
-        return None
+        return float(v)
+    except OverflowError:  # an integer beyond float range
+        return float("nan")
 
 
 def _same_target(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -171,7 +179,7 @@ def propagation_from_events(
         key=lambda e: e["t_unix_s"],
     )
     f_t = np.array([float(e["t_unix_s"]) for e in fts])
-    f_sample = np.array([float(e.get("leader_sample_t_unix_s", np.nan)) for e in fts])
+    f_sample = np.array([_float(e.get("leader_sample_t_unix_s")) for e in fts])
     f_pos = [_ned(e) for e in fts]
     s2s_all = (f_t - f_sample)[np.isfinite(f_sample)]
     rate = float((f_t.size - 1) / (f_t[-1] - f_t[0])) if f_t.size > 1 and f_t[-1] > f_t[0] else float("nan")

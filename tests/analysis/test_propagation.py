@@ -85,3 +85,24 @@ def test_resent_leader_targets_are_one_step(tmp_path: Path) -> None:
     (run / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in resent))
     r = latency_from_logs([run], config=FAST)
     assert r.propagation["steps_total"] == 5
+
+
+def test_damaged_event_fields_are_left_out_not_a_crash(tmp_path: Path, run_cli) -> None:
+    # Found by the fuzz suite: a follower_target whose leader_sample_t_unix_s is "" (ValueError), and
+    # sysids that are text, NaN-like or huge.
+    run = tmp_path / "fly"
+    write_run_folder(run, seed=8, steps=4)
+    lines = (run / "events.jsonl").read_text().splitlines()
+    out = []
+    for i, line in enumerate(lines):
+        e = json.loads(line)
+        if e["kind"] == "follower_target" and i % 3 == 0:
+            e["leader_sample_t_unix_s"] = ""
+            e["north_m"] = "x"
+        if e["kind"] == "leader_target" and i % 2 == 0:
+            e["sysid"] = 1e308 if i % 4 == 0 else ""
+        out.append(json.dumps(e))
+    (run / "events.jsonl").write_text("\n".join(out) + "\n")
+    r = run_cli("latency", run, "--json", "--bootstrap", "20")
+    assert r.code == 0, r.err
+    assert r.json()["propagation"] is not None

@@ -63,6 +63,7 @@ def seeds(tmp_path_factory, cli_worker) -> dict[str, Path]:
         "bin": write_bin(d / "f.bin", p.follower_t, p.follower_vel, sysid=2, boot_unix_s=T0_UNIX_S - 50),
         "bin_leader": write_bin(d / "l.bin", p.leader_t, p.leader_vel, sysid=1, boot_unix_s=T0_UNIX_S - 60),
         "bin_ac31": write_old_bin(d / "ac31.bin", "ac31"),
+        "bin_text": _text_log(write_old_bin(d / "ac32.bin", "ac32"), d / "ac32.log"),
         "world": save_world(generate_world(WorldConfig(size_n_vox=12, size_e_vox=12, size_u_vox=8), seed=1), d / "w.npz"),
     }  # fmt: skip
     write_run_folder(d / "fly", seed=3, steps=4)
@@ -79,6 +80,12 @@ def seeds(tmp_path_factory, cli_worker) -> dict[str, Path]:
     assert r.code == 0, r.err
     s["train"], s["policy"] = d / "train", d / "train" / "policy"
     return s
+
+
+def _text_log(binary: Path, out: Path) -> Path:
+    from tests.logs.test_dataflash_generations import _as_text_log
+
+    return _as_text_log(binary, out)
 
 
 @pytest.fixture
@@ -108,11 +115,11 @@ def test_tlog(cli_worker, seeds, scratch, edits) -> None:
 
 
 @FUZZ
-@given(edits=mu.EDITS, old=st.booleans())
-def test_dataflash(cli_worker, seeds, scratch, edits, old) -> None:
+@given(edits=mu.EDITS, kind=st.sampled_from(["bin", "bin_ac31", "bin_text"]))
+def test_dataflash(cli_worker, seeds, scratch, edits, kind) -> None:
     TRIED["dataflash"] += 1
-    f = _fresh(scratch) / "m.bin"
-    f.write_bytes(mu.apply_edits(seeds["bin_ac31" if old else "bin"].read_bytes(), edits))
+    f = _fresh(scratch) / ("m.log" if kind == "bin_text" else "m.bin")
+    f.write_bytes(mu.apply_edits(seeds[kind].read_bytes(), edits))
     check_call(cli_worker.run("logs", f))
     check_call(cli_worker.run("latency", seeds["bin_leader"], f, "--bootstrap", "20"))
 
