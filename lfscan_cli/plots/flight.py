@@ -129,6 +129,29 @@ def _label_3d(ax: Any) -> None:
     ax.tick_params(pad=-1)
 
 
+# Pairs 2.. of a several-pair run (Okabe-Ito, after pair 1's blue and vermillion): (leader, follower).
+PAIR_COLORS = (("#009E73", "#CC79A7"), ("#56B4E9", "#E69F00"), ("#000000", "#F0E442"))
+
+
+def _roles(d: dict[str, np.ndarray]) -> list[tuple[str, str, str, str]]:
+    """(key prefix, colour, label, line style) of every track: one pair, or pairs 1..K of a swarm run.
+
+    Pair 1 keeps the leader blue and follower vermillion; pair p >= 2 gets its own colour pair, its
+    follower dashed, so pairs and the two roles are told apart.
+    """
+    pairs = sorted(
+        int(k[6:-6]) for k in d if k.startswith("leader") and k.endswith("_ned_m") and k[6:-6].isdigit()
+    )
+    if len(pairs) < 2:
+        return [("leader", LEADER_COLOR, "leader", "-"), ("follower", FOLLOWER_COLOR, "follower", "-")]
+    out = []
+    for p in pairs:
+        lc, fc = (LEADER_COLOR, FOLLOWER_COLOR) if p == 1 else PAIR_COLORS[(p - 2) % len(PAIR_COLORS)]
+        out.append((f"leader{p}", lc, f"pair {p} leader", "-"))
+        out.append((f"follower{p}", fc, f"pair {p} follower", "-" if p == 1 else "--"))
+    return out
+
+
 def plot_trajectory(inputs: list[Path], out: Path | None, **options: Any) -> list[Path]:
     """3D trajectories of leader and follower (the paper's Figure 1); returns the files written.
 
@@ -154,12 +177,12 @@ def plot_trajectory(inputs: list[Path], out: Path | None, **options: Any) -> lis
                 v = float(d["voxel_m"])
                 xs.append(np.array([0.0, d["occupied"].shape[1] * v]))
                 ys.append(np.array([0.0, d["occupied"].shape[0] * v]))
-            for role, color in (("leader", LEADER_COLOR), ("follower", FOLLOWER_COLOR)):
+            for role, color, label, ls in _roles(d):
                 ned = d.get(f"{role}_ned_m")
                 if ned is None or len(ned) == 0:
                     continue
                 e, n, u = _enu(ned)
-                ax.plot(e, n, u, color=color, lw=1.2, label=role, zorder=5)
+                ax.plot(e, n, u, color=color, lw=1.2, ls=ls, label=label, zorder=5)
                 # Start as a large ring, end as a small square: a flight that lands where it took off shows both.
                 ax.scatter(
                     [e[0]], [n[0]], [u[0]], facecolors="none", edgecolors=color, marker="o", s=60,
@@ -255,12 +278,12 @@ def plot_coverage(inputs: list[Path], out: Path | None, **options: Any) -> list[
                 vmax=max(share.max(), 1e-3),
             )
             halo = [pe.Stroke(linewidth=2.6, foreground="white"), pe.Normal()]
-            for role, color in (("leader", LEADER_COLOR), ("follower", FOLLOWER_COLOR)):
+            for role, color, label, ls in _roles(d):
                 ned = d.get(f"{role}_ned_m")
                 if ned is not None and len(ned):
                     e, n, _ = _enu(ned)
                     # Above the cells (zorder) with a white halo: visible on every viridis shade.
-                    ax2.plot(e, n, color=color, lw=1.0, label=role, zorder=5, path_effects=halo)
+                    ax2.plot(e, n, color=color, lw=1.0, ls=ls, label=label, zorder=5, path_effects=halo)
             ax2.set_xlabel("east (m)")
             ax2.set_ylabel("north (m)")
             ax2.set_title("(b) top view, share of each column measured")
