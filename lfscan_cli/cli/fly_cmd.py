@@ -286,10 +286,8 @@ def fly(
         response_delay_s=response_delay_s,
         config_file=config,
     )
-    if pairs != 1 and not (sitl and sitl_binary is None):
-        raise ConfigError(
-            "--pairs needs --sitl (the embedded simulator); real vehicles fly one pair per command"
-        )
+    if pairs != 1 and not sitl:
+        raise ConfigError("--pairs needs --sitl (simulated vehicles); real vehicles fly one pair per command")
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
     if continue_run is not None:
@@ -339,6 +337,7 @@ def _fly_pairs(plan: Any, pairs: int, json_out: bool) -> int:
             safety=plan.safety,
             stop=stop,
             force=r.force,
+            binary=str(r.sitl_binary) if r.sitl_binary is not None else None,
         )
     if json_out:
         print_json(summary)

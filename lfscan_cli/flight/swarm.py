@@ -197,10 +197,13 @@ def fly_swarm_sitl(
     stop: threading.Event | None = None,
     force: bool = False,
     sim_hook: Any = None,
+    binary: str | None = None,
 ) -> dict[str, Any]:
-    """Start 2 * `pairs` copters in the embedded simulator and fly every pair (module docstring).
+    """Start 2 * `pairs` copters and fly every pair (module docstring).
 
-    Returns the swarm summary (also in run_dir/summary.json); its `exit_code` is the worst pair's.
+    The embedded simulator, or with `binary` 2 * `pairs` ArduPilot `arducopter` SITL instances (free
+    instance numbers, system ids 1 .. 2K, each on its launch column). Returns the swarm summary
+    (also in run_dir/summary.json); its `exit_code` is the worst pair's.
     """
     from lfscan_cli.config import from_dict
     from lfscan_cli.flight.fly import free_udp_base
@@ -218,6 +221,11 @@ def fly_swarm_sitl(
     launches = choose_pair_launches(
         world, pairs, spacing, int(env_cfg.separation_vox), seed, safety, cfg.start_agl_vox
     )
+    stop = stop or threading.Event()
+    if binary is not None:
+        return _fly_arducopter(
+            inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force
+        )
     fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
     if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
         fields["udp_port_base"] = free_udp_base(14540, 2 * pairs)
@@ -226,7 +234,6 @@ def fly_swarm_sitl(
     fields["vehicles"] = 2 * pairs
     sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
     sim_cfg.world = world
-    stop = stop or threading.Event()
     with RunFolder(Path(run_dir), force=force) as folder:
         try:
             sim = Simulator(sim_cfg)
@@ -242,6 +249,60 @@ def fly_swarm_sitl(
             return _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
         finally:
             sim.stop()
+
+
+def _fly_arducopter(
+    inputs, run_dir, launches, env_cfg, cfg, safety, stop, seed, binary, force
+) -> dict[str, Any]:
+    """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
+    import pymap3d
+
+    from lfscan_cli.flight.sitl import SitlProcess, free_instances
+
+    world = inputs.world
+    v = world.voxel_m
+    top = world.ground_top_vox()
+    spacing = int(env_cfg.spacing_vox)
+    procs: list[SitlProcess] = []
+    with RunFolder(run_dir, force=force) as folder:
+        assert folder.events is not None
+        try:
+            instances = free_instances(2 * len(launches))
+            folder.events.log(
+                "sitl_starting", binary=str(binary), vehicles=2 * len(launches), instances=instances
+            )
+            for p, lp in enumerate(launches, start=1):
+                dn, de = (int(x) for x in formation_offset_vox(lp.bearing_idx, spacing))
+                cols = (
+                    (int(lp.leader_vox[0]), int(lp.leader_vox[1])),
+                    (int(lp.leader_vox[0]) + dn, int(lp.leader_vox[1]) + de),
+                )
+                for sid, (n, e) in zip(pair_sysids(p), cols, strict=True):
+                    lat, lon, alt = pymap3d.ned2geodetic(
+                        (n + 0.5) * v, (e + 0.5) * v, -float(top[n, e]) * v, *world.origin_lla
+                    )
+                    proc = SitlProcess(
+                        binary, run_dir / "sitl" / f"sys{sid}", instance=instances[sid - 1], sysid=sid,
+                        home=f"{lat:.7f},{lon:.7f},{alt:.2f},0",
+                    )  # fmt: skip
+                    proc.start()
+                    procs.append(proc)
+            for proc in procs:
+                proc.check_started()
+            urls = [proc.url for proc in procs]
+            inputs = FlightInputs(
+                world,
+                inputs.env_config,
+                inputs.policy,
+                {**inputs.info, "sitl_instances": instances},
+                inputs.measured,
+            )
+            out = _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
+            out["sitl"] = "arducopter"
+            return out
+        finally:
+            for proc in procs:
+                proc.stop()
 
 
 def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed) -> dict[str, Any]:
@@ -374,7 +435,7 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             for s in per_pair
         ],
         **{k: v for k, v in inputs.info.items() if k not in ("pair", "pairs")},
-        "sitl": "embedded",
+        "sitl": inputs.info.get("sitl", "arducopter" if "sitl_instances" in inputs.info else "embedded"),
         "seed": seed,
     }
     write_summary(folder.path, summary)
