@@ -263,7 +263,9 @@ def fly(
       lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
       lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
-      lfscan fly --sitl --continue runs/fly-20261213-165029
+
+    A campaign's next sortie: `--continue RUN` with the same --world/--seed as RUN (the new run
+    starts from RUN's measured voxels). Several pairs: `--sitl --pairs K` (2K vehicles, one map).
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
