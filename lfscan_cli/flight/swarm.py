@@ -445,9 +445,9 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
 def min_separation_from_tlog(path: Path, pairs: int, rate_hz: float = 10.0) -> dict[str, Any]:
     """Least distance between two vehicles of different pairs while both flew, from GLOBAL_POSITION_INT.
 
-    Positions (WGS84 -> local ENU of the first vehicle's first fix) are interpolated on a common
-    `rate_hz` grid over the span every pair of vehicles shares; a vehicle counts as flying while it
-    is more than 1 m above its first reported altitude.
+    Positions (WGS84 -> local ENU of the first vehicle's first fix; samples before a GPS fix, all
+    zeros, are dropped) are interpolated on a common `rate_hz` grid over the span two vehicles
+    share; a vehicle counts as flying while more than 1 m above its home (`relative_alt`).
     """
     import pymap3d
 
@@ -460,12 +460,17 @@ def min_separation_from_tlog(path: Path, pairs: int, rate_hz: float = 10.0) -> d
         s = data.get(sid, "GLOBAL_POSITION_INT")
         if s is None or len(s["time_unix_s"]) < 2:
             continue
-        lat, lon, alt = s["lat"] * 1e-7, s["lon"] * 1e-7, s["alt"] * 1e-3
+        fix = (s["lat"] != 0) | (s["lon"] != 0)  # ArduPilot sends zeros until its GPS has a fix
+        if np.count_nonzero(fix) < 2:
+            continue
+        lat, lon, alt = s["lat"][fix] * 1e-7, s["lon"][fix] * 1e-7, s["alt"][fix] * 1e-3
         if ref is None:
             ref = (float(lat[0]), float(lon[0]), float(alt[0]))
         e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *ref)
-        order = np.argsort(s["time_unix_s"], kind="stable")
-        series[sid] = (s["time_unix_s"][order], np.stack([n, e, u], axis=1)[order])
+        t = s["time_unix_s"][fix]
+        order = np.argsort(t, kind="stable")
+        agl = s["relative_alt"][fix][order] * 1e-3
+        series[sid] = (t[order], np.stack([n, e, u, agl], axis=1)[order])
     best = math.inf
     where: dict[str, Any] = {}
     for a in series:
@@ -478,12 +483,12 @@ def min_separation_from_tlog(path: Path, pairs: int, rate_hz: float = 10.0) -> d
             if t1 <= t0:
                 continue
             grid = np.arange(t0, t1, 1.0 / rate_hz)
-            qa = np.stack([np.interp(grid, ta, pa[:, k]) for k in range(3)], axis=1)
-            qb = np.stack([np.interp(grid, tb, pb[:, k]) for k in range(3)], axis=1)
-            flying = (qa[:, 2] - pa[0, 2] > 1.0) & (qb[:, 2] - pb[0, 2] > 1.0)
+            qa = np.stack([np.interp(grid, ta, pa[:, k]) for k in range(4)], axis=1)
+            qb = np.stack([np.interp(grid, tb, pb[:, k]) for k in range(4)], axis=1)
+            flying = (qa[:, 3] > 1.0) & (qb[:, 3] > 1.0)  # both more than 1 m above their homes
             if not flying.any():
                 continue
-            d = np.linalg.norm(qa - qb, axis=1)[flying]
+            d = np.linalg.norm(qa[:, :3] - qb[:, :3], axis=1)[flying]
             i = int(d.argmin())
             if d[i] < best:
                 best = float(d[i])
