@@ -273,7 +273,6 @@ def fly(
 
     A campaign's next sortie: `--continue RUN` with the same --world/--seed as RUN (the new run
     starts from RUN's measured voxels). Several pairs: `--sitl --pairs K` (2K vehicles, one map).
->>>>>>> main
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
