@@ -17,8 +17,8 @@ from typing import Annotated, Any
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, confirm, info, is_terminal, print_json, print_kv, progress
-from lfscan_cli.cli.signals import on_signals, sigterm_as_interrupt
-from lfscan_cli.errors import ConfigError, FlightError
+from lfscan_cli.cli.signals import on_signals
+from lfscan_cli.errors import FlightError
 from lfscan_cli.flight.request import BASELINES, default_policy_dir  # noqa: F401 - re-exported for callers
 
 
@@ -30,6 +30,14 @@ class FollowerMode(StrEnum):
 Baseline = StrEnum("Baseline", {b: b for b in BASELINES})  # type: ignore[misc]
 
 DebugOpt = Annotated[bool, typer.Option("--debug", help="Show a traceback on errors (anywhere on the line).")]
+SigningKeyOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--signing-key",
+        help="MAVLink 2 signing key file (64 hex digits or passphrase:TEXT); default $LFSCAN_SIGNING_KEY. "
+        "Every frame sent is signed, unsigned or badly signed frames received are ignored and counted.",
+    ),
+]
 ForceOpt = Annotated[
     bool,
     typer.Option("--force", help="Use a non-empty --out folder, replacing a previous flight's files there."),
@@ -124,6 +132,23 @@ _WARN_EVENTS = {
     "not_landed": lambda e: (
         f"warning: the {e.get('role')} (sys {e.get('sysid')}) did not report landed and disarmed"
     ),
+    "link_junk": lambda e: (
+        f"warning: {e.get('role')} link: {e.get('refused')} frames/datagrams refused so far "
+        f"(junk {e.get('junk_datagrams')}, bad CRC {e.get('bad_crc_frames')}, other systems {e.get('foreign_frames')}, "
+        f"unsigned {e.get('unsigned_frames')}, bad signature {e.get('bad_signature_frames')}"
+        + (f", other autopilots {e.get('other_autopilots')}" if e.get("other_autopilots") else "")
+        + f"); commands go only to {e.get('peer') or 'the vehicle'}"
+    ),
+    "log_write_failed": lambda e: (
+        f"warning: writing {e.get('what')} failed ({e.get('reason')}): both vehicles return to launch"
+    ),
+    "gcs_failsafe_off": lambda e: (
+        f"warning: the {e.get('role')} (sys {e.get('sysid')}) has no GCS failsafe (FS_GCS_ENABLE "
+        f"{e.get('fs_gcs_enable')}): flying anyway (--no-gcs-failsafe-ok); it hovers if lfscan dies"
+    ),
+    "gcs_failsafe_unavailable": lambda e: (
+        f"warning: could not switch the {e.get('role')}'s GCS failsafe on: {e.get('reason')}"
+    ),
 }
 
 
@@ -134,6 +159,12 @@ def _event_line(ev: dict, max_steps: int, terminal: bool) -> str | None:
         return _WARN_EVENTS[kind](ev)
     if not terminal:
         return None
+    if kind == "sitl_starting":
+        return f"starting {e_n(ev)} ArduPilot SITL instances ({ev.get('binary')})"
+    if kind == "connecting":
+        return f"waiting for the {ev.get('role')}'s heartbeat on {ev.get('url')}"
+    if kind == "waiting":
+        return f"{ev.get('role')} (sys {ev.get('sysid')}): waiting for {ev.get('what')}"
     if kind == "connected":
         return f"connected: leader sys {ev.get('leader_sysid')}, follower sys {ev.get('follower_sysid')}"
     if kind == "takeoff":
@@ -153,6 +184,10 @@ def _event_line(ev: dict, max_steps: int, terminal: bool) -> str | None:
     if kind == "landed":
         return f"{ev.get('role')} (sys {ev.get('sysid')}) landed and disarmed"
     return None
+
+
+def e_n(ev: dict) -> str:
+    return str(ev.get("vehicles", 2))
 
 
 def _event_printer(max_steps: int, terminal: bool):
@@ -223,6 +258,22 @@ def fly(
             "--response-delay-s", help="Embedded simulator: motion commands act after this delay, s."
         ),
     ] = None,
+    signing_key: SigningKeyOpt = None,
+    gcs_out: Annotated[
+        str | None,
+        typer.Option(
+            "--gcs-out",
+            help="Copy every frame of both vehicles to a ground station, read-only: udp:HOST:PORT "
+            "(QGroundControl listens on udp:127.0.0.1:14550). Nothing it sends reaches a vehicle.",
+        ),
+    ] = None,
+    no_gcs_failsafe_ok: Annotated[
+        bool,
+        typer.Option(
+            "--no-gcs-failsafe-ok",
+            help="Fly real vehicles whose GCS failsafe (FS_GCS_ENABLE) is off: if lfscan died they would hover.",
+        ),
+    ] = False,
     config: Annotated[
         Path | None,
         typer.Option(
@@ -269,6 +320,9 @@ def fly(
         follower_mode=follower_mode.value if follower_mode is not None else None,
         response_delay_s=response_delay_s,
         config_file=config,
+        signing_key_file=signing_key,
+        gcs_out=gcs_out,
+        no_gcs_failsafe_ok=no_gcs_failsafe_ok,
     )
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
@@ -315,150 +369,8 @@ def _with_lag(summary: dict[str, Any]) -> dict[str, Any]:
         return {**summary, "follower_lag_s": lag.get("latency_s"), "lag": lag}
 
 
-def orbit(
-    cw: Annotated[bool, typer.Option("--cw/--ccw", help="Clockwise or counter-clockwise (seen from above).")],
-    leader: Annotated[str, typer.Option("--leader", help="Leader connection URL.")],
-    follower: Annotated[str, typer.Option("--follower", help="Follower connection URL.")],
-    steps: Annotated[int, typer.Option("--steps", help="Number of 45-degree steps.")] = 1,
-    world: Annotated[
-        Path | None, typer.Option("--world", help="World .npz: check the arc's clearance on it.")
-    ] = None,
-    leader_sysid: Annotated[int | None, typer.Option(help="Leader system id.")] = None,
-    follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
-    yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
-    out: Annotated[
-        Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/orbit-...).")
-    ] = None,
-    force: ForceOpt = False,
-    json_out: JsonOpt = False,
-    debug: DebugOpt = False,
-) -> int:
-    """Rotate the follower around the hovering leader by N x 45 degrees along the arc.
-
-    Both vehicles must be airborne in GUIDED. The follower keeps its distance and altitude; with
-    --world every arc target and path is checked for clearance (otherwise only against a box around
-    the pair). Ctrl-C stops the follower where it is (BRAKE) and exits 130.
-
-    \b
-    Examples:
-      lfscan orbit --cw --leader udpin://0.0.0.0:14540 --follower udpin://0.0.0.0:14541 --yes
-      lfscan orbit --ccw --steps 2 --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --world site.npz
-    """
-    from lfscan_cli.flight.commands import orbit as orbit_run
-    from lfscan_cli.flight.relay import check_urls
-    from lfscan_cli.flight.run_folder import check_out_folder
-    from lfscan_cli.world import load_world
-
-    if not 1 <= steps <= 8:
-        raise ConfigError(f"--steps must be 1..8 (x 45 degrees), got {steps}")
-    check_urls(leader, follower)
-    if out is not None:
-        check_out_folder(out, force=force)
-    w = load_world(world) if world is not None else None
-    confirm(
-        f"Fly the follower at {follower} {steps} x 45 degrees {'clockwise' if cw else 'counter-clockwise'} around the leader?",
-        yes,
-    )
-    run_dir = out if out is not None else Path("runs") / time.strftime("orbit-%Y%m%d-%H%M%S")
-    with _safe_stop() as stop:
-        try:
-            res = orbit_run(
-                leader, follower, direction=1 if cw else -1, steps=steps, run_dir=run_dir, world=w,
-                leader_sysid=leader_sysid, follower_sysid=follower_sysid, stop=stop, force=force,
-            )  # fmt: skip
-        except KeyboardInterrupt:
-            info("lfscan: interrupted; the follower was told to hold (BRAKE)")
-            return 130
-    if json_out:
-        print_json(res)
-    else:
-        print_kv(
-            "lfscan orbit",
-            [
-                ("direction", res["direction"]),
-                ("steps", res["steps"]),
-                ("radius", f"{res['radius_m']:.1f} m"),
-                ("bearing", f"{res['bearing_from_deg']:.0f} -> {res['bearing_to_deg']:.0f} deg"),
-                ("clearance checked on world", res["world_checked"]),
-                ("run folder", res["run_dir"]),
-            ],
-        )
-    return 0
-
-
-def rtl(
-    leader: Annotated[str, typer.Option("--leader", help="Leader connection URL.")],
-    follower: Annotated[str, typer.Option("--follower", help="Follower connection URL.")],
-    leader_sysid: Annotated[int | None, typer.Option(help="Leader system id.")] = None,
-    follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
-    wait_landed_s: Annotated[
-        float, typer.Option("--wait-landed-s", help="Also wait this long for both to land and disarm.")
-    ] = 0.0,
-    connect_timeout_s: Annotated[
-        float, typer.Option("--connect-timeout-s", help="Time allowed to hear each vehicle, s.")
-    ] = 15.0,
-    out: Annotated[
-        Path | None, typer.Option("--out", help="Folder for the tlog and events (default runs/rtl-...).")
-    ] = None,
-    force: ForceOpt = False,
-    yes: Annotated[
-        bool,
-        typer.Option(
-            "--yes",
-            "-y",
-            help="Accepted for symmetry with fly and orbit: rtl never asks (it makes both safer).",
-        ),
-    ] = False,
-    json_out: JsonOpt = False,
-    debug: DebugOpt = False,
-) -> int:
-    """Return both vehicles to launch; exit 0 only when both report RTL.
-
-    Each vehicle is switched to RTL (ArduCopter mode 6) and confirmed by the mode its heartbeat
-    reports; a vehicle that cannot be reached or refuses is named and the exit code is 1.
-
-    \b
-    Examples:
-      lfscan rtl --leader udpin://0.0.0.0:14540 --follower udpin://0.0.0.0:14541
-      lfscan rtl --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --wait-landed-s 120 --json
-    """
-    from lfscan_cli.flight.commands import rtl as rtl_run
-    from lfscan_cli.flight.relay import check_urls
-    from lfscan_cli.flight.run_folder import check_out_folder
-
-    check_urls(leader, follower)
-    if out is not None:
-        check_out_folder(out, force=force)
-    run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")
-    with sigterm_as_interrupt():
-        res = rtl_run(
-            leader,
-            follower,
-            run_dir=run_dir,
-            leader_sysid=leader_sysid,
-            follower_sysid=follower_sysid,
-            wait_landed_s=wait_landed_s,
-            connect_timeout_s=connect_timeout_s,
-            force=force,
-        )
-    if json_out:
-        print_json(res)
-    else:
-        rows = []
-        for role in ("leader", "follower"):
-            r = res[role]
-            rows.append((f"{role} (sys {r['sysid']})", f"mode {r['mode']}, RTL {'confirmed' if r['rtl_confirmed'] else 'NOT confirmed'}"
-                         + (f", landed {r['landed']}" if wait_landed_s > 0 else "") + (f" - {r['error']}" if r["error"] else "")))  # fmt: skip
-        print_kv("lfscan rtl", rows)
-    if not res["ok"]:
-        bad = [r for r in ("leader", "follower") if not res[r]["rtl_confirmed"] or res[r]["error"]]
-        raise FlightError(
-            f"RTL not confirmed for the {' and the '.join(bad)}: {res[bad[0]]['error'] or 'mode not reported'}"
-        )
-    return 0
-
-
 def register(app: typer.Typer) -> None:
+    from lfscan_cli.cli import vehicle_cmd
+
     app.command("fly")(fly)
-    app.command("orbit")(orbit)
-    app.command("rtl")(rtl)
+    vehicle_cmd.register(app)

@@ -15,13 +15,24 @@ from typing import Any
 import numpy as np
 
 from lfscan_cli.atomic import atomic_write_json
-from lfscan_cli.errors import FlightError, LfscanError, SafetyError
-from lfscan_cli.flight.link import DEFAULT_STREAM_HZ, LinkHub, VehicleLink, WaitCancelled
+from lfscan_cli.errors import FlightError, LfscanError, LinkError, SafetyError
+from lfscan_cli.flight.link import (
+    DEFAULT_STREAM_HZ,
+    MSG_EXTENDED_SYS_STATE,
+    MSG_GLOBAL_POSITION_INT,
+    MSG_SYS_STATUS,
+    LinkHub,
+    VehicleLink,
+    WaitCancelled,
+)
 from lfscan_cli.flight.relay import check_urls
 from lfscan_cli.flight.run_folder import RunFolder
 from lfscan_cli.flight.safety import SafetyConfig, Shield
 from lfscan_cli.flight.targets import send_checked
 from lfscan_cli.world import World
+
+# What `rtl` waits on: the landed state (EXTENDED_SYS_STATE) and position (above home), Hz.
+RTL_STREAM_HZ = {MSG_GLOBAL_POSITION_INT: 5.0, MSG_EXTENDED_SYS_STATE: 2.0, MSG_SYS_STATUS: 1.0}
 
 
 def _connect_pair(
@@ -75,6 +86,7 @@ def orbit(
     tolerance_m: float = 1.0,
     stop: threading.Event | None = None,
     force: bool = False,
+    signing_key: bytes | None = None,
 ) -> dict[str, Any]:
     """Fly the follower `steps` x 45 degrees around the hovering leader (+1 clockwise, -1 counter-clockwise).
 
@@ -93,7 +105,7 @@ def orbit(
     folder = RunFolder(run_dir, force=force).open()
     assert folder.tlog is not None and folder.events is not None
     events = folder.events
-    hub = LinkHub(folder.tlog, events)
+    hub = LinkHub(folder.tlog, events, signing_key=signing_key)
     t0 = time.time()
     try:
         leader, follower = _connect_pair(
@@ -214,11 +226,14 @@ def rtl(
     mode_timeout_s: float = 15.0,
     wait_landed_s: float = 0.0,
     force: bool = False,
+    signing_key: bytes | None = None,
 ) -> dict[str, Any]:
     """Switch both vehicles to RTL (in parallel) and confirm each by the mode its heartbeat reports.
 
-    Returns per vehicle the reported mode and whether RTL was confirmed; `ok` only when both are.
-    With `wait_landed_s` > 0 it also waits that long for both to land and disarm.
+    Each vehicle is first asked for the telemetry this waits on (ArduPilot sends nothing unasked but
+    heartbeats): position and landed state. Returns per vehicle the reported mode, whether RTL was
+    confirmed (`rtl_confirmed`, else `error` says why) and, with `wait_landed_s` > 0, whether it
+    landed and disarmed within that time (`landed`, else `landing_error`); `ok` only when all held.
     """
     for name, v in (("connect timeout", connect_timeout_s), ("mode timeout", mode_timeout_s)):
         if not (math.isfinite(v) and v > 0):
@@ -229,7 +244,7 @@ def rtl(
     folder = RunFolder(run_dir, force=force).open()
     assert folder.tlog is not None and folder.events is not None
     events = folder.events
-    hub = LinkHub(folder.tlog, events)
+    hub = LinkHub(folder.tlog, events, signing_key=signing_key)
     t0 = time.time()
     try:
         links: dict[str, VehicleLink] = {}
@@ -244,10 +259,15 @@ def rtl(
                 errors[role] = str(e)
         out: dict[str, Any] = {}
         confirmed: dict[str, bool] = {}
+        landing_errors: dict[str, str] = {}
 
         def one(role: str, link: VehicleLink) -> None:
             try:
                 link.wait_until(lambda s: s.t_heartbeat_unix_s > 0, 5.0, "heartbeat")
+                try:
+                    link.request_streams(RTL_STREAM_HZ)
+                except LinkError as e:
+                    events.log("streams_refused", sysid=link.sysid, role=role, reason=str(e))
                 # set_mode returns only once the vehicle's heartbeat reports the mode.
                 link.set_mode("RTL", timeout_s=mode_timeout_s)
                 confirmed[role] = True
@@ -266,8 +286,13 @@ def rtl(
                     continue
                 try:
                     link.wait_until(lambda s: s.on_ground and not s.armed, wait_landed_s, "landing")
-                except FlightError as e:
-                    errors[role] = str(e)
+                except FlightError:
+                    st = link.state()
+                    landing_errors[role] = (
+                        f"RTL confirmed, but not landed and disarmed within {wait_landed_s:g} s "
+                        f"(mode {st.mode_name}, {'armed' if st.armed else 'disarmed'}, "
+                        f"{st.rel_alt_m:.1f} m above home)"
+                    )
         for role in ("leader", "follower"):
             got = links.get(role)
             s = got.state() if got is not None else None
@@ -277,13 +302,19 @@ def rtl(
                 "rtl_confirmed": confirmed.get(role, False),
                 "landed": bool(s is not None and s.on_ground and not s.armed),
                 "error": errors.get(role),
+                "landing_error": landing_errors.get(role),
             }
         hub.close()
         # Neither vehicle answered: nothing was flown or recorded, so no run folder is left behind.
         discard = not folder.used
         result = {
             "run_dir": None if discard else str(run_dir),
-            "ok": all(out[r]["rtl_confirmed"] and out[r]["error"] is None for r in out),
+            "ok": all(
+                out[r]["rtl_confirmed"] and out[r]["error"] is None and out[r]["landing_error"] is None
+                for r in out
+            ),
+            "waited_landed_s": wait_landed_s,
+            "links": hub.relay_stats(),
             **out,
             "duration_s": time.time() - t0,
         }

@@ -61,6 +61,8 @@ def fly(
         progress=progress,
         on_event=on_event,
         force=r.force,
+        signing_key=plan.signing_key,
+        gcs_out=r.gcs_out,
     )
     if r.sitl:
         return fly_sitl(
@@ -79,6 +81,7 @@ def fly(
         follower_url=str(r.follower_url),
         leader_sysid=r.leader_sysid,
         follower_sysid=r.follower_sysid,
+        gcs_failsafe="override" if r.no_gcs_failsafe_ok else "require",
         **common,
     )
 
@@ -99,10 +102,16 @@ def fly_vehicles(
     progress: Progress | None = None,
     on_event: OnEvent | None = None,
     force: bool = False,
+    signing_key: bytes | None = None,
+    gcs_out: str | None = None,
+    gcs_failsafe: str = "require",
 ) -> FlightResult:
     """Connect to both vehicles, fly the mission, return both to launch; always closes the logs.
 
     `run` is an open RunFolder (the caller closes it) or a path (opened and closed here).
+    `signing_key`: sign every frame sent and refuse unsigned ones; `gcs_out`: copy every frame of
+    both vehicles to a ground station (`udp:HOST:PORT`, read-only); `gcs_failsafe`: what to do about
+    a vehicle's FS_GCS_ENABLE (require / set / override, see Mission).
     """
     cfg = config or FlightConfig()
     cfg.validate()
@@ -115,7 +124,9 @@ def fly_vehicles(
         events.add_listener(on_event)
     hub: LinkHub | None = None
     try:
-        hub = LinkHub(folder.tlog, events)
+        hub = LinkHub(folder.tlog, events, signing_key=signing_key, gcs_out=gcs_out)
+        if gcs_out is not None:
+            events.log("gcs_out", to=gcs_out)
         links = []
         for role, url, sid in (
             ("leader", leader_url, leader_sysid),
@@ -156,6 +167,7 @@ def fly_vehicles(
             step_hook=step_hook,
             progress=progress,
             log_guard=folder.guard,
+            gcs_failsafe=gcs_failsafe,
         )
         return mission.run()
     finally:
@@ -196,8 +208,13 @@ def fly_sitl(
     progress: Progress | None = None,
     on_event: OnEvent | None = None,
     force: bool = False,
+    signing_key: bytes | None = None,
+    gcs_out: str | None = None,
 ) -> FlightResult:
     """Start two simulated copters placed in `inputs.world` and fly them (see the module docstring).
+
+    Simulated vehicles get their GCS failsafe switched on (FS_GCS_ENABLE 1: RTL when lfscan's
+    heartbeats stop); with `signing_key` they are set up to sign and to require signed commands.
 
     `sim_hook(simulator)` is called once the embedded simulator runs (tests inject faults with it).
     """
@@ -226,14 +243,24 @@ def fly_sitl(
         fields.update(sim_placement(world, launch, int(env_cfg.spacing_vox)))
         fields.setdefault("logs_dir", str(run_dir / "sim-logs"))
         fields["vehicles"] = 2
+        fields.setdefault("fs_gcs_enable", 1)
         sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
         sim_cfg.world = world
+        sim_cfg.signing_key = signing_key
     with RunFolder(run_dir, force=force) as folder:
         assert folder.events is not None
         if on_event is not None:
             folder.events.add_listener(on_event)
         flown = dict(
-            config=cfg, safety=safety, stop=stop, launch=launch, step_hook=step_hook, progress=progress
+            config=cfg,
+            safety=safety,
+            stop=stop,
+            launch=launch,
+            step_hook=step_hook,
+            progress=progress,
+            signing_key=signing_key,
+            gcs_out=gcs_out,
+            gcs_failsafe="set",
         )
         if binary is not None:
             from lfscan_cli.flight.sitl import ArduCopterPair
@@ -242,6 +269,12 @@ def fly_sitl(
             with ArduCopterPair(binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl") as pair:
                 urls = pair.connection_urls()
                 info["sitl_instances"] = list(pair.instances or ())
+                if signing_key is not None:
+                    from lfscan_cli.flight.signing import setup_signing
+
+                    for k, url in enumerate(urls, start=1):
+                        folder.events.log("signing_setup", url=url, sysid=k)
+                        setup_signing(url, signing_key, sysid=k, timeout_s=cfg.connect_timeout_s)
                 return fly_vehicles(
                     FlightInputs(world, inputs.env_config, inputs.policy, info),
                     folder,

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -32,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 from lfscan_cli.ardupilot import COPTER_MODE_NAMES as MODE_NAMES
 from lfscan_cli.ardupilot import COPTER_MODES, MAV_RESULT_NAMES
 from lfscan_cli.errors import FlightError, LinkError
-from lfscan_cli.flight.relay import Relay
+from lfscan_cli.flight.relay import Relay, frame_sysid, is_autopilot_heartbeat, parse_gcs_out
 from lfscan_cli.flight.runlog import EventLog, TlogWriter
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -59,6 +60,13 @@ MAV_FRAME_GLOBAL_INT = 5
 # position only also ignores the velocity bits 3-5.
 TYPE_MASK_POS = 0b1101_1111_1000
 TYPE_MASK_POS_VEL = 0b1101_1100_0000
+
+# SYS_STATUS onboard_control_sensors_* bits (MAV_SYS_STATUS_SENSOR) that say what ArduPilot still waits for.
+SENSOR_AHRS = 0x200000
+SENSOR_PREARM_CHECK = 0x10000000
+
+AUTOPILOT_LISTEN_S = 2.5
+"""With no system id given, listen this long after the first autopilot heartbeat for others (1 Hz each)."""
 
 # Message rates requested by default, Hz. The follower loop is driven by the leader's position rate.
 DEFAULT_STREAM_HZ: dict[int, float] = {
@@ -112,7 +120,13 @@ class VehicleState:
     landed_state: int = 0
     """MAV_LANDED_STATE (0 undefined, 1 on ground, 2 in air, 3 taking off, 4 landing)."""
     positions: int = 0
-    """GLOBAL_POSITION_INT messages received so far."""
+    """GLOBAL_POSITION_INT messages received so far (with a position: lat = lon = 0 is no fix, left out)."""
+    positions_without_fix: int = 0
+    """GLOBAL_POSITION_INT messages with lat = lon = 0 (ArduPilot before its GPS fix): not positions."""
+    sensors_present: int = 0
+    """SYS_STATUS.onboard_control_sensors_present bits."""
+    sensors_health: int = 0
+    """SYS_STATUS.onboard_control_sensors_health bits."""
 
     @property
     def mode_name(self) -> str:
@@ -172,7 +186,15 @@ def _silence_mavsdk_logging() -> None:
 class LinkHub:
     """The one MAVSDK instance of a flight, its relays and the shared tlog."""
 
-    def __init__(self, tlog: TlogWriter, events: EventLog | None = None, *, gcs_sysid: int = 255) -> None:
+    def __init__(
+        self,
+        tlog: TlogWriter,
+        events: EventLog | None = None,
+        *,
+        gcs_sysid: int = 255,
+        signing_key: bytes | None = None,
+        gcs_out: str | None = None,
+    ) -> None:
         from mavsdk import Configuration, Mavsdk
 
         _silence_mavsdk_logging()
@@ -186,6 +208,14 @@ class LinkHub:
         self._relays: list[Relay] = []
         self._links: list[VehicleLink] = []
         self._closed = False
+        self.signing_key = signing_key
+        """MAVLink 2 signing key: the relays sign what MAVSDK sends and refuse unsigned frames."""
+        self._gcs_out: tuple[socket.socket, tuple[str, int]] | None = None
+        if gcs_out is not None:
+            host, port = parse_gcs_out(gcs_out)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setblocking(False)
+            self._gcs_out = (sock, (host, port))
 
     def connect(
         self,
@@ -207,14 +237,20 @@ class LinkHub:
 
         def on_frame(frame: bytes, t: float) -> None:
             traffic.set()
-            # Heartbeat (msg id 0) from an autopilot component (1): note the sender's system id.
-            if frame[0] == 0xFD and len(frame) >= 10 and frame[7] == 0 and frame[8] == 0 and frame[9] == 0:
-                if frame[6] == 1:
-                    seen.setdefault(frame[5], t)
-            elif frame[0] == 0xFE and len(frame) >= 6 and frame[5] == 0 and frame[4] == 1:
-                seen.setdefault(frame[3], t)
+            # Heartbeat (msg id 0) from an autopilot component (1), CRC checked by the relay.
+            if is_autopilot_heartbeat(frame):
+                seen.setdefault(frame_sysid(frame), t)
 
-        relay = Relay(url, self.tlog, name=name, on_vehicle_frame=on_frame)
+        relay = Relay(
+            url,
+            self.tlog,
+            name=name,
+            on_vehicle_frame=on_frame,
+            sysid=sysid,
+            signing_key=self.signing_key,
+            signing_link_id=len(self._relays),
+            gcs_out=self._gcs_out,
+        )
         deadline = time.monotonic() + timeout_s
         relay.start(connect_timeout_s=timeout_s)
         self._relays.append(relay)
@@ -225,7 +261,17 @@ class LinkHub:
         # Woken by the vehicle's traffic through the relay (MAVSDK discovers the system from it).
         while time.monotonic() < deadline:
             if want is None and seen:
-                want = min(seen, key=seen.__getitem__)
+                if len(seen) > 1:
+                    raise LinkError(
+                        f"{name}: more than one autopilot on {url} (system ids {', '.join(map(str, sorted(seen)))}): "
+                        f"refusing to guess which is the {name}; pass --{name}-sysid"
+                    )
+                first = min(seen.values())
+                if time.time() - first >= min(
+                    AUTOPILOT_LISTEN_S, max(0.0, deadline - time.monotonic() - 0.5)
+                ):
+                    want = next(iter(seen))
+                    relay.pin(want)
             if want is not None:
                 for system in self._sdk.get_systems():
                     if system.get_system_id() == want and system.has_autopilot():
@@ -236,7 +282,20 @@ class LinkHub:
             traffic.clear()
             traffic.wait(timeout=max(0.0, min(0.5, deadline - time.monotonic())))
         what = f"system id {sysid}" if sysid is not None else "an autopilot"
-        got = f" (heard system ids {sorted(seen)})" if seen else " (nothing received)"
+        st = relay.stats
+        if seen:
+            got = f" (heard system ids {sorted(seen)})"
+        elif st.other_autopilots:
+            got = f" (heard only other autopilots: system ids {sorted(st.other_autopilots)})"
+        elif st.unsigned_frames or st.bad_signature_frames:
+            got = (
+                f" ({st.unsigned_frames} unsigned and {st.bad_signature_frames} badly signed frames refused: "
+                "is signing set up on the vehicle with this key? see lfscan signing setup)"
+            )
+        elif st.refused:
+            got = f" ({st.refused} invalid datagrams/frames refused, no valid MAVLink)"
+        else:
+            got = " (nothing received)"
         raise LinkError(f"{name}: no heartbeat from {what} on {url} within {timeout_s:g} s{got}")
 
     @property
@@ -257,6 +316,12 @@ class LinkHub:
             for r in self._relays:
                 r.stop()
             self._cfg.destroy()
+            if self._gcs_out is not None:
+                self._gcs_out[0].close()
+
+    def relay_stats(self) -> dict[str, dict[str, Any]]:
+        """Per relay (by link name): frames passed and refused, signing, ground-station copy."""
+        return {r.name: {**r.stats.to_dict(), "signed": r.signing} for r in self._relays}
 
 
 class VehicleLink:
@@ -316,6 +381,11 @@ class VehicleLink:
                 s.armed = bool(int(f.get("base_mode", 0)) & 0x80)
                 s.system_status = int(f.get("system_status", -1))
             elif name == "GLOBAL_POSITION_INT":
+                if f["lat"] == 0 and f["lon"] == 0:
+                    # ArduPilot sends (0, 0) until its GPS has a fix: no position, and never a track point.
+                    s.positions_without_fix += 1
+                    self._cond.notify_all()
+                    return
                 s.t_position_unix_s = t
                 s.time_boot_ms = int(f.get("time_boot_ms", -1))
                 s.lat_deg = f["lat"] * 1e-7
@@ -335,6 +405,8 @@ class VehicleLink:
                     listeners = self._position_listeners
                     snap = replace(s)
             elif name == "SYS_STATUS":
+                s.sensors_present = int(f.get("onboard_control_sensors_present", 0))
+                s.sensors_health = int(f.get("onboard_control_sensors_health", 0))
                 rem = int(f.get("battery_remaining", -1))
                 s.battery_frac = rem / 100.0 if rem >= 0 else math.nan
                 mv = int(f.get("voltage_battery", 65535))
@@ -571,9 +643,45 @@ class VehicleLink:
                     ) from None
 
     def arm(self, *, timeout_s: float = 10.0) -> None:
-        """Arm and wait for the heartbeat to say armed (pre-arm failures name the vehicle's reason)."""
-        self._command_ok(CMD_COMPONENT_ARM_DISARM, 1, what="arming", done=lambda s: s.armed)
+        """Arm and wait for the heartbeat to say armed (a refusal names the vehicle's pre-arm reason)."""
+        t0 = time.time()
+        try:
+            self._command_ok(CMD_COMPONENT_ARM_DISARM, 1, what="arming", done=lambda s: s.armed)
+        except FlightError as e:
+            reason = self.prearm_reason(since_unix_s=t0 - 0.5)
+            if reason and reason not in str(e):
+                raise FlightError(f"{self.name}: arming refused: {reason}") from None
+            raise
         self.wait_until(lambda s: s.armed, timeout_s, "arming")
+
+    def prearm_reason(self, since_unix_s: float = 0.0) -> str | None:
+        """The newest STATUSTEXT that says why arming fails ('PreArm: ...' or 'Arm: ...'), since then or ever."""
+        with self._cond:
+            texts = list(self._statustext)
+        for bound in (since_unix_s, 0.0):
+            for t, txt in reversed(texts):
+                if t >= bound and (txt.startswith("PreArm") or txt.startswith("Arm:")):
+                    return txt
+        return None
+
+    def not_ready(self, s: VehicleState | None = None) -> str | None:
+        """What the vehicle still waits for before it can arm, as its telemetry says (None: nothing known).
+
+        'GPS fix' (GPS_RAW_INT fix type < 3), 'EKF' (no position, no home, or the AHRS unhealthy in
+        SYS_STATUS), 'pre-arm: <its STATUSTEXT>' (SYS_STATUS says its pre-arm checks fail).
+        """
+        s = s or self.state()
+        if s.t_heartbeat_unix_s <= 0:
+            return "heartbeat"
+        if s.gps_fix_type < 3:
+            return f"GPS fix (fix type {s.gps_fix_type}, {s.satellites} satellites)"
+        if not s.has_position or not s.has_home:
+            return "EKF (position and home)"
+        if s.sensors_present & SENSOR_AHRS and not s.sensors_health & SENSOR_AHRS:
+            return "EKF (AHRS not healthy)"
+        if s.sensors_present & SENSOR_PREARM_CHECK and not s.sensors_health & SENSOR_PREARM_CHECK:
+            return f"pre-arm: {self.prearm_reason() or 'checks not passed yet'}"
+        return None
 
     def disarm(self, *, timeout_s: float = 5.0) -> None:
         """Disarm (only accepted on the ground) and wait for the heartbeat to say disarmed."""

@@ -48,7 +48,7 @@ from lfscan_cli.flight.launch import (
     launch_from_homes,
     return_altitudes_m,
 )
-from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState, WaitCancelled
+from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState
 from lfscan_cli.flight.report import (
     PAPER_COMMAND_PROPAGATION_MS,
     lag_fields,
@@ -71,6 +71,11 @@ __all__ = [
     "env_config_for_world",
     "lag_fields",
 ]
+
+
+GCS_FAILSAFE_POLICIES = ("require", "set", "override")
+JUNK_WARN_FRAMES = 50
+"""Refused frames/datagrams on a link before the flight warns about them (and again in the summary)."""
 
 
 @dataclass
@@ -121,10 +126,19 @@ class Mission:
         step_hook: Callable[[int, Mission], None] | None = None,
         progress: Callable[[int, int, str], None] | None = None,
         log_guard: Any = None,
+        gcs_failsafe: str = "require",
     ) -> None:
         self.links = links
         self.log_guard = log_guard
         """Counts failed log writes (run_folder.LogGuard); one failure ends the mission (exit 1)."""
+        if gcs_failsafe not in GCS_FAILSAFE_POLICIES:
+            raise FlightError(
+                f"gcs_failsafe must be one of {', '.join(GCS_FAILSAFE_POLICIES)}, got {gcs_failsafe!r}"
+            )
+        self.gcs_failsafe = gcs_failsafe
+        """require: refuse a vehicle whose FS_GCS_ENABLE is 0; set: switch it on (simulators); override:
+        fly anyway (warned)."""
+        self._junk_warned: set[str] = set()
         self.world = world
         self.env_config = env_config_for_world(env_config, world)
         self.policy = policy
@@ -198,6 +212,7 @@ class Mission:
         fl = self.follower_loop
         if fl is not None and fl.error is not None:
             raise fl.error
+        self._warn_junk()
         now = time.time()
         for role, tr in self.tracks.items():
             s = tr.link.state()
@@ -230,6 +245,28 @@ class Mission:
                         f"the {role} left GUIDED (now {s.mode_name}): the vehicle or its pilot took over",
                         1,
                     )
+
+    def _warn_junk(self) -> None:
+        """One warning per link once strangers' or broken frames are being refused on it."""
+        for role, tr in self.tracks.items():
+            if role in self._junk_warned:
+                continue
+            st = tr.link.relay.stats
+            if st.refused >= JUNK_WARN_FRAMES or st.other_autopilots:
+                self._junk_warned.add(role)
+                self.events.log(
+                    "link_junk",
+                    role=role,
+                    sysid=tr.link.sysid,
+                    refused=st.refused,
+                    junk_datagrams=st.junk_datagrams,
+                    bad_crc_frames=st.bad_crc_frames,
+                    foreign_frames=st.foreign_frames,
+                    unsigned_frames=st.unsigned_frames,
+                    bad_signature_frames=st.bad_signature_frames,
+                    other_autopilots=sorted(st.other_autopilots),
+                    peer=st.peer,
+                )
 
     def _hold_others(self, lost_role: str) -> None:
         """The vehicles still heard stop where they are (a target at their own position)."""
@@ -345,16 +382,9 @@ class Mission:
             self.events.log(
                 "streams", sysid=tr.link.sysid, role=role, results={str(k): v for k, v in res.items()}
             )
+        self._wait_ready(cfg.preflight_timeout_s)
         for role, tr in self.tracks.items():
-            try:
-                s = tr.link.wait_until(
-                    lambda s: s.has_position and s.has_home and s.gps_fix_type >= 3,
-                    cfg.preflight_timeout_s,
-                    "GPS 3D fix and home position",
-                    cancel=self.stop,
-                )
-            except WaitCancelled:
-                raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130) from None
+            s = tr.link.state()
             if s.armed and not s.on_ground:
                 raise SafetyError(f"the {role} is already flying: land it before starting a mission")
             if math.isfinite(s.battery_frac) and s.battery_frac < cfg.battery_start_min_frac:
@@ -399,6 +429,66 @@ class Mission:
             except FlightError as e:
                 raise SafetyError(f"cannot set the {role}'s return altitude: {e}") from None
 
+    def _wait_ready(self, timeout_s: float) -> None:
+        """Wait until both vehicles have GPS, EKF, home and pass their pre-arm checks (as far as their
+        telemetry says), logging a `waiting` event whenever what a vehicle waits for changes."""
+        deadline = time.monotonic() + timeout_s
+        shown: dict[str, str | None] = {}
+        while True:
+            if self.stop.is_set():
+                raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130)
+            pending = {}
+            for role, tr in self.tracks.items():
+                why = tr.link.not_ready()
+                if why is not None:
+                    pending[role] = why
+                if shown.get(role, "") != why:
+                    shown[role] = why
+                    if why is not None:
+                        self.events.log("waiting", role=role, sysid=tr.link.sysid, what=why)
+                        if self.progress is not None:
+                            self.progress(0, self.config.max_steps, f"{role}: waiting for {why}")
+            if not pending:
+                return
+            if time.monotonic() > deadline:
+                role, why = next(iter(pending.items()))
+                raise SafetyError(
+                    f"the {role} is not ready after {timeout_s:g} s: still waiting for {why} "
+                    "(flight.preflight_timeout_s)"
+                )
+            self.leader.wait_update(0.25)
+
+    def _check_gcs_failsafe(self) -> None:
+        """FS_GCS_ENABLE on every vehicle before arming: the vehicle's own way home if lfscan dies."""
+        for role, tr in self.tracks.items():
+            try:
+                val = tr.link.get_param("FS_GCS_ENABLE", timeout_s=3.0)
+            except FlightError:
+                val = None
+            if self.gcs_failsafe == "set" and (val is None or val < 1):
+                try:
+                    tr.link.set_param("FS_GCS_ENABLE", 1)
+                    val = 1.0
+                except FlightError as e:
+                    self.events.log("gcs_failsafe_unavailable", role=role, sysid=tr.link.sysid, reason=str(e))
+                    continue
+            self.events.log("gcs_failsafe", role=role, sysid=tr.link.sysid, fs_gcs_enable=val)
+            if val is None or val < 1:
+                if self.gcs_failsafe == "override":
+                    self.events.log(
+                        "gcs_failsafe_off",
+                        role=role,
+                        sysid=tr.link.sysid,
+                        fs_gcs_enable=val,
+                        reason="--no-gcs-failsafe-ok: the vehicle will hover if lfscan dies",
+                    )
+                    continue
+                raise SafetyError(
+                    f"the {role} (system {tr.link.sysid}) has no GCS failsafe (FS_GCS_ENABLE = "
+                    f"{'unknown' if val is None else f'{val:g}'}): if lfscan died it would hover with nobody in "
+                    "control; set FS_GCS_ENABLE 1 (RTL) on the vehicle, or pass --no-gcs-failsafe-ok"
+                )
+
     def _takeoff(self) -> None:
         cfg = self.config
         if self.launch is None:
@@ -420,6 +510,7 @@ class Mission:
             why = self.shield.violation(tuple(col_top), tuple(tr.home_ned + np.array([0, 0, -0.5])))
             if why is not None:
                 raise SafetyError(f"the {role} cannot take off to the start altitude over its home: {why}")
+        self._check_gcs_failsafe()
         deadline = time.monotonic() + cfg.preflight_timeout_s
         for role, tr in self.tracks.items():
             tr.link.set_mode("GUIDED", timeout_s=10.0, cancel=self.stop)
@@ -431,7 +522,11 @@ class Mission:
                     break
                 except FlightError as e:
                     if time.monotonic() > deadline:
-                        raise FlightError(f"the {role} does not arm: {e}") from None
+                        why = tr.link.prearm_reason()
+                        raise FlightError(
+                            f"the {role} does not arm: {e}"
+                            + (f" (last pre-arm report: {why})" if why and why not in str(e) else "")
+                        ) from None
                     self.events.log("arm_retry", sysid=tr.link.sysid, role=role, reason=str(e))
                     # Pre-arm checks clear by themselves (GPS, EKF): give them a moment, woken by telemetry.
                     tr.link.wait_update(0.5)
@@ -753,6 +848,8 @@ class Mission:
         finally:
             self.t_mission_end = time.time()
             self.events.log("mission_end", reason=end.reason, message=end.message)
+            if self.progress is not None:
+                self.progress(len(self.steps), self.config.max_steps, "returning to launch")
             try:
                 vehicles = self._return_both()
             except BaseException as e:  # noqa: BLE001
@@ -819,6 +916,7 @@ class Mission:
             "vehicles": vehicles,
             "targets_audit": audit,
             "shield": {"checked": self.shield.checked, "refused": self.shield.refused},
+            "links": self.links.hub.relay_stats(),
             "policy_budget_left": self.budget.tolist(),
             "flight_config": to_dict(self.config),
             "safety_config": to_dict(self.safety),

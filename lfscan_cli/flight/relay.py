@@ -2,10 +2,14 @@
 
 MAVSDK 4 hands out parsed messages, not the raw frames, so the tlog is written here: each vehicle's
 link is `MAVSDK (udpin on a loopback port) <-> Relay <-> vehicle (udpin / udpout / tcpout / tcpin)`.
-The relay forwards bytes unchanged in both directions and records every whole MAVLink frame it sees,
-stamped with the UNIX time it passed through, into the shared tlog. It is transport only (no message
-is decoded beyond the frame header), so it works the same for the embedded simulator, ArduPilot SITL
-and real vehicles behind a UDP or TCP telemetry bridge.
+The relay passes whole MAVLink frames in both directions and records each, stamped with the UNIX
+time it passed through, into the shared tlog. It is also the link's guard: from the vehicle side only
+frames with a right CRC pass (and, once the link knows its vehicle's system id, only that system's;
+with a signing key only validly signed ones); a udpin link answers only the address those frames come
+from; everything refused is counted (`RelayStats`). With a signing key it signs what MAVSDK sends
+(MAVSDK itself carries no signing). No message is decoded beyond the frame header and CRC, so it
+works the same for the embedded simulator, ArduPilot SITL and real vehicles behind a UDP or TCP
+telemetry bridge.
 """
 
 from __future__ import annotations
@@ -16,10 +20,10 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 from urllib.parse import urlparse
 
 from lfscan_cli.errors import LinkError
-from lfscan_cli.flight.runlog import TlogWriter
 
 _MAGIC_V1 = 0xFE
 _MAGIC_V2 = 0xFD
@@ -42,6 +46,8 @@ class FrameSplitter:
 
     def __init__(self) -> None:
         self._buf = bytearray()
+        self.dropped_bytes = 0
+        """Bytes thrown away so far (between frames, or a stream that never made one)."""
 
     def feed(self, data: bytes) -> list[bytes]:
         """Frames completed by `data` (raw bytes, header to CRC/signature included)."""
@@ -54,6 +60,7 @@ class FrameSplitter:
             b = buf[i]
             if b != _MAGIC_V1 and b != _MAGIC_V2:
                 i += 1
+                self.dropped_bytes += 1
                 continue
             ln = frame_length(buf, i)
             if ln is None or i + ln > n:
@@ -63,6 +70,7 @@ class FrameSplitter:
         del buf[:i]
         # A stream that never produces a frame must not grow without bound.
         if len(buf) > 65536:
+            self.dropped_bytes += len(buf) - 300
             del buf[:-300]
         return out
 
@@ -70,6 +78,13 @@ class FrameSplitter:
 def split_datagram(data: bytes) -> list[bytes]:
     """Frames of one UDP datagram (a datagram never carries part of a frame)."""
     return FrameSplitter().feed(data)
+
+
+def split_datagram_counted(data: bytes) -> tuple[list[bytes], int]:
+    """(frames of one UDP datagram, bytes of it that belong to no whole frame)."""
+    sp = FrameSplitter()
+    frames = sp.feed(data)
+    return frames, sp.dropped_bytes + len(sp._buf)
 
 
 @dataclass(frozen=True)
@@ -131,6 +146,29 @@ def check_urls(leader_url: str, follower_url: str) -> None:
         )
 
 
+def parse_gcs_out(spec: str) -> tuple[str, int]:
+    """(host, port) of a ground-station output `udp:HOST:PORT` (MAVProxy's --out spelling; also
+    udp://HOST:PORT or udpout://HOST:PORT). LinkError for anything else."""
+    text = spec.strip()
+    for prefix in ("udpout://", "udp://", "udpout:", "udp:"):
+        if text.lower().startswith(prefix):
+            text = text[len(prefix) :]
+            break
+    else:
+        raise LinkError(f"--gcs-out {spec}: give udp:HOST:PORT (e.g. udp:127.0.0.1:14550 for QGroundControl)")
+    host, sep, port = text.rpartition(":")
+    try:
+        p = int(port)
+    except ValueError:
+        p = -1
+    if not sep or not host or not 1 <= p <= 65535:
+        raise LinkError(f"--gcs-out {spec}: give udp:HOST:PORT (e.g. udp:127.0.0.1:14550 for QGroundControl)")
+    try:
+        return socket.gethostbyname(host), p
+    except OSError:
+        raise LinkError(f"--gcs-out {spec}: unknown host {host}") from None
+
+
 def _same_host(x: str, y: str) -> bool:
     local = {"localhost", "127.0.0.1", "::1", "0.0.0.0"}
     return x == y or (x in local and y in local)
@@ -146,8 +184,108 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         s.close()
 
 
+class RelayStats:
+    """What one relay passed and what it refused (counts since start)."""
+
+    FIELDS = (
+        "frames_from_vehicle",
+        "frames_to_vehicle",
+        "junk_datagrams",
+        "junk_bytes",
+        "bad_crc_frames",
+        "unverifiable_frames",
+        "foreign_frames",
+        "unsigned_frames",
+        "bad_signature_frames",
+        "unsigned_outgoing_dropped",
+    )
+
+    def __init__(self) -> None:
+        for f in self.FIELDS:
+            setattr(self, f, 0)
+        self.other_autopilots: set[int] = set()
+        """System ids of other autopilots heard (and ignored) after the link was pinned."""
+        self.peer: str | None = None
+        """The address commands go to (udpin: the one that last sent a valid frame of the vehicle)."""
+
+    @property
+    def refused(self) -> int:
+        """Everything received from the vehicle side that was not passed on."""
+        return (
+            self.junk_datagrams
+            + self.bad_crc_frames
+            + self.unverifiable_frames
+            + self.foreign_frames
+            + self.unsigned_frames
+            + self.bad_signature_frames
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {f: int(getattr(self, f)) for f in self.FIELDS}
+        d["refused"] = self.refused
+        d["other_autopilots"] = sorted(self.other_autopilots)
+        d["peer"] = self.peer
+        return d
+
+
+def frame_check(frame: bytes) -> str | None:
+    """None for a whole MAVLink frame whose CRC is right; else why not ('bad_crc' or 'unverifiable':
+    a message id the dialect does not know, so its CRC cannot be checked)."""
+    if len(frame) < 8:
+        return "bad_crc"
+    if frame[0] == _MAGIC_V2:
+        if len(frame) < 12:
+            return "bad_crc"
+        msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        end = 10 + frame[1]
+    elif frame[0] == _MAGIC_V1:
+        msgid = frame[5]
+        end = 6 + frame[1]
+    else:
+        return "bad_crc"
+    msgtype = _dialect().mavlink_map.get(msgid)
+    if msgtype is None:
+        return "unverifiable"
+    if len(frame) < end + 2:
+        return "bad_crc"
+    crc = _dialect().x25crc(frame[1:end])
+    crc.accumulate(bytes([msgtype.crc_extra]))
+    return None if crc.crc == (frame[end] | (frame[end + 1] << 8)) else "bad_crc"
+
+
+def frame_sysid(frame: bytes) -> int:
+    return frame[5] if frame[0] == _MAGIC_V2 else frame[3]
+
+
+def is_autopilot_heartbeat(frame: bytes) -> bool:
+    """HEARTBEAT (id 0) from component 1 (the autopilot)."""
+    if frame[0] == _MAGIC_V2:
+        return len(frame) >= 10 and frame[7] == 0 and frame[8] == 0 and frame[9] == 0 and frame[6] == 1
+    return len(frame) >= 6 and frame[5] == 0 and frame[4] == 1
+
+
+_DIALECT: Any = None
+
+
+def _dialect() -> Any:
+    global _DIALECT
+    if _DIALECT is None:
+        from pymavlink.dialects.v20 import ardupilotmega
+
+        _DIALECT = ardupilotmega
+    return _DIALECT
+
+
 class Relay:
     """Forward and record MAVLink between MAVSDK (loopback UDP) and one vehicle endpoint.
+
+    Only whole MAVLink frames with a right CRC pass from the vehicle side; once `pin(sysid)` is
+    called (or `sysid` given), only that system's frames pass and, on a udpin link, commands go only
+    to the address that last sent one of them (a stranger's datagrams, valid or not, never redirect
+    them). With a signing key, outgoing frames are signed and incoming ones must carry a valid
+    signature (RADIO_STATUS excepted, as ArduPilot does). Everything refused is counted in `stats`.
+    With `gcs_out` (a UDP socket and address), every frame passed from the vehicle is also sent
+    there, read-only: nothing that arrives on that socket is read or forwarded.
 
     Call `start(timeout_s)`; give MAVSDK `mavsdk_url`. `stop()` joins the thread and closes the sockets.
     """
@@ -155,10 +293,14 @@ class Relay:
     def __init__(
         self,
         vehicle_url: str,
-        tlog: TlogWriter,
+        tlog: Any,
         *,
         name: str = "vehicle",
         on_vehicle_frame: Callable[[bytes, float], None] | None = None,
+        sysid: int | None = None,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        gcs_out: tuple[socket.socket, tuple[str, int]] | None = None,
     ) -> None:
         self.endpoint = parse_url(vehicle_url)
         self.name = name
@@ -173,10 +315,34 @@ class Relay:
         self._veh_addr: tuple[str, int] | None = None
         self._gcs: socket.socket | None = None
         self._tcp_split = FrameSplitter()
-        self.frames_from_vehicle = 0
-        self.frames_to_vehicle = 0
+        self.sysid: int | None = None if sysid is None else int(sysid)
+        self.stats = RelayStats()
+        self._sign_out = None
+        self._verify_in = None
+        if signing_key is not None:
+            from lfscan_cli.mavlink_signing import SignedLink
+
+            self._sign_out = SignedLink(signing_key, link_id=signing_link_id)
+            self._verify_in = SignedLink(signing_key, link_id=signing_link_id)
+        self._gcs_out = gcs_out
         self.last_vehicle_rx_unix_s = 0.0
         self.error: str | None = None
+
+    @property
+    def frames_from_vehicle(self) -> int:
+        return self.stats.frames_from_vehicle
+
+    @property
+    def frames_to_vehicle(self) -> int:
+        return self.stats.frames_to_vehicle
+
+    @property
+    def signing(self) -> bool:
+        return self._sign_out is not None
+
+    def pin(self, sysid: int) -> None:
+        """From now on only system `sysid`'s frames pass, and only its address gets commands."""
+        self.sysid = int(sysid)
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -251,18 +417,89 @@ class Relay:
 
     # --- forwarding ---------------------------------------------------------------------------
 
-    def _record(self, data: bytes, t: float, from_vehicle: bool, split: FrameSplitter | None) -> None:
-        frames = split.feed(data) if split is not None else split_datagram(data)
+    def _accept(self, frame: bytes) -> bool:
+        """Whether a frame from the vehicle side passes (CRC, signature, system id); counts refusals."""
+        why = frame_check(frame)
+        st = self.stats
+        if why == "bad_crc":
+            st.bad_crc_frames += 1
+            return False
+        if why == "unverifiable":
+            st.unverifiable_frames += 1
+            return False
+        if self._verify_in is not None:
+            from lfscan_cli.mavlink_signing import UNSIGNED_ACCEPTED_MSG_IDS, Verdict, frame_msgid
+
+            verdict = self._verify_in.verify(frame)
+            if verdict is not Verdict.OK:
+                if verdict is Verdict.UNSIGNED and frame_msgid(frame) in UNSIGNED_ACCEPTED_MSG_IDS:
+                    pass
+                elif verdict in (Verdict.UNSIGNED, Verdict.MAVLINK1):
+                    st.unsigned_frames += 1
+                    return False
+                else:
+                    st.bad_signature_frames += 1
+                    return False
+        if self.sysid is not None and frame_sysid(frame) != self.sysid:
+            st.foreign_frames += 1
+            if is_autopilot_heartbeat(frame):
+                st.other_autopilots.add(frame_sysid(frame))
+            return False
+        return True
+
+    def _from_vehicle(
+        self, data: bytes, t: float, addr: tuple[str, int] | None, split: FrameSplitter | None
+    ) -> bytes:
+        """The accepted frames of `data` (recorded, announced, copied to the ground station), joined."""
+        if split is not None:
+            before = split.dropped_bytes
+            frames = split.feed(data)
+            self.stats.junk_bytes += split.dropped_bytes - before
+        else:
+            frames, dropped = split_datagram_counted(data)
+            self.stats.junk_bytes += dropped
+        good = [fr for fr in frames if self._accept(fr)]
+        if not good:
+            if split is None:
+                self.stats.junk_datagrams += 1
+            return b""
+        if (
+            addr is not None
+            and self.endpoint.kind == "udpin"
+            and (self.sysid is not None or any(is_autopilot_heartbeat(fr) for fr in good))
+        ):
+            # Commands go back to where the vehicle's valid frames come from, never to a stranger's.
+            self._veh_addr = addr
+            self.stats.peer = f"{addr[0]}:{addr[1]}"
+        for fr in good:
+            self._tlog.write(fr, t)
+            if self._on_vehicle_frame is not None:
+                self._on_vehicle_frame(fr, t)
+            if self._gcs_out is not None:
+                try:
+                    self._gcs_out[0].sendto(fr, self._gcs_out[1])
+                except OSError:
+                    pass  # a ground station that is not there must not disturb the flight
+        self.stats.frames_from_vehicle += len(good)
+        self.last_vehicle_rx_unix_s = t
+        return b"".join(good)
+
+    def _to_vehicle(self, data: bytes, t: float) -> bytes:
+        """MAVSDK's frames as they go out (signed with a key), recorded."""
+        frames = split_datagram(data)
+        if self._sign_out is not None:
+            signed = []
+            for fr in frames:
+                s = self._sign_out.sign(fr)
+                if s is None:
+                    self.stats.unsigned_outgoing_dropped += 1
+                    continue
+                signed.append(s)
+            frames = signed
         for fr in frames:
             self._tlog.write(fr, t)
-            if from_vehicle and self._on_vehicle_frame is not None:
-                self._on_vehicle_frame(fr, t)
-        if from_vehicle:
-            self.frames_from_vehicle += len(frames)
-            if frames:
-                self.last_vehicle_rx_unix_s = t
-        else:
-            self.frames_to_vehicle += len(frames)
+        self.stats.frames_to_vehicle += len(frames)
+        return b"".join(frames)
 
     def _run(self) -> None:
         sel = selectors.DefaultSelector()
@@ -301,46 +538,49 @@ class Relay:
                         sel.register(conn, selectors.EVENT_READ, "veh")
                     elif tag == "veh":
                         sock = key.fileobj
-                        try:
-                            if tcp:
-                                data = sock.recv(65536)  # type: ignore[union-attr]
-                                if not data:
-                                    raise ConnectionResetError("closed by peer")
-                                addr = None
-                            else:
-                                data, addr = sock.recvfrom(65536)  # type: ignore[union-attr]
-                        except (BlockingIOError, InterruptedError):
-                            continue
-                        except OSError as e:
-                            if tcp:
-                                self.error = f"{self.endpoint.url}: {e}"
-                                sel.unregister(sock)
-                                sock.close()  # type: ignore[union-attr]
-                                self._veh = None
-                            continue
-                        t = time.time()
-                        if addr is not None and self.endpoint.kind == "udpin":
-                            self._veh_addr = addr
-                        self._record(data, t, True, self._tcp_split if tcp else None)
-                        try:
-                            self._gcs.sendto(data, mavsdk_addr)
-                        except OSError:
-                            pass  # MAVSDK not listening yet: it will get the next one
+                        # A flood must not starve the other direction: a bounded batch per wake-up.
+                        for _ in range(1 if tcp else 64):
+                            try:
+                                if tcp:
+                                    data = sock.recv(65536)  # type: ignore[union-attr]
+                                    if not data:
+                                        raise ConnectionResetError("closed by peer")
+                                    addr = None
+                                else:
+                                    data, addr = sock.recvfrom(65536)  # type: ignore[union-attr]
+                            except (BlockingIOError, InterruptedError):
+                                break
+                            except OSError as e:
+                                if tcp:
+                                    self.error = f"{self.endpoint.url}: {e}"
+                                    sel.unregister(sock)
+                                    sock.close()  # type: ignore[union-attr]
+                                    self._veh = None
+                                break
+                            out = self._from_vehicle(
+                                data, time.time(), addr, self._tcp_split if tcp else None
+                            )
+                            if out:
+                                try:
+                                    self._gcs.sendto(out, mavsdk_addr)
+                                except OSError:
+                                    pass  # MAVSDK not listening yet: it will get the next one
                     elif tag == "gcs":
                         try:
                             data, _ = self._gcs.recvfrom(65536)
                         except (BlockingIOError, InterruptedError, OSError):
                             continue
-                        t = time.time()
                         # Only what really goes out is recorded (a udpin link has no peer until it hears one).
                         if self._veh is None or (not tcp and self._veh_addr is None):
                             continue
-                        self._record(data, t, False, None)
+                        out = self._to_vehicle(data, time.time())
+                        if not out:
+                            continue
                         try:
                             if tcp:
-                                self._veh.sendall(data)
+                                self._veh.sendall(out)
                             elif self._veh_addr is not None:
-                                self._veh.sendto(data, self._veh_addr)
+                                self._veh.sendto(out, self._veh_addr)
                         except (BlockingIOError, InterruptedError):
                             pass
                         except OSError as e:

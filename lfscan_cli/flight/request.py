@@ -99,6 +99,12 @@ class FlyRequest:
     """TOML with [flight], [safety], [sim], [env], [world] tables."""
     tables: dict[str, Any] | None = None
     """The same tables as a dict (a Python caller's alternative to `config_file`)."""
+    signing_key_file: Path | None = None
+    """MAVLink 2 signing key file (64 hex digits or `passphrase:...`); None: $LFSCAN_SIGNING_KEY, else none."""
+    gcs_out: str | None = None
+    """Copy every frame of both vehicles to a ground station at udp:HOST:PORT (read-only)."""
+    no_gcs_failsafe_ok: bool = False
+    """Fly real vehicles whose GCS failsafe (FS_GCS_ENABLE) is off (they would hover if lfscan died)."""
 
     OPTIONS = {
         "sitl": "--sitl",
@@ -117,6 +123,9 @@ class FlyRequest:
         "follower_mode": "--follower-mode",
         "response_delay_s": "--response-delay-s",
         "config_file": "--config",
+        "signing_key_file": "--signing-key",
+        "gcs_out": "--gcs-out",
+        "no_gcs_failsafe_ok": "--no-gcs-failsafe-ok",
     }
     """The command-line option of each field (errors name these)."""
 
@@ -171,6 +180,14 @@ class FlyRequest:
                 raise ConfigError(f"--sitl-binary {b}: not executable (chmod +x it)")
         if self.out is not None:
             check_out_folder(self.out, option="--out", force=self.force)
+        if self.gcs_out is not None:
+            from lfscan_cli.flight.relay import parse_gcs_out
+
+            parse_gcs_out(self.gcs_out)
+        if self.no_gcs_failsafe_ok and self.sitl:
+            raise ConfigError(
+                "--no-gcs-failsafe-ok is for real vehicles: --sitl switches the GCS failsafe on"
+            )
 
     def resolve(self) -> FlyPlan:
         """Validate, then load the config tables, policy (or baseline) and world: the plan to fly."""
@@ -194,13 +211,17 @@ class FlyRequest:
         policy, env_cfg, pinfo = self._policy_and_env(doc)
         world, winfo = self._world(env_cfg)
         run_dir = Path(self.out) if self.out is not None else default_run_dir()
+        from lfscan_cli.mavlink_signing import resolve_key
+
+        key = resolve_key(self.signing_key_file)
         return FlyPlan(
             request=self,
             config=fcfg,
             safety=scfg,
             sim_overrides=sim_over,
-            inputs=FlightInputs(world, env_cfg, policy, {**pinfo, **winfo}),
+            inputs=FlightInputs(world, env_cfg, policy, {**pinfo, **winfo, "signed": key is not None}),
             run_dir=run_dir,
+            signing_key=key,
         )
 
     # --- loading ------------------------------------------------------------------------------
@@ -286,6 +307,8 @@ class FlyPlan:
     """[sim] table and --response-delay-s for the embedded simulator."""
     inputs: FlightInputs
     run_dir: Path
+    signing_key: bytes | None = None
+    """The MAVLink 2 signing key (from --signing-key or $LFSCAN_SIGNING_KEY), or None."""
 
     def describe(self) -> str:
         """One sentence for the confirmation prompt before real vehicles arm."""

@@ -186,7 +186,8 @@ def test_fly_running_vehicles_with_a_world_around_them(run_cli, small_toml, tmp_
 
     from lfscan_cli.world import World, save_world
 
-    cfg = SimConfig(logs_dir=None, udp_port_base=free_udp_pair(), **FAST_SIM)
+    # Vehicles with their GCS failsafe on (FS_GCS_ENABLE 1): lfscan refuses real vehicles without one.
+    cfg = SimConfig(logs_dir=None, udp_port_base=free_udp_pair(), fs_gcs_enable=1, **FAST_SIM)
     with Simulator(cfg) as sim:
         lat, lon, alt = sim.home_lla(1)
         olat, olon, _ = pymap3d.ned2geodetic(-24.0, -24.0, 0.0, lat, lon, alt)
