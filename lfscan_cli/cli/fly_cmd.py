@@ -45,7 +45,7 @@ ForceOpt = Annotated[
 
 
 @contextmanager
-def _safe_stop() -> Iterator[threading.Event]:
+def safe_stop() -> Iterator[threading.Event]:
     """Ctrl-C or SIGTERM sets the event (the flight returns both vehicles, then exits 130) instead of killing it."""
     stop = threading.Event()
 
@@ -60,21 +60,25 @@ def _safe_stop() -> Iterator[threading.Event]:
         yield stop
 
 
+_safe_stop = safe_stop  # the name older callers and tests use
+
+
 def _venv_lfscan() -> str:
-    """How to run lfscan again: `.venv/bin/lfscan` when this one runs from ./.venv, else `lfscan`."""
+    """How to run lfscan again from here: `lfscan` when that is this one on the PATH, else the path of
+    this one (e.g. `.venv/bin/lfscan` after the README's install, which does not activate the venv)."""
+    import shutil
     import sys
 
-    exe = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
+    me = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
+    if me is None or me.name != "lfscan":
+        return ".venv/bin/lfscan"  # run as `python -m lfscan_cli`: the README's install puts it there
     try:
-        if (
-            exe is not None
-            and exe.name == "lfscan"
-            and exe.resolve().parent == (Path(".venv") / "bin").resolve()
-        ):
-            return ".venv/bin/lfscan"
-    except OSError:
-        pass
-    return "lfscan"
+        on_path = shutil.which("lfscan")
+        if on_path is not None and Path(on_path).resolve() == me.resolve():
+            return "lfscan"
+        return str(me.resolve().relative_to(Path.cwd().resolve()))
+    except (OSError, ValueError):
+        return str(me)
 
 
 def _render(summary: dict[str, Any], json_out: bool) -> None:
@@ -330,7 +334,7 @@ def fly(
         confirm(plan.describe(), yes)
     steps = plan.config.max_steps
     on_event = _event_printer(steps, is_terminal() and not json_out)
-    with _safe_stop() as stop, progress("mission", steps + 1, "steps (+ landing)") as update:
+    with safe_stop() as stop, progress("mission", steps + 1, "steps (+ landing)") as update:
 
         def prog(done: int, total: int, status: str) -> None:
             update(done, status=status)

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, confirm, info, print_json, print_kv
-from lfscan_cli.cli.fly_cmd import DebugOpt, ForceOpt, SigningKeyOpt, _safe_stop
+from lfscan_cli.cli.fly_cmd import DebugOpt, ForceOpt, SigningKeyOpt, safe_stop
 from lfscan_cli.cli.signals import sigterm_as_interrupt
 from lfscan_cli.errors import ConfigError, FlightError
 from lfscan_cli.mavlink_signing import resolve_key
@@ -64,7 +64,7 @@ def orbit(
         yes,
     )
     run_dir = out if out is not None else Path("runs") / time.strftime("orbit-%Y%m%d-%H%M%S")
-    with _safe_stop() as stop:
+    with safe_stop() as stop:
         try:
             res = orbit_run(
                 leader, follower, direction=1 if cw else -1, steps=steps, run_dir=run_dir, world=w,

@@ -112,21 +112,26 @@ def generate(
         str | None,
         typer.Option(help="LAT,LON,ALT of the grid's south-west-bottom corner (deg, deg, m AMSL)."),
     ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing --out file.")] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Generate a procedural world (terrain, trees, buildings) and save it as .npz.
 
-    Options override the --config file, which overrides the defaults.
+    Options override the --config file, which overrides the defaults. An existing --out file is
+    refused unless --force.
 
     \b
     Examples:
-      lfscan world generate --seed 7 -o world.npz
+      lfscan world generate --seed 7 -o world7.npz
       lfscan world generate --seed 3 --size 48x48x20 --voxel-m 2 -o big.npz --json
       lfscan world generate --config examples/train.toml --seed 1 -o w1.npz
     """
     from lfscan_cli.config import from_dict, load_toml
+    from lfscan_cli.errors import ConfigError
     from lfscan_cli.world.grid import WorldConfig, generate_world, save_world
 
+    if (out.exists() or out.is_symlink()) and not force:
+        raise ConfigError(f"--out {out} exists: choose another file, or pass --force to replace it")
     table: dict = {}
     if config is not None:
         doc = load_toml(config)

@@ -105,6 +105,7 @@ def fly_vehicles(
     signing_key: bytes | None = None,
     gcs_out: str | None = None,
     gcs_failsafe: str = "require",
+    written_params: dict[str, float] | None = None,
 ) -> FlightResult:
     """Connect to both vehicles, fly the mission, return both to launch; always closes the logs.
 
@@ -168,6 +169,7 @@ def fly_vehicles(
             progress=progress,
             log_guard=folder.guard,
             gcs_failsafe=gcs_failsafe,
+            written_params=written_params,
         )
         return mission.run()
     finally:
@@ -282,6 +284,7 @@ def fly_sitl(
                     follower_url=urls[1],
                     leader_sysid=1,
                     follower_sysid=2,
+                    written_params=dict(pair.vehicles[0].params),
                     **flown,  # type: ignore[arg-type]
                 )
         from lfscan_cli.sim.simulator import Simulator

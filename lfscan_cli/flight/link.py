@@ -339,6 +339,7 @@ class VehicleLink:
         self._cond = threading.Condition()
         self._state = VehicleState(sysid=self.sysid)
         self._params: dict[str, float] = {}
+        self._param_count = 0
         self._statustext: list[tuple[float, str]] = []
         self.track: list[PositionSample] = []
         """Every position received, in order (appended by the callback; read after the flight)."""
@@ -423,6 +424,7 @@ class VehicleLink:
             elif name == "PARAM_VALUE":
                 pid = str(f.get("param_id", "")).rstrip("\x00")
                 self._params[pid] = float(f.get("param_value", math.nan))
+                self._param_count = int(f.get("param_count", 0) or 0)
             elif name == "STATUSTEXT":
                 self._statustext.append((t, str(f.get("text", "")).rstrip("\x00")))
             self._cond.notify_all()
@@ -724,6 +726,34 @@ class VehicleLink:
                 return
             raise FlightError(f"{self.name}: parameter {name} set to {value:g} but vehicle reports {got:g}")
         raise FlightError(f"{self.name}: parameter {name} not acknowledged within {timeout_s:g} s")
+
+    def param_names(self, *, timeout_s: float = 30.0, quiet_s: float = 2.0) -> set[str]:
+        """Every parameter name the vehicle has (PARAM_REQUEST_LIST): the names this firmware knows.
+
+        Done when as many names arrived as the vehicle's param_count says, or nothing new came for
+        `quiet_s`; FlightError when nothing came at all within `timeout_s`.
+        """
+        with self._cond:
+            self._params.clear()
+            self._param_count = 0
+        self.send_message("PARAM_REQUEST_LIST", {"target_system": self.sysid, "target_component": 1})
+        deadline = time.monotonic() + timeout_s
+        last_n, last_t = 0, time.monotonic()
+        while time.monotonic() < deadline:
+            self.wait_update(0.2)
+            with self._cond:
+                n, count = len(self._params), self._param_count
+            if count and n >= count:
+                break
+            if n != last_n:
+                last_n, last_t = n, time.monotonic()
+            elif n and time.monotonic() - last_t > quiet_s:
+                break
+        with self._cond:
+            names = set(self._params)
+        if not names:
+            raise FlightError(f"{self.name}: no parameter list within {timeout_s:g} s")
+        return names
 
     def get_param(self, name: str, *, timeout_s: float = 3.0) -> float:
         """PARAM_REQUEST_READ and wait for its PARAM_VALUE; FlightError if none arrives."""

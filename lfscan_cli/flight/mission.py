@@ -127,6 +127,7 @@ class Mission:
         progress: Callable[[int, int, str], None] | None = None,
         log_guard: Any = None,
         gcs_failsafe: str = "require",
+        written_params: dict[str, float] | None = None,
     ) -> None:
         self.links = links
         self.log_guard = log_guard
@@ -139,6 +140,9 @@ class Mission:
         """require: refuse a vehicle whose FS_GCS_ENABLE is 0; set: switch it on (simulators); override:
         fly anyway (warned)."""
         self._junk_warned: set[str] = set()
+        self.written_params = written_params
+        """Parameters lfscan wrote into the vehicles' defaults file (SITL): checked against their list."""
+        self.unknown_params: dict[str, list[str]] = {}
         self.world = world
         self.env_config = env_config_for_world(env_config, world)
         self.policy = policy
@@ -383,6 +387,8 @@ class Mission:
                 "streams", sysid=tr.link.sysid, role=role, results={str(k): v for k, v in res.items()}
             )
         self._wait_ready(cfg.preflight_timeout_s)
+        if self.written_params:
+            self._check_param_names()
         for role, tr in self.tracks.items():
             s = tr.link.state()
             if s.armed and not s.on_ground:
@@ -457,6 +463,27 @@ class Mission:
                     "(flight.preflight_timeout_s)"
                 )
             self.leader.wait_update(0.25)
+
+    def _check_param_names(self) -> None:
+        """Every parameter lfscan's defaults file set must be one this firmware has (ArduPilot skips
+        unknown names in a defaults file silently): read each vehicle's list and compare."""
+        for role, tr in self.tracks.items():
+            names = tr.link.param_names()
+            missing = sorted(set(self.written_params or {}) - names)
+            self.unknown_params[role] = missing
+            sysid_name = next((n for n in ("MAV_SYSID", "SYSID_THISMAV") if n in names), None)
+            self.events.log(
+                "param_names",
+                role=role,
+                sysid=tr.link.sysid,
+                count=len(names),
+                unknown=missing,
+                sysid_param=sysid_name,
+            )
+            if missing:
+                raise SafetyError(
+                    f"the {role}'s firmware does not know {len(missing)} parameter(s) lfscan set: {', '.join(missing[:5])}"
+                )
 
     def _check_gcs_failsafe(self) -> None:
         """FS_GCS_ENABLE on every vehicle before arming: the vehicle's own way home if lfscan dies."""
@@ -664,7 +691,9 @@ class Mission:
             fl.set_formation(self._offset_ned())
             follower_target_ned = leader_target_ned + self._offset_ned()
         self._wait(
-            lambda ls, fs: self._arrived(ls, leader_target_ned) and self._arrived(fs, follower_target_ned),
+            lambda lead, foll: (
+                self._arrived(lead, leader_target_ned) and self._arrived(foll, follower_target_ned)
+            ),
             self.config.step_timeout_s,
             f"step {k} ({name}) targets",
             on_tick=lambda: self._resend_leader(k, name),
@@ -674,13 +703,13 @@ class Mission:
             self.bearing_idx = bearing_after
             fl.set_formation(self._offset_ned())
         new = self._measure()
-        ls, fs = self.leader.state(), self.follower.state()
+        leader_state, follower_state = self.leader.state(), self.follower.state()
         rec = {
             "step": k,
             "action": name,
             "t_unix_s": time.time(),
-            "leader_vox": self._vox(self._ned(ls)).tolist(),
-            "follower_vox": self._vox(self._ned(fs)).tolist(),
+            "leader_vox": self._vox(self._ned(leader_state)).tolist(),
+            "follower_vox": self._vox(self._ned(follower_state)).tolist(),
             "bearing_idx": self.bearing_idx,
             "new_voxels": new,
             "coverage": self.coverage(),
@@ -777,6 +806,8 @@ class Mission:
             th.start()
         for th in threads:
             th.join()
+        if self.progress is not None:
+            self.progress(len(self.steps), self.config.max_steps, "both in RTL: landing")
         for role, why in errors.items():
             self.events.log("rtl_failed", role=role, reason=why)
             # RTL refused: LAND where it is is the next safest thing.
@@ -917,6 +948,7 @@ class Mission:
             "targets_audit": audit,
             "shield": {"checked": self.shield.checked, "refused": self.shield.refused},
             "links": self.links.hub.relay_stats(),
+            "unknown_params": self.unknown_params,
             "policy_budget_left": self.budget.tolist(),
             "flight_config": to_dict(self.config),
             "safety_config": to_dict(self.safety),

@@ -228,6 +228,24 @@ class RelayStats:
         return d
 
 
+MAVSDK_DATAGRAM_BYTES = 1024
+"""Largest UDP datagram the relay hands MAVSDK (frames are never split across two)."""
+
+
+def _datagrams(frames: list[bytes]) -> list[bytes]:
+    """Whole frames packed into datagrams of at most MAVSDK_DATAGRAM_BYTES (a longer frame alone)."""
+    out: list[bytes] = []
+    cur = bytearray()
+    for fr in frames:
+        if cur and len(cur) + len(fr) > MAVSDK_DATAGRAM_BYTES:
+            out.append(bytes(cur))
+            cur = bytearray()
+        cur += fr
+    if cur:
+        out.append(bytes(cur))
+    return out
+
+
 def frame_check(frame: bytes) -> str | None:
     """None for a whole MAVLink frame whose CRC is right; else why not ('bad_crc' or 'unverifiable':
     a message id the dialect does not know, so its CRC cannot be checked)."""
@@ -449,8 +467,8 @@ class Relay:
 
     def _from_vehicle(
         self, data: bytes, t: float, addr: tuple[str, int] | None, split: FrameSplitter | None
-    ) -> bytes:
-        """The accepted frames of `data` (recorded, announced, copied to the ground station), joined."""
+    ) -> list[bytes]:
+        """The accepted frames of `data` (recorded, announced, copied to the ground station)."""
         if split is not None:
             before = split.dropped_bytes
             frames = split.feed(data)
@@ -462,7 +480,7 @@ class Relay:
         if not good:
             if split is None:
                 self.stats.junk_datagrams += 1
-            return b""
+            return []
         if (
             addr is not None
             and self.endpoint.kind == "udpin"
@@ -482,7 +500,7 @@ class Relay:
                     pass  # a ground station that is not there must not disturb the flight
         self.stats.frames_from_vehicle += len(good)
         self.last_vehicle_rx_unix_s = t
-        return b"".join(good)
+        return good
 
     def _to_vehicle(self, data: bytes, t: float) -> bytes:
         """MAVSDK's frames as they go out (signed with a key), recorded."""
@@ -560,9 +578,11 @@ class Relay:
                             out = self._from_vehicle(
                                 data, time.time(), addr, self._tcp_split if tcp else None
                             )
-                            if out:
+                            # To MAVSDK in datagrams of at most MAVSDK_DATAGRAM_BYTES: a TCP read can
+                            # hold a whole parameter list, far more than MAVSDK reads in one datagram.
+                            for chunk in _datagrams(out):
                                 try:
-                                    self._gcs.sendto(out, mavsdk_addr)
+                                    self._gcs.sendto(chunk, mavsdk_addr)
                                 except OSError:
                                     pass  # MAVSDK not listening yet: it will get the next one
                     elif tag == "gcs":

@@ -123,7 +123,7 @@ EXAMPLES = _all_examples()
 
 def _kind(args: list[str]) -> str:
     cmd = args[0]
-    if cmd in ("orbit", "rtl") or (cmd == "fly" and "--sitl" not in args):
+    if cmd in ("orbit", "rtl", "signing") or (cmd == "fly" and "--sitl" not in args):
         return "vehicles"
     if "--backend" in args and args[args.index("--backend") + 1] == "ray":
         return "ray"

@@ -86,14 +86,22 @@ def _policy_world():
     return generate_world(pol.env_config.world, 0), pol.env_config
 
 
+# The test-started pair lands faster than lfscan's defaults (no loiter over home, 1.5 m/s descent
+# down to 3 m): CI time only; `lfscan fly --sitl-binary` keeps ArduCopter's landing as it is.
+FAST_LANDING = {"RTL_LOITER_TIME": 0, "LAND_SPEED": 150, "LAND_ALT_LOW": 300, "WPNAV_SPEED_DN": 300}
+
+
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    """Two SITL instances started by the test at the shipped policy's seed-0 launch columns.
+    """Two SITL instances started by the test at the shipped policy's seed-0 launch columns, and, in
+    the background, `lfscan fly --sitl --sitl-binary` (its own two instances; checked by the last test).
 
-    Each is connected to once at start (SITL waits for its first connection before it runs), so they
-    warm up (GPS, EKF: ~45 s) while other tests run.
+    Each instance is connected to once at start (SITL waits for its first connection before it runs),
+    so they warm up (GPS, EKF: ~45 s) while other tests run.
     """
     from pymavlink import mavutil
+
+    from lfscan_cli.flight.sitl import SITL_DEFAULT_PARAMS
 
     world, env_cfg = _policy_world()
     launch = choose_launch(world, int(env_cfg.spacing_vox), 0, Shield(world), 1)
@@ -103,21 +111,31 @@ def pair(tmp_path_factory):
         fcntl.flock(lock, fcntl.LOCK_EX)
         inst = free_instances(2, start=30)
         vehicles = [
-            SitlProcess(str(BINARY), d / f"v{k}", instance=i, sysid=k + 1, home=h)
+            SitlProcess(str(BINARY), d / f"v{k}", instance=i, sysid=k + 1, home=h,
+                        params={**SITL_DEFAULT_PARAMS, **FAST_LANDING})
             for k, (i, h) in enumerate(zip(inst, homes, strict=True))
-        ]
+        ]  # fmt: skip
         for v in vehicles:
             v.start()
+    bg_run = d / "sitl-binary-run"
+    bg = subprocess.Popen(
+        [sys.executable, "-m", "lfscan_cli", "fly", "--sitl", "--sitl-binary", str(BINARY), "--max-steps", "3",
+         "--follower-mode", "mirror", "--out", str(bg_run), "--json"],
+        cwd=d, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
     try:
         for v in vehicles:
             v.check_started()
             c = mavutil.mavlink_connection(f"tcp:127.0.0.1:{5760 + 10 * v.instance}", source_system=254)
             assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=20) is not None
             c.close()
-        yield [v.url for v in vehicles], world, d
+        yield [v.url for v in vehicles], world, (bg, bg_run, time.monotonic())
     finally:
         for v in vehicles:
             v.stop()
+        if bg.poll() is None:
+            bg.terminate()
+            bg.wait(60)
 
 
 def _summary(run: Path) -> dict:
@@ -137,32 +155,14 @@ def _check_flight(run: Path, r: subprocess.CompletedProcess, steps: int, mode: s
             # ArduPilot sends lat = lon = 0 before its GPS fix: none of it in the tracks.
             assert len(lla) > 50 and not np.any((lla[:, 0] == 0) & (lla[:, 1] == 0))
             assert np.abs(z[f"{role}_ned_m"][:, :2]).max() < 1000.0
-    # The lag in the summary is exactly `lfscan latency RUN`'s.
-    lat = _lfscan("latency", run, "--json", cwd=run.parent, timeout_s=120)
-    if s["follower_lag_s"] is not None:
-        assert lat.returncode == 0, lat.stderr
-        assert json.loads(lat.stdout)["latency_s"] == pytest.approx(s["follower_lag_s"], abs=1e-9)
+    # The lag in the summary is the analysis layer's, as `lfscan latency RUN` computes it (run_lag).
+    from lfscan_cli.analysis.run_lag import run_lag_summary
+
+    lag = run_lag_summary(run)
+    assert lag.get("latency_s") == s["follower_lag_s"] and s["lag"]["method"].startswith("lfscan latency RUN")
     kinds = [e["kind"] for e in read_events(run / "events.jsonl")]
     assert "gcs_failsafe" in kinds
     return s
-
-
-def test_fly_sitl_binary_shipped_policy_mirror(pair, tmp_path) -> None:
-    """lfscan starts both SITL instances itself (free instance numbers), waits for GPS/EKF/pre-arm and flies."""
-    run = tmp_path / "run"
-    t0 = time.monotonic()
-    r = _lfscan("fly", "--sitl", "--sitl-binary", BINARY, "--max-steps", "3", "--follower-mode", "mirror",
-                "--out", run, "--json", cwd=tmp_path)  # fmt: skip
-    s = _check_flight(run, r, 3, "mirror")
-    assert s["sitl"] == "arducopter" and len(set(s["sitl_instances"])) == 2
-    waits = [e for e in read_events(run / "events.jsonl") if e["kind"] == "waiting"]
-    assert any("GPS" in e["what"] or "EKF" in e["what"] or "pre-arm" in e["what"] for e in waits), waits
-    cmd = (run / "sitl" / "instance0" / "command.txt").read_text()
-    assert (
-        "--model x" in cmd and "SYSID_THISMAV" not in (run / "sitl" / "instance0" / "lfscan.parm").read_text()
-    )
-    print(f"fly --sitl --sitl-binary mirror: {time.monotonic() - t0:.0f} s, lag {s['follower_lag_s']}, "
-          f"mission {s['mission_s']:.1f} s")  # fmt: skip
 
 
 def test_fly_test_started_sitl_policy_predictive_then_baseline_mirror(pair, tmp_path) -> None:
@@ -212,8 +212,49 @@ def _take_off_both(urls: list[str], tmp_path: Path, alt_m: float = 10.0) -> None
         tlog.close()
 
 
+class GcsHeartbeats:
+    """A second ground station on each vehicle's SERIAL1 (TCP 5762 + 10 N) sending heartbeats as
+    system 255: between two lfscan commands the vehicles' GCS failsafe (5 s) must not fire."""
+
+    def __init__(self, urls: list[str]) -> None:
+        import threading
+
+        from pymavlink import mavutil
+
+        self.conns = []
+        for u in urls:
+            host, port = u.split("://")[1].rsplit(":", 1)
+            self.conns.append(mavutil.mavlink_connection(f"tcp:{host}:{int(port) + 2}", source_system=255,
+                                                         source_component=191))  # fmt: skip
+        self.stop = threading.Event()
+        self.th = threading.Thread(target=self._run, daemon=True)
+        self.th.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            for c in self.conns:
+                c.mav.heartbeat_send(6, 8, 0, 0, 0)
+                while c.recv_match(blocking=False) is not None:
+                    pass
+            self.stop.wait(0.5)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.th.join(2)
+        for c in self.conns:
+            c.close()
+
+
 def test_orbit_and_rtl_on_test_started_sitl(pair, tmp_path) -> None:
     urls, _, _ = pair
+    gcs = GcsHeartbeats(urls)
+    try:
+        _orbit_and_rtl(urls, tmp_path)
+    finally:
+        gcs.close()
+
+
+def _orbit_and_rtl(urls: list[str], tmp_path: Path) -> None:
     _take_off_both(urls, tmp_path)
     r = _lfscan("orbit", "--cw", "--leader", urls[0], "--follower", urls[1], "--yes", "--out", tmp_path / "orbit",
                 "--json", cwd=tmp_path, timeout_s=120)  # fmt: skip
@@ -299,3 +340,21 @@ def test_sigkill_mid_flight_both_land_at_launch_on_their_own(pair, tmp_path) -> 
     # The killed run is still analysable.
     r = _lfscan("latency", run, "--json", cwd=tmp_path, timeout_s=120)
     assert r.returncode in (0, 1) and "internal error" not in r.stderr, r.stderr
+
+
+def test_fly_sitl_binary_shipped_policy_mirror(pair) -> None:
+    """lfscan starts both SITL instances itself (free instance numbers), waits for GPS/EKF/pre-arm and
+    flies the shipped policy in mirror mode (started in the background by the `pair` fixture)."""
+    _, _, (bg, run, t0) = pair
+    out, err = bg.communicate(timeout=400)
+    r = subprocess.CompletedProcess(bg.args, bg.returncode, out, err)
+    s = _check_flight(run, r, 3, "mirror")
+    assert s["sitl"] == "arducopter" and len(set(s["sitl_instances"])) == 2
+    waits = [e for e in read_events(run / "events.jsonl") if e["kind"] == "waiting"]
+    assert any("GPS" in e["what"] or "EKF" in e["what"] or "pre-arm" in e["what"] for e in waits), waits
+    cmd = (run / "sitl" / "instance0" / "command.txt").read_text()
+    assert (
+        "--model x" in cmd and "SYSID_THISMAV" not in (run / "sitl" / "instance0" / "lfscan.parm").read_text()
+    )
+    print(f"fly --sitl --sitl-binary mirror: {time.monotonic() - t0:.0f} s, lag {s['follower_lag_s']}, "
+          f"mission {s['mission_s']:.1f} s")  # fmt: skip
