@@ -43,8 +43,14 @@ def _connect_pair(
     follower_sysid: int | None,
     timeout_s: float,
 ) -> tuple[VehicleLink, VehicleLink]:
-    leader = hub.connect(leader_url, name="leader", sysid=leader_sysid, timeout_s=timeout_s)
-    follower = hub.connect(follower_url, name="follower", sysid=follower_sysid, timeout_s=timeout_s)
+    got = hub.connect_all(
+        [(leader_url, "leader", leader_sysid), (follower_url, "follower", follower_sysid)],
+        timeout_s=timeout_s,
+    )
+    for g in got:
+        if isinstance(g, BaseException):
+            raise g
+    leader, follower = got  # type: ignore[misc]
     if leader.sysid == follower.sysid:
         raise FlightError(f"leader and follower both report system id {leader.sysid}")
     return leader, follower
@@ -249,14 +255,15 @@ def rtl(
     try:
         links: dict[str, VehicleLink] = {}
         errors: dict[str, str] = {}
-        for role, url, sid in (
-            ("leader", leader_url, leader_sysid),
-            ("follower", follower_url, follower_sysid),
-        ):
-            try:
-                links[role] = hub.connect(url, name=role, sysid=sid, timeout_s=connect_timeout_s)
-            except LfscanError as e:
-                errors[role] = str(e)
+        got = hub.connect_all(
+            [(leader_url, "leader", leader_sysid), (follower_url, "follower", follower_sysid)],
+            timeout_s=connect_timeout_s,
+        )
+        for role, g in zip(("leader", "follower"), got, strict=True):
+            if isinstance(g, BaseException):
+                errors[role] = str(g)
+            else:
+                links[role] = g
         out: dict[str, Any] = {}
         confirmed: dict[str, bool] = {}
         landing_errors: dict[str, str] = {}

@@ -227,9 +227,32 @@ class LinkHub:
     ) -> VehicleLink:
         """Open `url` (through a recording relay) and return the link to the vehicle found on it.
 
-        `sysid` None takes the system id of the first autopilot heartbeat seen on that connection.
+        `sysid` None takes the system id of the one autopilot heard on that connection (listening
+        AUTOPILOT_LISTEN_S after its first heartbeat; more than one is a LinkError naming them).
         Raises LinkError when no vehicle (with that system id) shows up within `timeout_s`.
         """
+        out = self.connect_all([(url, name, sysid)], timeout_s=timeout_s)[0]
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+    def connect_all(
+        self, specs: list[tuple[str, str, int | None]], *, timeout_s: float = 15.0
+    ) -> list[VehicleLink | LinkError]:
+        """`connect` for several (url, name, sysid) at once: all links listen at the same time.
+
+        Returns per spec the link, or the LinkError that says why it is not there.
+        """
+        pending = [self._open(url, name, sysid, timeout_s) for url, name, sysid in specs]
+        out: list[VehicleLink | LinkError] = []
+        for p in pending:
+            try:
+                out.append(self._await(p))
+            except LinkError as e:
+                out.append(e)
+        return out
+
+    def _open(self, url: str, name: str, sysid: int | None, timeout_s: float) -> dict[str, Any]:
         from mavsdk import ConnectionResult
 
         seen: dict[int, float] = {}
@@ -257,6 +280,12 @@ class LinkHub:
         res = self._sdk.add_any_connection(relay.mavsdk_url)
         if res != ConnectionResult.SUCCESS:
             raise LinkError(f"{name}: MAVSDK cannot open {relay.mavsdk_url}: {ConnectionResult(res).name}")
+        return {"url": url, "name": name, "sysid": sysid, "relay": relay, "seen": seen, "traffic": traffic,
+                "deadline": deadline, "timeout_s": timeout_s}  # fmt: skip
+
+    def _await(self, p: dict[str, Any]) -> VehicleLink:
+        url, name, sysid, relay = p["url"], p["name"], p["sysid"], p["relay"]
+        seen, traffic, deadline = p["seen"], p["traffic"], p["deadline"]
         want = sysid
         # Woken by the vehicle's traffic through the relay (MAVSDK discovers the system from it).
         while time.monotonic() < deadline:
@@ -296,7 +325,7 @@ class LinkHub:
             got = f" ({st.refused} invalid datagrams/frames refused, no valid MAVLink)"
         else:
             got = " (nothing received)"
-        raise LinkError(f"{name}: no heartbeat from {what} on {url} within {timeout_s:g} s{got}")
+        raise LinkError(f"{name}: no heartbeat from {what} on {url} within {p['timeout_s']:g} s{got}")
 
     @property
     def links(self) -> list[VehicleLink]:

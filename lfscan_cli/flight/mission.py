@@ -492,10 +492,16 @@ class Mission:
                 val = tr.link.get_param("FS_GCS_ENABLE", timeout_s=3.0)
             except FlightError:
                 val = None
-            if self.gcs_failsafe == "set" and (val is None or val < 1):
+            if self.gcs_failsafe == "set":
                 try:
-                    tr.link.set_param("FS_GCS_ENABLE", 1)
-                    val = 1.0
+                    if val is None or val < 1:
+                        tr.link.set_param("FS_GCS_ENABLE", 1)
+                        val = 1.0
+                    # lfscan's own link-loss handling (hold, then both home after link_timeout_s) acts
+                    # first; the vehicle's failsafe is the backstop for a dead lfscan.
+                    want_s = round(self.config.link_timeout_s + 5.0)
+                    if tr.link.get_param("FS_GCS_TIMEOUT", timeout_s=3.0) < want_s:
+                        tr.link.set_param("FS_GCS_TIMEOUT", want_s)
                 except FlightError as e:
                     self.events.log("gcs_failsafe_unavailable", role=role, sysid=tr.link.sysid, reason=str(e))
                     continue

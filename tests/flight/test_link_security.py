@@ -284,3 +284,62 @@ def test_disk_full_mid_flight_returns_both_and_keeps_the_logs(small_inputs, tmp_
         "status"
     ] == "done"
     assert any(e["kind"] == "step" for e in read_events(run / "events.jsonl"))
+
+
+def test_sigkill_mid_flight_embedded_simulator_lands_both_at_launch(run_cli, small_toml, tmp_path) -> None:
+    """The embedded simulator's GCS failsafe (FS_GCS_ENABLE 1) returns both when lfscan is killed."""
+    import signal
+    import subprocess
+    import sys
+
+    import numpy as np
+    import pymap3d
+
+    from lfscan_cli.flight.report import run_status
+    from lfscan_cli.world import World, save_world
+    from tests.conftest import REPO_ROOT
+
+    cfg = SimConfig(
+        logs_dir=None, udp_port_base=free_udp_pair(), fs_gcs_enable=1, fs_gcs_timeout_s=2.0, **FAST_SIM
+    )
+    with Simulator(cfg) as sim:
+        lat, lon, alt = sim.home_lla(1)
+        olat, olon, _ = pymap3d.ned2geodetic(-24.0, -24.0, 0.0, lat, lon, alt)
+        occ = np.zeros((16, 16, 8), dtype=bool)
+        occ[:, :, 0] = True
+        wpath = tmp_path / "site.npz"
+        save_world(World(occupied=occ, voxel_m=3.0, origin_lla=(olat, olon, alt - 3.0)), wpath)
+        urls = sim.connection_urls()
+        run = tmp_path / "run"
+        p = subprocess.Popen(
+            [sys.executable, "-m", "lfscan_cli", "fly", "--leader", urls[0], "--follower", urls[1], "--world",
+             str(wpath), "--baseline", "greedy", "--config", str(small_toml(steps=30)), "--yes", "--out", str(run)],
+            cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 90
+            while time.monotonic() < deadline and p.poll() is None:
+                ev = run / "events.jsonl"
+                if ev.exists() and sum(e["kind"] == "step" for e in read_events(ev)) >= 2:
+                    break
+                time.sleep(0.2)
+            assert p.poll() is None, p.stderr.read()
+            p.send_signal(signal.SIGKILL)
+            p.wait(10)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert run_status(run) == "killed"
+        assert any(sim.vehicle(k).armed for k in (1, 2))  # nobody landed them yet
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not all(truth_landed_at_launch(sim, k)[0] for k in (1, 2)):
+            time.sleep(0.5)
+        for k in (1, 2):
+            ok, dist = truth_landed_at_launch(sim, k)
+            assert ok, f"vehicle {k}: {dist:.2f} m from launch, armed {sim.vehicle(k).armed}"
+    # The killed run is analysable: its trajectory figure and the lag command read what was written.
+    r = run_cli("plot", "trajectory", run)
+    assert r.code == 0, r.err
+    r = run_cli("latency", run, "--json")
+    assert r.code in (0, 1) and "internal error" not in r.err, r.err
