@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, confirm, info, print_json, print_kv
-from lfscan_cli.cli.fly_cmd import DebugOpt, ForceOpt, SigningKeyOpt, safe_stop
+from lfscan_cli.cli.fly_cmd import DebugOpt, ForceOpt, SigningKeyOpt, _pair_sysids, safe_stop
 from lfscan_cli.cli.signals import sigterm_as_interrupt
 from lfscan_cli.errors import ConfigError, FlightError
 from lfscan_cli.mavlink_signing import resolve_key
@@ -27,6 +27,10 @@ def orbit(
         int | None, typer.Option(help="Leader system id (default: the one autopilot heard).")
     ] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    pair: Annotated[
+        int | None,
+        typer.Option("--pair", help="Pair P of a several-pair flight: leader system id 2P-1, follower 2P."),
+    ] = None,
     signing_key: SigningKeyOpt = None,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
     out: Annotated[
@@ -57,6 +61,7 @@ def orbit(
     check_urls(leader, follower)
     if out is not None:
         check_out_folder(out, force=force)
+    leader_sysid, follower_sysid = _pair_sysids(pair, leader_sysid, follower_sysid)
     w = load_world(world) if world is not None else None
     key = resolve_key(signing_key)
     confirm(
@@ -98,6 +103,10 @@ def rtl(
         int | None, typer.Option(help="Leader system id (default: the one autopilot heard).")
     ] = None,
     follower_sysid: Annotated[int | None, typer.Option(help="Follower system id.")] = None,
+    pair: Annotated[
+        int | None,
+        typer.Option("--pair", help="Pair P of a several-pair flight: leader system id 2P-1, follower 2P."),
+    ] = None,
     signing_key: SigningKeyOpt = None,
     wait_landed_s: Annotated[
         float, typer.Option("--wait-landed-s", help="Also wait this long for both to land and disarm.")
@@ -130,6 +139,7 @@ def rtl(
     Examples:
       lfscan rtl --leader udpin://0.0.0.0:14540 --follower udpin://0.0.0.0:14541
       lfscan rtl --leader tcpout://127.0.0.1:5760 --follower tcpout://127.0.0.1:5770 --wait-landed-s 120 --json
+      lfscan rtl --pair 2 --leader udpin://0.0.0.0:14542 --follower udpin://0.0.0.0:14543
     """
     from lfscan_cli.flight.commands import rtl as rtl_run
     from lfscan_cli.flight.relay import check_urls
@@ -138,6 +148,7 @@ def rtl(
     check_urls(leader, follower)
     if out is not None:
         check_out_folder(out, force=force)
+    leader_sysid, follower_sysid = _pair_sysids(pair, leader_sysid, follower_sysid)
     run_dir = out if out is not None else Path("runs") / time.strftime("rtl-%Y%m%d-%H%M%S")
     key = resolve_key(signing_key)
     with sigterm_as_interrupt():

@@ -15,6 +15,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from lfscan_cli.errors import FlightError, LfscanError
 from lfscan_cli.flight.config import SITL_SIM_DEFAULTS, FlightConfig
 from lfscan_cli.flight.launch import LaunchPlan, choose_launch, env_config_for_world
@@ -171,6 +173,8 @@ def fly_vehicles(
             gcs_failsafe=gcs_failsafe,
             written_params=written_params,
         )
+        if inputs.measured is not None:  # a campaign's next sortie starts from the map so far
+            mission.measured = np.array(inputs.measured, dtype=bool, copy=True)
         return mission.run()
     finally:
         if hub is not None:
@@ -278,7 +282,7 @@ def fly_sitl(
                         folder.events.log("signing_setup", url=url, sysid=k)
                         setup_signing(url, signing_key, sysid=k, timeout_s=cfg.connect_timeout_s)
                 return fly_vehicles(
-                    FlightInputs(world, inputs.env_config, inputs.policy, info),
+                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
                     folder,
                     leader_url=urls[0],
                     follower_url=urls[1],
@@ -306,7 +310,7 @@ def fly_sitl(
                 if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
             }
             return fly_vehicles(
-                FlightInputs(world, inputs.env_config, inputs.policy, info),
+                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
                 folder,
                 leader_url=urls[0],
                 follower_url=urls[1],

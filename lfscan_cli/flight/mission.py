@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from lfscan_cli.ardupilot import CopterMode
 from lfscan_cli.config import to_dict
 from lfscan_cli.env.actions import ACTION_NAMES, NUM_ACTIONS, ORBIT_CCW, ORBIT_CW, RETURN
 from lfscan_cli.env.battery import rtl_cost_frac, step_drain_frac
@@ -176,6 +177,8 @@ class Mission:
         self.limits = MotionLimits()
         v = world.voxel_m
         self.tol_m = min(self.config.arrive_tolerance_m, 0.3 * v)
+        self.rtl_slot = 0
+        """Index of this pair's leader in the staggered return altitudes (several pairs: 2 * (p - 1))."""
         self._leader_target: np.ndarray | None = None
         self._leader_target_t = 0.0
 
@@ -243,7 +246,7 @@ class Mission:
                     fl.resume()
             if self.t_mission_start is not None and s.has_position:
                 self._check_battery(role, tr, s)
-                if s.custom_mode != 4:
+                if s.custom_mode != CopterMode.GUIDED:
                     raise MissionEnd(
                         "mode_change",
                         f"the {role} left GUIDED (now {s.mode_name}): the vehicle or its pilot took over",
@@ -278,7 +281,7 @@ class Mission:
             if role == lost_role or tr.lost_since is not None:
                 continue
             s = tr.link.state()
-            if not (s.has_position and s.armed and not s.on_ground and s.custom_mode == 4):
+            if not (s.has_position and s.armed and not s.on_ground and s.custom_mode == CopterMode.GUIDED):
                 continue
             try:
                 here = self._ned(s)
@@ -425,7 +428,11 @@ class Mission:
         self.events.log("limits", **dataclasses.asdict(self.limits))
         # Staggered return altitudes, both above the highest obstacle of the world and inside the volume.
         alts = return_altitudes_m(
-            self.world, self.shield, [-tr.home_ned[2] for tr in self.tracks.values()], cfg.rtl_stagger_m
+            self.world,
+            self.shield,
+            [-tr.home_ned[2] for tr in self.tracks.values()],
+            cfg.rtl_stagger_m,
+            self.rtl_slot,
         )
         for (role, tr), alt_m in zip(self.tracks.items(), alts, strict=True):
             tr.rtl_alt_m = alt_m
@@ -741,7 +748,7 @@ class Mission:
         """Move a vehicle that has an obstacle above it (a tree crown, an overhang) to the nearest
         voxel with open sky up to its return altitude, through shield-checked targets."""
         s = tr.link.state()
-        if not (s.armed and not s.on_ground and s.custom_mode == 4 and s.has_position):
+        if not (s.armed and not s.on_ground and s.custom_mode == CopterMode.GUIDED and s.has_position):
             return
         if s.age_s() > self.config.link_loss_s:
             return

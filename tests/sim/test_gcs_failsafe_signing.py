@@ -97,6 +97,9 @@ def test_gcs_failsafe_as_arducopter_on_the_ground_and_when_off() -> None:
         sim.wait_vehicle(1, lambda v: not v.armed, 4)
         beats.stop()
         assert "GCS Failsafe - Disarming" in _texts(c)
+        # While the GCS stays silent, arming is refused (the real 4.7 SITL: "PreArm: GCS failsafe on").
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
+        assert "PreArm: GCS failsafe on" in _texts(c)
     # Off (FS_GCS_ENABLE 0, ArduCopter's default), or a GCS never heard: nothing happens.
     with Simulator(fast_config(vehicles=1, fs_gcs_enable=0, fs_gcs_timeout_s=2.0)) as sim:
         c = _gcs(sim)
@@ -231,3 +234,34 @@ def test_clock_monitor_warns_when_the_simulator_falls_behind() -> None:
     m2 = ClockMonitor(0.0, 8)
     m2.stepped(2.0)
     assert m2.observe(5.0, 10, 0)["event"] == "sim_clock_slow"
+
+
+def test_signed_frames_carry_the_clock_so_late_joiners_accept_them() -> None:
+    from lfscan_cli.mavlink_signing import SignedLink, Verdict
+
+    with Simulator(fast_config(signing_key=KEY)) as sim:
+        v = sim.vehicles[1]
+        # As if the vehicle had sent frames for hours without its clock moving: pymavlink's count only.
+        v.mav.signing.timestamp = signing_timestamp(time.time() - 3600)
+        c = Client(sim.config.udp_port_base)
+        c.wait_link()
+        hb = c.wait_heartbeat()
+        assert SignedLink(KEY).verify(bytes(hb.get_msgbuf())) is Verdict.OK
+        c.close()
+
+
+def test_lfscan_signing_module_and_the_simulator_understand_each_other() -> None:
+    # What the flight relay does on MAVSDK's behalf: sign raw frames going out, verify raw frames coming in.
+    from lfscan_cli.mavlink_signing import SignedLink, Verdict
+
+    with Simulator(fast_config(signing_key=KEY)) as sim:
+        sim.wait_vehicle(1, lambda v: v.gps_ok, 5)
+        c = _gcs(sim)
+        link = SignedLink(KEY, link_id=4)
+        enc = mav.MAVLink(None, GCS, 190)
+        cmd = enc.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0).pack(enc)
+        c.conn.write(link.sign(cmd))
+        ack = c.recv("COMMAND_ACK", 3, lambda m: m.command == mav.MAV_CMD_DO_SET_MODE)
+        assert ack.result == mav.MAV_RESULT_ACCEPTED and sim.vehicle(1).mode_name == "GUIDED"
+        assert link.verify(bytes(ack.get_msgbuf())) is Verdict.OK
+        c.close()
