@@ -300,6 +300,7 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
                 launch=launches[p - 1],
                 info=info,
                 log_guard=folder.guard,
+                gcs_failsafe="set",  # simulated vehicles: lfscan switches their GCS failsafe on
             )
             m.measured = measured  # one map for the world
             m.rtl_slot = 2 * (p - 1)
