@@ -318,7 +318,9 @@ def fly(
       lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
       lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
-      lfscan fly --sitl --continue runs/fly-20261213-165029
+
+    A campaign's next sortie: `--continue RUN` with the same --world/--seed as RUN (the new run
+    starts from RUN's measured voxels). Several pairs: `--sitl --pairs K` (2K vehicles, one map).
     """
     from lfscan_cli.flight.fly import fly as fly_run
     from lfscan_cli.flight.request import FlyRequest
@@ -344,10 +346,8 @@ def fly(
         gcs_out=gcs_out,
         no_gcs_failsafe_ok=no_gcs_failsafe_ok,
     )
-    if pairs != 1 and not (sitl and sitl_binary is None):
-        raise ConfigError(
-            "--pairs needs --sitl (the embedded simulator); real vehicles fly one pair per command"
-        )
+    if pairs != 1 and not sitl:
+        raise ConfigError("--pairs needs --sitl (simulated vehicles); real vehicles fly one pair per command")
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
     if continue_run is not None:
@@ -397,6 +397,7 @@ def _fly_pairs(plan: Any, pairs: int, json_out: bool) -> int:
             safety=plan.safety,
             stop=stop,
             force=r.force,
+            binary=str(r.sitl_binary) if r.sitl_binary is not None else None,
         )
     if json_out:
         print_json(summary)

@@ -197,10 +197,13 @@ def fly_swarm_sitl(
     stop: threading.Event | None = None,
     force: bool = False,
     sim_hook: Any = None,
+    binary: str | None = None,
 ) -> dict[str, Any]:
-    """Start 2 * `pairs` copters in the embedded simulator and fly every pair (module docstring).
+    """Start 2 * `pairs` copters and fly every pair (module docstring).
 
-    Returns the swarm summary (also in run_dir/summary.json); its `exit_code` is the worst pair's.
+    The embedded simulator, or with `binary` 2 * `pairs` ArduPilot `arducopter` SITL instances (free
+    instance numbers, system ids 1 .. 2K, each on its launch column). Returns the swarm summary
+    (also in run_dir/summary.json); its `exit_code` is the worst pair's.
     """
     from lfscan_cli.config import from_dict
     from lfscan_cli.flight.fly import free_udp_base
@@ -218,6 +221,11 @@ def fly_swarm_sitl(
     launches = choose_pair_launches(
         world, pairs, spacing, int(env_cfg.separation_vox), seed, safety, cfg.start_agl_vox
     )
+    stop = stop or threading.Event()
+    if binary is not None:
+        return _fly_arducopter(
+            inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force
+        )
     fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
     if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
         fields["udp_port_base"] = free_udp_base(14540, 2 * pairs)
@@ -226,7 +234,6 @@ def fly_swarm_sitl(
     fields["vehicles"] = 2 * pairs
     sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
     sim_cfg.world = world
-    stop = stop or threading.Event()
     with RunFolder(Path(run_dir), force=force) as folder:
         try:
             sim = Simulator(sim_cfg)
@@ -242,6 +249,60 @@ def fly_swarm_sitl(
             return _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
         finally:
             sim.stop()
+
+
+def _fly_arducopter(
+    inputs, run_dir, launches, env_cfg, cfg, safety, stop, seed, binary, force
+) -> dict[str, Any]:
+    """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
+    import pymap3d
+
+    from lfscan_cli.flight.sitl import SitlProcess, free_instances
+
+    world = inputs.world
+    v = world.voxel_m
+    top = world.ground_top_vox()
+    spacing = int(env_cfg.spacing_vox)
+    procs: list[SitlProcess] = []
+    with RunFolder(run_dir, force=force) as folder:
+        assert folder.events is not None
+        try:
+            instances = free_instances(2 * len(launches))
+            folder.events.log(
+                "sitl_starting", binary=str(binary), vehicles=2 * len(launches), instances=instances
+            )
+            for p, lp in enumerate(launches, start=1):
+                dn, de = (int(x) for x in formation_offset_vox(lp.bearing_idx, spacing))
+                cols = (
+                    (int(lp.leader_vox[0]), int(lp.leader_vox[1])),
+                    (int(lp.leader_vox[0]) + dn, int(lp.leader_vox[1]) + de),
+                )
+                for sid, (n, e) in zip(pair_sysids(p), cols, strict=True):
+                    lat, lon, alt = pymap3d.ned2geodetic(
+                        (n + 0.5) * v, (e + 0.5) * v, -float(top[n, e]) * v, *world.origin_lla
+                    )
+                    proc = SitlProcess(
+                        binary, run_dir / "sitl" / f"sys{sid}", instance=instances[sid - 1], sysid=sid,
+                        home=f"{lat:.7f},{lon:.7f},{alt:.2f},0",
+                    )  # fmt: skip
+                    proc.start()
+                    procs.append(proc)
+            for proc in procs:
+                proc.check_started()
+            urls = [proc.url for proc in procs]
+            inputs = FlightInputs(
+                world,
+                inputs.env_config,
+                inputs.policy,
+                {**inputs.info, "sitl_instances": instances},
+                inputs.measured,
+            )
+            out = _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
+            out["sitl"] = "arducopter"
+            return out
+        finally:
+            for proc in procs:
+                proc.stop()
 
 
 def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed) -> dict[str, Any]:
@@ -375,7 +436,7 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             for s in per_pair
         ],
         **{k: v for k, v in inputs.info.items() if k not in ("pair", "pairs")},
-        "sitl": "embedded",
+        "sitl": inputs.info.get("sitl", "arducopter" if "sitl_instances" in inputs.info else "embedded"),
         "seed": seed,
     }
     write_summary(folder.path, summary)
@@ -385,9 +446,9 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
 def min_separation_from_tlog(path: Path, pairs: int, rate_hz: float = 10.0) -> dict[str, Any]:
     """Least distance between two vehicles of different pairs while both flew, from GLOBAL_POSITION_INT.
 
-    Positions (WGS84 -> local ENU of the first vehicle's first fix) are interpolated on a common
-    `rate_hz` grid over the span every pair of vehicles shares; a vehicle counts as flying while it
-    is more than 1 m above its first reported altitude.
+    Positions (WGS84 -> local ENU of the first vehicle's first fix; samples before a GPS fix, all
+    zeros, are dropped) are interpolated on a common `rate_hz` grid over the span two vehicles
+    share; a vehicle counts as flying while more than 1 m above its home (`relative_alt`).
     """
     import pymap3d
 
@@ -400,12 +461,17 @@ def min_separation_from_tlog(path: Path, pairs: int, rate_hz: float = 10.0) -> d
         s = data.get(sid, "GLOBAL_POSITION_INT")
         if s is None or len(s["time_unix_s"]) < 2:
             continue
-        lat, lon, alt = s["lat"] * 1e-7, s["lon"] * 1e-7, s["alt"] * 1e-3
+        fix = (s["lat"] != 0) | (s["lon"] != 0)  # ArduPilot sends zeros until its GPS has a fix
+        if np.count_nonzero(fix) < 2:
+            continue
+        lat, lon, alt = s["lat"][fix] * 1e-7, s["lon"][fix] * 1e-7, s["alt"][fix] * 1e-3
         if ref is None:
             ref = (float(lat[0]), float(lon[0]), float(alt[0]))
         e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *ref)
-        order = np.argsort(s["time_unix_s"], kind="stable")
-        series[sid] = (s["time_unix_s"][order], np.stack([n, e, u], axis=1)[order])
+        t = s["time_unix_s"][fix]
+        order = np.argsort(t, kind="stable")
+        agl = s["relative_alt"][fix][order] * 1e-3
+        series[sid] = (t[order], np.stack([n, e, u, agl], axis=1)[order])
     best = math.inf
     where: dict[str, Any] = {}
     for a in series:
@@ -418,12 +484,12 @@ def min_separation_from_tlog(path: Path, pairs: int, rate_hz: float = 10.0) -> d
             if t1 <= t0:
                 continue
             grid = np.arange(t0, t1, 1.0 / rate_hz)
-            qa = np.stack([np.interp(grid, ta, pa[:, k]) for k in range(3)], axis=1)
-            qb = np.stack([np.interp(grid, tb, pb[:, k]) for k in range(3)], axis=1)
-            flying = (qa[:, 2] - pa[0, 2] > 1.0) & (qb[:, 2] - pb[0, 2] > 1.0)
+            qa = np.stack([np.interp(grid, ta, pa[:, k]) for k in range(4)], axis=1)
+            qb = np.stack([np.interp(grid, tb, pb[:, k]) for k in range(4)], axis=1)
+            flying = (qa[:, 3] > 1.0) & (qb[:, 3] > 1.0)  # both more than 1 m above their homes
             if not flying.any():
                 continue
-            d = np.linalg.norm(qa - qb, axis=1)[flying]
+            d = np.linalg.norm(qa[:, :3] - qb[:, :3], axis=1)[flying]
             i = int(d.argmin())
             if d[i] < best:
                 best = float(d[i])
