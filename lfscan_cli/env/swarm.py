@@ -51,7 +51,7 @@ _OCCUPIED, _OUTSIDE = 1, 2
 
 def _pool_helpers():
     # The world pool, the reset streams and the spawn rule are the single-pair env's, so that K = 1
-    # reproduces it exactly (env/pool.py, env/rng.py).
+    # reproduces it exactly.
     from lfscan_cli.env.pool import spawn_candidates, world_pool
     from lfscan_cli.env.rng import stream_keys, uniform
 
