@@ -130,3 +130,43 @@ def test_fast_preset_is_the_shipped_recipe() -> None:
     assert fast == shipped
     paper = load_train_config(None, "paper")
     assert paper.ppo.lr == 1e-4 and not paper.ppo.lr_anneal and paper.env.world_pool_size == 64
+
+
+def test_progress_status_fits_the_bar_and_ctrl_c_names_both_ways_on() -> None:
+    from lfscan_cli.rl.ppo import Progress, TrainResult
+    from lfscan_cli.rl.run import interrupted_message, progress_status
+
+    p = Progress(
+        episodes=123_456,
+        env_steps=98_765_432,
+        reward_mean=-12345.6,
+        coverage_mean=0.0812,
+        env_steps_per_s=123_456.0,
+    )
+    assert len(progress_status(p)) <= 24  # the bar's other columns take the rest of 80
+    r = TrainResult(
+        model=None,
+        episodes=40,
+        env_steps=4096,
+        updates=2,
+        wall_s=1.0,
+        env_steps_per_s=1.0,
+        final_reward_mean=0.0,
+        final_coverage_mean=0.0,
+        interrupted=True,
+    )  # type: ignore[arg-type]
+    msg = interrupted_message(r, Path("runs/x"))
+    assert "lfscan eval runs/x/policy" in msg and "lfscan train --resume runs/x" in msg
+
+
+def test_eval_reports_progress_per_episode() -> None:
+    from lfscan_cli.rl.evaluate import evaluate
+    from lfscan_cli.rl.policy import make_baseline
+    from tests.rl.conftest import tiny_env_config
+
+    cfg = tiny_env_config()
+    seen: list[int] = []
+    evaluate(
+        make_baseline("random", cfg), cfg, episodes=6, batch=3, on_progress=seen.append
+    )  # ends at random steps
+    assert seen == sorted(seen) and seen[-1] == 6 and len(set(seen)) > 2
