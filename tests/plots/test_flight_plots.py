@@ -7,6 +7,16 @@ import pytest
 
 from lfscan_cli.errors import ConfigError
 from lfscan_cli.plots.flight import plot_coverage, plot_trajectory
+from lfscan_cli.plots.style import FOLLOWER_COLOR, LEADER_COLOR, MEASURED_COLOR
+
+
+def _pixels_of(png, hex_color: str, tol: float = 0.06) -> int:
+    """How many pixels of `png` have (nearly) this colour: the drawn element is there, not just axes."""
+    import matplotlib.image as mpimg
+    from matplotlib.colors import to_rgb
+
+    img = mpimg.imread(png)[..., :3]
+    return int((np.abs(img - np.array(to_rgb(hex_color))).max(axis=2) < tol).sum())
 
 
 @pytest.fixture
@@ -30,11 +40,13 @@ def run(tmp_path):
 
 def test_trajectory_and_coverage_figures(run, tmp_path) -> None:
     (p,) = plot_trajectory([run], None)
-    assert p == run / "trajectory.png" and p.stat().st_size > 20_000
+    assert p == run / "trajectory.png"
+    assert _pixels_of(p, LEADER_COLOR) > 50 and _pixels_of(p, FOLLOWER_COLOR) > 50  # both paths drawn
     (q,) = plot_trajectory([run], tmp_path / "t.svg", terrain=False)
     assert q.suffix == ".svg" and b"<svg" in q.read_bytes()[:500]
     (c,) = plot_coverage([run], tmp_path / "out")
-    assert c == tmp_path / "out" / "coverage.png" and c.stat().st_size > 20_000
+    assert c == tmp_path / "out" / "coverage.png"
+    assert _pixels_of(c, MEASURED_COLOR) > 50 and _pixels_of(c, LEADER_COLOR) > 20
 
 
 def test_figure_inputs_are_checked(tmp_path) -> None:
