@@ -40,7 +40,10 @@ def eval_(
         int | None,
         typer.Option(help="Campaign: this many sorties per held-out world, the map carried over."),
     ] = None,
-    pairs: Annotated[int, typer.Option(help="Leader-follower pairs flying each world together.")] = 1,
+    pairs: Annotated[
+        int | None,
+        typer.Option(help="Leader-follower pairs flying each world together (default: env.pairs, 1)."),
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Evaluate a policy or a baseline on held-out worlds.
@@ -76,6 +79,8 @@ def eval_(
     else:
         env_config = load_train_config(config).env
         pol = make_baseline(str(baseline), env_config, seed)
+    if pairs is None:
+        pairs = int(env_config.pairs)
     if sorties is not None or pairs != 1:
         if world is not None:
             raise ConfigError(

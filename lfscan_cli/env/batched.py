@@ -137,6 +137,12 @@ class BatchedScanEnv:
         cfg = config if config is not None else EnvConfig()
         if not isinstance(cfg, EnvConfig):
             raise EnvError(f"config must be an EnvConfig, got {type(cfg).__name__}")
+        if cfg.pairs != 1:
+            # Several pairs share a world only in SwarmScanEnv; silently flying one would mislead.
+            raise EnvError(
+                f"env.pairs = {cfg.pairs}: this env holds one pair per world; several pairs are "
+                "lfscan_cli.env.swarm.SwarmScanEnv (lfscan eval --pairs, lfscan fly --pairs)"
+            )
         if not isinstance(num_envs, int | np.integer) or int(num_envs) < 1:
             raise EnvError(f"num_envs must be a positive integer, got {num_envs!r}")
         if world is not None and worlds is not None:

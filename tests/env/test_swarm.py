@@ -170,3 +170,9 @@ def test_idle_pairs_wait_for_their_world_then_it_resets() -> None:
     for _ in range(20):
         env.step(np.full(4, A.ORBIT_CW))
     assert env.live.all()  # both worlds ended at the step limit and started again
+
+
+def test_the_single_pair_env_refuses_several_pairs() -> None:
+    with pytest.raises(EnvError, match="env.pairs = 2"):
+        BatchedScanEnv(small_config(pairs=2), 1, 0)
+    assert SwarmScanEnv(small_config(pairs=2), 1, seed=0).pairs == 2  # the config's pairs by default
