@@ -294,6 +294,12 @@ def fly(
             help="Campaign: start from this earlier run's measured voxels (same world); the new run names it.",
         ),
     ] = None,
+    gas: Annotated[
+        Path | None,
+        typer.Option(
+            "--gas", help="Plume TOML ([gas], examples/plume.toml): write the laser's beams.csv as it flies."
+        ),
+    ] = None,
     pairs: Annotated[
         int,
         typer.Option(
@@ -318,6 +324,7 @@ def fly(
       lfscan fly --sitl --sitl-binary ../shared/ardupilot/arducopter --max-steps 10
       lfscan fly --leader udpin://0.0.0.0:14550 --follower udpin://0.0.0.0:14560 --world site.npz
       lfscan fly --sitl --pairs 2 --baseline greedy --max-steps 10
+      lfscan fly --sitl --gas examples/plume.toml --baseline lawnmower --max-steps 20
 
     A campaign's next sortie: `--continue RUN` with the same --world/--seed as RUN (the new run
     starts from RUN's measured voxels). Several pairs: `--sitl --pairs K` (2K vehicles, one map).
@@ -345,7 +352,10 @@ def fly(
         signing_key_file=signing_key,
         gcs_out=gcs_out,
         no_gcs_failsafe_ok=no_gcs_failsafe_ok,
+        gas_file=gas,
     )
+    if gas is not None and pairs != 1:
+        raise ConfigError("--gas flies one pair (the beams file is one pair's); leave out --pairs")
     if pairs != 1 and not sitl:
         raise ConfigError("--pairs needs --sitl (simulated vehicles); real vehicles fly one pair per command")
     # Everything is checked and loaded before a link opens or a vehicle arms.

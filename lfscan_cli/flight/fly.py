@@ -175,7 +175,20 @@ def fly_vehicles(
         )
         if inputs.measured is not None:  # a campaign's next sortie starts from the map so far
             mission.measured = np.array(inputs.measured, dtype=bool, copy=True)
-        return mission.run()
+        if inputs.gas is None:
+            return mission.run()
+        from lfscan_cli.flight.report import write_summary
+        from lfscan_cli.gas.recorder import GasRecorder
+
+        recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
+        recorder.start(lambda: (leader.state(), follower.state()))
+        try:
+            result = mission.run()
+        finally:
+            gas_summary = recorder.stop()
+        result.summary["gas"] = gas_summary
+        write_summary(folder.path, result.summary)
+        return result
     finally:
         if hub is not None:
             hub.close()
@@ -282,7 +295,7 @@ def fly_sitl(
                         folder.events.log("signing_setup", url=url, sysid=k)
                         setup_signing(url, signing_key, sysid=k, timeout_s=cfg.connect_timeout_s)
                 return fly_vehicles(
-                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
+                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured, inputs.gas),
                     folder,
                     leader_url=urls[0],
                     follower_url=urls[1],
@@ -310,7 +323,7 @@ def fly_sitl(
                 if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
             }
             return fly_vehicles(
-                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured),
+                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured, inputs.gas),
                 folder,
                 leader_url=urls[0],
                 follower_url=urls[1],
