@@ -49,7 +49,13 @@ from lfscan_cli.flight.launch import (
     launch_from_homes,
     return_altitudes_m,
 )
-from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState
+from lfscan_cli.flight.link import PairLinks, VehicleLink, VehicleState, WaitCancelled
+from lfscan_cli.flight.preflight import (
+    GCS_FAILSAFE_POLICIES,
+    check_gcs_failsafe,
+    check_param_names,
+    wait_ready,
+)
 from lfscan_cli.flight.report import (
     PAPER_COMMAND_PROPAGATION_MS,
     lag_fields,
@@ -74,7 +80,6 @@ __all__ = [
 ]
 
 
-GCS_FAILSAFE_POLICIES = ("require", "set", "override")
 JUNK_WARN_FRAMES = 50
 """Refused frames/datagrams on a link before the flight warns about them (and again in the summary)."""
 
@@ -443,91 +448,24 @@ class Mission:
                 raise SafetyError(f"cannot set the {role}'s return altitude: {e}") from None
 
     def _wait_ready(self, timeout_s: float) -> None:
-        """Wait until both vehicles have GPS, EKF, home and pass their pre-arm checks (as far as their
-        telemetry says), logging a `waiting` event whenever what a vehicle waits for changes."""
-        deadline = time.monotonic() + timeout_s
-        shown: dict[str, str | None] = {}
-        while True:
-            if self.stop.is_set():
-                raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130)
-            pending = {}
-            for role, tr in self.tracks.items():
-                why = tr.link.not_ready()
-                if why is not None:
-                    pending[role] = why
-                if shown.get(role, "") != why:
-                    shown[role] = why
-                    if why is not None:
-                        self.events.log("waiting", role=role, sysid=tr.link.sysid, what=why)
-                        if self.progress is not None:
-                            self.progress(0, self.config.max_steps, f"{role}: waiting for {why}")
-            if not pending:
-                return
-            if time.monotonic() > deadline:
-                role, why = next(iter(pending.items()))
-                raise SafetyError(
-                    f"the {role} is not ready after {timeout_s:g} s: still waiting for {why} "
-                    "(flight.preflight_timeout_s)"
-                )
-            self.leader.wait_update(0.25)
+        links = {role: tr.link for role, tr in self.tracks.items()}
+
+        def shown(role: str, why: str) -> None:
+            if self.progress is not None:
+                self.progress(0, self.config.max_steps, f"{role}: waiting for {why}")
+
+        try:
+            wait_ready(links, self.events, timeout_s, stop=self.stop, on_wait=shown)
+        except WaitCancelled:
+            raise MissionEnd("interrupted", "stopped by the user (Ctrl-C)", 130) from None
 
     def _check_param_names(self) -> None:
-        """Every parameter lfscan's defaults file set must be one this firmware has (ArduPilot skips
-        unknown names in a defaults file silently): read each vehicle's list and compare."""
-        for role, tr in self.tracks.items():
-            names = tr.link.param_names()
-            missing = sorted(set(self.written_params or {}) - names)
-            self.unknown_params[role] = missing
-            sysid_name = next((n for n in ("MAV_SYSID", "SYSID_THISMAV") if n in names), None)
-            self.events.log(
-                "param_names",
-                role=role,
-                sysid=tr.link.sysid,
-                count=len(names),
-                unknown=missing,
-                sysid_param=sysid_name,
-            )
-            if missing:
-                raise SafetyError(
-                    f"the {role}'s firmware does not know {len(missing)} parameter(s) lfscan set: {', '.join(missing[:5])}"
-                )
+        links = {role: tr.link for role, tr in self.tracks.items()}
+        self.unknown_params = check_param_names(links, self.events, self.written_params or {})
 
     def _check_gcs_failsafe(self) -> None:
-        """FS_GCS_ENABLE on every vehicle before arming: the vehicle's own way home if lfscan dies."""
-        for role, tr in self.tracks.items():
-            try:
-                val = tr.link.get_param("FS_GCS_ENABLE", timeout_s=3.0)
-            except FlightError:
-                val = None
-            if self.gcs_failsafe == "set":
-                try:
-                    if val is None or val < 1:
-                        tr.link.set_param("FS_GCS_ENABLE", 1)
-                        val = 1.0
-                    # lfscan's own link-loss handling (hold, then both home after link_timeout_s) acts
-                    # first; the vehicle's failsafe is the backstop for a dead lfscan.
-                    want_s = round(self.config.link_timeout_s + 5.0)
-                    if tr.link.get_param("FS_GCS_TIMEOUT", timeout_s=3.0) < want_s:
-                        tr.link.set_param("FS_GCS_TIMEOUT", want_s)
-                except FlightError as e:
-                    self.events.log("gcs_failsafe_unavailable", role=role, sysid=tr.link.sysid, reason=str(e))
-                    continue
-            self.events.log("gcs_failsafe", role=role, sysid=tr.link.sysid, fs_gcs_enable=val)
-            if val is None or val < 1:
-                if self.gcs_failsafe == "override":
-                    self.events.log(
-                        "gcs_failsafe_off",
-                        role=role,
-                        sysid=tr.link.sysid,
-                        fs_gcs_enable=val,
-                        reason="--no-gcs-failsafe-ok: the vehicle will hover if lfscan dies",
-                    )
-                    continue
-                raise SafetyError(
-                    f"the {role} (system {tr.link.sysid}) has no GCS failsafe (FS_GCS_ENABLE = "
-                    f"{'unknown' if val is None else f'{val:g}'}): if lfscan died it would hover with nobody in "
-                    "control; set FS_GCS_ENABLE 1 (RTL) on the vehicle, or pass --no-gcs-failsafe-ok"
-                )
+        links = {role: tr.link for role, tr in self.tracks.items()}
+        check_gcs_failsafe(links, self.events, self.gcs_failsafe, self.config.link_timeout_s)
 
     def _takeoff(self) -> None:
         cfg = self.config

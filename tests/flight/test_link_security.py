@@ -209,14 +209,29 @@ def test_signing_refused_and_accepted_both_ways(run_cli, tmp_path) -> None:
         assert r.code == 0, r.err
         assert [v["signed_heartbeat"] for v in r.json()["vehicles"]] == [True, True]
         # lfscan unsigned: the vehicles ignore its commands (nothing changes mode).
-        args = ("rtl", "--leader", urls[0], "--follower", urls[1], "--leader-sysid", "1", "--follower-sysid", "2",
-                "--connect-timeout-s", "4")  # fmt: skip
-        r = run_cli(*args, "--out", tmp_path / "unsigned")
-        assert r.code == 1 and "RTL not confirmed" in r.err, r.err
+        from lfscan_cli.flight.commands import rtl
+        from lfscan_cli.mavlink_signing import load_key_file
+
+        ids = {"leader_sysid": 1, "follower_sysid": 2, "connect_timeout_s": 3.0, "mode_timeout_s": 3.0}
+        res = rtl(*urls, run_dir=tmp_path / "unsigned", **ids)
+        assert (
+            not res["ok"] and not res["leader"]["rtl_confirmed"] and "not confirmed" in res["leader"]["error"]
+        )
         assert sim.link_stats(1).rejected_unsigned > 0
-        # lfscan with another key: the vehicles' frames are refused (counted), nothing is flown.
-        r = run_cli(*args, "--signing-key", key_b, "--out", tmp_path / "wrong")
-        assert r.code == 1 and "badly signed" in r.err, r.err
+        # lfscan with another key: the vehicles' frames are refused (counted), nothing is sent.
+        res = rtl(*urls, run_dir=tmp_path / "wrong", signing_key=load_key_file(key_b), **ids)
+        assert not res["ok"] and "badly signed" in res["leader"]["error"], res["leader"]
+        args = (
+            "rtl",
+            "--leader",
+            urls[0],
+            "--follower",
+            urls[1],
+            "--leader-sysid",
+            "1",
+            "--follower-sysid",
+            "2",
+        )
         # The same key: confirmed.
         r = run_cli(*args, "--signing-key", key_a, "--out", tmp_path / "signed", "--json")
         assert r.code == 0, r.err
@@ -225,7 +240,7 @@ def test_signing_refused_and_accepted_both_ways(run_cli, tmp_path) -> None:
             res["ok"] and res["links"]["leader"]["signed"] and res["links"]["leader"]["unsigned_frames"] == 0
         )
         # Every frame lfscan sent is signed with key A (checked on the tlog).
-        from lfscan_cli.mavlink_signing import SignedLink, Verdict, load_key_file
+        from lfscan_cli.mavlink_signing import SignedLink, Verdict
 
         checker = SignedLink(load_key_file(key_a))
         data = (tmp_path / "signed" / "flight.tlog").read_bytes()
