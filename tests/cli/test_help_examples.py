@@ -136,15 +136,19 @@ def _kind(args: list[str]) -> str:
     return "run"
 
 
-# Runs that stay long even on the budget (measured): the shipped config builds its 1024-world pool (18 s).
+# Runs that stay long even on the budget (measured): the shipped config builds its 1024-world pool
+# (18 s); gas flux reconstructs the plume on the full world and has no budget option (61 s). An
+# entry ending in a space matches every example that starts with it.
 SLOW_EXAMPLES = (
     "lfscan sweep --budget-env-steps 200000 --workers 2 --config policies/default/train.toml",
     "lfscan train --env-steps 1000000 --out runs/default",  # the fast preset: the same 1024 worlds
+    "lfscan gas flux ",
 )
 
 
 def _params(id_: str, kind: str):
-    marks = [pytest.mark.slow] if kind == "flight" or id_ in SLOW_EXAMPLES else []
+    slow = kind == "flight" or any(id_ == p or (p.endswith(" ") and id_.startswith(p)) for p in SLOW_EXAMPLES)
+    marks = [pytest.mark.slow] if slow else []
     return pytest.param(id_, kind, marks=marks, id=id_)
 
 
