@@ -5,10 +5,10 @@
 World: 32 x 32 x 16 voxels of 4 m (a held-out world of the shipped policy's config). Beams: 5,000
 of a plume campaign (`campaign`: the shipped policy's sorties at 5 Hz, as benchmarks/gas_targets.py
 flies them) or random 12 m formation beams anywhere in free air (`random`: more voxels crossed).
-Both solvers minimise the same objective (misfit + smoothness + ridge + L1): lfscan by L-BFGS-B on
-scipy.sparse with field and background >= 0; the peer (`--peer dense`, default) by a dense Cholesky
-solve of the normal equations without the sign constraints (cheaper than the constrained problem,
-so the ratio flatters the peer), or (`--peer nnls`, small --beams only) by Lawson-Hanson NNLS on the
+lfscan minimises misfit + smoothness + ridge + L1 with field and background >= 0 by L-BFGS-B on
+scipy.sparse; the peer (`--peer dense`, default) solves the same system's misfit + smoothness + ridge
+by a dense Cholesky solve of the normal equations, without the constraints and the L1 term (a
+cheaper problem than lfscan's, so the ratio flatters the peer; its field goes negative), or (`--peer nnls`, small --beams only) by Lawson-Hanson NNLS on the
 dense stacked matrix with the constraints (the L1 term folded into the right-hand side). Timed: the solve, from
 the built system (A) to the solution, the runs alternating; printed: medians, the ratio, and how
 close the two solutions are.
@@ -60,7 +60,9 @@ def beams_for(geometry: str, m: int, world, gas):
 
 
 def dense_solve(system, config, shape):
-    """The same objective without the sign constraints, by dense Cholesky of the normal equations."""
+    """The same misfit, smoothness and ridge without the sign constraints and without the L1 term (which
+    is only bounded for x >= 0: unconstrained, field and background would trade a uniform offset
+    forever), by dense Cholesky of the normal equations."""
     from scipy.linalg import cho_factor, cho_solve
 
     from lfscan_cli.gas.reconstruct import neighbour_differences, noise_estimate_ppm_m, regularisation_weights
@@ -75,7 +77,7 @@ def dense_solve(system, config, shape):
     H = M.T @ M
     H[:n, :n] += lam_s * (D.T @ D) + lam_d * np.eye(n)
     g = M.T @ system.y_ppm_m
-    g[:n] -= lam_1
+    del lam_1
     z = cho_solve(cho_factor(H), g)
     return z[:-1], float(z[-1])
 
@@ -161,11 +163,11 @@ def main() -> int:
         print(f"  lfscan {t_ours[-1]:.3f} s ({nit} iterations)   {args.peer} {t_peer[-1]:.3f} s", flush=True)
     mo, mp = float(np.median(t_ours)), float(np.median(t_peer))
     fo = objective(system, cfg, world.shape, x, bg)
-    fp = objective(system, cfg, world.shape, x_peer, bg_peer)
+    fp = objective(system, cfg, world.shape, np.maximum(x_peer, 0.0), bg_peer)
     peer = "dense Cholesky least squares" if args.peer == "dense" else "scipy.optimize.nnls (dense)"
     print(f"median: lfscan {mo:.3f} s, {peer} {mp:.3f} s: lfscan {mp / mo:.1f}x faster")
     print(
-        f"objective: lfscan {fo:.6g}, peer {fp:.6g} (relative difference {(fo - fp) / abs(fp):+.2e}); "
+        f"lfscan's objective: lfscan {fo:.6g}, peer clipped at 0 {fp:.6g}; "
         f"background {bg:.4f} vs {bg_peer:.4f} ppm; max |x - x_peer| {np.abs(x - x_peer).max():.3g} ppm "
         f"of a peak {x_peer.max():.3g} ppm; peer values < 0: {int((x_peer < 0).sum())} of {len(x_peer)}"
     )

@@ -11,8 +11,9 @@ beams see is not the model the inversion fits). Each policy flies `--sorties` ep
 that world (different spawns); the beams are taken along every step's motion at the sensor's rate
 (step time = voxel edge / `--speed-mps`; the follower flies an orbit's arc), with the sensor model of
 `[gas.sensor]` (1 ppm*m + 2 %, 5 ppm*m floor) and only where the line of sight is clear. Then
-`lfscan gas reconstruct` and `lfscan gas flux` (the mean wind given: speed, direction and class, as a
-met station reads them; `--fit-stability` also lets the fit choose the class) run on those beams. Printed: per case and per policy the relative emission error of both methods and
+`lfscan gas reconstruct` and `lfscan gas flux` (the mean wind speed and direction given, as a met
+station reads them; the stability class is fitted, or given with `--stability-given`) run on those
+beams. Printed: per case and per policy the relative emission error of both methods and
 the field's correlation with the truth (the time-averaged plume on the voxels the beams crossed);
 then the medians. The same campaign machinery writes the example files with `--write-examples DIR`.
 """
@@ -140,7 +141,7 @@ def simulate_beams(gas: GasConfig, world, t, lead, fol):
     return Beams(t[ok], to_lla(world, lead[ok]), to_lla(world, fol[ok]), y[ok])
 
 
-def evaluate_case(beams, gas: GasConfig, world, *, fit_stability: bool = False) -> dict:
+def evaluate_case(beams, gas: GasConfig, world, *, stability_given: bool = False) -> dict:
     from lfscan_cli.errors import GasError
     from lfscan_cli.gas.analysis import truth_field
     from lfscan_cli.gas.flux import invert_source, mass_balance
@@ -159,9 +160,14 @@ def evaluate_case(beams, gas: GasConfig, world, *, fit_stability: bool = False) 
     m = truth_metrics(rec, true, world.voxel_m, plume.ppm_per_g_m3)
     out["correlation"] = m["correlation"]
     out["mass_recovery"] = m["mass_recovery"]
-    mean_wind = dataclasses.replace(gas.wind, stability="D")  # the stability is not given to the fit
+    # The analysis gets the mean wind speed and direction (a met station's reading), not the class
+    # (the inversion fits it among A-F; the mass balance's wind profile takes class D's exponent),
+    # nor the meander, the puffs or the source. --stability-given hands it the true class.
+    mean_wind = gas.wind if stability_given else dataclasses.replace(gas.wind, stability="D")
     mb = mass_balance(rec, world, mean_wind, plume.ppm_per_g_m3)
-    inv = invert_source(system, world, gas, mean_wind, stability=None)
+    inv = invert_source(
+        system, world, gas, mean_wind, stability=gas.wind.stability if stability_given else None
+    )
     out["inversion_g_s"] = inv["emission_g_s"]
     out["mass_balance_g_s"] = mb["emission_g_s"]
     out["inversion_err"] = (inv["emission_g_s"] - q) / q
@@ -193,7 +199,9 @@ def main() -> int:
     ap.add_argument("--speed-mps", type=float, default=4.0)
     ap.add_argument("--rate-hz", type=float, default=5.0)
     ap.add_argument("--json", type=Path, default=None, help="write every case's numbers here")
-    ap.add_argument("--fit-stability", action="store_true", help="also invert with the class left to the fit")
+    ap.add_argument(
+        "--stability-given", action="store_true", help="give the analysis the true stability class"
+    )
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
     args = ap.parse_args()
 
@@ -223,7 +231,7 @@ def main() -> int:
                 t0=1.7e9 + k * 1e5,
             )
             beams = simulate_beams(gas, world, t, lead, fol)
-            r = evaluate_case(beams, gas, world, fit_stability=args.fit_stability)
+            r = evaluate_case(beams, gas, world, stability_given=args.stability_given)
             r.update(
                 case=k,
                 policy=name,
@@ -239,9 +247,10 @@ def main() -> int:
             )
     print()
     print(
-        "| policy | cases | beams (median) | inversion: median abs error | mass balance: median abs error | correlation: median | correlation >= 0.8 |"
+        "| policy | cases | beams (median) | inversion: median abs error | mass balance: median abs error "
+        "| correlation: median | correlation >= 0.8 | inversion, misses as 100 % |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for name in names:
         rr = [r for r in rows if r["policy"] == name]
         ok = [r for r in rr if "error" not in r]
@@ -249,8 +258,9 @@ def main() -> int:
         mb = np.array([abs(r["mass_balance_err"]) for r in ok if math.isfinite(r["mass_balance_err"])])
         corr = np.array([r["correlation"] for r in ok if math.isfinite(r["correlation"])])
         failed = len(rr) - len(ok)
-        fit = np.array([abs(r["inversion_fit_err"]) for r in ok if "inversion_fit_err" in r])
-        fit_s = f"{np.median(fit) * 100:.1f} %" if len(fit) else "-"
+        # A case whose beams never saw the plume has no estimate: counted as a 100 % error here.
+        inv_all = np.concatenate([inv, np.ones(failed)])
+        fit_s = f"{np.median(inv_all) * 100:.1f} %"
         print(
             f"| {name} | {len(rr)} ({failed} without a usable plume) | {np.median([r['beams'] for r in rr]):.0f} | "
             f"{np.median(inv) * 100 if len(inv) else float('nan'):.1f} % | {np.median(mb) * 100 if len(mb) else float('nan'):.1f} % | "

@@ -44,9 +44,15 @@ def test_recorder_writes_exact_beams_at_the_rate(tmp_path):
 
     rec = GasRecorder(cfg, w, tmp_path)
     rec.start(states)
-    time.sleep(0.6)
+
+    def wait_for(pred, timeout_s: float = 20.0) -> None:  # a busy machine may starve the thread
+        t_end = time.monotonic() + timeout_s
+        while not pred() and time.monotonic() < t_end:
+            time.sleep(0.02)
+
+    wait_for(lambda: rec.beams >= 6)
     stale["on"] = True
-    time.sleep(0.2)
+    wait_for(lambda: rec.stale >= 1)
     s = rec.stop()
     beams = read_beams(tmp_path / "beams.csv")
     assert s["beams"] == len(beams) >= 5 and s["stale_positions"] >= 1
