@@ -13,8 +13,8 @@ import torch
 
 from lfscan_cli.errors import TrainError
 from lfscan_cli.rl import checkpoint as ckpt
-from lfscan_cli.rl.ppo import UPDATE_COLUMNS
 from lfscan_cli.rl.run import load_train_config, run_training
+from lfscan_cli.rl.train_log import UPDATE_COLUMNS
 from tests.conftest import REPO_ROOT
 from tests.rl.conftest import tiny_train_config
 
