@@ -61,6 +61,8 @@ class FlightInputs:
     """Recorded in summary.json (policy, world source, seed, ...)."""
     measured: Any = None
     """(X, Y, Z) bool voxels measured before this flight (`fly --continue RUN`), or None."""
+    gas: Any = None
+    """A GasConfig (`fly --gas PLUME.toml`): simulated beams are recorded to beams.csv while flying."""
 
 
 @dataclass
@@ -107,6 +109,8 @@ class FlyRequest:
     """Copy every frame of both vehicles to a ground station at udp:HOST:PORT (read-only)."""
     no_gcs_failsafe_ok: bool = False
     """Fly real vehicles whose GCS failsafe (FS_GCS_ENABLE) is off (they would hover if lfscan died)."""
+    gas_file: Path | None = None
+    """A plume TOML ([gas], examples/plume.toml): record the simulated laser's beams while flying."""
 
     OPTIONS = {
         "sitl": "--sitl",
@@ -128,6 +132,7 @@ class FlyRequest:
         "signing_key_file": "--signing-key",
         "gcs_out": "--gcs-out",
         "no_gcs_failsafe_ok": "--no-gcs-failsafe-ok",
+        "gas_file": "--gas",
     }
     """The command-line option of each field (errors name these)."""
 
@@ -216,12 +221,20 @@ class FlyRequest:
         from lfscan_cli.mavlink_signing import resolve_key
 
         key = resolve_key(self.signing_key_file)
+        gas = None
+        if self.gas_file is not None:
+            from lfscan_cli.gas.config import load_gas_config
+
+            gas = load_gas_config(self.gas_file)
+            winfo["gas"] = str(self.gas_file)
         return FlyPlan(
             request=self,
             config=fcfg,
             safety=scfg,
             sim_overrides=sim_over,
-            inputs=FlightInputs(world, env_cfg, policy, {**pinfo, **winfo, "signed": key is not None}),
+            inputs=FlightInputs(
+                world, env_cfg, policy, {**pinfo, **winfo, "signed": key is not None}, gas=gas
+            ),
             run_dir=run_dir,
             signing_key=key,
         )
