@@ -119,6 +119,8 @@ class BatchedScanEnv:
         "_episode_reward",
         "_episode_collisions",
         "_episode_boundary_hits",
+        "_episode_gas",
+        "beam_ppm_m",
         "_stream_keys",
         "_episode_counter",
         "_follower_at",
