@@ -119,6 +119,8 @@ class BatchedScanEnv:
         "_episode_reward",
         "_episode_collisions",
         "_episode_boundary_hits",
+        "_episode_gas",
+        "beam_ppm_m",
         "_stream_keys",
         "_episode_counter",
         "_follower_at",
@@ -137,6 +139,12 @@ class BatchedScanEnv:
         cfg = config if config is not None else EnvConfig()
         if not isinstance(cfg, EnvConfig):
             raise EnvError(f"config must be an EnvConfig, got {type(cfg).__name__}")
+        if cfg.pairs != 1:
+            # Several pairs share a world only in SwarmScanEnv; silently flying one would mislead.
+            raise EnvError(
+                f"env.pairs = {cfg.pairs}: this env holds one pair per world; several pairs are "
+                "lfscan_cli.env.swarm.SwarmScanEnv (lfscan eval --pairs, lfscan fly --pairs)"
+            )
         if not isinstance(num_envs, int | np.integer) or int(num_envs) < 1:
             raise EnvError(f"num_envs must be a positive integer, got {num_envs!r}")
         if world is not None and worlds is not None:
