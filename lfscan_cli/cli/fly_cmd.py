@@ -116,6 +116,16 @@ def _render(summary: dict[str, Any], json_out: bool) -> None:
                     f"{v.get('mode')}, {v.get('distance_from_launch_m', float('nan')):.2f} m from launch",
                 )
             )
+    for name, st in (summary.get("links") or {}).items():
+        if isinstance(st, dict) and (st.get("refused") or st.get("signed")):
+            pairs.append(
+                (
+                    f"{name} link",
+                    f"{st.get('refused', 0)} frames/datagrams refused"
+                    + (f", other autopilots {st['other_autopilots']}" if st.get("other_autopilots") else "")
+                    + (", signed" if st.get("signed") else ""),
+                )
+            )
     print_kv("lfscan fly", pairs)
     exe = _venv_lfscan()
     run = summary.get("run_dir")
