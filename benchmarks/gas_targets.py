@@ -182,6 +182,53 @@ def evaluate_case(beams, gas: GasConfig, world, *, stability_given: bool = False
     return out
 
 
+def print_table(rows: list[dict], names: list[str]) -> None:
+    """The README's target table from the per-case rows (a plume no beam saw counts as a 100 % miss)."""
+    print(
+        "| policy | plumes | beams per campaign (median) | plume seen | inversion: median abs error (seen) "
+        "| inversion: median abs error (all, unseen = 100 %) | within 20 % | mass balance: median abs error (seen) "
+        "| correlation: median (seen) | correlation >= 0.8 |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in names:
+        rr = [r for r in rows if r["policy"] == name]
+        ok = [r for r in rr if "error" not in r]
+        inv = np.array([abs(r["inversion_err"]) for r in ok])
+        mb = np.array(
+            [
+                abs(r["mass_balance_err"])
+                for r in ok
+                if r["mass_balance_err"] is not None and math.isfinite(r["mass_balance_err"])
+            ]
+        )
+        corr = np.array(
+            [r["correlation"] for r in ok if r["correlation"] is not None and math.isfinite(r["correlation"])]
+        )
+        all_inv = np.concatenate([inv, np.ones(len(rr) - len(ok))])
+
+        def pct(x: np.ndarray) -> str:
+            return f"{np.median(x) * 100:.0f} %" if len(x) else "-"
+
+        print(
+            f"| {name} | {len(rr)} | {np.median([r['beams'] for r in rr]):.0f} | {len(ok)} | {pct(inv)} | {pct(all_inv)} "
+            f"| {int(np.sum(inv <= 0.2))} of {len(rr)} | {pct(mb)} | {np.median(corr) if len(corr) else float('nan'):.2f} "
+            f"| {int(np.sum(corr >= 0.8))} of {len(ok)} |"
+        )
+
+
+def rows_from_output(paths: list[Path]) -> list[dict]:
+    """The per-case JSON lines this script printed (several runs' outputs; the first row of a case wins)."""
+    out, seen = [], set()
+    for p in paths:
+        for line in p.read_text().splitlines():
+            if line.startswith("{"):
+                r = json.loads(line)
+                if (r["case"], r["policy"]) not in seen:
+                    seen.add((r["case"], r["policy"]))
+                    out.append(r)
+    return out
+
+
 def load_policy_by_name(name: str, env_config):
     from lfscan_cli.rl.policy import load_policy, make_baseline
 
@@ -203,6 +250,9 @@ def main() -> int:
         "--stability-given", action="store_true", help="give the analysis the true stability class"
     )
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
+    ap.add_argument(
+        "--table-from", type=Path, nargs="+", default=None, help="print the table from saved outputs"
+    )
     args = ap.parse_args()
 
     from lfscan_cli.rl.policy import load_policy
@@ -213,6 +263,9 @@ def main() -> int:
     if args.write_examples is not None:
         return write_examples(args, env_config)
     names = args.policies.split(",")
+    if args.table_from:
+        print_table(rows_from_output(args.table_from), names)
+        return 0
     rows = []
     for k in range(args.first_case, args.first_case + args.cases):
         world = generate_world(env_config.world, int(1e9) + k)
@@ -246,26 +299,7 @@ def main() -> int:
                 flush=True,
             )
     print()
-    print(
-        "| policy | cases | beams (median) | inversion: median abs error | mass balance: median abs error "
-        "| correlation: median | correlation >= 0.8 | inversion, misses as 100 % |"
-    )
-    print("|---|---|---|---|---|---|---|---|")
-    for name in names:
-        rr = [r for r in rows if r["policy"] == name]
-        ok = [r for r in rr if "error" not in r]
-        inv = np.array([abs(r["inversion_err"]) for r in ok])
-        mb = np.array([abs(r["mass_balance_err"]) for r in ok if math.isfinite(r["mass_balance_err"])])
-        corr = np.array([r["correlation"] for r in ok if math.isfinite(r["correlation"])])
-        failed = len(rr) - len(ok)
-        # A case whose beams never saw the plume has no estimate: counted as a 100 % error here.
-        inv_all = np.concatenate([inv, np.ones(failed)])
-        fit_s = f"{np.median(inv_all) * 100:.1f} %"
-        print(
-            f"| {name} | {len(rr)} ({failed} without a usable plume) | {np.median([r['beams'] for r in rr]):.0f} | "
-            f"{np.median(inv) * 100 if len(inv) else float('nan'):.1f} % | {np.median(mb) * 100 if len(mb) else float('nan'):.1f} % | "
-            f"{np.median(corr) if len(corr) else float('nan'):.3f} | {np.mean(corr >= 0.8) * 100 if len(corr) else 0:.0f} % | {fit_s} |"
-        )
+    print_table(rows, names)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
