@@ -18,6 +18,24 @@ if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
     settings.load_profile("ci")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def arducopter_binary() -> Path | None:
+    """The real ArduPilot SITL binary: $LFSCAN_ARDUCOPTER, <root>/../shared/ardupilot, /work/shared/ardupilot."""
+    for c in (
+        os.environ.get("LFSCAN_ARDUCOPTER") or "",
+        str(REPO_ROOT.parent / "shared" / "ardupilot" / "arducopter"),
+        "/work/shared/ardupilot/arducopter",
+    ):
+        if c and Path(c).is_file() and os.access(c, os.X_OK):
+            return Path(c)
+    return None
+
+
+NO_ARDUCOPTER = (
+    "no ArduPilot arducopter binary (looked at $LFSCAN_ARDUCOPTER, ../shared/ardupilot/arducopter, "
+    "/work/shared/ardupilot/arducopter)"
+)
 REAL_LOGS = REPO_ROOT.parent / "shared" / "real-logs"
 
 

@@ -13,9 +13,14 @@ code as the embedded simulator. The exact command of each instance is written to
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import shlex
 import socket
 import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -108,6 +113,29 @@ def free_instances(count: int, start: int = 0, avoid: set[int] | None = None) ->
             if len(out) == count:
                 return out
     raise FlightError(f"no {count} free ArduPilot SITL instance numbers (ports 5760 + 10 N busy)")
+
+
+PORTS_LOCK = Path(tempfile.gettempdir()) / "lfscan-sitl-ports.lock"
+
+
+@contextlib.contextmanager
+def claimed_instances(count: int, start: int = 0, bind_wait_s: float = 5.0) -> Iterator[list[int]]:
+    """Free instance numbers, held under a machine-wide lock until the caller's SITLs bind them.
+
+    Two lfscan runs starting SITL at once would otherwise both see the same ports free. The caller
+    starts its processes inside the block; on leaving, the lock is kept until every claimed
+    instance's ports are taken (or `bind_wait_s` passed), so the next run sees them busy.
+    """
+    with PORTS_LOCK.open("a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            inst = free_instances(count, start)
+            yield inst
+            deadline = time.monotonic() + bind_wait_s
+            while time.monotonic() < deadline and any(instance_free(i) for i in inst):
+                time.sleep(0.05)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def write_parm(path: Path, params: dict[str, float]) -> None:
@@ -273,16 +301,17 @@ class ArduCopterPair:
 
     def __enter__(self) -> ArduCopterPair:
         try:
-            if self.instances is None:
-                a, b = free_instances(2)
-                self.instances = (a, b)
-            for i, (inst, home) in enumerate(zip(self.instances, self.homes(), strict=True)):
-                veh = SitlProcess(
-                    self.binary, self.workdir / f"instance{i}", instance=inst, sysid=i + 1, home=home,
-                    params=self.params,
-                )  # fmt: skip
-                veh.start()
-                self.vehicles.append(veh)
+            with contextlib.ExitStack() as claim:
+                if self.instances is None:
+                    a, b = claim.enter_context(claimed_instances(2))
+                    self.instances = (a, b)
+                for i, (inst, home) in enumerate(zip(self.instances, self.homes(), strict=True)):
+                    veh = SitlProcess(
+                        self.binary, self.workdir / f"instance{i}", instance=inst, sysid=i + 1, home=home,
+                        params=self.params,
+                    )  # fmt: skip
+                    veh.start()
+                    self.vehicles.append(veh)
             for veh in self.vehicles:
                 veh.check_started()
         except BaseException:

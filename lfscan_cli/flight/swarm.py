@@ -257,7 +257,7 @@ def _fly_arducopter(
     """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
     import pymap3d
 
-    from lfscan_cli.flight.sitl import SitlProcess, free_instances
+    from lfscan_cli.flight.sitl import SitlProcess, claimed_instances
 
     world = inputs.world
     v = world.voxel_m
@@ -267,26 +267,26 @@ def _fly_arducopter(
     with RunFolder(run_dir, force=force) as folder:
         assert folder.events is not None
         try:
-            instances = free_instances(2 * len(launches))
-            folder.events.log(
-                "sitl_starting", binary=str(binary), vehicles=2 * len(launches), instances=instances
-            )
-            for p, lp in enumerate(launches, start=1):
-                dn, de = (int(x) for x in formation_offset_vox(lp.bearing_idx, spacing))
-                cols = (
-                    (int(lp.leader_vox[0]), int(lp.leader_vox[1])),
-                    (int(lp.leader_vox[0]) + dn, int(lp.leader_vox[1]) + de),
+            with claimed_instances(2 * len(launches)) as instances:
+                folder.events.log(
+                    "sitl_starting", binary=str(binary), vehicles=2 * len(launches), instances=instances
                 )
-                for sid, (n, e) in zip(pair_sysids(p), cols, strict=True):
-                    lat, lon, alt = pymap3d.ned2geodetic(
-                        (n + 0.5) * v, (e + 0.5) * v, -float(top[n, e]) * v, *world.origin_lla
+                for p, lp in enumerate(launches, start=1):
+                    dn, de = (int(x) for x in formation_offset_vox(lp.bearing_idx, spacing))
+                    cols = (
+                        (int(lp.leader_vox[0]), int(lp.leader_vox[1])),
+                        (int(lp.leader_vox[0]) + dn, int(lp.leader_vox[1]) + de),
                     )
-                    proc = SitlProcess(
-                        binary, run_dir / "sitl" / f"sys{sid}", instance=instances[sid - 1], sysid=sid,
-                        home=f"{lat:.7f},{lon:.7f},{alt:.2f},0",
-                    )  # fmt: skip
-                    proc.start()
-                    procs.append(proc)
+                    for sid, (n, e) in zip(pair_sysids(p), cols, strict=True):
+                        lat, lon, alt = pymap3d.ned2geodetic(
+                            (n + 0.5) * v, (e + 0.5) * v, -float(top[n, e]) * v, *world.origin_lla
+                        )
+                        proc = SitlProcess(
+                            binary, run_dir / "sitl" / f"sys{sid}", instance=instances[sid - 1], sysid=sid,
+                            home=f"{lat:.7f},{lon:.7f},{alt:.2f},0",
+                        )  # fmt: skip
+                        proc.start()
+                        procs.append(proc)
             for proc in procs:
                 proc.check_started()
             urls = [proc.url for proc in procs]

@@ -33,31 +33,13 @@ from lfscan_cli.flight.launch import choose_launch
 from lfscan_cli.flight.runlog import read_events
 from lfscan_cli.flight.safety import Shield
 from lfscan_cli.flight.sitl import ArduCopterPair, SitlProcess, free_instances
-from tests.conftest import REPO_ROOT
+from tests.conftest import NO_ARDUCOPTER, REPO_ROOT, arducopter_binary
 
 pytestmark = [pytest.mark.slow, pytest.mark.sitl]
 
-_CANDIDATES = [
-    os.environ.get("LFSCAN_ARDUCOPTER") or "",
-    str(REPO_ROOT.parent / "shared" / "ardupilot" / "arducopter"),
-    "/work/shared/ardupilot/arducopter",
-]
-
-
-def _binary() -> Path | None:
-    for c in _CANDIDATES:
-        if c and Path(c).is_file() and os.access(c, os.X_OK):
-            return Path(c)
-    return None
-
-
-BINARY = _binary()
+BINARY = arducopter_binary()
 if BINARY is None:
-    pytest.skip(
-        "no ArduPilot arducopter binary (looked at $LFSCAN_ARDUCOPTER, ../shared/ardupilot/arducopter, "
-        "/work/shared/ardupilot/arducopter)",
-        allow_module_level=True,
-    )
+    pytest.skip(NO_ARDUCOPTER, allow_module_level=True)
 
 LOCK = Path("/tmp/lfscan-sitl-ports.lock")
 

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -34,20 +30,4 @@ def test_sitl_command_and_homes(tmp_path) -> None:
     assert pair.connection_urls() == ["tcpout://127.0.0.1:5760", "tcpout://127.0.0.1:5770"]
 
 
-def _binary() -> str | None:
-    return os.environ.get("LFSCAN_ARDUCOPTER") or shutil.which("arducopter")
-
-
-@pytest.mark.sitl
-@pytest.mark.slow
-@pytest.mark.skipif(
-    _binary() is None, reason="no arducopter binary (set LFSCAN_ARDUCOPTER or put arducopter on PATH)"
-)
-def test_fly_two_arducopter_sitl_instances(run_cli, tmp_path) -> None:
-    out = tmp_path / "run"
-    os.chdir(tmp_path)
-    r = run_cli("fly", "--sitl", "--sitl-binary", str(Path(_binary())), "--baseline", "greedy", "--max-steps", "3",
-                "--out", out, "--json")  # fmt: skip
-    assert r.code == 0, r.err
-    s = r.json()
-    assert s["landed"] and s["steps"] == 3 and s["targets_audit"]["outside_volume"] == 0
+# The flights on the real binary are tests/flight/test_ardupilot.py (both modes, a baseline, orbit, rtl, SIGKILL).

@@ -62,9 +62,12 @@ def test_autopilot_version_and_home_position_on_request(c1) -> None:
     assert av.flight_sw_version >> 24 == 4
     assert c1.command(mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1) == mav.MAV_RESULT_ACCEPTED
     c1.recv("AUTOPILOT_VERSION", 3)
-    assert (
-        c1.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION) == mav.MAV_RESULT_ACCEPTED
-    )
+    # HOME_POSITION exists once the GPS has a fix (gps_warmup_s = 1 s here; a loaded machine may get
+    # here first, and then the request fails as on ArduPilot): ask until the fix, at most 10 s.
+    deadline = time.monotonic() + 10.0
+    while (r := c1.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION)) != 0:
+        assert r == mav.MAV_RESULT_FAILED and time.monotonic() < deadline
+        time.sleep(0.2)
     hp = c1.recv("HOME_POSITION", 3)
     assert hp.latitude != 0 and hp.altitude > 0
     # A message the vehicle cannot send: a failed request, still acknowledged.

@@ -7,6 +7,7 @@ import pytest
 
 from lfscan_cli.sites import Box, ImportConfig, import_site
 from lfscan_cli.world.grid import save_world
+from tests.conftest import NO_ARDUCOPTER, arducopter_binary
 from tests.flight.conftest import free_udp_pair
 from tests.sites.conftest import geodata
 
@@ -123,18 +124,9 @@ def test_fly_on_imported_world_then_plot_and_export(run_cli, mn_world, tmp_path)
     assert len(lead.coords) == n_track
 
 
-def _arducopter() -> str | None:
-    import os
-    import shutil
-
-    return os.environ.get("LFSCAN_ARDUCOPTER") or shutil.which("arducopter")
-
-
 @pytest.mark.sitl
 @pytest.mark.slow
-@pytest.mark.skipif(
-    _arducopter() is None, reason="no arducopter binary (set LFSCAN_ARDUCOPTER or put arducopter on PATH)"
-)
+@pytest.mark.skipif(arducopter_binary() is None, reason=NO_ARDUCOPTER)
 def test_fly_imported_world_on_arducopter_sitl(run_cli, tmp_path) -> None:
     """Real ArduPilot SITL over the imported Minnesota DEM: homes on the terrain of the launch columns."""
     import json
@@ -148,7 +140,7 @@ def test_fly_imported_world_on_arducopter_sitl(run_cli, tmp_path) -> None:
     p = tmp_path / "mn.npz"
     save_world(w, p)
     out = tmp_path / "run"
-    r = run_cli("fly", "--sitl", "--sitl-binary", _arducopter(), "--baseline", "greedy", "--world", str(p),
+    r = run_cli("fly", "--sitl", "--sitl-binary", str(arducopter_binary()), "--baseline", "greedy", "--world", str(p),
                 "--max-steps", "3", "--out", str(out), "--json")  # fmt: skip
     assert r.code == 0, r.err
     s = r.json()
