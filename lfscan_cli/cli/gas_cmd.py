@@ -97,7 +97,12 @@ def reconstruct(
 @gas_app.command("flux")
 def flux(
     beams: InputArg,
-    wind_speed_mps: Annotated[float, typer.Option(help="Mean wind speed at the reference height, m/s.")],
+    wind_speed_mps: Annotated[
+        float,
+        typer.Option(
+            "--wind-speed-mps", "--wind-speed-m-s", help="Mean wind speed at the reference height, m/s."
+        ),
+    ],
     wind_from_deg: Annotated[float, typer.Option(help="Direction the wind blows FROM, degrees from north.")],
     world: WorldOpt = None,
     reference_height_m: Annotated[float, typer.Option(help="Height of the wind measurement, m.")] = 10.0,

@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from lfscan_cli.cli.common import JsonOpt, info, print_json, print_kv, progress
+from lfscan_cli.cli.signals import on_signals
 from lfscan_cli.errors import ConfigError
 
 
@@ -109,16 +110,15 @@ def train(
 
     stop = {"requested": False}
 
-    def on_sigint(signum, frame):  # noqa: ARG001
+    def on_sigint(signum: int) -> None:  # noqa: ARG001
         if stop["requested"]:
             raise KeyboardInterrupt
         stop["requested"] = True
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
     ts = cfg.train
     total = ts.env_steps if ts.env_steps is not None else ts.episodes
     unit = "steps" if ts.env_steps is not None else "episodes"
-    try:
+    with on_signals(on_sigint, (signal.SIGINT,)):
         with progress("train", total, unit) as update:
 
             def on_progress(p) -> None:
@@ -132,8 +132,6 @@ def train(
                 on_progress=on_progress,
                 should_stop=lambda: stop["requested"],
             )
-    finally:
-        signal.signal(signal.SIGINT, previous)
     summary = runs.summary(result)
     if result.interrupted:
         info(runs.interrupted_message(result, run_dir))
