@@ -168,10 +168,12 @@ class BatchedScanEnv:
         self.pool: WorldPool = pool
         self.worlds = list(pool.worlds)
         self._gas = None
+        self._state_arrays = self._STATE_ARRAYS
         if cfg.gas is not None:  # [gas]: the plume rides along (lfscan_cli/gas/envplume.py)
             from lfscan_cli.gas.envplume import EnvPlume
 
-            self._gas = EnvPlume(cfg.gas, self.worlds)
+            self._gas = EnvPlume(cfg.gas, self.worlds, cfg)
+            self._state_arrays = self._STATE_ARRAYS + _GAS_ARRAYS
         self._procedural = cfg.procedural and pool.size > 1
         self._alloc(self.num_envs)
         self._make_spaces()
@@ -213,6 +215,19 @@ class BatchedScanEnv:
         self.beam_ppm_m = np.full((n,), np.nan)
         """[gas] only: each pair's beam reading this step (background included), ppm*m; NaN: no clear beam."""
         self._episode_gas = np.zeros((n,), dtype=np.float64)
+        if self._gas is not None:
+            from lfscan_cli.gas.envplume import SRC_FIELDS, WIND_FIELDS
+
+            bn, be = self._gas.blocks
+            self._gas_sources = np.zeros((n, self._gas.num_sources, SRC_FIELDS))
+            """[gas]: each pair's sources this episode (north, east, ground up, height, rate, speed)."""
+            self._gas_wind = np.zeros((n, WIND_FIELDS))
+            """[gas]: each pair's wind this episode (downwind unit, speed, Briggs coefficients, class)."""
+            self._gas_last = np.zeros((n,))
+            """[gas]: the last beam's excess, ppm*m (0 when it was blocked)."""
+            self._gas_max = np.zeros((n,))
+            self._gas_block_max = np.zeros((n, bn * be))
+            """[gas]: per horizontal block the largest beam excess with the leader in it, ppm*m."""
         self._stream_keys = np.zeros((n,), dtype=np.uint64)
         self._episode_counter = np.zeros((n,), dtype=np.uint64)
         self.obs: dict[str, np.ndarray] = {
@@ -377,6 +392,10 @@ class BatchedScanEnv:
         )
         if self._gas is not None:
             rew = rew + cfg.gas.r_gas_per_ppm_m * gas_ppm_m
+            if cfg.gas.r_gas_log:  # pays only beams that measured new voxels (no reward for circling)
+                from lfscan_cli.gas.envplume import EXCESS_SCALE_PPM_M
+
+                rew = rew + cfg.gas.r_gas_log * np.log1p(gas_ppm_m / EXCESS_SCALE_PPM_M) * (new_vox > 0)
         self.reward[:] = rew
         self.step_idx += 1
         np.logical_or(is_ret, depleted, out=self.terminated)
@@ -473,7 +492,7 @@ class BatchedScanEnv:
         """Copies of everything that changes while the env runs: arrays by name, plus "obs.map",
         "obs.vec" and the scalar "seeded". `restore(snapshot)` puts them back exactly. Not in it:
         the queue of finished episodes' stats (pop them first, as training does before a checkpoint)."""
-        out: dict[str, Any] = {name: getattr(self, name).copy() for name in self._STATE_ARRAYS}
+        out: dict[str, Any] = {name: getattr(self, name).copy() for name in self._state_arrays}
         if self._bit_windows is not None:
             out["_measured_words"] = self._bit_windows.measured_words.copy()
         out["obs.map"] = self.obs["map"].copy()
@@ -487,10 +506,10 @@ class BatchedScanEnv:
         Raises EnvError naming the first array that is missing or has another shape or dtype (a
         snapshot of an env with another config or batch size).
         """
-        want = dict.fromkeys(self._STATE_ARRAYS)
+        want = dict.fromkeys(self._state_arrays)
         if self._bit_windows is not None:
             want["_measured_words"] = None
-        targets = {name: getattr(self, name) for name in self._STATE_ARRAYS}
+        targets = {name: getattr(self, name) for name in self._state_arrays}
         if self._bit_windows is not None:
             targets["_measured_words"] = self._bit_windows.measured_words
         targets["obs.map"] = self.obs["map"]
@@ -590,11 +609,22 @@ class BatchedScanEnv:
         self.beam_ppm_m[:] = np.nan
         if rows.size:
             lv, fv = self.leader_vox[rows], self.follower_vox[rows]
-            excess[rows] = self._gas.excess_ppm_m(self.world_idx[rows], lv, fv)
+            excess[rows] = self._gas.excess_ppm_m(self._gas_sources[rows], self._gas_wind[rows], lv, fv)
             length_m = np.linalg.norm((fv - lv).astype(np.float64), axis=1) * self._gas.voxel_m
             self.beam_ppm_m[rows] = self.config.gas.background_ppm * length_m + excess[rows]
+            blk = self._gas.block_of(lv)
+            self._gas_block_max[rows, blk] = np.maximum(self._gas_block_max[rows, blk], excess[rows])
         self._episode_gas += excess
+        self._gas_last[:] = excess
+        np.maximum(self._gas_max, excess, out=self._gas_max)
         return excess
+
+    def gas_episode_config(self, row: int):
+        """[gas]: the GasConfig of pair `row`'s steady plume this episode (with the env's turbulence and
+        sensor settings)."""
+        if self._gas is None:
+            raise EnvError("this env has no [gas] plume")
+        return self._gas.episode_config(self._gas_sources[row], self._gas_wind[row])
 
     def _reset_rows(self, rows: np.ndarray) -> None:
         pool = self.pool
@@ -631,6 +661,14 @@ class BatchedScanEnv:
             self._unmeasured_by_block[rows, nb] = 0.0
         self._episode_reward[rows] = 0.0
         self._episode_gas[rows] = 0.0
+        if self._gas is not None:
+            from lfscan_cli.gas.envplume import GAS_DRAW_BASE
+
+            u_gas = uniform(keys, ep, np.arange(GAS_DRAW_BASE, GAS_DRAW_BASE + 7, dtype=np.uint64))
+            self._gas.fill(rows, widx, u_gas, self._gas_sources, self._gas_wind)
+            self._gas_last[rows] = 0.0
+            self._gas_max[rows] = 0.0
+            self._gas_block_max[rows] = 0.0
         self._episode_collisions[rows] = 0
         self._episode_boundary_hits[rows] = 0
         # The beam is on from the start: the spawn line counts for coverage (no reward).
@@ -747,6 +785,8 @@ class BatchedScanEnv:
             pool.free_count[self.world_idx[rows]],
             out=out[:, lay["coverage"].start],
         )
+        if self._gas is not None and self.config.gas.observe:
+            self._write_gas_vec(out, rows)
         nb = pool.block_count
         if not nb:
             return
@@ -762,6 +802,22 @@ class BatchedScanEnv:
                 pool.block_inv_volume,
                 out=out[:, lay["coarse_unmeasured"]],
             )
+
+    def _write_gas_vec(self, out: np.ndarray, rows) -> None:
+        """[gas] observe: the gas features of `rows` (gas/envplume.py) into `out`."""
+        from lfscan_cli.gas.envplume import GAS_OBS_FIXED, excess_feature
+
+        g = self._layout["gas"].start
+        wind = self._gas_wind[rows]
+        out[:, g : g + 2] = wind[:, 0:2]
+        out[:, g + 2] = np.minimum(wind[:, 2] / 10.0, 1.0)
+        out[:, g + 3] = excess_feature(self._gas_last[rows])
+        out[:, g + 4] = excess_feature(self._gas_max[rows])
+        out[:, g + GAS_OBS_FIXED : self._layout["gas"].stop] = excess_feature(self._gas_block_max[rows])
+
+
+_GAS_ARRAYS = ("_gas_sources", "_gas_wind", "_gas_last", "_gas_max", "_gas_block_max")
+"""[gas] only: the per-pair plume and the gas observation's memory (in snapshots of such envs)."""
 
 
 class _Hits(NamedTuple):

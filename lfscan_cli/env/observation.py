@@ -13,7 +13,8 @@ Observation (a dict):
   follower), bearing one-hot (8), home offset (home - leader) / grid size per axis, distance home /
   grid diagonal, leader position / (size - 1), step / max_steps, battery margin after flying home
   (leader, follower, clipped to [-1, 1]), coverage so far, and then (if `coarse_blocks` is on) the
-  fraction of each coarse block's voxels that are free and not yet measured (n-major order).
+  fraction of each coarse block's voxels that are free and not yet measured (n-major order), and then
+  (only with `[gas] observe`) the gas features of `lfscan_cli/gas/envplume.py` (`gas_obs_size`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def vec_layout(config: EnvConfig) -> dict[str, slice]:
         ("battery_margin", 2),
         ("coverage", 1),
         ("coarse_unmeasured", coarse_block_count(config)),
+        ("gas", gas_obs_size(config)),
     ]
     out: dict[str, slice] = {}
     i = 0
@@ -53,7 +55,16 @@ def vec_layout(config: EnvConfig) -> dict[str, slice]:
 
 def vec_size(config: EnvConfig) -> int:
     """F, the length of the `vec` observation."""
-    return 21 + coarse_block_count(config)
+    return 21 + coarse_block_count(config) + gas_obs_size(config)
+
+
+def gas_obs_size(config: EnvConfig) -> int:
+    """Gas features at the end of `vec` (0 unless `[gas] observe`: then `gas/envplume.py`)."""
+    if config.gas is None or not config.gas.observe:
+        return 0
+    from lfscan_cli.gas.envplume import gas_obs_size as size
+
+    return size(config)
 
 
 def coarse_block_count(config: EnvConfig) -> int:
@@ -88,8 +99,21 @@ def _free_at(occupied: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return inside & ~occupied[rows, c[..., 0], c[..., 1], c[..., 2]]
 
 
-def build_observation(state: ScanState, config: EnvConfig) -> dict[str, np.ndarray]:
-    """The observation dict for every pair of `state` (see the module docstring); fresh arrays."""
+def build_observation(
+    state: ScanState, config: EnvConfig, gas_features: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """The observation dict for every pair of `state` (see the module docstring); fresh arrays.
+
+    `gas_features` (N, gas_obs_size): the gas part of `vec`, needed when the config observes gas (they
+    come from the beams, which a ScanState does not hold); EnvError without them."""
+    ng = gas_obs_size(config)
+    if ng and (gas_features is None or np.shape(gas_features) != (state.num, ng)):
+        from lfscan_cli.errors import EnvError
+
+        raise EnvError(
+            f"this config observes gas ([gas] observe): build_observation needs gas_features of shape "
+            f"({state.num}, {ng}) from the live beams"
+        )
     n = state.num
     w = config.window_vox
     h = w // 2
@@ -129,6 +153,8 @@ def build_observation(state: ScanState, config: EnvConfig) -> dict[str, np.ndarr
         unm = (free & ~state.measured).reshape(n, -1)
         for i in range(n):
             vec[i, lay["coarse_unmeasured"]] = np.bincount(blk, weights=unm[i], minlength=nb) / vol
+    if ng:
+        vec[:, lay["gas"]] = gas_features
     return {"map": out_map, "vec": vec}
 
 
@@ -162,6 +188,7 @@ __all__ = [
     "build_observation",
     "coarse_block_count",
     "coarse_block_index",
+    "gas_obs_size",
     "make_tables",
     "rtl_cost_frac",
     "valid_action_mask",

@@ -74,10 +74,13 @@ def beam_excess_ppm_m(
     initial_pieces: int = 4,
     max_rounds: int = 40,
     ground_up_m: np.ndarray | None = None,
+    excess_fn=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Integral of the excess (ppm) along M segments a -> b (local metres), ppm*m, and its error estimate.
 
     `ground_up_m` (M, S): per beam, each source's ground (see `Plume.excess_g_m3`).
+    `excess_fn(beam (K,), north_m, east_m, up_m (K, 15))` -> ppm (K, 15) replaces `plume` (a plume per
+    beam: the env's per-episode plumes, `gas/envplume.py`).
     Returns (value (M,), error_estimate (M,)).
     """
     a = np.asarray(a_m, dtype=np.float64).reshape(-1, 3)
@@ -102,7 +105,10 @@ def beam_excess_ppm_m(
         p = a[beam][:, None, :] + s[:, :, None] * (b - a)[beam][:, None, :]
         t = None if t_all is None else np.broadcast_to(t_all[beam][:, None], s.shape)
         g = None if ground_up_m is None else ground_up_m[beam][:, None, :]
-        f = plume.excess_ppm(p[..., 0], p[..., 1], p[..., 2], t, g)
+        if excess_fn is None:
+            f = plume.excess_ppm(p[..., 0], p[..., 1], p[..., 2], t, g)
+        else:
+            f = excess_fn(beam, p[..., 0], p[..., 1], p[..., 2])
         scale = half * length[beam]
         kv = (f @ _WK15) * scale
         gv = (f @ _WG15) * scale

@@ -123,6 +123,44 @@ class SensorConfig:
         check(self)
 
 
+@dataclass
+class EpisodePlumeConfig:
+    """`[gas.episode]`: the env draws a new seeded plume at every reset (to train a plume-aware policy).
+
+    One source per episode: rate, wind speed, direction (uniform over 360 deg), stability class and
+    release height drawn from the ranges; the source stands upwind of the world's centre (as a
+    campaign is planned around where the release is), at `upwind_frac` of the grid's shorter
+    horizontal edge along the wind and `crosswind_frac` across it. The draws come from the env's own
+    counter-based streams (`env/rng.py`), so an episode's plume is fixed by the env seed.
+    """
+
+    TABLE: ClassVar[str] = "gas.episode"
+
+    randomize: bool = False
+    """True: every episode draws its own plume from the ranges below; False: the [gas] plume always."""
+    rate_g_s: tuple[float, float] = setting((0.1, 5.0), gt=0.0, le=1e4)
+    """Emission rate range (log-uniform), grams per second."""
+    speed_mps: tuple[float, float] = setting((2.0, 8.0), ge=0.1, le=50.0)
+    """Wind speed range at the reference height (uniform), metres per second."""
+    stabilities: str = "CDE"
+    """Pasquill-Gifford classes drawn from, equally likely (letters of A-F)."""
+    height_m: tuple[float, float] = setting((0.5, 2.0), ge=0.0, le=500.0)
+    """Release height above ground range (uniform), metres."""
+    upwind_frac: tuple[float, float] = setting((0.25, 0.4), ge=0.0, le=1.0)
+    """Source distance upwind of the world's centre, fraction of the shorter horizontal grid edge."""
+    crosswind_frac: tuple[float, float] = setting((-0.15, 0.15), ge=-1.0, le=1.0)
+    """Source offset across the wind from the centre line, fraction of the same edge."""
+
+    def __post_init__(self) -> None:
+        check(self)
+        for name in ("rate_g_s", "speed_mps", "height_m", "upwind_frac", "crosswind_frac"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise invalid(self, name, f"must be [low, high] with low <= high, got [{lo:g}, {hi:g}]")
+        if not self.stabilities or any(c not in STABILITY_CLASSES for c in self.stabilities):
+            raise invalid(self, "stabilities", f"must be letters of A-F, got {self.stabilities!r}")
+
+
 def _default_sources() -> tuple[SourceConfig, ...]:
     return (SourceConfig(),)
 
@@ -155,6 +193,12 @@ class GasConfig:
     """Seed of the turbulence and the sensor noise."""
     r_gas_per_ppm_m: float = setting(0.0, ge=0.0, le=1e3)
     """Env reward per ppm*m of beam excess above background (0 = coverage reward only)."""
+    r_gas_log: float = setting(0.0, ge=0.0, le=1e3)
+    """Env reward per unit of log1p(excess / 5 ppm*m) on steps whose beam measured new voxels."""
+    observe: bool = False
+    """Env only: append the gas features to the `vec` observation (wind, beam excess, excess map)."""
+    episode: EpisodePlumeConfig = setting(default_factory=EpisodePlumeConfig)
+    """Env only: a new plume every episode, `[gas.episode]`."""
 
     def __post_init__(self) -> None:
         check(self)

@@ -1,9 +1,18 @@
 """The plume inside the scan environment (`[gas]` in a training config): a beam value per pair per step.
 
-One GasConfig over the env's whole world pool: each source stands `height_m` above the ground of
-its column in each world (so it is the same release in every world). Steady plume (the env has no
-clock), background included; the beam is the exact integral between the two UAVs' voxel centres
-(same kernel as flights), counted only where the env's own beam rule finds the line clear.
+Each pair carries its own plume: the sources and the wind as arrays with the pair axis first, filled
+at every reset. Without `[gas.episode] randomize` every pair gets the `[gas]` plume, each source
+standing `height_m` above the ground of its column in the pair's world (the same release in every
+world); with it, each episode draws one source and its wind (`EpisodePlumeConfig`) from the env's
+counter-based streams. Steady plume (the env has no clock), background included; the beam is the
+exact integral between the two UAVs' voxel centres (the adaptive kernel of flights, `gas/beams.py`),
+counted only where the env's own beam rule finds the line clear.
+
+Gas features of the observation (`[gas] observe`, `gas_obs_size`): the downwind unit vector in the
+grid's frame (north, east: what a met station tells the operator), the wind speed / 10 m/s, the last
+beam's excess, the episode's largest excess, and per coarse horizontal block (the env's
+`coarse_blocks` north x east, 4 x 4 when off) the largest excess of the beams taken with the leader
+in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1).
 """
 
 from __future__ import annotations
@@ -11,35 +20,182 @@ from __future__ import annotations
 import numpy as np
 
 from lfscan_cli.gas.beams import beam_excess_ppm_m
-from lfscan_cli.gas.config import GasConfig
-from lfscan_cli.gas.plume import Plume, _ground_up_m
+from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, SourceConfig, WindConfig
+from lfscan_cli.gas.plume import _BRIGGS, _ground_up_m, wind_to_unit
+
+GAS_DRAW_BASE = 16
+"""First draw index of the per-episode plume in the env's streams (the reset uses 0 and 1)."""
+EXCESS_SCALE_PPM_M = 5.0
+EXCESS_LOG_MAX = 6.0
+GAS_OBS_FIXED = 5
+"""Gas features before the block map: downwind north, east, speed, last excess, largest excess."""
+
+# Per source: north_m, east_m, ground_up_m, height_m, rate_g_s, transport_speed_mps.
+SRC_FIELDS = 6
+# Per pair: downwind north, east, wind speed at reference (m/s), Briggs ay, by, cy, az, bz, cz, class.
+WIND_FIELDS = 10
+
+
+def excess_feature(excess_ppm_m) -> np.ndarray:
+    """Beam excess (ppm*m) -> the observation's [0, 1] feature, min(log1p(x / 5) / 6, 1)."""
+    x = np.maximum(np.asarray(excess_ppm_m, dtype=np.float64), 0.0)
+    return np.minimum(np.log1p(x / EXCESS_SCALE_PPM_M) / EXCESS_LOG_MAX, 1.0)
+
+
+def gas_blocks(env_config) -> tuple[int, int]:
+    """(north, east) blocks of the gas excess map: the env's coarse blocks, or 4 x 4 when those are off."""
+    b = env_config.coarse_blocks
+    return (int(b[0]), int(b[1])) if b[0] > 0 else (4, 4)
+
+
+def gas_obs_size(env_config) -> int:
+    """Gas features in `vec` (0 without `[gas]` or without `observe`)."""
+    g = env_config.gas
+    if g is None or not g.observe:
+        return 0
+    bn, be = gas_blocks(env_config)
+    return GAS_OBS_FIXED + bn * be
 
 
 class EnvPlume:
-    """Beam readings for N pairs in a pool of worlds that share a shape and voxel edge."""
+    """Per-pair plumes for N pairs in a pool of worlds that share a shape and voxel edge."""
 
-    def __init__(self, config: GasConfig, worlds) -> None:
+    def __init__(self, config: GasConfig, worlds, env_config) -> None:
         self.config = config
+        self.worlds = worlds
         self.voxel_m = float(worlds[0].voxel_m)
-        self.plume = Plume(config)  # the grounds come per world, below
-        self.ground_up_m = np.array(
-            [[_ground_up_m(w, s.north_m, s.east_m) for s in config.sources] for w in worlds], dtype=np.float64
+        self.shape = worlds[0].shape
+        self.randomize = config.episode.randomize
+        self.num_sources = 1 if self.randomize else len(config.sources)
+        self.ppm_per_g_m3 = config.ppm_per_g_m3
+        self.s0sq = config.source_sigma_m**2
+        self.blocks = gas_blocks(env_config)
+        self._ground_top = [w.ground_top_vox() for w in worlds]
+        if not self.randomize:
+            # The fixed plume: its sources' grounds per world, its wind once.
+            self._fixed_ground = np.array(
+                [[_ground_up_m(w, s.north_m, s.east_m) for s in config.sources] for w in worlds]
+            )
+            self._fixed_wind = self._wind_row(config.wind)
+
+    # --- per-episode plumes -----------------------------------------------------------------------
+
+    def _wind_row(self, wind: WindConfig) -> np.ndarray:
+        wn, we = wind_to_unit(wind.from_deg)
+        (ay, by, cy), (az, bz, cz) = _BRIGGS[wind.terrain][wind.stability]
+        cls = STABILITY_CLASSES.index(wind.stability)
+        return np.array([wn, we, wind.speed_mps, ay, by, cy, az, bz, cz, cls], dtype=np.float64)
+
+    def fill(self, rows, world_idx, uniforms, sources_out: np.ndarray, wind_out: np.ndarray) -> None:
+        """Write the plumes of pairs `rows` (their new episodes in worlds `world_idx`).
+
+        `uniforms` (len(rows), 7): the episode's draws in [0, 1) (only used when randomising).
+        """
+        cfg = self.config
+        if not self.randomize:
+            for k, s in enumerate(cfg.sources):
+                w = cfg.wind
+                us = float(w.speed_at(max(s.height_m, w.min_transport_height_m)))
+                sources_out[rows, k] = [s.north_m, s.east_m, 0.0, s.height_m, s.rate_g_s, us]
+                sources_out[rows, k, 2] = self._fixed_ground[world_idx, k]
+            wind_out[rows] = self._fixed_wind
+            return
+        for r, wi, u in zip(np.atleast_1d(rows), np.atleast_1d(world_idx), uniforms, strict=True):
+            src, wind = self.draw(int(wi), u)
+            us = float(wind.speed_at(max(src.height_m, wind.min_transport_height_m)))
+            ground = _ground_up_m(self.worlds[int(wi)], src.north_m, src.east_m)
+            sources_out[r, 0] = [src.north_m, src.east_m, ground, src.height_m, src.rate_g_s, us]
+            wind_out[r] = self._wind_row(wind)
+
+    def draw(self, world_idx: int, u) -> tuple[SourceConfig, WindConfig]:
+        """The source and wind of one episode from its 7 uniform draws (see EpisodePlumeConfig)."""
+        import dataclasses
+
+        ep = self.config.episode
+        base = self.config.wind
+        speed = ep.speed_mps[0] + u[0] * (ep.speed_mps[1] - ep.speed_mps[0])
+        from_deg = 360.0 * u[1]
+        cls = ep.stabilities[min(int(u[2] * len(ep.stabilities)), len(ep.stabilities) - 1)]
+        lo, hi = np.log(ep.rate_g_s[0]), np.log(ep.rate_g_s[1])
+        rate = float(np.exp(lo + u[3] * (hi - lo)))
+        x, y, _ = self.shape
+        vm = self.voxel_m
+        edge = min(x, y) * vm
+        up = edge * (ep.upwind_frac[0] + u[4] * (ep.upwind_frac[1] - ep.upwind_frac[0]))
+        side = edge * (ep.crosswind_frac[0] + u[5] * (ep.crosswind_frac[1] - ep.crosswind_frac[0]))
+        height = ep.height_m[0] + u[6] * (ep.height_m[1] - ep.height_m[0])
+        wn, we = wind_to_unit(from_deg)
+        n = float(np.clip(0.5 * x * vm - up * wn - side * we, 0.0, x * vm - 1e-6))
+        e = float(np.clip(0.5 * y * vm - up * we + side * wn, 0.0, y * vm - 1e-6))
+        wind = dataclasses.replace(base, speed_mps=float(speed), from_deg=float(from_deg), stability=cls)
+        return SourceConfig(north_m=n, east_m=e, height_m=float(height), rate_g_s=rate), wind
+
+    def episode_config(self, sources: np.ndarray, wind: np.ndarray) -> GasConfig:
+        """The GasConfig of one pair's current plume (rows of the env's `_gas_sources`, `_gas_wind`)."""
+        import dataclasses
+        import math
+
+        srcs = tuple(
+            SourceConfig(north_m=float(s[0]), east_m=float(s[1]), height_m=float(s[3]), rate_g_s=float(s[4]))
+            for s in sources
         )
+        from_deg = math.degrees(math.atan2(-wind[1], -wind[0])) % 360.0
+        w = dataclasses.replace(
+            self.config.wind,
+            speed_mps=float(wind[2]),
+            from_deg=float(from_deg),
+            stability=STABILITY_CLASSES[int(wind[9])],
+        )
+        return dataclasses.replace(self.config, sources=srcs, wind=w)
+
+    # --- beams ------------------------------------------------------------------------------------
+
+    def excess_ppm(self, sources: np.ndarray, wind: np.ndarray, n, e, u) -> np.ndarray:
+        """Excess (ppm) at points (K, P) of plumes (K, S, 6) and winds (K, 10): `Plume.excess_ppm`'s model."""
+        out = np.zeros(np.shape(n))
+        wn, we = wind[:, 0:1], wind[:, 1:2]
+        ay, by, cy, az, bz, cz = (wind[:, i : i + 1] for i in range(3, 9))
+        for k in range(sources.shape[1]):
+            s = sources[:, k]
+            dn = n - s[:, 0:1]
+            de = e - s[:, 1:2]
+            x = dn * wn + de * we
+            y = -dn * we + de * wn
+            z = u - s[:, 2:3]
+            ok = (x > 0) & (z >= 0)
+            if not ok.any():
+                continue
+            xs = np.where(ok, x, 1.0)
+            sy = ay * xs * (1.0 + by * xs) ** cy
+            sz = az * xs * (1.0 + bz * xs) ** cz
+            sy2 = sy * sy + self.s0sq
+            sz2 = sz * sz + self.s0sq
+            h = s[:, 3:4]
+            c = (
+                s[:, 4:5]
+                / (2.0 * np.pi * s[:, 5:6] * np.sqrt(sy2 * sz2))
+                * np.exp(-0.5 * y * y / sy2)
+                * (np.exp(-0.5 * (z - h) ** 2 / sz2) + np.exp(-0.5 * (z + h) ** 2 / sz2))
+            )
+            out += np.where(ok, c, 0.0)
+        return out * self.ppm_per_g_m3
 
     def excess_ppm_m(
-        self, world_idx: np.ndarray, leader_vox: np.ndarray, follower_vox: np.ndarray
+        self, sources: np.ndarray, wind: np.ndarray, leader_vox: np.ndarray, follower_vox: np.ndarray
     ) -> np.ndarray:
-        """(N,) excess path integral over background between the two voxel centres, ppm*m."""
+        """(M,) excess path integral over background between the voxel centres, ppm*m (one plume per beam)."""
         a = (np.asarray(leader_vox, dtype=np.float64) + 0.5) * self.voxel_m
         b = (np.asarray(follower_vox, dtype=np.float64) + 0.5) * self.voxel_m
-        v, _ = beam_excess_ppm_m(
-            self.plume, a, b, None, ground_up_m=self.ground_up_m[world_idx], abs_tol_ppm_m=1e-3, rel_tol=1e-4
-        )
+
+        def f(beam, n, e, u):
+            return self.excess_ppm(sources[beam], wind[beam], n, e, u)
+
+        v, _ = beam_excess_ppm_m(None, a, b, None, abs_tol_ppm_m=1e-3, rel_tol=1e-4, excess_fn=f)
         return v
 
-    def reading_ppm_m(self, world_idx, leader_vox, follower_vox) -> np.ndarray:
-        """(N,) the whole path integral (background x length + excess), ppm*m."""
-        a = np.asarray(leader_vox, dtype=np.float64)
-        b = np.asarray(follower_vox, dtype=np.float64)
-        length = np.linalg.norm(b - a, axis=1) * self.voxel_m
-        return self.config.background_ppm * length + self.excess_ppm_m(world_idx, leader_vox, follower_vox)
+    def block_of(self, leader_vox: np.ndarray) -> np.ndarray:
+        """(M,) horizontal block (north-major) of the leader voxels in the gas excess map."""
+        bn, be = self.blocks
+        x, y, _ = self.shape
+        en, ee = -(-x // bn), -(-y // be)
+        return (leader_vox[:, 0] // en) * be + leader_vox[:, 1] // ee
