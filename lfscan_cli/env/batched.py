@@ -145,6 +145,12 @@ class BatchedScanEnv:
                 f"env.pairs = {cfg.pairs}: this env holds one pair per world; several pairs are "
                 "lfscan_cli.env.swarm.SwarmScanEnv (lfscan eval --pairs, lfscan fly --pairs)"
             )
+        if cfg.campaign_sorties != 1:
+            # Campaign starts (the map carried over) are SwarmScanEnv's; with K = 1 it is this env.
+            raise EnvError(
+                f"env.campaign_sorties = {cfg.campaign_sorties}: this env starts every episode on a "
+                "fresh map; campaign starts are lfscan_cli.env.swarm.SwarmScanEnv (pairs = 1 is this env)"
+            )
         if not isinstance(num_envs, int | np.integer) or int(num_envs) < 1:
             raise EnvError(f"num_envs must be a positive integer, got {num_envs!r}")
         if world is not None and worlds is not None:

@@ -95,6 +95,8 @@ class EnvConfig:
     """Least distance between UAVs of different pairs, voxels (Euclidean between voxel indices)."""
     r_separation: float = setting(2.0, ge=0.0, le=MAX_REWARD)
     """Penalty per pair whose move is blocked because it would come closer than the separation."""
+    campaign_sorties: int = setting(1, ge=1, le=64)
+    """Sorties per world at auto-reset, the measured map carried over (SwarmScanEnv; 1 = fresh map each)."""
 
     def __post_init__(self) -> None:
         check(self)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +33,7 @@ _STAT_DTYPES = {
     "world_row": np.int64,
     "pair_idx": np.int64,
     "world_idx": np.int64,
+    "sortie": np.int64,
     "coverage": np.float64,
     "reward": np.float64,
     "steps": np.int64,
@@ -110,7 +112,56 @@ class SwarmScanEnv:
     random draw), `measured` (N, X, Y, Z) bool voxels already measured (a campaign's map; occupied
     voxels are ignored), `launch` (N, K, 4) int leader n, e, u and bearing per pair (instead of the
     spawn draw; must be free, inside and separated). The beam measures from the launch at once.
+
+    Campaign starts (`config.campaign_sorties` = S > 1, with autoreset): when a world's episode ends
+    and it has flown fewer than S sorties, it begins its next sortie at once with the map carried
+    over: the same world, every pair back at its launch voxel and bearing, fresh batteries, step 0,
+    the measured map, coverage and the coarse map of unmeasured volume in `vec` kept (the beam
+    measures from the launch again). After S sorties the world draws a new world and launch with an
+    empty map. `sortie` (N,) is each world's current sortie (1 = the fresh map), and the episode
+    stats carry the `sortie` each ended episode was. No random draw is spent on a continuation.
+    `reset()` always starts sortie 1 of a fresh campaign.
+
+    For training (shared-parameter PPO): `active` (N, K) bool says which pairs' actions the next
+    `step` applies (see `step` for what an idle pair gets); `snapshot()` / `restore()` copy every
+    array that changes while the env runs (`_STATE_ARRAYS`, incl. the random streams), so a step
+    after a restore is bit-identical to the step the snapshot was taken before.
     """
+
+    # Every array that changes while the env runs (what snapshot() copies); names whose attribute is
+    # None in this env (a path not taken, e.g. the bit words of tall worlds) are skipped. Everything
+    # else is derived from the config and the pool, or scratch overwritten before it is read.
+    _STATE_ARRAYS = (
+        "world_idx",
+        "leader_vox",
+        "follower_vox",
+        "bearing_idx",
+        "home_vox",
+        "battery_frac",
+        "step_idx",
+        "live",
+        "acted",
+        "world_done",
+        "world_ended",
+        "sortie",
+        "reward",
+        "terminated",
+        "truncated",
+        "final_mask",
+        "_home_bearing",
+        "_lflat",
+        "_rtl",
+        "_meas_pad",
+        "_meas_bits",
+        "_meas_count",
+        "_unmeasured",
+        "_ep_reward",
+        "_ep_coll",
+        "_ep_bound",
+        "_ep_sep",
+        "_keys",
+        "_episode",
+    )
 
     def __init__(
         self,
@@ -284,8 +335,7 @@ class SwarmScanEnv:
             strides=(1, s0, s1, 1),
             writeable=False,
         )
-        if self._use_bits:
-            self._meas_bits = np.zeros(n * self._ncol, dtype=self._bits_dtype)
+        self._meas_bits = np.zeros(n * self._ncol, dtype=self._bits_dtype) if self._use_bits else None
         self.row_world = np.repeat(np.arange(n, dtype=np.int64), kk)
         self.row_pair = np.tile(np.arange(kk, dtype=np.int64), n)
         self._rows = np.arange(r, dtype=np.int64)
@@ -299,6 +349,11 @@ class SwarmScanEnv:
         self.live = np.zeros(r, dtype=bool)
         self.acted = np.zeros(r, dtype=bool)
         self.world_done = np.zeros(n, dtype=bool)
+        self.world_ended = np.zeros(n, dtype=bool)
+        """(N,) True for the worlds whose episode ended in the last step (see `step`)."""
+        self.sortie = np.ones(n, dtype=np.int64)
+        """(N,) each world's current sortie of its campaign, from 1 (see `config.campaign_sorties`)."""
+        self._home_bearing = np.zeros(r, dtype=np.int64)
         self._lflat = np.zeros(r, dtype=np.int64)
         self._rtl = np.zeros((r, 2), dtype=np.float64)
         self._meas_count = np.zeros(n, dtype=np.int64)
@@ -404,8 +459,63 @@ class SwarmScanEnv:
 
         return valid_action_mask(self.state, self.config)
 
+    @property
+    def active(self) -> np.ndarray:
+        """(N, K) bool: the pairs still flying their sortie, whose actions the next `step` applies.
+
+        False for a pair whose sortie ended (returned, depleted or truncated) while other pairs of
+        its world still fly; all True again once the world has reset. A read-only view that
+        follows the env (copy it to keep the mask of one step).
+        """
+        v = self.live.reshape(self.num_worlds, self.pairs)[...]
+        v.flags.writeable = False
+        return v
+
+    def snapshot(self) -> dict[str, Any]:
+        """Copies of everything that changes while the env runs: the `_STATE_ARRAYS` by name, plus
+        "obs.map", "obs.vec" and the scalar "seeded". `restore(snapshot)` puts them back exactly.
+        Not in it: the queue of ended sorties' stats (pop them first) and `final_obs` (meaningful
+        only where the last step's `final_mask` is set, and rewritten there by every step)."""
+        out: dict[str, Any] = {name: arr.copy() for name, arr in self._state_items()}
+        out["obs.map"] = self.obs["map"].copy()
+        out["obs.vec"] = self.obs["vec"].copy()
+        out["seeded"] = bool(self._seeded)
+        return out
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Put a `snapshot()` back in place (the arrays and views such as `obs` stay the same objects).
+
+        Raises EnvError naming the first array that is missing or has another shape or dtype (a
+        snapshot of an env with another config, world count or pair count).
+        """
+        targets = dict(self._state_items())
+        targets["obs.map"] = self.obs["map"]
+        targets["obs.vec"] = self.obs["vec"]
+        for name, target in targets.items():
+            saved = snapshot.get(name)
+            if not isinstance(saved, np.ndarray):
+                raise EnvError(f"the swarm env snapshot lacks {name}")
+            if saved.shape != target.shape or saved.dtype != target.dtype:
+                raise EnvError(
+                    f"the swarm env snapshot's {name} is {saved.dtype} {saved.shape}, this env needs "
+                    f"{target.dtype} {target.shape}"
+                )
+        widx = snapshot["world_idx"]
+        if widx.size and (widx.min() < 0 or widx.max() >= len(self.worlds)):
+            raise EnvError("the swarm env snapshot's world_idx is outside this env's worlds")
+        for name, target in targets.items():
+            target[...] = snapshot[name]
+        self._seeded = bool(snapshot.get("seeded", True))
+        self._stats.clear()
+
+    def _state_items(self) -> list[tuple[str, np.ndarray]]:
+        return [(k, getattr(self, k)) for k in self._STATE_ARRAYS if getattr(self, k) is not None]
+
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> dict[str, np.ndarray]:
-        """Start a new sortie of every pair of every world (see the class docstring for `options`)."""
+        """Start a new sortie of every pair of every world (see the class docstring for `options`).
+
+        Always sortie 1 of a fresh campaign (`sortie` is 1 for every world), whatever the options.
+        """
         if seed is not None or not self._seeded:
             s = seed if seed is not None else self._seed
             if s is None:
@@ -426,7 +536,25 @@ class SwarmScanEnv:
         return self.obs
 
     def step(self, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-        """Advance every flying pair by one action; returns (obs, reward, terminated, truncated) buffers."""
+        """Advance every flying pair by one action; returns (obs, reward, terminated, truncated) buffers.
+
+        `actions` (R,) int in 0..8, one per row (row r = pair r % K of world r // K); every row needs
+        a valid action, but only the rows `active` before the call act (`acted` (R,) tells which,
+        after the call: it is `active` as it was before it).
+        - A row that acted: reward as in the class docstring; terminated or truncated True in the
+          step its sortie ends; obs its next observation (when its world reset in this step: the
+          first of the world's next episode, the terminal one in `final_obs` where `final_mask`).
+        - An idle row (its sortie ended earlier, other pairs of its world still fly): reward 0.0,
+          terminated = truncated = False, final_mask False, no stats; its obs stays the one it ended
+          with (its terminal observation) until its world resets. A PPO loss drops these rows
+          (mask with `acted`, or `active` read before the step): they are no transitions.
+        - Done is per world: `world_ended` (N,) is True in the step the world's last flying pair
+          ended (every pair's terminated or truncated was True once in this episode). With
+          autoreset the world has then already begun its next episode (the next sortie of its
+          campaign, or a fresh world) and all its pairs are `active` again; without, it stays
+          ended (`world_done`) until `reset`. For a per-pair trajectory, the row's own
+          terminated / truncated step is its end; its next acted step is the start of the next.
+        """
         if not self._seeded:
             raise EnvError("call reset() before step()")
         a_all = self._check_actions(actions)
@@ -434,6 +562,7 @@ class SwarmScanEnv:
         t = self._tables
         kk = self.pairs
         self.acted[:] = self.live
+        self.world_ended[:] = False
         rows = self._rows if self.live.all() else np.flatnonzero(self.live)
         a = a_all[rows]
         wrow = self.row_world[rows]
@@ -527,9 +656,14 @@ class SwarmScanEnv:
             self.final_obs["vec"][er] = self.obs["vec"][er]
             done_w = ~self.live.reshape(self.num_worlds, kk).any(axis=1) & ~self.world_done
             self.world_done |= done_w
+            self.world_ended[:] = done_w
             if self.autoreset and done_w.any():
                 wr = np.flatnonzero(done_w)
-                self._reset_worlds(wr)
+                more = self.sortie[wr] < cfg.campaign_sorties
+                if more.any():
+                    self._next_sortie(wr[more])
+                if not more.all():
+                    self._reset_worlds(wr[~more])
                 rr = (wr[:, None] * kk + np.arange(kk)).reshape(-1)
                 self._write_obs(rr)
         return self.obs, self.reward, self.terminated, self.truncated
@@ -654,16 +788,10 @@ class SwarmScanEnv:
         self.home_vox[rows] = c[:, 0:3]
         self.bearing_idx[rows] = c[:, 3]
         self.follower_vox[rows] = c[:, 0:3] + t.formation[c[:, 3]]
+        self._home_bearing[rows] = c[:, 3]
         self._lflat[rows] = (c[:, 0:3] + self._h) @ self._strides
-        self.battery_frac[rows] = np.asarray(self.config.battery_start_frac, dtype=np.float32)
-        self.step_idx[rows] = 0
-        self._rtl[rows] = 0.0
-        self.live[rows] = True
-        self.world_done[wr] = False
-        self._ep_reward[rows] = 0.0
-        self._ep_coll[rows] = 0
-        self._ep_bound[rows] = 0
-        self._ep_sep[rows] = 0
+        self.sortie[wr] = 1
+        self._start_rows(rows, wr)
         h = self._h
         x, y, z = self._shape
         self._meas_pad[wr] = False
@@ -696,6 +824,30 @@ class SwarmScanEnv:
             self._unmeasured[wr, self._nb] = 0.0
         self._measure(rows)
 
+    def _next_sortie(self, wr: np.ndarray) -> None:
+        """Worlds `wr` begin their next campaign sortie: launch again, fresh batteries, the map kept."""
+        kk = self.pairs
+        rows = (wr[:, None] * kk + np.arange(kk)).reshape(-1)
+        self.sortie[wr] += 1
+        self.leader_vox[rows] = self.home_vox[rows]
+        self.bearing_idx[rows] = self._home_bearing[rows]
+        self.follower_vox[rows] = self.home_vox[rows] + self._tables.formation[self._home_bearing[rows]]
+        self._lflat[rows] = (self.home_vox[rows] + self._h) @ self._strides
+        self._start_rows(rows, wr)
+        self._measure(rows)
+
+    def _start_rows(self, rows: np.ndarray, wr: np.ndarray) -> None:
+        """Fresh batteries and episode counters for `rows` (all pairs of the worlds `wr`)."""
+        self.battery_frac[rows] = np.asarray(self.config.battery_start_frac, dtype=np.float32)
+        self.step_idx[rows] = 0
+        self._rtl[rows] = 0.0
+        self.live[rows] = True
+        self.world_done[wr] = False
+        self._ep_reward[rows] = 0.0
+        self._ep_coll[rows] = 0
+        self._ep_bound[rows] = 0
+        self._ep_sep[rows] = 0
+
     def _check_launch(self, rows: np.ndarray, widx: np.ndarray, c: np.ndarray) -> None:
         shape = np.asarray(self._shape)
         occ = self._pool_occ[np.repeat(widx, self.pairs)]
@@ -722,6 +874,7 @@ class SwarmScanEnv:
                 "world_row": wrow,
                 "pair_idx": self.row_pair[rows],
                 "world_idx": self.world_idx[wrow],
+                "sortie": self.sortie[wrow],
                 "coverage": self._meas_count[wrow] / self._pool_free[self.world_idx[wrow]],
                 "reward": self._ep_reward[rows].copy(),
                 "steps": self.step_idx[rows].copy(),
