@@ -141,10 +141,12 @@ def simulate_beams(gas: GasConfig, world, t, lead, fol):
     return Beams(t[ok], to_lla(world, lead[ok]), to_lla(world, fol[ok]), y[ok])
 
 
-def evaluate_case(beams, gas: GasConfig, world, *, stability_given: bool = False) -> dict:
+def evaluate_case(
+    beams, gas: GasConfig, world, *, stability_given: bool = False, classes: str = "CDE"
+) -> dict:
     from lfscan_cli.errors import GasError
     from lfscan_cli.gas.analysis import truth_field
-    from lfscan_cli.gas.flux import invert_source, mass_balance
+    from lfscan_cli.gas.flux import FluxConfig, invert_source, mass_balance, model_field
     from lfscan_cli.gas.reconstruct import ReconstructConfig, build_system, reconstruct_system, truth_metrics
 
     q = gas.sources[0].rate_g_s
@@ -158,61 +160,88 @@ def evaluate_case(beams, gas: GasConfig, world, *, stability_given: bool = False
         return out
     plume, true = truth_field(gas, world, beams.t_unix_s)
     m = truth_metrics(rec, true, world.voxel_m, plume.ppm_per_g_m3)
-    out["correlation"] = m["correlation"]
-    out["mass_recovery"] = m["mass_recovery"]
+    out["correlation_tomo"] = m["correlation"]
+    out["mass_recovery_tomo"] = m["mass_recovery"]
     # The analysis gets the mean wind speed and direction (a met station's reading), not the class
-    # (the inversion fits it among A-F; the mass balance's wind profile takes class D's exponent),
-    # nor the meander, the puffs or the source. --stability-given hands it the true class.
+    # (the inversion fits it among `classes`, the campaign's stated envelope C-E; the mass balance's
+    # wind profile takes class D's exponent), nor the meander, the puffs or the source.
+    # --stability-given hands it the true class.
     mean_wind = gas.wind if stability_given else dataclasses.replace(gas.wind, stability="D")
-    mb = mass_balance(rec, world, mean_wind, plume.ppm_per_g_m3)
+    fc = FluxConfig(fit_stabilities=classes)
     inv = invert_source(
-        system, world, gas, mean_wind, stability=gas.wind.stability if stability_given else None
+        system, world, gas, mean_wind, stability=gas.wind.stability if stability_given else None, cfg=fc
     )
+    model = model_field(inv, world, gas, mean_wind)
+    # Model-based reconstruction: the fitted plume as the prior, the beams correct it where they reach.
+    rec_m = reconstruct_system(system, world, rc, prior_ppm=model, check_plume=False)
+    mm = truth_metrics(rec_m, true, world.voxel_m, plume.ppm_per_g_m3)
+    out["correlation"] = mm["correlation"]
+    out["mass_recovery"] = mm["mass_recovery"]
+    free = ~world.occupied
+    out["correlation_all_free"] = float(np.corrcoef(rec_m.excess_ppm[free], true[free])[0, 1])
+    mb = mass_balance(rec, world, mean_wind, plume.ppm_per_g_m3, fc, model_ppm=model)
     out["inversion_g_s"] = inv["emission_g_s"]
+    out["ci95_g_s"] = inv["ci95_g_s"]
+    lo, hi = inv["ci95_g_s"]
+    out["ci_covers"] = bool(lo is not None and lo <= q <= hi)
     out["mass_balance_g_s"] = mb["emission_g_s"]
     out["inversion_err"] = (inv["emission_g_s"] - q) / q
-    out["mass_balance_err"] = (
-        (mb["emission_g_s"] - q) / q if math.isfinite(mb["emission_g_s"]) else float("nan")
-    )
+
+    def rel(v):
+        return (v - q) / q if v is not None and math.isfinite(v) else float("nan")
+
+    out["mass_balance_err"] = rel(mb["emission_g_s"])
+    out["mass_balance_raw_err"] = rel(mb["emission_uncorrected_g_s"])
+    out["sampled_flux_share"] = mb["sampled_flux_share"]
     s = plume.sources[0]
     out["source_offset_m"] = float(
         np.hypot(inv["source_north_m"] - s.north_m, inv["source_east_m"] - s.east_m)
     )
     out["stability_fit"] = inv["stability"]
+    out["meander_fit_deg"] = inv["meander_deg"]
     return out
 
 
 def print_table(rows: list[dict], names: list[str]) -> None:
     """The README's target table from the per-case rows (a plume no beam saw counts as a 100 % miss)."""
     print(
-        "| policy | plumes | beams per campaign (median) | plume seen | inversion: median abs error (seen) "
-        "| inversion: median abs error (all, unseen = 100 %) | within 20 % | mass balance: median abs error (seen) "
-        "| correlation: median (seen) | correlation >= 0.8 |"
+        "| policy | plumes | beams per campaign (median) | crossed | emission: median abs error (crossed) "
+        "| emission: median abs error (all; not crossed = 100 %) | within 20 % | 95 % CI covers the truth "
+        "| correlation (model-based): median | correlation >= 0.8 (all cases) | tomographic only: >= 0.8 "
+        "| mass balance corrected / raw: median abs error | sampled flux share (median) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         rr = [r for r in rows if r["policy"] == name]
         ok = [r for r in rr if "error" not in r]
-        inv = np.array([abs(r["inversion_err"]) for r in ok])
-        mb = np.array(
-            [
-                abs(r["mass_balance_err"])
-                for r in ok
-                if r["mass_balance_err"] is not None and math.isfinite(r["mass_balance_err"])
-            ]
-        )
-        corr = np.array(
-            [r["correlation"] for r in ok if r["correlation"] is not None and math.isfinite(r["correlation"])]
-        )
+
+        def fin(key, ok=ok):
+            return np.array([r[key] for r in ok if r.get(key) is not None and math.isfinite(r[key])])
+
+        inv = np.abs(fin("inversion_err"))
         all_inv = np.concatenate([inv, np.ones(len(rr) - len(ok))])
+        corr, tomo = fin("correlation"), fin("correlation_tomo")
+        cover = [r["ci_covers"] for r in ok if "ci_covers" in r]
 
         def pct(x: np.ndarray) -> str:
             return f"{np.median(x) * 100:.0f} %" if len(x) else "-"
 
+        share = fin("sampled_flux_share")
         print(
-            f"| {name} | {len(rr)} | {np.median([r['beams'] for r in rr]):.0f} | {len(ok)} | {pct(inv)} | {pct(all_inv)} "
-            f"| {int(np.sum(inv <= 0.2))} of {len(rr)} | {pct(mb)} | {np.median(corr) if len(corr) else float('nan'):.2f} "
-            f"| {int(np.sum(corr >= 0.8))} of {len(ok)} |"
+            f"| {name} | {len(rr)} | {np.median([r['beams'] for r in rr]):.0f} | {len(ok)} | {pct(inv)} "
+            f"| {pct(all_inv)} | {int(np.sum(inv <= 0.2))} of {len(rr)} | {sum(cover)} of {len(cover)} "
+            f"| {np.median(corr) if len(corr) else float('nan'):.2f} | {int(np.sum(corr >= 0.8))} of {len(rr)} "
+            f"| {int(np.sum(tomo >= 0.8))} of {len(rr)} "
+            f"| {pct(np.abs(fin('mass_balance_err')))} / {pct(np.abs(fin('mass_balance_raw_err')))} "
+            f"| {np.median(share) if len(share) else float('nan'):.2f} |"
+        )
+        both = [
+            r
+            for r in ok
+            if abs(r["inversion_err"]) <= 0.2 and r.get("correlation") is not None and r["correlation"] >= 0.8
+        ]
+        print(
+            f"<!-- {name}: error <= 20 % and correlation >= 0.8 in the same case: {len(both)} of {len(rr)} -->"
         )
 
 
@@ -237,6 +266,22 @@ def load_policy_by_name(name: str, env_config):
     return load_policy(REPO / "policies" / name if not Path(name).exists() else name)
 
 
+def campaign_env_config(pol, base_config, gas: GasConfig):
+    """The env a policy flies a case in: a policy that observes gas gets the case's plume (steady, no
+    draws: the env's beams feed its observation; the recorded beams come from the unsteady plume)."""
+    cfg = getattr(pol, "env_config", None)
+    if cfg is None or cfg.gas is None or not cfg.gas.observe:
+        return base_config
+    case = dataclasses.replace(
+        gas,
+        observe=True,
+        r_gas_log=cfg.gas.r_gas_log,
+        r_gas_per_ppm_m=cfg.gas.r_gas_per_ppm_m,
+        episode=dataclasses.replace(cfg.gas.episode, randomize=False),
+    )
+    return dataclasses.replace(cfg, gas=case)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=24)
@@ -249,6 +294,7 @@ def main() -> int:
     ap.add_argument(
         "--stability-given", action="store_true", help="give the analysis the true stability class"
     )
+    ap.add_argument("--classes", default="CDE", help="stability classes the inversion fits among")
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
     ap.add_argument(
         "--table-from", type=Path, nargs="+", default=None, help="print the table from saved outputs"
@@ -275,7 +321,7 @@ def main() -> int:
             t0 = time.perf_counter()
             t, lead, fol = fly_campaign(
                 pol,
-                env_config,
+                campaign_env_config(pol, env_config, gas),
                 world,
                 sorties=args.sorties,
                 seed=k,
@@ -284,7 +330,7 @@ def main() -> int:
                 t0=1.7e9 + k * 1e5,
             )
             beams = simulate_beams(gas, world, t, lead, fol)
-            r = evaluate_case(beams, gas, world, stability_given=args.stability_given)
+            r = evaluate_case(beams, gas, world, stability_given=args.stability_given, classes=args.classes)
             r.update(
                 case=k,
                 policy=name,

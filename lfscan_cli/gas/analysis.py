@@ -20,7 +20,7 @@ import numpy as np
 from lfscan_cli.errors import GasError
 from lfscan_cli.gas.beamsfile import read_beams, resolve_beams_path, write_beams
 from lfscan_cli.gas.config import GasConfig, WindConfig, load_gas_config
-from lfscan_cli.gas.flux import FluxConfig, invert_source, mass_balance
+from lfscan_cli.gas.flux import FluxConfig, invert_source, mass_balance, model_field
 from lfscan_cli.gas.plume import Plume, voxel_mean_excess_ppm
 from lfscan_cli.gas.reconstruct import (
     ReconstructConfig,
@@ -136,9 +136,13 @@ def emission(
     gas = dataclasses.replace(gas or GasConfig(), wind=wind)
     system = build_system(beams, world, dilate_vox=rconfig.support_vox)
     rec = reconstruct_system(system, world, rconfig)
-    mb = mass_balance(rec, world, wind, gas.ppm_per_g_m3, fconfig)
     inv = invert_source(
         system, world, gas, wind, stability=wind.stability if stability_known else None, cfg=fconfig
+    )
+    # The mass balance divides each cross-section's flux by the share the beams' support holds of the
+    # fitted plume's flux there (its shape, not its rate): `sampled_flux_share`.
+    mb = mass_balance(
+        rec, world, wind, gas.ppm_per_g_m3, fconfig, model_ppm=model_field(inv, world, gas, wind)
     )
     chosen = inv if method == "inversion" else mb
     out = {

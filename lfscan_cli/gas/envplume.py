@@ -21,7 +21,7 @@ import numpy as np
 
 from lfscan_cli.gas.beams import beam_excess_ppm_m
 from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, SourceConfig, WindConfig
-from lfscan_cli.gas.plume import _BRIGGS, _ground_up_m, wind_to_unit
+from lfscan_cli.gas.plume import _ground_up_m, gaussian_ppm, wind_row, wind_to_unit
 
 GAS_DRAW_BASE = 16
 """First draw index of the per-episode plume in the env's streams (the reset uses 0 and 1)."""
@@ -81,10 +81,7 @@ class EnvPlume:
     # --- per-episode plumes -----------------------------------------------------------------------
 
     def _wind_row(self, wind: WindConfig) -> np.ndarray:
-        wn, we = wind_to_unit(wind.from_deg)
-        (ay, by, cy), (az, bz, cz) = _BRIGGS[wind.terrain][wind.stability]
-        cls = STABILITY_CLASSES.index(wind.stability)
-        return np.array([wn, we, wind.speed_mps, ay, by, cy, az, bz, cz, cls], dtype=np.float64)
+        return wind_row(wind)
 
     def fill(self, rows, world_idx, uniforms, sources_out: np.ndarray, wind_out: np.ndarray) -> None:
         """Write the plumes of pairs `rows` (their new episodes in worlds `world_idx`).
@@ -152,33 +149,7 @@ class EnvPlume:
 
     def excess_ppm(self, sources: np.ndarray, wind: np.ndarray, n, e, u) -> np.ndarray:
         """Excess (ppm) at points (K, P) of plumes (K, S, 6) and winds (K, 10): `Plume.excess_ppm`'s model."""
-        out = np.zeros(np.shape(n))
-        wn, we = wind[:, 0:1], wind[:, 1:2]
-        ay, by, cy, az, bz, cz = (wind[:, i : i + 1] for i in range(3, 9))
-        for k in range(sources.shape[1]):
-            s = sources[:, k]
-            dn = n - s[:, 0:1]
-            de = e - s[:, 1:2]
-            x = dn * wn + de * we
-            y = -dn * we + de * wn
-            z = u - s[:, 2:3]
-            ok = (x > 0) & (z >= 0)
-            if not ok.any():
-                continue
-            xs = np.where(ok, x, 1.0)
-            sy = ay * xs * (1.0 + by * xs) ** cy
-            sz = az * xs * (1.0 + bz * xs) ** cz
-            sy2 = sy * sy + self.s0sq
-            sz2 = sz * sz + self.s0sq
-            h = s[:, 3:4]
-            c = (
-                s[:, 4:5]
-                / (2.0 * np.pi * s[:, 5:6] * np.sqrt(sy2 * sz2))
-                * np.exp(-0.5 * y * y / sy2)
-                * (np.exp(-0.5 * (z - h) ** 2 / sz2) + np.exp(-0.5 * (z + h) ** 2 / sz2))
-            )
-            out += np.where(ok, c, 0.0)
-        return out * self.ppm_per_g_m3
+        return gaussian_ppm(sources, wind, n, e, u, s0sq=self.s0sq, ppm_per_g_m3=self.ppm_per_g_m3)
 
     def excess_ppm_m(
         self, sources: np.ndarray, wind: np.ndarray, leader_vox: np.ndarray, follower_vox: np.ndarray

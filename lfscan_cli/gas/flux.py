@@ -32,8 +32,8 @@ import numpy as np
 
 from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.errors import GasError
-from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, SourceConfig, WindConfig
-from lfscan_cli.gas.plume import Plume, wind_to_unit
+from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, WindConfig
+from lfscan_cli.gas.plume import wind_to_unit
 from lfscan_cli.gas.reconstruct import (
     BeamSystem,
     Reconstruction,
@@ -52,17 +52,33 @@ class FluxConfig:
     """A slab counts when its reconstructed share is at least this fraction of the best slab's."""
     grid_step_vox: int = setting(2, ge=1, le=64)
     """Source search grid: every this many ground columns along north and east."""
-    search_heights_m: tuple[float, ...] = setting((0.5, 3.0), ge=0.0, le=500.0)
+    search_heights_m: tuple[float, ...] = setting((0.5, 1.5, 3.0), ge=0.0, le=500.0)
     """Source heights above ground tried in the grid search, metres."""
     search_beams: int = setting(400, ge=10, le=1_000_000)
     """Beams used in the grid search (the strongest half and an even spread of the rest)."""
     seed: int = setting(0, ge=0, le=2**63 - 1)
     """Seed of the bootstrap."""
+    min_sampled_share: float = setting(0.2, gt=0.0, le=1.0)
+    """With a model: a slab counts when the support holds at least this share of the model's flux."""
+    fit_stabilities: str = "ABCDEF"
+    """Pasquill-Gifford classes the inversion fits (each refined; the least residual wins) unless given."""
+    starts: int = setting(3, ge=1, le=50)
+    """Distinct grid cells refined per stability class (multi-start least squares)."""
+    fit_meander: bool = True
+    """Fit the wind's direction wander (the mean plume widens by sigma_theta * x; Gifford 1959)."""
+    meander_start_deg: float = setting(3.0, ge=0.0, le=45.0)
+    """Wander the grid search assumes, degrees."""
+    meander_max_deg: float = setting(20.0, ge=0.0, le=45.0)
+    """Largest wander the fit allows, degrees."""
+    ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
+    """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
 
     def __post_init__(self) -> None:
         check(self)
         if not self.search_heights_m:
             raise invalid(self, "search_heights_m", "must hold at least one height")
+        if not self.fit_stabilities or any(c not in STABILITY_CLASSES for c in self.fit_stabilities):
+            raise invalid(self, "fit_stabilities", f"must be letters of A-F, got {self.fit_stabilities!r}")
 
 
 def check_wind(wind: WindConfig) -> None:
@@ -74,9 +90,12 @@ def check_wind(wind: WindConfig) -> None:
 
 
 def slab_fluxes(
-    rec: Reconstruction, world, wind: WindConfig, ppm_per_g_m3: float
+    rec: Reconstruction, world, wind: WindConfig, ppm_per_g_m3: float, *, field=None, mask=None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(distance_m (K,) of each slab's centre along the wind, flux_g_s (K,), observed share (K,))."""
+    """(distance_m (K,) of each slab's centre along the wind, flux_g_s (K,), observed share (K,)).
+
+    `field` (X, Y, Z) ppm and `mask` (X, Y, Z) bool replace the reconstruction's field and support
+    (the flux of a model field, or of its part inside the support)."""
     vm = world.voxel_m
     shape = world.shape
     wn, we = wind_to_unit(wind.from_deg)
@@ -89,7 +108,10 @@ def slab_fluxes(
     ground = world.ground_top_vox()[idx[:, 0], idx[:, 1]]
     height = (idx[:, 2] - ground + 0.5) * vm
     u = wind.speed_at(np.maximum(height, 0.5))
-    x = rec.excess_ppm[free]
+    fld = rec.excess_ppm if field is None else field
+    x = fld[free]
+    if mask is not None:
+        x = x * mask[free]
     obs = rec.support[free]
     nk = int(k.max()) + 1
     flux = np.bincount(k, weights=u * x * vm**3 / (ppm_per_g_m3 * vm), minlength=nk)
@@ -119,11 +141,33 @@ def mass_balance(
     wind: WindConfig,
     ppm_per_g_m3: float,
     cfg: FluxConfig | None = None,
+    *,
+    model_ppm: np.ndarray | None = None,
 ) -> dict:
-    """Mass-balance emission (see the module docstring): emission_g_s, ci95_g_s, slabs used."""
+    """Mass-balance emission (see the module docstring): emission_g_s, ci95_g_s, slabs used.
+
+    `model_ppm` (X, Y, Z), a fitted plume (`model_field`): each slab's flux is divided by the share of
+    the model's flux through that slab that lies inside the reconstructed support (what the beams
+    can see); `sampled_flux_share` reports it and `emission_uncorrected_g_s` the plain sum. The
+    correction takes the plume's shape from the model, not its rate."""
     check_wind(wind)
     cfg = cfg or FluxConfig()
     q, sel, dist, flux, share = _mass_balance_point(rec, world, wind, ppm_per_g_m3, cfg)
+    raw_q = q
+    sampled = None
+    if model_ppm is not None and len(sel):
+        _, m_all, _ = slab_fluxes(rec, world, wind, ppm_per_g_m3, field=model_ppm)
+        _, m_in, _ = slab_fluxes(rec, world, wind, ppm_per_g_m3, field=model_ppm, mask=rec.support)
+        sh = np.where(m_all > 0, m_in / np.where(m_all > 0, m_all, 1.0), 0.0)
+        keep = sel[sh[sel] >= cfg.min_sampled_share]
+        sampled = float(np.median(sh[sel]))
+        if len(keep):
+            flux = flux.copy()
+            flux[keep] = flux[keep] / sh[keep]
+            sel = keep
+            q = float(np.median(flux[sel]))
+        else:
+            q = float("nan")
     ci: list[float | None] = [None, None]
     if cfg.bootstrap and len(sel) >= 3:
         rng = np.random.default_rng([cfg.seed, 0xF1])
@@ -133,6 +177,8 @@ def mass_balance(
     return {
         "method": "mass_balance",
         "emission_g_s": q,
+        "emission_uncorrected_g_s": raw_q,
+        "sampled_flux_share": sampled,
         "ci95_g_s": ci,
         "slabs_used": int(len(sel)),
         "slab_distance_m": [float(d) for d in dist[sel]],
@@ -143,39 +189,98 @@ def mass_balance(
 
 # --- source inversion -------------------------------------------------------------------------------
 
-
-def _unit_plume(gas: GasConfig, wind: WindConfig, world, n_m: float, e_m: float, h_m: float) -> Plume:
-    cfg = dataclasses.replace(
-        gas,
-        sources=(SourceConfig(north_m=n_m, east_m=e_m, height_m=h_m, rate_g_s=1.0),),
-        wind=wind,
-        turbulence=dataclasses.replace(gas.turbulence, meander_deg=0.0, puff_rel=0.0),
-    )
-    return Plume(cfg, world)
+_S0SQ_DEFAULT = 0.25
 
 
-def _fixed_rule_integrals(
-    plume: Plume, a: np.ndarray, b: np.ndarray, pieces: int = 4, points: int = 6
-) -> np.ndarray:
-    """Excess integrals (ppm*m) by a fixed composite Gauss-Legendre rule (the grid search's cheap version)."""
+def _fixed_rule(pieces: int, points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Composite Gauss-Legendre nodes in [0, 1] of a segment and their weights."""
     gx, gw = np.polynomial.legendre.leggauss(points)
     s = ((np.arange(pieces)[:, None] + (gx[None, :] + 1) / 2) / pieces).ravel()
-    w = np.tile(gw / 2 / pieces, pieces)
-    p = a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]
-    f = plume.excess_ppm(p[..., 0], p[..., 1], p[..., 2])
-    return (f @ w) * np.linalg.norm(b - a, axis=1)
+    return s, np.tile(gw / 2 / pieces, pieces)
 
 
-def _linear_fit(G: np.ndarray, L: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    """(q >= 0, b, rss) of y = b L + q G by least squares."""
-    M = np.stack([L, G], axis=1)
-    coef, *_ = np.linalg.lstsq(M, y, rcond=None)
-    b, q = float(coef[0]), float(coef[1])
-    if q < 0:
-        q = 0.0
-        b = float(L @ y / (L @ L))
-    r = y - b * L - q * G
-    return q, b, float(r @ r)
+def _sources(world, wind: WindConfig, n_m, e_m, h_m) -> np.ndarray:
+    """(C, 1, 6) unit-rate candidate sources at local (n, e) and h m above the ground of their column."""
+    n_m, e_m, h_m = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (n_m, e_m, h_m))
+    x, y, _ = world.shape
+    vm = world.voxel_m
+    i = np.clip((n_m // vm).astype(np.int64), 0, x - 1)
+    j = np.clip((e_m // vm).astype(np.int64), 0, y - 1)
+    ground = world.ground_top_vox()[i, j] * vm
+    us = wind.speed_at(np.maximum(h_m, wind.min_transport_height_m))
+    src = np.stack([n_m, e_m, ground, h_m, np.ones_like(n_m), us], axis=1)
+    return src[:, None, :]
+
+
+def _integrals(
+    gas: GasConfig, src: np.ndarray, wrow: np.ndarray, theta: np.ndarray, a, b, rule, chunk: int = 32
+) -> np.ndarray:
+    """(C, M) beam integrals (ppm*m) of C candidate plumes over M beams by a fixed rule."""
+    from lfscan_cli.gas.plume import gaussian_ppm
+
+    s, w = rule
+    p = a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]  # (M, P, 3)
+    length = np.linalg.norm(b - a, axis=1)
+    m, k = p.shape[:2]
+    pn, pe, pu = (p[..., d].reshape(1, -1) for d in range(3))
+    out = np.empty((len(src), m))
+    for c0 in range(0, len(src), chunk):
+        sl = slice(c0, c0 + chunk)
+        kk = len(src[sl])
+        f = gaussian_ppm(
+            src[sl],
+            np.broadcast_to(wrow, (kk, len(wrow))),
+            np.broadcast_to(pn, (kk, pn.shape[1])),
+            np.broadcast_to(pe, (kk, pe.shape[1])),
+            np.broadcast_to(pu, (kk, pu.shape[1])),
+            s0sq=gas.source_sigma_m**2,
+            ppm_per_g_m3=gas.ppm_per_g_m3,
+            sigma_theta_rad=theta[sl],
+        )
+        out[sl] = (f.reshape(kk, m, k) @ w) * length
+    return out
+
+
+def _linear_fits(G: np.ndarray, L: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q >= 0, b, rss) per row of G (C, M): least squares of y = b L + q G."""
+    LL, Ly, yy = L @ L, L @ y, y @ y
+    LG, GG, Gy = G @ L, np.einsum("cm,cm->c", G, G), G @ y
+    det = LL * GG - LG * LG
+    ok = det > 1e-12 * LL * np.maximum(GG, 1e-300)
+    q = np.where(ok, (LL * Gy - LG * Ly) / np.where(ok, det, 1.0), 0.0)
+    b = np.where(ok, (GG * Ly - LG * Gy) / np.where(ok, det, 1.0), Ly / LL)
+    neg = q < 0
+    q = np.where(neg, 0.0, q)
+    b = np.where(neg, Ly / LL, b)
+    rss = yy - 2 * (b * Ly + q * Gy) + b * b * LL + 2 * b * q * LG + q * q * GG
+    return q, b, np.maximum(rss, 0.0)
+
+
+def _distinct_best(rss: np.ndarray, n_m: np.ndarray, e_m: np.ndarray, k: int, sep_m: float) -> list[int]:
+    """Indices of the k lowest residuals whose positions are at least `sep_m` apart."""
+    out: list[int] = []
+    for i in np.argsort(rss):
+        if all(math.hypot(n_m[i] - n_m[j], e_m[i] - e_m[j]) >= sep_m for j in out):
+            out.append(int(i))
+            if len(out) == k:
+                break
+    return out
+
+
+def _noise(y: np.ndarray, L: np.ndarray) -> float:
+    from lfscan_cli.gas.reconstruct import noise_estimate_ppm_m
+
+    return max(noise_estimate_ppm_m(y, L), 1e-6)
+
+
+def _blocks(system: BeamSystem, block_s: float) -> np.ndarray:
+    """(M,) block id per beam: passes of `block_s` seconds (or of 50 beams when times are unknown)."""
+    m = len(system.y_ppm_m)
+    if system.t_s is None:
+        return np.arange(m) // 50
+    t = system.t_s
+    _, ids = np.unique(np.floor((t - t.min()) / block_s).astype(np.int64), return_inverse=True)
+    return ids
 
 
 def invert_source(
@@ -190,7 +295,7 @@ def invert_source(
     """Source position and rate by least squares on the plume model (see the module docstring)."""
     from scipy.optimize import least_squares
 
-    from lfscan_cli.gas.beams import beam_excess_ppm_m
+    from lfscan_cli.gas.plume import wind_row
 
     check_wind(wind)
     cfg = cfg or FluxConfig()
@@ -208,76 +313,184 @@ def invert_source(
     vm = world.voxel_m
     ground = world.ground_top_vox()
     step = cfg.grid_step_vox
-    classes = [stability] if stability else list(STABILITY_CLASSES)
-    best = None
+    gi, gj = np.meshgrid(np.arange(step // 2, x, step), np.arange(step // 2, yy, step), indexing="ij")
+    ok = ground[gi, gj] < world.shape[2]
+    cn, ce = (gi[ok] + 0.5) * vm, (gj[ok] + 0.5) * vm
+    heights = np.asarray(cfg.search_heights_m, dtype=np.float64)
+    cn, ce, ch = np.repeat(cn, len(heights)), np.repeat(ce, len(heights)), np.tile(heights, len(cn))
+    theta0 = math.radians(cfg.meander_start_deg) if cfg.fit_meander else 0.0
+    classes = [stability] if stability else list(cfg.fit_stabilities)
+    coarse, fine = _fixed_rule(4, 6), _fixed_rule(6, 4)
+    # The refinement's beams: those reading above the noise and an even spread of the rest (the
+    # Jacobian and the final fit use all beams).
+    noise = _noise(y, L)
+    strong = np.flatnonzero(ex > 3.0 * noise)
+    weak = np.flatnonzero(ex <= 3.0 * noise)
+    nw = min(len(weak), max(cfg.search_beams, len(strong)))
+    rb = np.union1d(strong, weak[np.linspace(0, len(weak) - 1, nw).astype(int)] if nw else weak)
+    n_max, e_max = x * vm - 1e-6, yy * vm - 1e-6
+    fits: dict[str, dict] = {}
     for cls in classes:
         wcls = dataclasses.replace(wind, stability=cls)
-        for i in range(step // 2, x, step):
-            for j in range(step // 2, yy, step):
-                if ground[i, j] >= world.shape[2]:
-                    continue
-                for h in cfg.search_heights_m:
-                    pl = _unit_plume(gas, wcls, world, (i + 0.5) * vm, (j + 0.5) * vm, h)
-                    G = _fixed_rule_integrals(pl, a[sb], b[sb])
-                    q, bg, rss = _linear_fit(G, L[sb], y[sb])
-                    if best is None or rss < best[0]:
-                        best = (rss, cls, (i + 0.5) * vm, (j + 0.5) * vm, h)
-    assert best is not None
-    _, cls, n0, e0, h0 = best
-    wcls = dataclasses.replace(wind, stability=cls)
-    n_max, e_max = x * vm, yy * vm
+        wr = wind_row(wcls)
+        G = _integrals(
+            gas, _sources(world, wcls, cn, ce, ch), wr, np.full(len(cn), theta0), a[sb], b[sb], coarse
+        )
+        _, _, rss = _linear_fits(G, L[sb], y[sb])
+        starts = _distinct_best(rss, cn, ce, cfg.starts, 2.0 * step * vm)
 
-    def G_all(p: np.ndarray) -> np.ndarray:
-        n_m = float(np.clip(p[0], 0.0, n_max - 1e-6))
-        e_m = float(np.clip(p[1], 0.0, e_max - 1e-6))
-        pl = _unit_plume(gas, wcls, world, n_m, e_m, max(float(p[2]), 0.0))
-        g, _ = beam_excess_ppm_m(pl, a, b, abs_tol_ppm_m=1e-4, rel_tol=1e-5)
-        return g
+        def G_all(p: np.ndarray, rows=None, wcls=wcls, wr=wr) -> np.ndarray:
+            src = _sources(
+                world, wcls, min(max(p[0], 0.0), n_max), min(max(p[1], 0.0), e_max), max(p[2], 0.0)
+            )
+            aa, bb = (a, b) if rows is None else (a[rows], b[rows])
+            return _integrals(gas, src, wr, np.array([max(p[3], 0.0)]), aa, bb, fine)[0]
 
-    def resid(p: np.ndarray) -> np.ndarray:
+        # ... plus every beam that a start's plume reaches (its zeros say where the plume is not).
+        Gs = _integrals(
+            gas,
+            _sources(world, wcls, cn[starts], ce[starts], ch[starts]),
+            wr,
+            np.full(len(starts), theta0),
+            a,
+            b,
+            coarse,
+        )
+        qs, _, _ = _linear_fits(Gs, L, y)
+        reach = np.flatnonzero((qs[:, None] * Gs > noise).any(axis=0))
+        rows = np.union1d(rb, reach)
+
+        def resid(p: np.ndarray, G_all=G_all, rows=rows) -> np.ndarray:
+            g = G_all(p, rows)
+            q, bg, _ = _linear_fits(g[None], L[rows], y[rows])
+            return y[rows] - bg[0] * L[rows] - q[0] * g
+
+        lo = [0.0, 0.0, 0.0, 0.0]
+        hi = [n_max, e_max, 50.0, math.radians(cfg.meander_max_deg) if cfg.fit_meander else 1e-9]
+        # Multi-start: the residual surface has local minima (puffs, meander), so the best few distinct
+        # grid cells are each refined and the lowest residual kept.
+        sols = []
+        for c0 in starts:
+            p0 = np.clip([cn[c0], ce[c0], ch[c0], theta0 if cfg.fit_meander else 0.0], lo, hi)
+            sols.append(
+                least_squares(
+                    resid, p0, bounds=(lo, hi), x_scale=[vm, vm, 2.0, 0.05], diff_step=1e-3, max_nfev=40
+                )
+            )
+        p = min(sols, key=lambda r: r.cost).x
         g = G_all(p)
-        q, bg, _ = _linear_fit(g, L, y)
-        return y - bg * L - q * g
-
-    sol = least_squares(
-        resid,
-        np.array([n0, e0, h0]),
-        bounds=([0.0, 0.0, 0.0], [n_max - 1e-6, e_max - 1e-6, 50.0]),
-        x_scale=[vm, vm, 2.0],
-        diff_step=1e-3,
-        max_nfev=60,
-    )
-    p = sol.x
-    g = G_all(p)
-    q, bg, rss = _linear_fit(g, L, y)
-    # Linearised covariance of (n, e, h, q, b) from the Jacobian of the full model.
-    eps = np.array([0.05 * vm, 0.05 * vm, 0.1])
-    cols = []
-    for d in range(3):
-        dp = np.zeros(3)
-        dp[d] = eps[d]
-        cols.append(q * (G_all(p + dp) - G_all(p - dp)) / (2 * eps[d]))
-    J = np.stack(cols + [g, L], axis=1)
-    dof = max(len(y) - 5, 1)
-    sigma2 = rss / dof
-    try:
-        cov = sigma2 * np.linalg.inv(J.T @ J)
-        sd_q = float(math.sqrt(max(cov[3, 3], 0.0)))
-    except np.linalg.LinAlgError:
-        sd_q = float("nan")
+        q, bg, rss_c = (float(v[0]) for v in _linear_fits(g[None], L, y))
+        # Jacobian of the full model y ~ b L + q G(p) in (n, e, h, theta, q, b) for the bootstrap.
+        eps = np.array([0.05 * vm, 0.05 * vm, 0.1, 0.005])
+        cols = []
+        for d in range(4):
+            if d == 3 and not cfg.fit_meander:
+                cols.append(np.zeros_like(g))
+                continue
+            dp = np.zeros(4)
+            dp[d] = eps[d]
+            cols.append(q * (G_all(p + dp) - G_all(np.maximum(p - dp, lo))) / (eps[d] + min(eps[d], p[d])))
+        fits[cls] = {
+            "p": p,
+            "q": q,
+            "b": bg,
+            "rss": rss_c,
+            "J": np.stack(cols + [g, L], axis=1),
+            "r": y - bg * L - q * g,
+        }
+    best_cls = min(fits, key=lambda c: fits[c]["rss"])
+    f = fits[best_cls]
+    p, q, bg = f["p"], f["q"], f["b"]
+    ci, chosen = _block_bootstrap(fits, _blocks(system, cfg.ci_block_s), cfg)
     lat, lon, alt = _local_to_lla(world, p[0], p[1], _ground_m(world, p[0], p[1]) + p[2])
     return {
         "method": "inversion",
         "emission_g_s": q,
-        "ci95_g_s": [max(q - 1.96 * sd_q, 0.0), q + 1.96 * sd_q] if math.isfinite(sd_q) else [None, None],
+        "ci95_g_s": ci,
+        "ci_method": (
+            f"block bootstrap over {cfg.ci_block_s:g} s passes ({cfg.bootstrap} resamples; linearised refit of "
+            "position, meander, rate and background; the stability class re-chosen in every resample)"
+        ),
         "source_north_m": float(p[0]),
         "source_east_m": float(p[1]),
         "source_height_m": float(p[2]),
         "source_lla": [lat, lon, alt],
-        "stability": cls,
+        "stability": best_cls,
+        "stability_share": chosen,
+        "meander_deg": float(math.degrees(p[3])),
+        "class_fits": {c: {"emission_g_s": v["q"], "rss": v["rss"]} for c, v in fits.items()},
         "background_ppm": bg,
-        "residual_rms_ppm_m": float(math.sqrt(rss / len(y))),
+        "residual_rms_ppm_m": float(math.sqrt(f["rss"] / len(y))),
     }
+
+
+def _block_bootstrap(fits: dict, blocks: np.ndarray, cfg: FluxConfig) -> tuple[list, dict]:
+    """95 % interval of the rate by resampling passes: per resample and class, one Gauss-Newton step of
+    the weighted least squares from the full-data fit (exact for the linear q, b; linearised in the
+    position and meander), then the class of least weighted residual. Returns (ci, class shares)."""
+    nb = int(blocks.max()) + 1 if len(blocks) else 0
+    if cfg.bootstrap == 0 or nb < 3:
+        return [None, None], {}
+    rng = np.random.default_rng([cfg.seed, 0xB007])
+    counts = np.stack([np.bincount(rng.integers(0, nb, nb), minlength=nb) for _ in range(cfg.bootstrap)])
+    qs, rs = [], []
+    for v in fits.values():
+        J, r = v["J"], v["r"]
+        JJ = np.zeros((nb, J.shape[1], J.shape[1]))
+        np.add.at(JJ, blocks, J[:, :, None] * J[:, None, :])
+        Jr = np.zeros((nb, J.shape[1]))
+        np.add.at(Jr, blocks, J * r[:, None])
+        rr = np.bincount(blocks, weights=r * r, minlength=nb)
+        A = np.einsum("bk,kij->bij", counts, JJ)
+        g = counts @ Jr
+        # Levenberg damping on the nonlinear parameters (position, meander): one undamped Gauss-Newton
+        # step from an ill-conditioned fit jumps far beyond where the linearisation holds.
+        diag = np.einsum("bii->bi", A)
+        damp = np.zeros(J.shape[1])
+        damp[:4] = 0.1
+        ridge = (diag * damp + 1e-12 * diag.sum(axis=1, keepdims=True))[:, :, None] * np.eye(J.shape[1])
+        d = np.linalg.solve(A + ridge, g[..., None])[..., 0]
+        rss = counts @ rr - 2 * np.einsum("bi,bi->b", d, g) + np.einsum("bi,bij,bj->b", d, A, d)
+        qs.append(np.maximum(v["q"] + d[:, 4], 0.0))
+        rs.append(rss)
+    pick = np.argmin(np.stack(rs), axis=0)
+    q = np.stack(qs)[pick, np.arange(len(pick))]
+    names = list(fits)
+    shares = {names[i]: float(np.mean(pick == i)) for i in range(len(names))}
+    return [float(np.percentile(q, 2.5)), float(np.percentile(q, 97.5))], shares
+
+
+def model_field(inv: dict, world, gas: GasConfig, wind: WindConfig, *, points: int = 3) -> np.ndarray:
+    """(X, Y, Z) voxel-mean excess (ppm) of the fitted plume of `invert_source` (0 in occupied voxels)."""
+    from lfscan_cli.gas.plume import gaussian_ppm, wind_row
+
+    wcls = dataclasses.replace(wind, stability=inv["stability"])
+    src = _sources(world, wcls, inv["source_north_m"], inv["source_east_m"], inv["source_height_m"])
+    src[:, :, 4] = inv["emission_g_s"]
+    wr = wind_row(wcls)[None]
+    theta = np.array([math.radians(inv.get("meander_deg", 0.0))])
+    gx, gw = np.polynomial.legendre.leggauss(points)
+    off, wts = (gx + 1.0) * 0.5, gw * 0.5
+    free = ~world.occupied
+    idx = np.argwhere(free)
+    vm = world.voxel_m
+    acc = np.zeros(len(idx))
+    for i, oi in enumerate(off):
+        for j, oj in enumerate(off):
+            for k, ok in enumerate(off):
+                pts = [((idx[:, d] + o) * vm)[None] for d, o in enumerate((oi, oj, ok))]
+                f = gaussian_ppm(
+                    src,
+                    wr,
+                    *pts,
+                    s0sq=gas.source_sigma_m**2,
+                    ppm_per_g_m3=gas.ppm_per_g_m3,
+                    sigma_theta_rad=theta,
+                )
+                acc += wts[i] * wts[j] * wts[k] * f[0]
+    field = np.zeros(world.shape)
+    field[free] = acc
+    return field
 
 
 def _ground_m(world, n_m: float, e_m: float) -> float:

@@ -240,3 +240,58 @@ def voxel_mean_excess_ppm(plume: Plume, world, *, points: int = 4, times_s=None)
     field = np.zeros((x, y, z))
     field[free] = out / len(times)
     return field
+
+
+def gaussian_ppm(src, wind, n, e, u, *, s0sq: float, ppm_per_g_m3: float, sigma_theta_rad=None) -> np.ndarray:
+    """The steady plume of `Plume.excess_ppm` with the parameters as arrays (one plume per row).
+
+    `src` (K, S, 6): per source north_m, east_m, ground_up_m, height_m, rate_g_s, transport speed m/s;
+    `wind` (K, >= 9): downwind unit (north, east), reference speed, Briggs ay, by, cy, az, bz, cz;
+    points n, e, u (K, P) local metres. `sigma_theta_rad` (K,) or None: the mean plume of a wind
+    direction that wanders by this standard deviation (Gifford's meandering plume: sigma_y^2 gains
+    (sigma_theta x)^2, small angles). Returns the excess (K, P), ppm.
+    """
+    shape = np.broadcast_shapes(np.shape(n), np.shape(e), np.shape(u), (src.shape[0], 1))
+    out = np.zeros(shape)
+    n, e, u = (np.broadcast_to(v, shape) for v in (n, e, u))
+    wn, we = wind[:, 0:1], wind[:, 1:2]
+    st2 = None if sigma_theta_rad is None else (np.asarray(sigma_theta_rad, dtype=np.float64)[:, None]) ** 2
+    for k in range(src.shape[1]):
+        s = src[:, k]
+        dn = n - s[:, 0:1]
+        de = e - s[:, 1:2]
+        x = dn * wn + de * we
+        z = u - s[:, 2:3]
+        ok = (x > 0) & (z >= 0)
+        if not ok.any():
+            continue
+        # Only the points downwind and above ground (often a small part of a beam's nodes).
+        row = np.nonzero(ok)[0]
+        xs, zs = x[ok], z[ok]
+        ys = (-dn * we + de * wn)[ok]
+        ay, by, cy, az, bz, cz = (wind[row, i] for i in range(3, 9))
+        sy = ay * xs * (1.0 + by * xs) ** cy
+        sz = az * xs * (1.0 + bz * xs) ** cz
+        sy2 = sy * sy + s0sq
+        if st2 is not None:
+            sy2 = sy2 + st2[row, 0] * xs * xs
+        sz2 = sz * sz + s0sq
+        h = s[row, 3]
+        c = (
+            s[row, 4]
+            / (2.0 * np.pi * s[row, 5] * np.sqrt(sy2 * sz2))
+            * np.exp(-0.5 * ys * ys / sy2)
+            * (np.exp(-0.5 * (zs - h) ** 2 / sz2) + np.exp(-0.5 * (zs + h) ** 2 / sz2))
+        )
+        out[ok] += c
+    return out * ppm_per_g_m3
+
+
+def wind_row(wind) -> np.ndarray:
+    """(10,) the `gaussian_ppm` wind parameters of a WindConfig (and its class index last)."""
+    from lfscan_cli.gas.config import STABILITY_CLASSES
+
+    wn, we = wind_to_unit(wind.from_deg)
+    (ay, by, cy), (az, bz, cz) = _BRIGGS[wind.terrain][wind.stability]
+    cls = STABILITY_CLASSES.index(wind.stability)
+    return np.array([wn, we, wind.speed_mps, ay, by, cy, az, bz, cz, cls], dtype=np.float64)

@@ -19,6 +19,7 @@ L-BFGS-B with bounds and the exact gradient (sparse products only).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +50,8 @@ class ReconstructConfig:
     """Beam noise for the L1 weight, ppm*m; None = estimated from the beams nearest the background."""
     support_vox: int = setting(1, ge=0, le=5)
     """Unknowns: the voxels beams cross grown by this many free neighbours (smoothness bridges gaps)."""
+    prior_damping: float = setting(10.0, ge=0.0, le=1e3)
+    """Model-based option: ridge weight on the correction to the prior, relative as `damping`."""
     max_iter: int = setting(3000, ge=1, le=1_000_000)
     """L-BFGS-B iteration limit."""
     rel_tol: float = setting(1e-10, ge=0.0, le=1.0)
@@ -79,6 +82,8 @@ class BeamSystem:
     follower_m: np.ndarray
     beams_outside: int
     beams_blocked: int
+    t_s: np.ndarray | None = None
+    """(M,) the used beams' times (UNIX seconds) when known: the bootstrap's passes."""
 
 
 def build_system(beams: Beams, world, *, dilate_vox: int = 1) -> BeamSystem:
@@ -87,11 +92,11 @@ def build_system(beams: Beams, world, *, dilate_vox: int = 1) -> BeamSystem:
     if len(beams) == 0:
         raise GasError("no beams to use")
     a, b = beams.local_m(world)
-    return build_system_local(a, b, beams.ppm_m, world, dilate_vox=dilate_vox)
+    return build_system_local(a, b, beams.ppm_m, world, dilate_vox=dilate_vox, t_s=beams.t_unix_s)
 
 
 def build_system_local(
-    a: np.ndarray, b: np.ndarray, y: np.ndarray, world, *, dilate_vox: int = 1
+    a: np.ndarray, b: np.ndarray, y: np.ndarray, world, *, dilate_vox: int = 1, t_s: np.ndarray | None = None
 ) -> BeamSystem:
     """`build_system` for beams already in local metres (north, east, up).
 
@@ -141,6 +146,7 @@ def build_system_local(
         follower_m=b[rows],
         beams_outside=int(outside.sum()),
         beams_blocked=int(blocked.sum()),
+        t_s=None if t_s is None else np.asarray(t_s, dtype=np.float64)[rows],
     )
 
 
@@ -230,8 +236,13 @@ class Reconstruction:
     system: BeamSystem = field(repr=False)
 
 
-def solve_system(system: BeamSystem, config: ReconstructConfig, shape) -> tuple[np.ndarray, float, int]:
-    """(x (n,), background_ppm, iterations) minimising the regularised objective with x, b >= 0."""
+def solve_system(
+    system: BeamSystem, config: ReconstructConfig, shape, prior: np.ndarray | None = None
+) -> tuple[np.ndarray, float, int]:
+    """(x (n,), background_ppm, iterations) minimising the regularised objective with x, b >= 0.
+
+    `prior` (n,) ppm, the model-based option: x = prior + d, the smoothness and the ridge act on the
+    correction d (no L1 term: the prior already says where the plume is not), x >= 0 still."""
     from scipy.optimize import minimize
 
     A = system.A
@@ -243,11 +254,19 @@ def solve_system(system: BeamSystem, config: ReconstructConfig, shape) -> tuple[
     DtD = (D.T @ D).tocsr()
     noise = config.noise_ppm_m or noise_estimate_ppm_m(y, L)
     lam_s, lam_d, lam_1 = regularisation_weights(A, config, noise)
+    x_p = np.zeros(n) if prior is None else np.asarray(prior, dtype=np.float64)
+    if prior is not None:
+        # The correction is held to the prior unless the beams insist: without that pull it trades
+        # with the background (a constant lift of the support looks like more background).
+        lam_1 = 0.0
+        lam_d = regularisation_weights(A, dataclasses.replace(config, damping=config.prior_damping))[1]
+    y_eff = y - A @ x_p  # the data the correction explains
     # Start: background from the lowest readings per metre, field 0.
     b0 = float(np.percentile(y / L, 10))
     z0 = np.zeros(n + 1)
     z0[-1] = max(b0, 0.0)
     scale = float(np.dot(y, y)) or 1.0
+    y = y_eff
 
     def fg(z: np.ndarray) -> tuple[float, np.ndarray]:
         x = z[:-1]
@@ -269,10 +288,10 @@ def solve_system(system: BeamSystem, config: ReconstructConfig, shape) -> tuple[
             z0,
             jac=True,
             method="L-BFGS-B",
-            bounds=[(0.0, None)] * (n + 1),
+            bounds=[(-float(v), None) for v in x_p] + [(0.0, None)],
             options={"maxiter": config.max_iter, "ftol": config.rel_tol, "gtol": 1e-12, "maxcor": 20},
         )
-    return res.x[:-1], float(res.x[-1]), int(res.nit)
+    return x_p + res.x[:-1], float(res.x[-1]), int(res.nit)
 
 
 def reconstruct(
@@ -283,18 +302,28 @@ def reconstruct(
 
 
 def reconstruct_system(
-    system: BeamSystem, world, config: ReconstructConfig | None = None, *, check_plume: bool = True
+    system: BeamSystem,
+    world,
+    config: ReconstructConfig | None = None,
+    *,
+    check_plume: bool = True,
+    prior_ppm: np.ndarray | None = None,
 ) -> Reconstruction:
+    """The field from a built system. `prior_ppm` (X, Y, Z): the model-based option (a fitted plume,
+    `flux.model_field`): the beams correct the prior where they reach, the prior stands elsewhere."""
     import time
 
     config = config or ReconstructConfig()
     if check_plume:
         no_plume_check(system)
     t0 = time.perf_counter()
-    x, bg, nit = solve_system(system, config, world.shape)
+    pv = None if prior_ppm is None else np.asarray(prior_ppm, dtype=np.float64).reshape(-1)[system.voxels]
+    x, bg, nit = solve_system(system, config, world.shape, prior=pv)
     dt = time.perf_counter() - t0
     r = system.A @ x + system.length_m * bg - system.y_ppm_m
     field_ = np.zeros(int(np.prod(world.shape)))
+    if prior_ppm is not None:
+        field_[:] = np.asarray(prior_ppm, dtype=np.float64).reshape(-1)
     field_[system.voxels] = x
     obs = np.zeros(field_.shape, dtype=bool)
     obs[system.observed] = True

@@ -64,3 +64,77 @@ def test_no_wind_is_refused():
     object.__setattr__(bad, "speed_mps", 0.0)
     with pytest.raises(GasError, match="wind speed"):
         check_wind(bad)
+
+
+def test_fitted_class_among_cde_and_block_bootstrap_interval():
+    from lfscan_cli.gas.flux import FluxConfig
+
+    w, cfg, plume, system = _case(rate=1.5, stability="E", m=800, seed=2)
+    fc = FluxConfig(fit_stabilities="CDE", search_heights_m=(1.0,), bootstrap=200, grid_step_vox=3, starts=2)
+    r = invert_source(system, w, cfg, cfg.wind, cfg=fc)
+    assert r["stability"] == "E" and set(r["class_fits"]) == set("CDE")
+    assert r["emission_g_s"] == pytest.approx(1.5, rel=0.15)
+    lo, hi = r["ci95_g_s"]
+    assert lo <= 1.5 <= hi and hi - lo < 1.5  # covers the truth, and says something
+    assert sum(r["stability_share"].values()) == pytest.approx(1.0)
+
+
+def test_gaussian_kernel_is_the_plume_and_meander_conserves_the_flux():
+    from lfscan_cli.gas.plume import gaussian_ppm, wind_row
+
+    cfg = GasConfig(
+        sources=(SourceConfig(0.0, 0.0, 2.0, 1.3),),
+        wind=WindConfig(speed_mps=4.0, from_deg=200.0, stability="C"),
+    )
+    p = Plume(cfg)
+    rng = np.random.default_rng(0)
+    n, e, u = rng.uniform(-80, 80, (3, 500))
+    u = np.abs(u) / 4
+    src = np.array([[[0.0, 0.0, 0.0, 2.0, 1.3, p.transport_speed_mps[0]]]])
+    k = dict(s0sq=cfg.source_sigma_m**2, ppm_per_g_m3=cfg.ppm_per_g_m3)
+    got = gaussian_ppm(src, wind_row(cfg.wind)[None], n[None], e[None], u[None], **k)[0]
+    np.testing.assert_allclose(got, p.excess_ppm(n, e, u), rtol=1e-12, atol=1e-15)
+    # The meandering mean plume is wider but carries the same flux through a plane 60 m downwind.
+    wn, we = -np.cos(np.radians(200.0)), -np.sin(np.radians(200.0))
+    yy, zz = np.meshgrid(np.linspace(-60, 60, 601), np.linspace(0, 60, 301), indexing="ij")
+    pn, pe = 60 * wn - yy * we, 60 * we + yy * wn
+    for theta in (0.0, 0.15):
+        c = gaussian_ppm(
+            src,
+            wind_row(cfg.wind)[None],
+            pn.reshape(1, -1),
+            pe.reshape(1, -1),
+            zz.reshape(1, -1),
+            sigma_theta_rad=np.array([theta]),
+            **k,
+        )[0]
+        from scipy.integrate import trapezoid
+
+        c = c.reshape(yy.shape)
+        flux = trapezoid(trapezoid(c, dx=0.2, axis=1), dx=0.2) * p.transport_speed_mps[0] / cfg.ppm_per_g_m3
+        assert flux == pytest.approx(1.3, rel=0.01)
+
+
+def test_mass_balance_reports_and_corrects_the_unsampled_cross_section():
+    from lfscan_cli.gas.flux import model_field
+
+    w, cfg, plume, system = _case(rate=2.0)
+    # Keep only beams in a 12 m band across the (west) wind around the plume's axis (north 40 m): the
+    # flanks of the cross-sections go unsampled.
+    n = np.stack([system.leader_m[:, 0], system.follower_m[:, 0]])
+    low = (n.min(axis=0) > 34.0) & (n.max(axis=0) < 46.0)
+    sub = build_system_local(system.leader_m[low], system.follower_m[low], system.y_ppm_m[low], w)
+    rec = reconstruct_system(sub, w)
+    inv = {
+        "stability": "D",
+        "source_north_m": 40.0,
+        "source_east_m": 12.0,
+        "source_height_m": 1.0,
+        "emission_g_s": 1.0,
+        "meander_deg": 0.0,
+    }  # the plume's shape; its rate does not enter the correction
+    model = model_field(inv, w, cfg, cfg.wind)
+    r = mass_balance(rec, w, cfg.wind, plume.ppm_per_g_m3, model_ppm=model)
+    assert 0.0 < r["sampled_flux_share"] < 1.0
+    assert abs(r["emission_g_s"] - 2.0) < abs(r["emission_uncorrected_g_s"] - 2.0)
+    assert r["emission_g_s"] == pytest.approx(2.0, rel=0.3)

@@ -121,3 +121,26 @@ def test_differences_operator():
     assert D.shape == (33, 18)
     assert np.all(np.asarray(D.sum(axis=1)).ravel() == 0)
     assert sp.issparse(D)
+
+
+def test_model_based_reconstruction_keeps_a_right_prior_and_fills_the_gaps():
+
+    occ = np.zeros((16, 16, 6), dtype=bool)
+    occ[:, :, 0] = True
+    w = World(occ, 4.0)
+    cfg = GasConfig(
+        sources=(SourceConfig(30.0, 8.0, 1.0, 1.0),), wind=WindConfig(speed_mps=3.0, from_deg=270.0)
+    )
+    true = voxel_mean_excess_ppm(Plume(cfg, w), w, points=3)
+    rng = np.random.default_rng(0)
+    a = rng.uniform([0, 0, 4], [64, 64, 12], (400, 3))
+    b = a + [0.0, 12.0, 0.0]
+    b[:, 1] = np.minimum(b[:, 1], 63.9)
+    y = BeamSimulator(Plume(cfg, w), w).measure(None, a, b)[0]
+    ok = np.isfinite(y)
+    system = build_system_local(a[ok], b[ok], y[ok], w)
+    rec = reconstruct_system(system, w, prior_ppm=true)
+    free = ~w.occupied
+    assert np.corrcoef(rec.excess_ppm[free], true[free])[0, 1] > 0.98
+    np.testing.assert_array_equal(rec.excess_ppm[free & ~rec.support], true[free & ~rec.support])
+    assert rec.background_ppm == pytest.approx(1.9, abs=0.05)
