@@ -122,26 +122,22 @@ def _campaign(pol, env_config, sorties: int, pairs: int, worlds: int, seed: int,
         (f"coverage after sortie {r['sortie']}", *fmt_mean_ci(r["mean"], *r["ci95"]))
         for r in s["coverage_by_sortie"]
     ]
-    for key, v in s["sorties_to"].items():
-        mean = "-" if v["mean"] is None else f"{v['mean']:.2f}"
-        rows.append(
-            (
-                f"sorties to {key} ({v['reached']}/{v['of']} worlds)",
-                mean,
-                "-" if v["median"] is None else f"median {v['median']:g}",
-            )
-        )
-    for key, v in s["mission_steps_to"].items():
-        mean = "-" if v["mean"] is None else f"{v['mean']:.0f}"
-        rows.append(
-            (
-                f"mission steps to {key} ({v['reached']}/{v['of']})",
-                mean,
-                "-" if v["median"] is None else f"median {v['median']:g}",
-            )
-        )
+    for label, table, digits in (("sorties to", "sorties_to", 2), ("mission steps to", "mission_steps_to", 0)):
+        for key, v in s[table].items():
+            rows.append((f"{label} {key} ({v['reached']}/{v['of']} worlds)", *_reach_cells(v, digits)))
     title = f"{pol.name}: {sorties} sorties x {pairs} pair(s) on {worlds} held-out worlds (seed {seed})"
     print_table(title, ["metric", "mean", "95% CI / median"], rows)
+
+
+def _reach_cells(v: dict, digits: int) -> tuple[str, str]:
+    """Mean (with its interval) when every world got there; else '>= lower bound' (unreached worlds
+    counted as one past the campaign), so a policy is never flattered by its unreached worlds."""
+    med = "" if v["median"] is None else f"median {v['median']:g}"
+    if v["mean"] is not None:
+        lo, hi = v["ci95"]
+        ci = "" if lo != lo else f"[{lo:.{digits}f}, {hi:.{digits}f}]"  # NaN with one world
+        return f"{v['mean']:.{digits}f}", " ".join(x for x in (ci, med) if x) or "-"
+    return f">= {v['mean_lower_bound']:.{digits}f}", med or "-"
 
 
 def register(app: typer.Typer) -> None:

@@ -62,10 +62,14 @@ class CampaignResult:
         sorties_to, steps_to = {}, {}
         for t in TARGETS:
             key = f"{round(t * 100)}%"
-            sorties_to[key] = _reach_summary(self.sorties_to(t).astype(np.float64), self.worlds)
+            sorties_to[key] = _reach_summary(
+                self.sorties_to(t).astype(np.float64), self.worlds, self.sorties + 1.0
+            )
             st = self.steps_to.get(t)
             if st is not None:
-                steps_to[key] = _reach_summary(np.where(st >= 0, st, 0).astype(np.float64), self.worlds)
+                total = self.sortie_steps.sum(axis=1) if self.sortie_steps is not None else None
+                beyond = float(total.max()) + 1.0 if total is not None and len(total) else 1.0
+                steps_to[key] = _reach_summary(np.where(st >= 0, st, 0).astype(np.float64), self.worlds, beyond)
         return {
             "policy": self.policy,
             "worlds": self.worlds,
@@ -82,17 +86,25 @@ def _clip01(x: float) -> float:
     return x if math.isnan(x) else min(max(x, 0.0), 1.0)
 
 
-def _reach_summary(x: np.ndarray, worlds: int) -> dict:
-    """x: per world the value at which a target was reached, 0 where it never was."""
+def _reach_summary(x: np.ndarray, worlds: int, beyond: float) -> dict:
+    """x: per world the value at which a target was reached, 0 where it never was.
+
+    `mean` and `ci95` are over all worlds, and only when every world got there: a mean over the
+    worlds that did would flatter a policy that reaches the target in few (easy) worlds. Otherwise
+    `mean` is None, `mean_reached` is that flattering mean (for reference) and `mean_lower_bound`
+    counts each world that never got there as `beyond` (the campaign's length + 1): the true mean
+    is at least that.
+    """
     reached = x > 0
     k = int(reached.sum())
     out: dict = {"reached": k, "of": worlds}
-    if k:
-        m, lo, hi = mean_ci95(x[reached])
-        out["mean"] = m
-        out["ci95"] = [lo, hi]
+    if k == worlds:
+        m, lo, hi = mean_ci95(x)
+        out["mean"], out["ci95"] = m, [lo, hi]
     else:
         out["mean"], out["ci95"] = None, None
+    out["mean_reached"] = float(np.mean(x[reached])) if k else None
+    out["mean_lower_bound"] = float(np.mean(np.where(reached, x, beyond)))
     # The median counts the worlds that never got there as beyond every value: defined while over
     # half of them got there, and comparable between policies that reach it in different worlds.
     srt = np.sort(np.where(reached, x, np.inf))

@@ -11,9 +11,19 @@ unmeasured volume. Computed from the state alone, so the flight loop's N = 1 Sca
 the worst one-step cost, divided by 20 and clipped to [-1, 1]. The env's `vec` has this margin as a
 battery fraction, where the last few steps before depletion differ by ~0.003; here they differ by
 0.05, so the network can time the return to launch.
+
+`unmeasured_pull` (for campaigns: later sorties start where the near volume is measured): from the
+coarse global map in `vec` (the free, unmeasured voxels of each coarse block), the potential
+phi(q) = sum_b U_b exp(-|q - c_b| / L) / sum_b U_b (U_b the block's unmeasured free voxels, c_b its
+centre, L the mean block edge), and per move (north, south, east, west, up, down) the relative
+change L * (phi(leader + move) - phi(leader)) / phi(leader), clipped to [-1, 1], then phi(leader)
+itself: 7 values that point at the nearest large unmeasured volume, whatever the block layout (the
+network would otherwise have to learn the geometry of the 32 block fractions and its position).
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -27,9 +37,13 @@ BATTERY_STEPS_SCALE = 20.0
 """Steps of battery margin that map to 1.0 in the battery_steps feature."""
 
 
-def extra_vec_size(lookahead: bool, battery_steps: bool = False) -> int:
+PULL_FEATURES = 7
+"""unmeasured_pull: six moves and the potential at the leader."""
+
+
+def extra_vec_size(lookahead: bool, battery_steps: bool = False, unmeasured_pull: bool = False) -> int:
     """Features added to `vec` by the policy."""
-    return (NUM_ACTIONS if lookahead else 0) + (2 if battery_steps else 0)
+    return (NUM_ACTIONS if lookahead else 0) + (2 if battery_steps else 0) + (PULL_FEATURES if unmeasured_pull else 0)
 
 
 def policy_vec(
@@ -39,6 +53,7 @@ def policy_vec(
     lookahead: bool,
     battery_steps: bool = False,
     mask: np.ndarray | None = None,
+    unmeasured_pull: bool = False,
 ) -> np.ndarray:
     """(N, F + extra) float32: the env's `vec` followed by the policy-side features.
 
@@ -55,6 +70,8 @@ def policy_vec(
         margin = margin - env_config.battery_reserve_frac
         steps = margin / (worst_step_cost_frac(env_config)[None, :] * BATTERY_STEPS_SCALE)
         parts.append(np.clip(steps, -1.0, 1.0).astype(np.float32))
+    if unmeasured_pull:
+        parts.append(pull_features(vec, state.leader_vox, env_config))
     if len(parts) == 1:
         return parts[0]
     return np.concatenate(parts, axis=1)
@@ -79,4 +96,41 @@ def return_shield(mask: np.ndarray, state: ScanState, env_config: EnvConfig, ste
     )
     out[low] = False
     out[low, RETURN] = True
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _coarse_geometry(
+    shape: tuple[int, int, int], blocks: tuple[int, int, int]
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Block volumes (B,), block centres (B, 3) in voxel coordinates and the mean block edge, for the
+    blocks of env/observation.py's `coarse_block_index` (edge ceil(size / blocks), n-major order)."""
+    edges = [-(-s // b) for s, b in zip(shape, blocks, strict=True)]
+    lo = [np.arange(b) * e for b, e in zip(blocks, edges, strict=True)]
+    ext = [np.minimum(lo_a + e, s) - lo_a for lo_a, e, s in zip(lo, edges, shape, strict=True)]
+    mid = [lo_a + x / 2.0 for lo_a, x in zip(lo, ext, strict=True)]
+    c = np.stack(np.meshgrid(*mid, indexing="ij"), axis=-1).reshape(-1, 3)
+    vol = np.einsum("i,j,k->ijk", *[x.astype(np.float64) for x in ext]).reshape(-1)
+    return vol, c, float(np.mean(edges))
+
+
+def pull_features(vec: np.ndarray, leader_vox: np.ndarray, env_config: EnvConfig) -> np.ndarray:
+    """(N, 7) float32 `unmeasured_pull` features (module docstring) from the env's `vec` (N, F)."""
+    from lfscan_cli.env.actions import ACTION_DELTA_VOX
+    from lfscan_cli.env.observation import coarse_block_count, vec_layout
+
+    n = len(vec)
+    if not coarse_block_count(env_config):
+        return np.zeros((n, PULL_FEATURES), dtype=np.float32)
+    vol, centres, edge = _coarse_geometry(tuple(env_config.world.shape), tuple(env_config.coarse_blocks))
+    frac = np.asarray(vec, dtype=np.float64)[:, vec_layout(env_config)["coarse_unmeasured"]]
+    u = frac * vol[None, :]
+    total = u.sum(axis=1, keepdims=True)
+    w = u / np.maximum(total, 1e-9)
+    pts = np.asarray(leader_vox, dtype=np.float64)[:, None, :] + 0.5 + np.vstack([np.zeros(3), ACTION_DELTA_VOX[:6]])[None]
+    d = np.sqrt(((pts[:, :, None, :] - centres[None, None]) ** 2).sum(axis=-1))  # (N, 7, B)
+    phi = (np.exp(-d / edge) * w[:, None, :]).sum(axis=-1)  # (N, 7)
+    out = np.empty((n, PULL_FEATURES), dtype=np.float32)
+    out[:, :6] = np.clip(edge * (phi[:, 1:] - phi[:, :1]) / np.maximum(phi[:, :1], 1e-9), -1.0, 1.0)
+    out[:, 6] = np.clip(phi[:, 0], 0.0, 1.0)
     return out

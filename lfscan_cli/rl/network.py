@@ -65,6 +65,9 @@ class NetworkConfig:
     """Append the per-action one-step new-voxel counts to `vec` (see rl/features.py)."""
     battery_steps: bool = False
     """Append the battery margin in steps of worst-case cost per UAV to `vec` (see rl/features.py)."""
+    unmeasured_pull: bool = False
+    """Append the pull of the unmeasured volume per move (from the coarse global map; see
+    rl/features.py): which way the free volume not yet measured lies, for later sorties."""
     return_shield_steps: float = setting(1.5, ge=0.0, le=1000.0)
     """Policy rule, not a layer: only RETURN is allowed once a battery margin is down to this many
     worst-case steps (0 = off); applied in training and at evaluation (see rl/features.py)."""

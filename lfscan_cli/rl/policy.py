@@ -74,9 +74,11 @@ class LearnedPolicy:
         nc = self.network_config
         mask_np = valid_action_mask(state, self.env_config)
         mask = torch.from_numpy(return_shield(mask_np, state, self.env_config, nc.return_shield_steps))
-        vec = policy_vec(obs["vec"], state, self.env_config, nc.lookahead, nc.battery_steps)
+        vec = policy_vec(
+            obs["vec"], state, self.env_config, nc.lookahead, nc.battery_steps, None, nc.unmeasured_pull
+        )
         with torch.no_grad():
-            logits, _ = self.model(torch.from_numpy(np.asarray(obs["map"])).float(), torch.from_numpy(vec))
+            logits, _ = self.model(self._map_input(obs["map"]), torch.from_numpy(vec))
             logits = masked_logits(logits, mask)
             if self.deterministic:
                 a = logits.argmax(dim=-1)
@@ -86,6 +88,19 @@ class LearnedPolicy:
 
     def reset(self, done_mask: np.ndarray) -> None:
         """The learned policy keeps no memory between steps."""
+
+    def _map_input(self, map_obs: np.ndarray) -> torch.Tensor:
+        """The map channels the network reads: a one-pair policy (3 channels) flying in a swarm env
+        sees its first three (other pairs reach it as obstacles in the action mask); a K-pair policy
+        (4) given a one-pair observation gets an empty other-pairs channel (there are none)."""
+        m = torch.from_numpy(np.asarray(map_obs)).float()
+        c = self.model.map_shape[0]
+        if m.shape[1] > c:
+            return m[:, :c]
+        if m.shape[1] < c:
+            pad = torch.zeros((m.shape[0], c - m.shape[1], *m.shape[2:]), dtype=m.dtype)
+            return torch.cat([m, pad], dim=1)
+        return m
 
 
 def save_policy(
@@ -161,7 +176,9 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
     except (ConfigError, TypeError, ValueError, IndexError, OverflowError) as e:
         raise PolicyError(f"{meta_path} has an invalid config: {e}") from None
     expected = expected_obs_shapes(env_config)
-    expected_vec = expected["vec"][0] + extra_vec_size(net_config.lookahead, net_config.battery_steps)
+    expected_vec = expected["vec"][0] + extra_vec_size(
+        net_config.lookahead, net_config.battery_steps, net_config.unmeasured_pull
+    )
     if (map_shape, vec_dim) != (expected["map"], expected_vec):
         raise PolicyError(
             f"{meta_path}: observation shapes map {map_shape} vec {vec_dim} do not match its env config "
@@ -217,11 +234,13 @@ def load_policy(path: str | Path, *, deterministic: bool = True, seed: int = 0) 
 
 
 def expected_obs_shapes(env_config: EnvConfig) -> dict[str, tuple[int, ...]]:
-    """Per-pair observation shapes an env with `env_config` produces (before policy-side features)."""
-    from lfscan_cli.env import MAP_CHANNELS, vec_size
+    """Per-pair observation shapes a policy of `env_config` reads (before policy-side features): the
+    three single-pair map channels, plus the other pairs' UAVs when it was trained with several."""
+    from lfscan_cli.env import vec_size
+    from lfscan_cli.rl.ppo import policy_map_channels
 
     w = env_config.window_vox
-    return {"map": (len(MAP_CHANNELS), w, w, w), "vec": (vec_size(env_config),)}
+    return {"map": (policy_map_channels(env_config), w, w, w), "vec": (vec_size(env_config),)}
 
 
 def make_baseline(name: str, env_config: EnvConfig, seed: int = 0) -> Policy:

@@ -6,6 +6,14 @@ loop top to bottom: collect `rollout_steps` steps in all environments, compute a
 `update_epochs` passes of minibatch updates. Invalid actions (moves into terrain or out of the grid)
 are masked out of the policy, so the agent samples only actions the environment would carry out.
 
+Several pairs (`env.pairs = K > 1`) or campaign episodes: the envs are a SwarmScanEnv of N worlds x K
+pairs and every pair is an agent of ONE shared policy acting on its own observation (decentralised
+execution). The rollout is (steps, N * K) like N * K single-agent envs; GAE runs per agent (a pair's
+sortie ends with `done`, so nothing after it is bootstrapped into it); samples where a pair was idle
+(its sortie over while other pairs of its world still fly: the env ignored its action) are dropped
+before the update, so they enter neither the losses nor the statistics of updates.csv. With one pair
+and no campaign the env is BatchedScanEnv and every sample counts: the shipped recipe's numbers.
+
 Exact resume: a checkpoint is written only between updates (never mid-rollout) and holds the
 network, the optimizer moments, torch's RNG, the environment's arrays and generator, and the
 current observation; continuing from it gives the same numbers as a run that never stopped.
@@ -27,6 +35,7 @@ from lfscan_cli.config import check, invalid, setting
 from lfscan_cli.env import BatchedScanEnv, EnvConfig
 from lfscan_cli.env.actions import NUM_ACTIONS
 from lfscan_cli.env.config import EVAL_WORLD_SEED
+from lfscan_cli.env.observation import MAP_CHANNELS, valid_action_mask
 from lfscan_cli.errors import TrainError
 from lfscan_cli.rl.features import extra_vec_size, policy_vec, return_shield
 from lfscan_cli.rl.gae import compute_gae
@@ -115,6 +124,12 @@ class TrainSettings:
     the shipped recipe trains without the return shield and flies with it (1.5)."""
     tensorboard: bool = True
     """Write TensorBoard event files of the training health to RUN/tb (view: tensorboard --logdir RUN)."""
+    campaign_sorties: int = setting(1, ge=1, le=100)
+    """Sorties per training campaign: above 1, later sorties start from the map the earlier ones
+    measured, fresh batteries, the same launch (rl/campaign_env.py); 1 = every episode on a fresh map."""
+    init_policy: str | None = None
+    """Policy folder whose weights start the network (fine-tuning; its shapes must fit this config;
+    None = a fresh orthogonal init). A resumed run continues from its checkpoint instead."""
     checkpoint_every_s: float = setting(60.0, ge=0.0, le=1e6)
     """Wall seconds between checkpoints (0 = after every update; one is also written after the first
     update and at the end)."""
@@ -148,18 +163,18 @@ class TrainConfig:
                 "env.world_seed",
                 f"+ env.world_pool_size must stay below {EVAL_WORLD_SEED} (evaluation worlds start there)",
             )
-        batch = ppo.rollout_steps * ts.num_envs
+        batch = ppo.rollout_steps * ts.num_envs * env.pairs
         if batch > MAX_BATCH:
             raise invalid(
                 self,
                 "ppo.rollout_steps",
-                f"x train.num_envs ({batch:,}) must be at most {MAX_BATCH:,} samples",
+                f"x train.num_envs x env.pairs ({batch:,}) must be at most {MAX_BATCH:,} samples",
             )
         if ppo.minibatches > batch:
             raise invalid(
                 self,
                 "ppo.minibatches",
-                f"({ppo.minibatches}) must be at most rollout_steps * num_envs ({batch})",
+                f"({ppo.minibatches}) must be at most rollout_steps * num_envs * pairs ({batch})",
             )
         if net.center_vox > env.window_vox:
             raise invalid(
@@ -213,11 +228,37 @@ def budget_fraction(settings: TrainSettings, episodes: int, env_steps: int) -> f
     return min(episodes / max(settings.episodes, 1), 1.0)
 
 
+def make_envs(config: TrainConfig):
+    """The training envs: BatchedScanEnv of num_envs pairs (one pair, no campaign: the shipped recipe);
+    with several pairs a SwarmScanEnv of num_envs worlds x env.pairs pairs; with campaign_sorties > 1
+    the campaigns of rl/campaign_env.py (num_envs worlds x env.pairs pairs)."""
+    ts = config.train
+    if ts.campaign_sorties > 1:
+        from lfscan_cli.rl.campaign_env import CampaignEnvs
+
+        return CampaignEnvs(config.env, ts.num_envs, config.env.pairs, ts.seed, ts.campaign_sorties)
+    if config.env.pairs == 1:
+        return BatchedScanEnv(config.env, ts.num_envs, ts.seed)
+    from lfscan_cli.env.swarm import SwarmScanEnv
+
+    return SwarmScanEnv(config.env, ts.num_envs, config.env.pairs, ts.seed)
+
+
+def policy_map_channels(env: EnvConfig) -> int:
+    """Map channels the policy of an env config reads: one pair the single-pair three (a SwarmScanEnv's
+    other-pairs channel is empty then), several pairs all of SwarmScanEnv's (other pairs' UAVs too)."""
+    if env.pairs == 1:
+        return len(MAP_CHANNELS)
+    from lfscan_cli.env.swarm import SWARM_CHANNELS
+
+    return len(SWARM_CHANNELS)
+
+
 def make_model(config: TrainConfig, envs: BatchedScanEnv) -> ActorCritic:
     spaces = envs.observation_space
-    map_shape = tuple(spaces["map"].shape[1:])
+    map_shape = (policy_map_channels(config.env), *tuple(spaces["map"].shape[2:]))
     vec_dim = int(spaces["vec"].shape[1]) + extra_vec_size(
-        config.network.lookahead, config.network.battery_steps
+        config.network.lookahead, config.network.battery_steps, config.network.unmeasured_pull
     )
     return ActorCritic(map_shape, vec_dim, config.network)
 
@@ -256,6 +297,8 @@ def train(
 
     torch.manual_seed(ts.seed)
     model = make_model(config, envs)
+    if ts.init_policy is not None and not resume:
+        init_from_policy(model, ts.init_policy)
     optimizer = torch.optim.Adam(model.parameters(), lr=pc.lr, eps=pc.adam_eps)
 
     episodes = env_steps = updates = 0
@@ -278,17 +321,32 @@ def train(
         log.open(resume, episodes, updates, env_steps)
 
     lookahead, battery_steps = config.network.lookahead, config.network.battery_steps
+    pull = config.network.unmeasured_pull
     shield_steps = config.network.return_shield_steps
     budget_steps, budget_episodes = ts.env_steps, (ts.episodes if ts.env_steps is None else None)
 
-    def obs_tensors(o: dict[str, np.ndarray], mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    channels = model.map_shape[0]
+    # One pair in BatchedScanEnv: every row acts at every step. SwarmScanEnv: `acted` says which did.
+    swarm = hasattr(envs, "acted")
+
+    def inputs() -> tuple[Any, np.ndarray]:
+        """The scan state and valid-action mask of the current step (SwarmScanEnv builds its state
+        afresh at each access: once per step here)."""
+        if not swarm:
+            return envs.state, envs.action_masks()
+        st = envs.state
+        return st, valid_action_mask(st, envs.config)
+
+    def obs_tensors(o: dict[str, np.ndarray], st: Any, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         # The map goes through the encoder's weight-free part here, once per sample, so the update
         # epochs start from its output (for `pool`, the pooled window; otherwise the float map).
-        return model.encode_input(torch.from_numpy(o["map"])), torch.from_numpy(
-            policy_vec(o["vec"], envs.state, envs.config, lookahead, battery_steps, mask)
+        m = o["map"] if o["map"].shape[1] == channels else o["map"][:, :channels]
+        return model.encode_input(torch.from_numpy(m)), torch.from_numpy(
+            policy_vec(o["vec"], st, envs.config, lookahead, battery_steps, mask, pull)
         )
 
-    enc0, vec0 = obs_tensors(obs, envs.action_masks())
+    st0, mask0 = inputs()
+    enc0, vec0 = obs_tensors(obs, st0, mask0)
     store_enc = torch.zeros((t_steps, *enc0.shape), dtype=torch.float32)
     store_vec = torch.zeros((t_steps, *vec0.shape), dtype=torch.float32)
     store_mask = torch.zeros((t_steps, n, NUM_ACTIONS), dtype=torch.bool)
@@ -297,7 +355,9 @@ def train(
     store_rew = torch.zeros((t_steps, n))
     store_done = torch.zeros((t_steps, n))
     store_val = torch.zeros((t_steps, n))
+    store_active = np.ones((t_steps, n), dtype=bool)  # the row's action was carried out (not idle)
     finished_at = np.zeros(t_steps, dtype=np.int64)  # episodes that ended at each rollout step
+    acted_cum = np.zeros(t_steps, dtype=np.int64)  # agent steps of the rollout up to each step
 
     t0 = time.perf_counter()
     steps_at_start = env_steps
@@ -339,14 +399,14 @@ def train(
                     group["lr"] = pc.lr * (1.0 - budget_fraction(ts, episodes, env_steps))
             # --- rollout (cut at the step where the budget is reached) -------------------------
             steps = t_steps
-            finished = 0
+            finished = acted_total = 0
             for t in range(t_steps):
-                mask = envs.action_masks()
-                e, v = obs_tensors(obs, mask)
+                st, mask = inputs()
+                e, v = obs_tensors(obs, st, mask)
                 store_enc[t].copy_(e)
                 store_vec[t].copy_(v)
                 if shield_steps > 0:
-                    mask = return_shield(mask, envs.state, envs.config, shield_steps)
+                    mask = return_shield(mask, st, envs.config, shield_steps)
                 store_mask[t].copy_(torch.from_numpy(mask))
                 # inference_mode skips autograd's version counters too (~20% of a rollout forward).
                 with torch.inference_mode():
@@ -357,19 +417,25 @@ def train(
                 store_logp[t] = logp_all.gather(1, action[:, None]).squeeze(-1)
                 store_val[t] = value
                 obs, reward, terminated, truncated = envs.step(action.numpy())
+                if swarm:
+                    store_active[t] = envs.acted
+                    acted_total += int(np.count_nonzero(envs.acted))
+                else:
+                    acted_total += n
+                acted_cum[t] = acted_total
                 done = terminated | truncated
                 store_rew[t].copy_(torch.from_numpy(reward.astype(np.float32) * np.float32(pc.reward_scale)))
                 store_done[t].copy_(torch.from_numpy(done.astype(np.float32)))
                 finished_at[t] = np.count_nonzero(done)
                 finished += int(finished_at[t])
-                if (budget_steps is not None and env_steps + (t + 1) * n >= budget_steps) or (
+                if (budget_steps is not None and env_steps + acted_total >= budget_steps) or (
                     budget_episodes is not None and episodes + finished >= budget_episodes
                 ):
                     steps = t + 1
                     break
             stats = envs.pop_episode_stats()
-            ended_at = env_steps + n * np.repeat(np.arange(1, steps + 1), finished_at[:steps])
-            env_steps += steps * n
+            ended_at = env_steps + np.repeat(acted_cum[:steps], finished_at[:steps])
+            env_steps += int(acted_cum[steps - 1])
             for i in range(len(stats["reward"])):
                 episodes += 1
                 recent_reward.append(float(stats["reward"][i]))
@@ -378,7 +444,7 @@ def train(
                     log.episode(episodes, int(ended_at[i]), stats, i)
             # --- advantages ----------------------------------------------------------------
             with torch.inference_mode():
-                e, v = obs_tensors(obs, envs.action_masks())
+                e, v = obs_tensors(obs, *inputs())
                 _, last_val = model.forward_encoded(e, v)
             adv, ret = compute_gae(
                 store_rew[:steps], store_val[:steps], store_done[:steps], last_val, pc.gamma, pc.gae_lambda
@@ -390,6 +456,12 @@ def train(
             b_mask = store_mask[:steps].reshape(size, -1)
             b_act, b_logp = store_act[:steps].reshape(-1), store_logp[:steps].reshape(-1)
             b_adv, b_ret, b_val = adv.reshape(-1), ret.reshape(-1), store_val[:steps].reshape(-1)
+            active = store_active[:steps].reshape(-1)
+            if not active.all():  # idle pairs' samples leave the batch: no loss, no statistics
+                keep = torch.from_numpy(np.flatnonzero(active))
+                b_enc, b_vec, b_mask = b_enc[keep], b_vec[keep], b_mask[keep]
+                b_act, b_logp, b_adv, b_ret, b_val = (x[keep] for x in (b_act, b_logp, b_adv, b_ret, b_val))
+                size = len(keep)
             sums: dict[str, float] = {}
             count = epochs = 0
             for _ in range(pc.update_epochs):
@@ -476,6 +548,41 @@ def train(
         interrupted=interrupted,
         run_dir=run_dir,
     )
+
+
+def init_from_policy(model: ActorCritic, folder: str | Path) -> None:
+    """Load a policy folder's weights into `model` (fine-tuning); TrainError if they do not fit."""
+    from lfscan_cli.errors import PolicyError
+    from lfscan_cli.rl.policy import load_policy
+
+    try:
+        src = load_policy(folder).model
+    except PolicyError as e:
+        raise TrainError(f"train.init_policy: {e}") from None
+    if (
+        src.map_shape != model.map_shape
+        or src.vec_dim > model.vec_dim
+        or src.config.encoder != model.config.encoder
+    ):
+        raise TrainError(
+            f"train.init_policy {folder}: its network (map {src.map_shape}, vec {src.vec_dim}, "
+            f"{src.config.encoder}) does not fit this run's (map {model.map_shape}, vec {model.vec_dim}, "
+            f"{model.config.encoder})"
+        )
+    want = model.state_dict()
+    got = dict(src.state_dict())
+    extra = model.vec_dim - src.vec_dim
+    first = "trunk.0.weight"
+    if extra and first in got and first in want and got[first].shape[1] + extra == want[first].shape[1]:
+        # Features appended to `vec` (the last inputs of the first layer) start with zero weight:
+        # the network begins as the source policy and learns to use them.
+        w = torch.zeros_like(want[first])
+        w[:, : got[first].shape[1]] = got[first]
+        got[first] = w
+    bad = [k for k in want if k not in got or got[k].shape != want[k].shape]
+    if bad or set(got) != set(want):
+        raise TrainError(f"train.init_policy {folder}: its weights do not fit this run's network ({bad[:1]})")
+    model.load_state_dict(got, strict=True)
 
 
 def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:

@@ -20,7 +20,7 @@ from lfscan_cli.atomic import atomic_write_json
 from lfscan_cli.config import from_dict, load_toml, replace, to_dict
 from lfscan_cli.env import EnvConfig
 from lfscan_cli.env.config import WorldConfig
-from lfscan_cli.errors import ConfigError, TrainError
+from lfscan_cli.errors import ConfigError, EnvError, TrainError
 from lfscan_cli.rl.checkpoint import CHECKPOINT_NAME
 from lfscan_cli.rl.network import NetworkConfig
 from lfscan_cli.rl.policy import save_policy
@@ -170,8 +170,7 @@ def run_training(
     continue; resuming it starts it again from the beginning with its config. summary.json is
     written when the budget is spent.
     """
-    from lfscan_cli.env import BatchedScanEnv
-    from lfscan_cli.rl.ppo import budget_done
+    from lfscan_cli.rl.ppo import budget_done, make_envs
 
     if resume and not (run_dir / CHECKPOINT_NAME).is_file():
         resume = False  # stopped before its first checkpoint: nothing to continue, start again
@@ -179,7 +178,10 @@ def run_training(
         atomic_write_json(run_dir / "config.json", config_to_dict(config))
     except OSError as e:
         raise TrainError(f"cannot write to the run folder {run_dir}: {e.strerror or e}") from None
-    envs = BatchedScanEnv(config.env, config.train.num_envs, config.train.seed)
+    try:
+        envs = make_envs(config)
+    except EnvError as e:
+        raise TrainError(f"cannot build the training envs: {e}") from None
 
     shield = config.train.policy_return_shield_steps
     policy_network = (

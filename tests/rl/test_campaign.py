@@ -61,3 +61,34 @@ def test_eval_cli_refuses_a_bad_sortie_count(capsys) -> None:
     assert main(["eval", "--baseline", "greedy", "--sorties", "0"]) == 1
     err = capsys.readouterr().err
     assert "--sorties must be in 1..100" in err and "Traceback" not in err
+
+
+def test_sorties_to_never_flatters_a_policy_with_unreached_worlds() -> None:
+    from lfscan_cli.rl.campaign import CampaignResult
+
+    cov = np.array([[0.3, 0.6, 0.7], [0.2, 0.4, 0.55], [0.1, 0.2, 0.3]])  # world 3 never reaches 50 %
+    s = CampaignResult("p", 3, 3, 1, 0, cov).summary()["sorties_to"]["50%"]
+    assert s["reached"] == 2 and s["mean"] is None and s["ci95"] is None
+    assert s["mean_reached"] == 2.5  # over the worlds that got there only: flattering, so not `mean`
+    assert s["mean_lower_bound"] == pytest.approx((2 + 3 + 4) / 3)  # unreached counted as sorties + 1
+    full = CampaignResult("p", 3, 3, 1, 0, cov).summary()["sorties_to"]["25%"]
+    assert full["reached"] == 3 and full["mean"] == pytest.approx(2.0) and full["ci95"][0] <= 2.0
+
+
+def test_two_pair_baselines_share_the_map_and_split_the_strips() -> None:
+    from lfscan_cli.env.swarm import SwarmScanEnv, strip_bounds
+
+    cfg = tiny_env_config(world=tiny_env_config().world.__class__(size_n_vox=16, size_e_vox=12, size_u_vox=6))
+    env = SwarmScanEnv(cfg, 2, 2, seed=0)
+    env.reset(seed=0)
+    greedy = make_baseline("greedy", cfg)
+    for _ in range(5):
+        env.step(greedy.act(env.obs, env.state))
+    st = env.state
+    # Greedy reads the world's one measured map: both pairs of a world see the same voxels measured.
+    np.testing.assert_array_equal(st.measured[0], st.measured[1])
+    assert st.measured[0].any()
+    camp_mower = make_baseline("lawnmower", cfg)
+    evaluate_campaign(camp_mower, cfg, sorties=1, worlds=2, pairs=2)
+    bounds = camp_mower.n_bounds.reshape(2, 2, 2)
+    assert [tuple(b) for b in bounds[0]] == [strip_bounds(16, 2, p, cfg.separation_vox) for p in range(2)]
