@@ -122,7 +122,10 @@ def _campaign(pol, env_config, sorties: int, pairs: int, worlds: int, seed: int,
         (f"coverage after sortie {r['sortie']}", *fmt_mean_ci(r["mean"], *r["ci95"]))
         for r in s["coverage_by_sortie"]
     ]
-    for label, table, digits in (("sorties to", "sorties_to", 2), ("mission steps to", "mission_steps_to", 0)):
+    for label, table, digits in (
+        ("sorties to", "sorties_to", 2),
+        ("mission steps to", "mission_steps_to", 0),
+    ):
         for key, v in s[table].items():
             rows.append((f"{label} {key} ({v['reached']}/{v['of']} worlds)", *_reach_cells(v, digits)))
     title = f"{pol.name}: {sorties} sorties x {pairs} pair(s) on {worlds} held-out worlds (seed {seed})"

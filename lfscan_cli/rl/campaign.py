@@ -69,7 +69,9 @@ class CampaignResult:
             if st is not None:
                 total = self.sortie_steps.sum(axis=1) if self.sortie_steps is not None else None
                 beyond = float(total.max()) + 1.0 if total is not None and len(total) else 1.0
-                steps_to[key] = _reach_summary(np.where(st >= 0, st, 0).astype(np.float64), self.worlds, beyond)
+                steps_to[key] = _reach_summary(
+                    np.where(st >= 0, st, 0).astype(np.float64), self.worlds, beyond
+                )
         return {
             "policy": self.policy,
             "worlds": self.worlds,

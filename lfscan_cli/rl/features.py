@@ -43,7 +43,11 @@ PULL_FEATURES = 7
 
 def extra_vec_size(lookahead: bool, battery_steps: bool = False, unmeasured_pull: bool = False) -> int:
     """Features added to `vec` by the policy."""
-    return (NUM_ACTIONS if lookahead else 0) + (2 if battery_steps else 0) + (PULL_FEATURES if unmeasured_pull else 0)
+    return (
+        (NUM_ACTIONS if lookahead else 0)
+        + (2 if battery_steps else 0)
+        + (PULL_FEATURES if unmeasured_pull else 0)
+    )
 
 
 def policy_vec(
@@ -127,7 +131,11 @@ def pull_features(vec: np.ndarray, leader_vox: np.ndarray, env_config: EnvConfig
     u = frac * vol[None, :]
     total = u.sum(axis=1, keepdims=True)
     w = u / np.maximum(total, 1e-9)
-    pts = np.asarray(leader_vox, dtype=np.float64)[:, None, :] + 0.5 + np.vstack([np.zeros(3), ACTION_DELTA_VOX[:6]])[None]
+    pts = (
+        np.asarray(leader_vox, dtype=np.float64)[:, None, :]
+        + 0.5
+        + np.vstack([np.zeros(3), ACTION_DELTA_VOX[:6]])[None]
+    )
     d = np.sqrt(((pts[:, :, None, :] - centres[None, None]) ** 2).sum(axis=-1))  # (N, 7, B)
     phi = (np.exp(-d / edge) * w[:, None, :]).sum(axis=-1)  # (N, 7)
     out = np.empty((n, PULL_FEATURES), dtype=np.float32)

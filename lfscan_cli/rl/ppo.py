@@ -6,7 +6,7 @@ loop top to bottom: collect `rollout_steps` steps in all environments, compute a
 `update_epochs` passes of minibatch updates. Invalid actions (moves into terrain or out of the grid)
 are masked out of the policy, so the agent samples only actions the environment would carry out.
 
-Several pairs (`env.pairs = K > 1`) or campaign episodes: the envs are a SwarmScanEnv of N worlds x K
+Several pairs (`env.pairs = K > 1`) or campaign episodes (`env.campaign_sorties > 1`): the envs are a SwarmScanEnv of N worlds x K
 pairs and every pair is an agent of ONE shared policy acting on its own observation (decentralised
 execution). The rollout is (steps, N * K) like N * K single-agent envs; GAE runs per agent (a pair's
 sortie ends with `done`, so nothing after it is bootstrapped into it); samples where a pair was idle
@@ -124,9 +124,6 @@ class TrainSettings:
     the shipped recipe trains without the return shield and flies with it (1.5)."""
     tensorboard: bool = True
     """Write TensorBoard event files of the training health to RUN/tb (view: tensorboard --logdir RUN)."""
-    campaign_sorties: int = setting(1, ge=1, le=100)
-    """Sorties per training campaign: above 1, later sorties start from the map the earlier ones
-    measured, fresh batteries, the same launch (rl/campaign_env.py); 1 = every episode on a fresh map."""
     init_policy: str | None = None
     """Policy folder whose weights start the network (fine-tuning; its shapes must fit this config;
     None = a fresh orthogonal init). A resumed run continues from its checkpoint instead."""
@@ -229,15 +226,11 @@ def budget_fraction(settings: TrainSettings, episodes: int, env_steps: int) -> f
 
 
 def make_envs(config: TrainConfig):
-    """The training envs: BatchedScanEnv of num_envs pairs (one pair, no campaign: the shipped recipe);
-    with several pairs a SwarmScanEnv of num_envs worlds x env.pairs pairs; with campaign_sorties > 1
-    the campaigns of rl/campaign_env.py (num_envs worlds x env.pairs pairs)."""
+    """The training envs: BatchedScanEnv of num_envs pairs (one pair, no campaign: the shipped recipe),
+    else (`env.pairs` > 1 or `env.campaign_sorties` > 1: later sorties start from the map the earlier
+    ones of their world measured) a SwarmScanEnv of num_envs worlds x env.pairs pairs."""
     ts = config.train
-    if ts.campaign_sorties > 1:
-        from lfscan_cli.rl.campaign_env import CampaignEnvs
-
-        return CampaignEnvs(config.env, ts.num_envs, config.env.pairs, ts.seed, ts.campaign_sorties)
-    if config.env.pairs == 1:
+    if config.env.pairs == 1 and config.env.campaign_sorties == 1:
         return BatchedScanEnv(config.env, ts.num_envs, ts.seed)
     from lfscan_cli.env.swarm import SwarmScanEnv
 

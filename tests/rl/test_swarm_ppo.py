@@ -10,7 +10,6 @@ import torch
 
 from lfscan_cli.env.swarm import SwarmScanEnv
 from lfscan_cli.rl import ppo as ppo_mod
-from lfscan_cli.rl.campaign_env import CampaignEnvs
 from lfscan_cli.rl.features import pull_features
 from lfscan_cli.rl.ppo import make_envs, make_model, train
 from tests.rl.conftest import tiny_env_config, tiny_train_config
@@ -96,10 +95,10 @@ def test_k2_trains_end_to_end_and_writes_a_k2_policy(tmp_path) -> None:
     assert camp.coverage.shape == (2, 2) and np.all(camp.coverage[:, 1] >= camp.coverage[:, 0])
 
 
-@pytest.mark.skipif(not hasattr(SwarmScanEnv, "snapshot"), reason="SwarmScanEnv.snapshot not merged yet")
 @pytest.mark.parametrize("campaign", [1, 3])
 def test_k2_resume_equals_uninterrupted(tmp_path, campaign: int) -> None:
-    cfg = _two_pair_config(env_steps=3 * 6 * 2 * 32, campaign_sorties=campaign)
+    cfg = _two_pair_config(env_steps=3 * 6 * 2 * 32)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, campaign_sorties=campaign))
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir()
     b.mkdir()
@@ -119,57 +118,31 @@ def test_k2_resume_equals_uninterrupted(tmp_path, campaign: int) -> None:
     assert (a / "metrics.csv").read_text() == (b / "metrics.csv").read_text()
 
 
-def test_campaign_episodes_carry_the_map_over() -> None:
-    cfg = tiny_env_config(max_steps=15)
-    envs = CampaignEnvs(cfg, 3, 1, seed=4, sorties=3)
-    envs.reset(seed=4)
-    launch0 = envs.launch.copy()
-    world0 = envs.env.world_idx.copy()
-    rng = np.random.default_rng(0)
-    ends = []
-    while envs.sorties_started < 4:
-        before = envs.sortie
-        cov_before = envs.coverage.copy()
-        envs.step(rng.integers(0, 8, envs.num_envs))
-        if envs.sortie != before or envs.sorties_started > len(ends) + 1:
-            ends.append((before, cov_before))
-            if envs.sortie > 0:  # a later sortie of the same campaign: same worlds, same launch
-                np.testing.assert_array_equal(envs.env.world_idx, world0)
-                np.testing.assert_array_equal(envs.env.leader_vox, launch0.reshape(-1, 4)[:, :3])
-                assert np.all(envs.env.battery_frac == 1.0)
-                # The map carried over: at least what was measured when the last sortie ended.
-                assert np.all(envs.coverage >= cov_before - 1e-12)
-            else:  # a new campaign after `sorties` sorties
-                assert envs.sorties_started == 4
-    assert [s for s, _ in ends] == [0, 1, 2]
-    stats = envs.pop_episode_stats()
-    assert len(stats["reward"]) == 3 * 3  # every sortie of every world recorded, none lost at a restart
-
-
-def test_training_uses_campaign_sorties() -> None:
+def test_training_flies_campaign_sorties_from_the_carried_over_map() -> None:
     cfg = tiny_train_config(env_steps=3 * 8 * 32)
     cfg = dataclasses.replace(
         cfg,
-        env=dataclasses.replace(cfg.env, max_steps=20),
-        train=dataclasses.replace(cfg.train, campaign_sorties=3, num_envs=8),
+        env=dataclasses.replace(cfg.env, max_steps=20, campaign_sorties=3),
+        train=dataclasses.replace(cfg.train, num_envs=8),
     )
     envs = make_envs(cfg)
-    assert isinstance(envs, CampaignEnvs)
-    starts = []
+    assert isinstance(envs, SwarmScanEnv)
+    starts: list[tuple[int, float]] = []  # (sortie, coverage) of every world at the start of a sortie
     real_step = envs.step
 
     def step(actions):
         out = real_step(actions)
-        if envs.env.step_idx.max() == 0 or (envs.env.step_idx == 0).all():
-            starts.append((envs.sortie, float(envs.coverage.min())))
+        for w in np.flatnonzero(envs.world_ended):
+            starts.append((int(envs.sortie[w]), float(envs.coverage[w])))
         return out
 
     envs.step = step
     result = train(cfg, envs)
-    assert result.updates >= 3  # idle rows (worlds waiting for the slowest) do not count as steps
-    later = [c for s, c in starts if s > 0]
+    assert result.updates >= 3
+    later = [c for s, c in starts if s > 1]
     assert later and min(later) > 0.0, "later sorties must start from a partly measured map"
-    assert any(s == 0 for s, _ in starts[1:]), "a campaign must end and a fresh one start"
+    assert any(s == 1 for s, _ in starts), "after campaign_sorties sorties a fresh campaign starts"
+    assert max(s for s, _ in starts) == 3
 
 
 def test_pull_points_at_the_unmeasured_volume() -> None:
@@ -201,7 +174,9 @@ def test_init_policy_with_appended_features_starts_as_the_source(tmp_path) -> No
     src = make_model(cfg, envs)
     save_policy(tmp_path / "p", src, cfg.env, cfg.network)
     net = dataclasses.replace(cfg.network, unmeasured_pull=True)
-    cfg2 = dataclasses.replace(cfg, network=net, train=dataclasses.replace(cfg.train, init_policy=str(tmp_path / "p")))
+    cfg2 = dataclasses.replace(
+        cfg, network=net, train=dataclasses.replace(cfg.train, init_policy=str(tmp_path / "p"))
+    )
     model = make_model(cfg2, envs)
     ppo_mod.init_from_policy(model, cfg2.train.init_policy)
     m = torch.rand(5, *src.map_shape)
