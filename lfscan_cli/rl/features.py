@@ -120,7 +120,6 @@ def _coarse_geometry(
 
 def pull_features(vec: np.ndarray, leader_vox: np.ndarray, env_config: EnvConfig) -> np.ndarray:
     """(N, 7) float32 `unmeasured_pull` features (module docstring) from the env's `vec` (N, F)."""
-    from lfscan_cli.env.actions import ACTION_DELTA_VOX
     from lfscan_cli.env.observation import coarse_block_count, vec_layout
 
     n = len(vec)
@@ -129,16 +128,23 @@ def pull_features(vec: np.ndarray, leader_vox: np.ndarray, env_config: EnvConfig
     vol, centres, edge = _coarse_geometry(tuple(env_config.world.shape), tuple(env_config.coarse_blocks))
     frac = np.asarray(vec, dtype=np.float64)[:, vec_layout(env_config)["coarse_unmeasured"]]
     u = frac * vol[None, :]
-    total = u.sum(axis=1, keepdims=True)
-    w = u / np.maximum(total, 1e-9)
-    pts = (
-        np.asarray(leader_vox, dtype=np.float64)[:, None, :]
-        + 0.5
-        + np.vstack([np.zeros(3), ACTION_DELTA_VOX[:6]])[None]
-    )
-    d = np.sqrt(((pts[:, :, None, :] - centres[None, None]) ** 2).sum(axis=-1))  # (N, 7, B)
-    phi = (np.exp(-d / edge) * w[:, None, :]).sum(axis=-1)  # (N, 7)
+    # Leader voxel centre and its six neighbours against every block centre: (N, 7, B) distances.
+    rel = (np.asarray(leader_vox, dtype=np.float64) + 0.5)[:, None, :] - centres[None, :, :]  # (N, B, 3)
+    pts = rel[:, None, :, :] + _PULL_STEPS[None, :, None, :]
+    d = np.sqrt(np.einsum("nkbi,nkbi->nkb", pts, pts))
+    phi = np.einsum("nkb,nb->nk", np.exp(d * (-1.0 / edge)), u) / np.maximum(u.sum(axis=1), 1e-9)[:, None]
     out = np.empty((n, PULL_FEATURES), dtype=np.float32)
-    out[:, :6] = np.clip(edge * (phi[:, 1:] - phi[:, :1]) / np.maximum(phi[:, :1], 1e-9), -1.0, 1.0)
+    base = phi[:, :1]
+    out[:, :6] = np.clip(edge * (phi[:, 1:] - base) / np.maximum(base, 1e-9), -1.0, 1.0)
     out[:, 6] = np.clip(phi[:, 0], 0.0, 1.0)
     return out
+
+
+def _pull_steps() -> np.ndarray:
+    from lfscan_cli.env.actions import ACTION_DELTA_VOX
+
+    return np.vstack([np.zeros(3), ACTION_DELTA_VOX[:6]]).astype(np.float64)
+
+
+_PULL_STEPS = _pull_steps()
+"""Offsets of the leader's voxel and its six neighbours (north, south, east, west, up, down)."""

@@ -544,7 +544,13 @@ def train(
 
 
 def init_from_policy(model: ActorCritic, folder: str | Path) -> None:
-    """Load a policy folder's weights into `model` (fine-tuning); TrainError if they do not fit."""
+    """Load a policy folder's weights into `model` (fine-tuning); TrainError if they do not fit.
+
+    The run's network may read more than the source's: `vec` features appended at its end, or map
+    channels appended (a one-pair policy, 3 channels, starting a K-pair run, 4). The first layer's
+    weights for those new inputs start at zero, so the network begins as the source policy. Only for
+    the weight-free encoders (`pool`, `flat`); everything else must match exactly.
+    """
     from lfscan_cli.errors import PolicyError
     from lfscan_cli.rl.policy import load_policy
 
@@ -552,10 +558,13 @@ def init_from_policy(model: ActorCritic, folder: str | Path) -> None:
         src = load_policy(folder).model
     except PolicyError as e:
         raise TrainError(f"train.init_policy: {e}") from None
+    grows = src.map_shape != model.map_shape or src.vec_dim != model.vec_dim
     if (
-        src.map_shape != model.map_shape
+        src.map_shape[1:] != model.map_shape[1:]
+        or src.map_shape[0] > model.map_shape[0]
         or src.vec_dim > model.vec_dim
         or src.config.encoder != model.config.encoder
+        or (grows and model.config.encoder == "conv3d")
     ):
         raise TrainError(
             f"train.init_policy {folder}: its network (map {src.map_shape}, vec {src.vec_dim}, "
@@ -564,18 +573,40 @@ def init_from_policy(model: ActorCritic, folder: str | Path) -> None:
         )
     want = model.state_dict()
     got = dict(src.state_dict())
-    extra = model.vec_dim - src.vec_dim
     first = "trunk.0.weight"
-    if extra and first in got and first in want and got[first].shape[1] + extra == want[first].shape[1]:
-        # Features appended to `vec` (the last inputs of the first layer) start with zero weight:
-        # the network begins as the source policy and learns to use them.
+    if grows and first in got and first in want:
+        cols = _input_columns(src, model)
         w = torch.zeros_like(want[first])
-        w[:, : got[first].shape[1]] = got[first]
+        w[:, cols] = got[first]
         got[first] = w
     bad = [k for k in want if k not in got or got[k].shape != want[k].shape]
     if bad or set(got) != set(want):
         raise TrainError(f"train.init_policy {folder}: its weights do not fit this run's network ({bad[:1]})")
     model.load_state_dict(got, strict=True)
+
+
+def _input_columns(src: ActorCritic, dst: ActorCritic) -> torch.Tensor:
+    """For each first-layer input of `src`, the index of the same input in `dst` (which reads the same
+    map channels and vec features plus some appended): found by encoding one channel at a time."""
+
+    def channel_cols(m: ActorCritic) -> list[torch.Tensor]:
+        out = []
+        for c in range(m.map_shape[0]):
+            probe = torch.zeros((1, *m.map_shape))
+            probe[0, c] = 1.0
+            out.append(torch.nonzero(m.encode_input(probe)[0]).reshape(-1))
+        return out
+
+    s_cols, d_cols = channel_cols(src), channel_cols(dst)
+    s_enc = int(src.encode_input(torch.zeros((1, *src.map_shape))).shape[1])
+    d_enc = int(dst.encode_input(torch.zeros((1, *dst.map_shape))).shape[1])
+    index = torch.empty(s_enc + src.vec_dim, dtype=torch.int64)
+    for sc, dc in zip(s_cols, d_cols, strict=False):
+        if len(sc) != len(dc):
+            raise TrainError("train.init_policy: the map encoders lay out a channel differently")
+        index[sc] = dc
+    index[s_enc:] = d_enc + torch.arange(src.vec_dim)
+    return index
 
 
 def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:

@@ -188,11 +188,15 @@ def run_training(
         config.network if shield is None else dataclasses.replace(config.network, return_shield_steps=shield)
     )
 
+    # The policy flies sorties one at a time (lfscan eval --sorties, lfscan fly --continue carry the
+    # map); the campaign length is how it was trained, recorded under `trained`.
+    policy_env = dataclasses.replace(config.env, campaign_sorties=1)
+
     def write_policy(model, counters: dict[str, Any]) -> None:
         save_policy(
             run_dir / "policy",
             model,
-            config.env,
+            policy_env,
             policy_network,
             trained={
                 "complete": budget_done(config.train, counters["episodes"], counters["env_steps"]),
@@ -201,6 +205,8 @@ def run_training(
                 "updates": counters["updates"],
                 "wall_s": round(counters["wall_s"], 1),
                 "seed": config.train.seed,
+                "campaign_sorties": config.env.campaign_sorties,
+                "init_policy": config.train.init_policy,
                 "ppo": to_dict(config.ppo),
                 "final_reward_mean": _mean_or_none(counters["recent_reward"]),
                 "final_coverage_mean": _mean_or_none(counters["recent_coverage"]),

@@ -86,11 +86,14 @@ def test_k2_trains_end_to_end_and_writes_a_k2_policy(tmp_path) -> None:
     from lfscan_cli.rl.policy import load_policy
     from lfscan_cli.rl.run import run_training
 
-    cfg = _two_pair_config(env_steps=3 * 6 * 2 * 32)
+    cfg = _two_pair_config(env_steps=2 * 6 * 2 * 32)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, campaign_sorties=2))
     result = run_training(cfg, tmp_path / "run")
-    assert result.updates >= 3 and result.episodes > 0
+    assert result.updates >= 2 and result.episodes > 0
     pol = load_policy(tmp_path / "run" / "policy")
     assert pol.model.map_shape[0] == 4 and pol.env_config.pairs == 2  # sees the other pairs' channel
+    # It flies one sortie at a time (the campaign carries the map); how it trained is recorded.
+    assert pol.env_config.campaign_sorties == 1 and pol.meta["trained"]["campaign_sorties"] == 2
     camp = evaluate_campaign(pol, pol.env_config, sorties=2, worlds=2, pairs=2)
     assert camp.coverage.shape == (2, 2) and np.all(camp.coverage[:, 1] >= camp.coverage[:, 0])
 
@@ -185,5 +188,27 @@ def test_init_policy_with_appended_features_starts_as_the_source(tmp_path) -> No
     with torch.no_grad():
         a, va = src(m, v)
         b, vb = model(m, torch.cat([v, extra], dim=1))
+    torch.testing.assert_close(a, b)
+    torch.testing.assert_close(va, vb)
+
+
+def test_init_policy_into_a_k_pair_network_starts_as_the_one_pair_source(tmp_path) -> None:
+    from lfscan_cli.rl.policy import save_policy
+
+    one = tiny_train_config()
+    src = make_model(one, make_envs(one))
+    save_policy(tmp_path / "p", src, one.env, one.network)
+    two = _two_pair_config()
+    two = dataclasses.replace(two, network=dataclasses.replace(two.network, unmeasured_pull=True))
+    model = make_model(two, make_envs(two))
+    assert model.map_shape[0] == src.map_shape[0] + 1
+    ppo_mod.init_from_policy(model, tmp_path / "p")
+    m = torch.rand(5, *src.map_shape)
+    v = torch.rand(5, src.vec_dim)
+    other = torch.rand(5, 1, *src.map_shape[1:])  # whatever the other pairs' channel holds
+    extra = torch.rand(5, model.vec_dim - src.vec_dim)
+    with torch.no_grad():
+        a, va = src(m, v)
+        b, vb = model(torch.cat([m, other], dim=1), torch.cat([v, extra], dim=1))
     torch.testing.assert_close(a, b)
     torch.testing.assert_close(va, vb)
