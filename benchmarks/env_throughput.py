@@ -14,7 +14,9 @@ the slower case, closer to a policy that mostly flies.
 
 `--pairs K` (K > 1): pair-steps/s of SwarmScanEnv with N worlds x K pairs (one shared map per world,
 separation checks) against the same work as K single-pair BatchedScanEnvs of N stepped in turn
-(`--sizes` are then world counts; the repeats of the two alternate).
+(`--sizes` are then world counts; the repeats of the two alternate). The swarm counts only the
+pair-steps that happened: a pair whose sortie ended idles until its world's other pairs end (the
+"idle rows" column); the single envs reset each pair alone, so all their rows step.
 
     .venv/bin/python benchmarks/env_throughput.py --pairs 4 --sizes 256
 """
@@ -78,55 +80,72 @@ def bench_sync(cfg: EnvConfig, n: int, steps: int, repeats: int, mix: str = "uni
     return statistics.median(rates), statistics.median(cpu_rates)
 
 
-def bench_pairs(cfg: EnvConfig, n: int, k: int, steps: int, repeats: int, mix: str) -> tuple[list, list]:
-    """Median (wall, cpu) pair-steps/s of SwarmScanEnv(n worlds x k pairs) and of k BatchedScanEnv(n) in turn."""
+def bench_pairs(
+    cfg: EnvConfig, n: int, k: int, steps: int, repeats: int, mix: str, kernel: str = "auto"
+) -> tuple[list, list, float]:
+    """Median (wall, cpu) pair-steps/s of SwarmScanEnv(n worlds x k pairs) and of k BatchedScanEnv(n) in
+    turn, and the fraction of the swarm's rows that were idle.
+
+    The swarm counts only the pair-steps that happened (`acted`: a pair whose sortie ended waits,
+    idle, until the other pairs of its world have ended too; its row is not a step). Every single
+    env's pair steps every time (it resets alone).
+    """
     from lfscan_cli.env.swarm import SwarmScanEnv
 
-    swarm = SwarmScanEnv(cfg, n, k, seed=0)
+    swarm = SwarmScanEnv(cfg, n, k, seed=0, kernel=kernel)
     swarm.reset()
     singles = [BatchedScanEnv(cfg, num_envs=n, seed=1 + j) for j in range(k)]
     for e in singles:
         e.reset()
     acts = sample_actions(n * k, steps, 1, mix)
-    for a in acts[: min(20, steps)]:
-        swarm.step(a)
+    split = [np.ascontiguousarray(acts[:, j::k]) for j in range(k)]  # each single env's actions
+    for t in range(min(20, steps)):  # warm-up (and the kernels' compilation)
+        swarm.step(acts[t])
         for j, e in enumerate(singles):
-            e.step(a[j::k])
+            e.step(split[j][t])
     out: dict[str, list[tuple[float, float]]] = {"swarm": [], "singles": []}
+    idle = []
     for _ in range(repeats):
+        acted = 0
         t0, c0 = time.perf_counter(), time.process_time()
         for a in acts:
             swarm.step(a)
-        out["swarm"].append(
-            (n * k * steps / (time.perf_counter() - t0), n * k * steps / (time.process_time() - c0))
-        )
+            acted += int(np.count_nonzero(swarm.acted))
+        out["swarm"].append((acted / (time.perf_counter() - t0), acted / (time.process_time() - c0)))
+        idle.append(1.0 - acted / (n * k * steps))
         swarm.pop_episode_stats()
         t0, c0 = time.perf_counter(), time.process_time()
-        for a in acts:
+        for t in range(steps):
             for j, e in enumerate(singles):
-                e.step(a[j::k])
+                e.step(split[j][t])
         out["singles"].append(
             (n * k * steps / (time.perf_counter() - t0), n * k * steps / (time.process_time() - c0))
         )
         for e in singles:
             e.pop_episode_stats()
     med = {key: [statistics.median(x[i] for x in v) for i in range(2)] for key, v in out.items()}
-    return med["swarm"], med["singles"]
+    return med["swarm"], med["singles"], statistics.median(idle)
 
 
 def main_pairs(args: argparse.Namespace) -> None:
     cfg = EnvConfig()
     k = args.pairs
     print(
-        f"config: world {cfg.world.shape}, window {cfg.window_vox}, {k} pairs per world, actions {args.mix}"
+        f"config: world {cfg.world.shape}, window {cfg.window_vox}, {k} pairs per world, actions {args.mix}, "
+        f"swarm kernel {args.kernel}"
     )
     print(f"load average before: {_load()}")
     print(
-        f"{'worlds':>6} {'swarm pair-steps/s':>19} {'(cpu)':>11} {'K singles in turn/s':>20} {'(cpu)':>11} {'ratio':>7}"
+        f"{'worlds':>6} {'swarm pair-steps/s':>19} {'(cpu)':>11} {'idle rows':>9} "
+        f"{'K singles in turn/s':>20} {'(cpu)':>11} {'ratio':>7} {'(cpu)':>7}"
     )
     for n in (int(x) for x in args.sizes.split(",")):
-        (sw, swc), (si, sic) = bench_pairs(cfg, n, k, args.steps, args.repeats, args.mix)
-        print(f"{n:>6} {sw:>19,.0f} {swc:>11,.0f} {si:>20,.0f} {sic:>11,.0f} {sw / si:>6.2f}x", flush=True)
+        (sw, swc), (si, sic), idle = bench_pairs(cfg, n, k, args.steps, args.repeats, args.mix, args.kernel)
+        print(
+            f"{n:>6} {sw:>19,.0f} {swc:>11,.0f} {idle:>9.1%} {si:>20,.0f} {sic:>11,.0f} "
+            f"{sw / si:>6.2f}x {swc / sic:>6.2f}x",
+            flush=True,
+        )
     print(f"load average after: {_load()}")
 
 
@@ -138,6 +157,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--mix", choices=("uniform", "moves"), default="uniform", help="action mix (see above)")
     ap.add_argument("--pairs", type=int, default=1, help="K > 1: the several-pairs env (see above)")
+    ap.add_argument(
+        "--kernel", choices=("auto", "numba", "numpy"), default="auto", help="SwarmScanEnv's step kernel"
+    )
     args = ap.parse_args()
     if args.pairs > 1:
         main_pairs(args)

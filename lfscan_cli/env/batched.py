@@ -10,8 +10,10 @@ import numpy as np
 from lfscan_cli.env.actions import ACTION_BEARING_STEP, NUM_ACTIONS, RETURN
 from lfscan_cli.env.battery import rtl_cost_frac_from_rates, step_drain_frac
 from lfscan_cli.env.config import ENV_VERSION, EnvConfig, config_for_world
+from lfscan_cli.env.kernels import motion
+from lfscan_cli.env.kernels import row_counts as _row_counts
 from lfscan_cli.env.observation import MAP_CHANNELS, vec_layout, vec_size
-from lfscan_cli.env.pool import OUTSIDE, WorldPool, pool_for, world_pool
+from lfscan_cli.env.pool import WorldPool, pool_for, world_pool
 from lfscan_cli.env.rng import RESET_DRAWS, stream_keys, uniform
 from lfscan_cli.env.state import ScanState
 from lfscan_cli.env.windows import BitWindows, ByteWindows
@@ -327,24 +329,9 @@ class BatchedScanEnv:
         leader_flat = self._leader_flat
         bearing = self.bearing_idx
 
-        # Moves: both UAVs translate; blocked if either would leave the grid or hit an obstacle.
-        # (Not a move: zero displacement onto the pair's own free voxels, so nothing counts.)
-        leader_next = leader_flat + st.delta_flat[a]
-        at = world_base + leader_next
-        pair_code = code[at] << np.uint8(2)
-        pair_code |= code[at + st.formation_flat[bearing]]
-        boundary = st.move_boundary[pair_code]
-        collision = st.move_collision[pair_code]
-        move_ok = st.move_free[pair_code] & st.is_move[a]
-
-        # Orbit: the follower's whole arc must be inside and free.
-        is_orbit = st.is_orbit[a]
-        arc_code = code[(world_base + leader_flat)[:, None] + st.arc_flat[bearing, st.orbit_dir[a]]]
-        arc_blocked = _row_any(arc_code)  # outside or occupied
-        arc_outside = _row_any(arc_code & np.uint8(OUTSIDE))
-        orbit_ok = is_orbit & ~arc_blocked
-        boundary += is_orbit & arc_outside
-        collision += is_orbit & ~arc_outside & arc_blocked
+        leader_next, boundary, collision, move_ok, orbit_ok = motion(
+            st, code, world_base, leader_flat, bearing, a
+        )
 
         is_ret = a == RETURN
         # Energy: hover every step (not on return), moves and orbits that happen, the trip home on return.
@@ -776,22 +763,3 @@ class _Hits(NamedTuple):
     row: np.ndarray
     obs_at: np.ndarray | None
     block: np.ndarray | None
-
-
-def _row_any(flags: np.ndarray) -> np.ndarray:
-    """(K, L) bool (or 0/1 uint8) C-contiguous -> (K,) bool: any True per row."""
-    dt = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}.get(flags.shape[1])
-    if dt is None:
-        return flags.any(axis=1)
-    return flags.view(dt).reshape(-1) != 0
-
-
-def _row_counts(flags: np.ndarray) -> np.ndarray:
-    """(K, L) bool C-contiguous -> (K,) int64 number of True per row."""
-    dt = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}.get(flags.shape[1])
-    if dt is None:
-        return flags.sum(axis=1)
-    # Each byte of a row's word is 0 or 1; the multiply adds them all into the top byte.
-    words = flags.view(dt).reshape(-1)
-    shift = 8 * (flags.shape[1] - 1)
-    return ((words * dt(0x0101010101010101 & np.iinfo(dt).max)) >> dt(shift)).astype(np.int64)

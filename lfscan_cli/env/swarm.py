@@ -5,6 +5,14 @@ r % K. A pair is one agent with its own observation; the measured map belongs to
 K = 1 this env is the single-pair BatchedScanEnv step for step (same streams, same spawns, same
 rewards; the observation has one more channel, always empty for K = 1): `tests/env/test_swarm.py`
 checks that, and checks K > 1 against the slow reference `env/swarm_reference.py`.
+
+The kernel is BatchedScanEnv's: the read-only tables of the shared `WorldPool` (`env/pool.py`), the
+bit-word window builder of `env/windows.py` (one measured map per world, `map_rows`), the battery
+rules of `env/battery.py`. Per step, only what changed is written: the windows of the pairs whose
+leader moved are rebuilt, every other window gets just the step's new beam voxels of its world
+that fall inside it, the follower and other-pairs channels clear the voxels they set last step and
+set the new ones (2 (K - 1) other UAVs per pair), and the separation test runs only on the pairs of
+a world whose leaders are near enough to meet. Idle pairs are not written at all.
 """
 
 from __future__ import annotations
@@ -18,9 +26,13 @@ import numpy as np
 from lfscan_cli.env.actions import ACTION_BEARING_STEP, ACTION_DELTA_VOX, NUM_ACTIONS, RETURN
 from lfscan_cli.env.battery import rtl_cost_frac_from_rates, step_drain_frac
 from lfscan_cli.env.config import EnvConfig, config_for_world
-from lfscan_cli.env.observation import coarse_block_count, coarse_block_index, vec_layout, vec_size
+from lfscan_cli.env.kernels import motion
+from lfscan_cli.env.kernels import row_counts as _row_counts
+from lfscan_cli.env.observation import vec_layout, vec_size
+from lfscan_cli.env.pool import WorldPool, pool_for
+from lfscan_cli.env.rng import stream_keys, uniform
 from lfscan_cli.env.state import ScanState
-from lfscan_cli.env.tables import make_tables
+from lfscan_cli.env.windows import BitWindows, ByteWindows
 from lfscan_cli.errors import EnvError, LfscanError
 from lfscan_cli.world.geometry import NUM_BEARINGS
 from lfscan_cli.world.grid import World
@@ -48,16 +60,12 @@ _STAT_DTYPES = {
     "measured_vox": np.int64,
 }
 SWARM_STAT_KEYS = tuple(_STAT_DTYPES)
-_OCCUPIED, _OUTSIDE = 1, 2
-
-
-def _pool_helpers():
-    # The world pool, the reset streams and the spawn rule are the single-pair env's, so that K = 1
-    # reproduces it exactly.
-    from lfscan_cli.env.pool import spawn_candidates, world_pool
-    from lfscan_cli.env.rng import stream_keys, uniform
-
-    return world_pool, stream_keys, uniform, spawn_candidates
+KERNELS = ("auto", "numba", "numpy")
+"""Step kernels of SwarmScanEnv (`kernel=`): "numba" (compiled, `env/swarm_kernels.py`, needs numba),
+"numpy" (array operations only), "auto" = numba when it is installed."""
+_SPARE = 64
+"""Bytes after the observation map in its buffer: where "no voxel" offsets of the other-pairs
+channel point (so setting and clearing them needs no mask)."""
 
 
 def strip_bounds(size_n_vox: int, pairs: int, pair_idx: int, separation_vox: int) -> tuple[int, int]:
@@ -152,7 +160,7 @@ class SwarmScanEnv:
         "_lflat",
         "_rtl",
         "_meas_pad",
-        "_meas_bits",
+        "_meas_words",
         "_meas_count",
         "_unmeasured",
         "_ep_reward",
@@ -161,6 +169,9 @@ class SwarmScanEnv:
         "_ep_sep",
         "_keys",
         "_episode",
+        "_win_lflat",
+        "_follower_at",
+        "_others_at",
     )
 
     def __init__(
@@ -172,8 +183,11 @@ class SwarmScanEnv:
         *,
         worlds: Sequence[World] | None = None,
         autoreset: bool = True,
+        kernel: str = "auto",
     ) -> None:
         cfg = config if config is not None else EnvConfig()
+        if kernel not in KERNELS:
+            raise EnvError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
         if not isinstance(cfg, EnvConfig):
             raise EnvError(f"config must be an EnvConfig, got {type(cfg).__name__}")
         if not isinstance(num_worlds, int | np.integer) or int(num_worlds) < 1:
@@ -183,29 +197,37 @@ class SwarmScanEnv:
             raise EnvError(f"pairs must be an integer in 1..64, got {k!r}")
         if k != cfg.pairs:
             cfg = dataclasses.replace(cfg, pairs=int(k))
-        world_pool, self._env_keys, self._uniform, spawn_candidates = _pool_helpers()
         if worlds is not None:
-            pool = list(worlds)
-            if not pool or not all(isinstance(w, World) for w in pool):
+            given = list(worlds)
+            if not given or not all(isinstance(w, World) for w in given):
                 raise EnvError("worlds must be a non-empty sequence of World")
-            if len({w.shape for w in pool}) != 1:
+            if len({w.shape for w in given}) != 1:
                 raise EnvError("all worlds must have one shape")
-            cfg = config_for_world(cfg, pool[0])
-            self._procedural = len(pool) > 1
+            cfg = config_for_world(cfg, given[0])
+            pool = pool_for(cfg, given)
+            self._procedural = pool.size > 1
         else:
             try:
-                pool = world_pool(cfg)
+                pool = pool_for(cfg)
             except LfscanError as e:
                 raise EnvError(f"cannot generate the world pool: {e}") from None
-            self._procedural = cfg.procedural and len(pool) > 1
+            self._procedural = cfg.procedural and pool.size > 1
         self.config = cfg
-        self.worlds = pool
+        self.pool: WorldPool = pool
+        self.worlds = list(pool.worlds)
         self.num_worlds = n = int(num_worlds)
-        self.pairs = kk = int(k)
-        self.num_envs = n * kk
+        self.pairs = int(k)
+        self.num_envs = n * self.pairs
         self.autoreset = autoreset
-        self._tables = make_tables(cfg)
-        self._build_pool(pool, spawn_candidates)
+        from lfscan_cli.env import swarm_kernels
+
+        if kernel == "numba" and not swarm_kernels.available():
+            raise EnvError('kernel="numba" needs numba (pip install numba, or the swarm extra)')
+        self.kernel = "numba" if kernel != "numpy" and swarm_kernels.available() else "numpy"
+        """The step kernel in use: "numba" or "numpy" (both give the same bits)."""
+        self._jit = swarm_kernels if self.kernel == "numba" else None
+        self._tables = pool.tables
+        self._build_spawns()
         self._alloc()
         self._make_spaces()
         self._seed = seed
@@ -213,138 +235,73 @@ class SwarmScanEnv:
 
     # --- construction -----------------------------------------------------------------------------
 
-    def _build_pool(self, pool: list[World], spawn_candidates) -> None:
-        cfg = self.config
+    def _build_spawns(self) -> None:
+        """Spawn candidates per (world, pair): the single env's, restricted to the pair's north strip."""
+        pool, cfg, kk = self.pool, self.config, self.pairs
+        x = pool.shape[0]
+        if kk == 1:
+            self._cand = pool.spawn
+            self._cand_start = pool.spawn_start[:, None]
+            self._cand_count = pool.spawn_count[:, None]
+        else:
+            starts = np.zeros((pool.size, kk), dtype=np.int64)
+            counts = np.zeros((pool.size, kk), dtype=np.int64)
+            cands, total = [], 0
+            for wi in range(pool.size):  # construction only
+                c = pool.spawn[pool.spawn_start[wi] : pool.spawn_start[wi] + pool.spawn_count[wi]]
+                for pk in range(kk):
+                    lo, hi = strip_bounds(x, kk, pk, cfg.separation_vox)
+                    sel = c[(c[:, 0] >= lo) & (c[:, 0] < hi) & (c[:, 4] >= lo) & (c[:, 4] < hi)]
+                    if len(sel) == 0:
+                        raise EnvError(
+                            f"a world has no launch point for pair {pk + 1} of {kk} in its north strip "
+                            f"{lo}..{hi - 1}; use fewer pairs or a larger grid"
+                        )
+                    cands.append(sel)
+                    starts[wi, pk], counts[wi, pk] = total, len(sel)
+                    total += len(sel)
+            self._cand = np.concatenate(cands)
+            self._cand_start, self._cand_count = starts, counts
         t = self._tables
-        w = cfg.window_vox
-        h = self._h = w // 2
-        x, y, z = self._shape = cfg.world.shape
-        xp, yp, zp = self._pshape = (x + 2 * h, y + 2 * h, z + 2 * h)
-        self._strides = np.array([yp * zp, zp, 1], dtype=np.int64)
-        p = self._psize = xp * yp * zp
-        m = len(pool)
-        occ = np.stack([wd.occupied for wd in pool]).astype(bool)
-        self._pool_occ = occ
-        occ_pad = np.ones((m, xp, yp, zp), dtype=np.uint8)
-        occ_pad[:, h : h + x, h : h + y, h : h + z] = occ
-        outside = np.ones((xp, yp, zp), dtype=bool)
-        outside[h : h + x, h : h + y, h : h + z] = False
-        self._code = np.where(outside, np.uint8(_OUTSIDE), occ_pad).reshape(-1)
-        occ_flat = occ_pad.reshape(-1)
-        self._pool_free = np.array([wd.free_count for wd in pool], dtype=np.int64)
-        if np.any(self._pool_free == 0):
-            raise EnvError("a world has no free voxel")
-        s0, s1 = int(self._strides[0]), int(self._strides[1])
-        self._corner = h * (s0 + s1 + 1)
-        self._span = (w - 1) * (s0 + s1 + 1) + 1
-        self._win_occ = np.lib.stride_tricks.as_strided(
-            occ_flat, shape=(m * p - self._span + 1, w, w, w), strides=(1, s0, s1, 1), writeable=False
-        )
-        # Each padded (n, e) column packed into one word (bit u set = occupied / measured): a window is
-        # then W x W words, shifted by its lowest u and expanded to bytes through a table of all W-bit
-        # patterns (16-byte rows: a fixed-size copy each), much faster than a byte gather of W^2 rows.
-        self._bits_dtype = np.uint32 if zp <= 32 else (np.uint64 if zp <= 64 else None)
-        self._use_bits = self._bits_dtype is not None and w <= 13
-        self._ncol = xp * yp
-        if self._use_bits:
-            bd = self._bits_dtype
-            self._bit_of_u = np.ones(1, dtype=bd) << np.arange(zp, dtype=bd)
-            self._pool_bits = (occ_pad.astype(bd) * self._bit_of_u).sum(axis=3, dtype=bd).reshape(-1)
-            ii, jj = np.meshgrid(np.arange(w), np.arange(w), indexing="ij")
-            self._win_cols = (ii * yp + jj).reshape(-1).astype(np.int64)
-            pat = np.arange(1 << w, dtype=np.int64)
-            lut = np.zeros((1 << w, 16), dtype=np.uint8)
-            lut[:, :w] = (pat[:, None] >> np.arange(w)[None, :]) & 1
-            self._lut16 = lut.view(np.dtype((np.void, 16))).reshape(-1)
-            self._bits_mask = bd((1 << w) - 1)
-        st = self._strides
-        self._delta_flat = ACTION_DELTA_VOX @ st
-        self._form_flat = t.formation @ st
-        self._arc_flat = t.arc_offsets @ st  # (8, 2, Ka)
-        self._line_flat = t.line_offsets @ st  # (8, L)
-        # Bit b of _beam_ok[world * P + q]: the beam from padded offset q at bearing b is inside and free.
-        free2 = occ_pad.reshape(m, p) == 0
-        beam_ok = np.zeros((m, p), dtype=np.uint8)
-        for b in range(NUM_BEARINGS):
-            good = np.ones((m, p), dtype=bool)
-            for off in np.unique(self._line_flat[b][t.line_valid[b]]):
-                good &= _shifted_free(free2, int(off))
-            beam_ok |= good.astype(np.uint8) << np.uint8(b)
-        self._beam_ok = beam_ok.reshape(-1)
-        lo = t.line_offsets + h
-        f = t.formation + h
-        self._follower_pos = ((f[:, 0] * w + f[:, 1]) * w + f[:, 2]).astype(np.int64)
-        nb = self._nb = coarse_block_count(cfg)
-        if nb:
-            bidx = np.full((xp, yp, zp), nb, dtype=np.int64)
-            blk = coarse_block_index(cfg)
-            bidx[h : h + x, h : h + y, h : h + z] = blk
-            self._block_flat = bidx.reshape(-1)
-            vol = np.bincount(blk.reshape(-1), minlength=nb).astype(np.float64)
-            self._block_inv_vol = 1.0 / vol
-            self._pool_block_free = np.stack(
-                [
-                    np.bincount(blk.reshape(-1), weights=(~wd.occupied).reshape(-1), minlength=nb)
-                    for wd in pool
-                ]
-            )
-        del lo
-        # Spawn candidates per (world, pair): the single env's rule, restricted to the pair's strip.
-        kk = self.pairs
-        starts = np.zeros((m, kk), dtype=np.int64)
-        counts = np.zeros((m, kk), dtype=np.int64)
-        cands = []
-        total = 0
-        for wi, wd in enumerate(pool):
-            c = spawn_candidates(wd, cfg.spawn_max_agl_vox, t.formation)
-            for pk in range(kk):
-                lo_n, hi_n = strip_bounds(x, kk, pk, cfg.separation_vox)
-                fn = c[:, 0] + t.formation[c[:, 3], 0]
-                sel = c[(c[:, 0] >= lo_n) & (c[:, 0] < hi_n) & (fn >= lo_n) & (fn < hi_n)] if kk > 1 else c
-                if len(sel) == 0:
-                    raise EnvError(
-                        f"a world has no launch point for pair {pk + 1} of {kk} in its north strip "
-                        f"{lo_n}..{hi_n - 1}; use fewer pairs or a larger grid"
-                    )
-                cands.append(sel)
-                starts[wi, pk] = total
-                counts[wi, pk] = len(sel)
-                total += len(sel)
-        self._cand = np.concatenate(cands)
-        self._cand_start, self._cand_count = starts, counts
-        shp = np.asarray(self._shape, dtype=np.float64)
-        self._inv_shape = 1.0 / shp
-        self._inv_shape_m1 = 1.0 / np.maximum(shp - 1.0, 1.0)
-        self._inv_diag = 1.0 / float(np.sqrt((shp * shp).sum()))
         s = cfg.separation_vox
         r = np.arange(-s + 1, s)
         ball = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
         self._sep_ball = ball[(ball * ball).sum(axis=1) < s * s]
+        # Every UAV of a pair, now or after this step's move or orbit, is within 1 + |formation| of
+        # its leader now: two pairs whose leaders are this far apart cannot come within the separation.
+        reach = 1.0 + float(np.sqrt((t.formation * t.formation).sum(axis=1).max()))
+        self._near_sq = int(np.ceil(s + 2.0 * reach)) ** 2
+        # Beam voxels relative to the leader per bearing, padded like the pool's flat line table.
+        lines = pool.step.line_flat.shape[1]
+        lo = t.line_offsets
+        self._line_vox = np.concatenate([lo, np.repeat(lo[:, -1:], lines - lo.shape[1], axis=1)], axis=1)
+        others = np.array([[q for q in range(kk) if q != p] for p in range(kk)], dtype=np.int64)
+        self._other_pair = others.reshape(kk, kk - 1)
 
     def _alloc(self) -> None:
-        cfg = self.config
+        cfg, pool = self.config, self.pool
         n, kk, r = self.num_worlds, self.pairs, self.num_envs
         w = cfg.window_vox
-        p = self._psize
-        self._meas_pad = np.zeros((n, *self._pshape), dtype=bool)
+        c = len(SWARM_CHANNELS)
+        self._h = pool.half_window
+        self._shape = pool.shape
+        self._meas_pad = np.zeros((n, *pool.padded_shape), dtype=bool)
         self._meas_flat = self._meas_pad.reshape(-1)
-        s0, s1 = int(self._strides[0]), int(self._strides[1])
-        self._win_meas = np.lib.stride_tricks.as_strided(
-            self._meas_flat.view(np.uint8),
-            shape=(n * p - self._span + 1, w, w, w),
-            strides=(1, s0, s1, 1),
-            writeable=False,
-        )
-        self._meas_bits = np.zeros(n * self._ncol, dtype=self._bits_dtype) if self._use_bits else None
         self.row_world = np.repeat(np.arange(n, dtype=np.int64), kk)
         self.row_pair = np.tile(np.arange(kk, dtype=np.int64), n)
         self._rows = np.arange(r, dtype=np.int64)
+        self._row_mbase = self.row_world * pool.padded_size
+        """Each row's world's measured map in `_meas_flat`."""
         self.world_idx = np.zeros(n, dtype=np.int64)
+        self._row_wbase = np.zeros(r, dtype=np.int64)
+        """Each row's pool world in the pool's flat tables (world_idx[row_world] * padded_size)."""
         self.leader_vox = np.zeros((r, 3), dtype=np.int64)
         self.follower_vox = np.zeros((r, 3), dtype=np.int64)
         self.bearing_idx = np.zeros(r, dtype=np.int64)
         self.home_vox = np.zeros((r, 3), dtype=np.int64)
+        self._home_flat = np.zeros(r, dtype=np.int64)
         self.battery_frac = np.ones((r, 2), dtype=np.float32)
+        self._battery_start = np.asarray(cfg.battery_start_frac, dtype=np.float32)
         self.step_idx = np.zeros(r, dtype=np.int64)
         self.live = np.zeros(r, dtype=bool)
         self.acted = np.zeros(r, dtype=bool)
@@ -357,28 +314,62 @@ class SwarmScanEnv:
         self._lflat = np.zeros(r, dtype=np.int64)
         self._rtl = np.zeros((r, 2), dtype=np.float64)
         self._meas_count = np.zeros(n, dtype=np.int64)
-        self._unmeasured = np.zeros((n, max(self._nb, 1) + 1), dtype=np.float64)
+        self._nb = nb = pool.block_count
+        self._unmeasured = np.zeros((n, max(nb, 1) + 1), dtype=np.float64)
         self._ep_reward = np.zeros(r, dtype=np.float64)
         self._ep_coll = np.zeros(r, dtype=np.int64)
         self._ep_bound = np.zeros(r, dtype=np.int64)
         self._ep_sep = np.zeros(r, dtype=np.int64)
         self._keys = np.zeros(n, dtype=np.uint64)
         self._episode = np.zeros(n, dtype=np.uint64)
-        c = len(SWARM_CHANNELS)
+        size = r * c * w**3
+        self._map_flat = np.zeros(size + _SPARE, dtype=np.uint8)
+        self._spare_at = size
         self.obs = {
-            "map": np.zeros((r, c, w, w, w), dtype=np.uint8),
+            "map": self._map_flat[:size].reshape(r, c, w, w, w),
             "vec": np.zeros((r, vec_size(cfg)), dtype=np.float32),
         }
-        self._map_flat = self.obs["map"].reshape(-1)
-        if self._use_bits:
-            self._win_dst = np.ndarray(
-                shape=(r, 2 * w * w),
-                dtype=np.dtype((np.void, 16)),
-                buffer=self.obs["map"],
-                offset=0,
-                strides=(self.obs["map"].strides[0], w),
-            )
+        self._map3 = self.obs["map"].reshape(r, c, w**3)
         self._map_base = np.arange(r, dtype=np.int64) * (c * w**3)
+        self._follower_base = self._map_base + 2 * w**3
+        self._follower_at = self._follower_base.copy()
+        """Where in the map buffer each row's follower voxel was last set."""
+        self._others_at = np.full((r, 2 * (kk - 1)), size, dtype=np.int64)
+        """Where in the map buffer each row's other-pairs voxels were last set (spare: none)."""
+        self._win_lflat = np.full(r, -1, dtype=np.int64)
+        """Leader flat offset each row's obstacle and measured windows were last built for."""
+        self._vec_tmp = np.zeros_like(self.obs["vec"])
+        self._vec_row_base = np.arange(r, dtype=np.int64) * self.obs["vec"].shape[1]
+        if self._jit is not None:  # windows are byte copies in the compiled kernel
+            self._bits = self._bytes = self._meas_words = None
+            lines = pool.step.line_flat.shape[1]
+            self._hit_row = np.zeros(r * lines, dtype=np.int64)
+            self._hit_vox = np.zeros((r * lines, 3), dtype=np.int64)
+            self._new_vox = np.zeros(r, dtype=np.int64)
+            self._sep = np.zeros(r, dtype=bool)
+            s0, s1 = int(pool.strides[0]), int(pool.strides[1])
+            # Window shifts per one-voxel leader step: (flat delta, obs byte shift); the new face's
+            # axis (0 n, 1 e, 2 u) and index.
+            self._shifts = [(1, 1), (-1, -1), (s1, w), (-s1, -w), (s0, w * w), (-s0, -w * w)]
+            self._face_axis = np.array([2, 2, 1, 1, 0, 0], dtype=np.int64)
+            self._face_at = np.array([w - 1, 0] * 3, dtype=np.int64)
+            self._window_code = np.zeros(r, dtype=np.int64)
+            self._win_args = (
+                pool.occupied_flat,
+                self._meas_flat.view(np.uint8),
+                pool.window_corner,
+                int(pool.strides[0]),
+                int(pool.strides[1]),
+                w,
+            )
+        elif pool.column_bits is not None:
+            self._bits = BitWindows(pool, w, self.obs["map"], maps=n)
+            self._bytes = None
+            self._meas_words = self._bits.measured_words
+        else:
+            self._bits = None
+            self._bytes = ByteWindows(pool, w, self._meas_flat, n)
+            self._meas_words = None
         self.final_obs = {k: np.zeros_like(v) for k, v in self.obs.items()}
         self.final_mask = np.zeros(r, dtype=bool)
         self.reward = np.zeros(r, dtype=np.float32)
@@ -405,9 +396,14 @@ class SwarmScanEnv:
     # --- public API -------------------------------------------------------------------------------
 
     @property
+    def _pool_occ(self) -> np.ndarray:
+        """(M, X, Y, Z) bool occupancy of the pool's worlds."""
+        return self.pool.occupied
+
+    @property
     def free_count(self) -> np.ndarray:
         """(N,) free voxels of each world row's current world."""
-        return self._pool_free[self.world_idx]
+        return self.pool.free_count[self.world_idx]
 
     @property
     def measured_count(self) -> np.ndarray:
@@ -435,7 +431,7 @@ class SwarmScanEnv:
         """
         h = self._h
         x, y, z = self._shape
-        occ = self._pool_occ[self.world_idx[self.row_world]]
+        occ = self.pool.occupied[self.world_idx[self.row_world]]
         if self.pairs > 1:
             rows, pts = self._others_points(self.live, self._sep_ball)
             inside = np.all((pts >= 0) & (pts < np.asarray(self._shape)), axis=1)
@@ -505,6 +501,7 @@ class SwarmScanEnv:
             raise EnvError("the swarm env snapshot's world_idx is outside this env's worlds")
         for name, target in targets.items():
             target[...] = snapshot[name]
+        self._derive_rows(self._rows)
         self._seeded = bool(snapshot.get("seeded", True))
         self._stats.clear()
 
@@ -522,7 +519,7 @@ class SwarmScanEnv:
                 s = int(np.random.SeedSequence().entropy) % (1 << 63)  # type: ignore[arg-type]
             if not isinstance(s, int | np.integer) or isinstance(s, bool) or s < 0:
                 raise EnvError(f"seed must be a non-negative integer, got {s!r}")
-            self._keys[:] = self._env_keys(int(s), self.num_worlds)
+            self._keys[:] = stream_keys(int(s), self.num_worlds)
             self._episode[:] = 0
             self._seeded = True
         opts = dict(options or {})
@@ -532,7 +529,7 @@ class SwarmScanEnv:
         self._stats.clear()
         self.final_mask[:] = False
         self._reset_worlds(np.arange(self.num_worlds, dtype=np.int64), **opts)
-        self._write_obs(self._rows)
+        self._write_rows(self._rows)
         return self.obs
 
     def step(self, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
@@ -557,66 +554,79 @@ class SwarmScanEnv:
         """
         if not self._seeded:
             raise EnvError("call reset() before step()")
-        a_all = self._check_actions(actions)
-        cfg = self.config
-        t = self._tables
+        a = self._check_actions(actions)
+        cfg, pool = self.config, self.pool
+        st = pool.step
         kk = self.pairs
-        self.acted[:] = self.live
+        live = self.live
+        all_live = bool(live.all())
+        np.copyto(self.acted, live)
         self.world_ended[:] = False
-        rows = self._rows if self.live.all() else np.flatnonzero(self.live)
-        a = a_all[rows]
-        wrow = self.row_world[rows]
-        wbase = self.world_idx[wrow] * self._psize
-        lflat = self._lflat[rows]
-        bearing = self.bearing_idx[rows]
-        code = self._code
+        code = pool.voxel_code
+        wbase = self._row_wbase
+        lflat = self._lflat
+        bearing = self.bearing_idx
 
-        l_new = lflat + self._delta_flat[a]
-        pair_code = code[wbase + l_new] << np.uint8(2)
-        pair_code |= code[wbase + l_new + self._form_flat[bearing]]
-        lc, fc = pair_code >> 2, pair_code & 3
-        boundary = (lc == _OUTSIDE).astype(np.int64) + (fc == _OUTSIDE)
-        collision = (lc == _OCCUPIED).astype(np.int64) + (fc == _OCCUPIED)
-        is_move = a < 6
-        move_ok = (pair_code == 0) & is_move
-        is_orbit = (a == 6) | (a == 7)
-        arc_code = code[(wbase + lflat)[:, None] + self._arc_flat[bearing, (a == 7).astype(np.int64)]]
-        arc_occ = (arc_code != 0).any(axis=1)
-        arc_out = (arc_code == _OUTSIDE).any(axis=1)
-        orbit_ok = is_orbit & ~arc_occ
-        boundary += is_orbit & arc_out
-        collision += is_orbit & ~arc_out & arc_occ
+        # Moves and orbits, for every row (an idle row's outcome is masked out below).
+        leader_next, boundary, collision, move_ok, orbit_ok = motion(st, code, wbase, lflat, bearing, a)
         is_ret = a == RETURN
-
-        sep_block = np.zeros(len(rows), dtype=bool)
+        if not all_live:
+            move_ok &= live
+            orbit_ok &= live
+            is_ret &= live
+            boundary *= live
+            collision *= live
+        sep_block = None
         if kk > 1:
-            sep_block = self._separation_blocks(rows, a, move_ok, orbit_ok, is_ret)
+            if self._jit is not None:
+                sep_block = self._sep
+                self._jit.separation_blocks(
+                    self.leader_vox,
+                    self.follower_vox,
+                    bearing,
+                    a,
+                    move_ok,
+                    orbit_ok,
+                    live & ~is_ret,
+                    kk,
+                    cfg.separation_vox**2,
+                    self._near_sq,
+                    ACTION_DELTA_VOX,
+                    ACTION_BEARING_STEP,
+                    self._tables.formation,
+                    sep_block,
+                )
+            else:
+                sep_block = self._separation_blocks(a, move_ok, orbit_ok, is_ret)
             move_ok &= ~sep_block
             orbit_ok &= ~sep_block
+        drain = step_drain_frac(pool.tables, a, move_ok | orbit_ok, bearing, self._rtl)
 
-        drain = step_drain_frac(t, a, move_ok | orbit_ok, bearing, self._rtl[rows])
-        leader = self.leader_vox[rows] + ACTION_DELTA_VOX[a] * move_ok[:, None]
-        home = self.home_vox[rows]
-        np.copyto(leader, home, where=is_ret[:, None])
-        lflat = np.where(move_ok, l_new, lflat)
+        # Apply the motion (idle rows: no move, no orbit, no return, no drain).
+        self.leader_vox += st.move_delta[a * 2 + move_ok]
         if is_ret.any():
-            lflat[is_ret] = (home[is_ret] + self._h) @ self._strides
-        bearing = (bearing + ACTION_BEARING_STEP[a] * orbit_ok) % NUM_BEARINGS
-        self.leader_vox[rows] = leader
-        self.follower_vox[rows] = leader + t.formation[bearing]
-        self.bearing_idx[rows] = bearing
-        self._lflat[rows] = lflat
-        battery = self.battery_frac[rows] - drain.astype(np.float32)
+            np.copyto(self.leader_vox, self.home_vox, where=is_ret[:, None])
+            np.copyto(lflat, self._home_flat, where=is_ret)
+        np.copyto(lflat, leader_next, where=move_ok)
+        bearing += ACTION_BEARING_STEP[a] * orbit_ok
+        bearing %= NUM_BEARINGS
+        np.add(self.leader_vox, pool.tables.formation[bearing], out=self.follower_vox)
+        if all_live:
+            self.battery_frac -= drain.astype(np.float32)
+        else:
+            np.subtract(
+                self.battery_frac, drain.astype(np.float32), out=self.battery_frac, where=live[:, None]
+            )
 
-        new_vox = self._measure(rows, skip=is_ret)
+        new_vox, hits = self._measure(None, skip=is_ret if all_live else is_ret | ~live)
 
-        rtl = rtl_cost_frac_from_rates(leader, home, t.rates)
-        self._rtl[rows] = rtl
-        need = rtl + cfg.battery_reserve_frac
+        self._rtl[:] = rtl_cost_frac_from_rates(self.leader_vox, self.home_vox, pool.tables.rates)
+        need = self._rtl + cfg.battery_reserve_frac
         need[is_ret] = 0.0
-        n_depleted = (battery < need).sum(axis=1)
-        np.maximum(battery, 0.0, out=battery)
-        self.battery_frac[rows] = battery
+        n_depleted = _row_counts(self.battery_frac < need)
+        np.maximum(self.battery_frac, 0.0, out=self.battery_frac)
+        if not all_live:
+            n_depleted *= live
         depleted = n_depleted > 0
         rew = (
             cfg.r_scan * new_vox
@@ -625,36 +635,35 @@ class SwarmScanEnv:
             - cfg.r_battery * n_depleted
             - cfg.r_energy * (drain[:, 0] + drain[:, 1])
             + cfg.r_return * (is_ret & ~depleted)
-            - cfg.r_separation * sep_block
         )
-        self.reward[:] = 0.0
-        self.reward[rows] = rew
-        steps = self.step_idx[rows] + 1
-        self.step_idx[rows] = steps
-        term = is_ret | depleted
-        self.terminated[:] = False
-        self.truncated[:] = False
-        self.terminated[rows] = term
-        self.truncated[rows] = ~term & (steps >= cfg.max_steps)
-        self._ep_reward[rows] += rew
-        self._ep_coll[rows] += collision
-        self._ep_bound[rows] += boundary
-        self._ep_sep[rows] += sep_block
+        if sep_block is not None:
+            rew = rew - cfg.r_separation * sep_block
+        if not all_live:
+            rew[~live] = 0.0
+        self.reward[:] = rew
+        self.step_idx += live
+        np.logical_or(is_ret, depleted, out=self.terminated)
+        np.logical_and(~self.terminated, self.step_idx >= cfg.max_steps, out=self.truncated)
+        if not all_live:
+            self.truncated &= live
+        self._ep_reward += rew
+        self._ep_coll += collision
+        self._ep_bound += boundary
+        if sep_block is not None:
+            self._ep_sep += sep_block
 
         ended = self.terminated | self.truncated
-        self.live &= ~ended
-        self._write_obs(rows)
+        any_ended = bool(ended.any())
+        if any_ended:
+            live &= ~ended
+        self._update_obs(all_live, hits)
         self.final_mask[:] = ended
-        if ended.any():
+        if any_ended:
             er = np.flatnonzero(ended)
-            dep = np.zeros(self.num_envs, dtype=bool)
-            dep[rows] = depleted
-            ret = np.zeros(self.num_envs, dtype=bool)
-            ret[rows] = is_ret & ~depleted
-            self._record(er, dep[er], ret[er])
+            self._record(er, depleted[er], (is_ret & ~depleted)[er])
             self.final_obs["map"][er] = self.obs["map"][er]
             self.final_obs["vec"][er] = self.obs["vec"][er]
-            done_w = ~self.live.reshape(self.num_worlds, kk).any(axis=1) & ~self.world_done
+            done_w = ~live.reshape(self.num_worlds, kk).any(axis=1) & ~self.world_done
             self.world_done |= done_w
             self.world_ended[:] = done_w
             if self.autoreset and done_w.any():
@@ -664,14 +673,14 @@ class SwarmScanEnv:
                     self._next_sortie(wr[more])
                 if not more.all():
                     self._reset_worlds(wr[~more])
-                rr = (wr[:, None] * kk + np.arange(kk)).reshape(-1)
-                self._write_obs(rr)
+                self._write_rows((wr[:, None] * kk + np.arange(kk)).reshape(-1))
         return self.obs, self.reward, self.terminated, self.truncated
 
     def pop_episode_stats(self) -> dict[str, np.ndarray]:
         """Metrics of the sorties ended since the last call, one row per pair (SWARM_STAT_KEYS).
 
-        coverage and measured_vox are the pair's world's (all pairs) when the pair's sortie ended.
+        coverage and measured_vox are the pair's world's (all pairs) when the pair's sortie ended;
+        sortie is the campaign sortie it was (1 = a fresh map).
         """
         if not self._stats:
             out = {k: np.zeros((0,), dtype=dt) for k, dt in _STAT_DTYPES.items()}
@@ -696,79 +705,324 @@ class SwarmScanEnv:
             raise EnvError(f"action {lo if lo < 0 else hi} out of range 0..{NUM_ACTIONS - 1}")
         return a.astype(np.int64, copy=False)
 
-    def _separation_blocks(self, rows, a, move_ok, orbit_ok, is_ret) -> np.ndarray:
-        """(len(rows),) bool: the move or orbit would end closer than the separation to another pair."""
-        n, kk = self.num_worlds, self.pairs
-        t = self._tables
-        cur = np.stack([self.leader_vox, self.follower_vox], axis=1)  # (R, 2, 3)
-        new_l = self.leader_vox[rows] + ACTION_DELTA_VOX[a] * move_ok[:, None]
-        new_b = (self.bearing_idx[rows] + ACTION_BEARING_STEP[a] * orbit_ok) % NUM_BEARINGS
-        prop = cur.copy()
-        prop[rows] = np.stack([new_l, new_l + t.formation[new_b]], axis=1)
-        present = self.live.copy()
-        present[rows[is_ret]] = False  # flying home: out of the volume
-        # int16 voxel indices (grids are at most 1024 voxels a side): a quarter of the memory traffic.
-        prop4 = prop.reshape(n, kk, 2, 3).astype(np.int16)
-        both = np.concatenate([cur.reshape(n, kk, 2, 3).astype(np.int16), prop4], axis=2)  # (N, K, 4, 3)
-        # (N, K, K', 2, 4): pair k's proposed UAVs against pair k''s current and proposed UAVs.
-        d = prop4[:, :, None, :, None, :] - both[:, None, :, None, :, :]
-        d = d.astype(np.int32)
-        d *= d
-        close = (d.sum(axis=-1) < self.config.separation_vox**2).any(axis=(3, 4))
-        close &= present.reshape(n, 1, kk) & ~np.eye(kk, dtype=bool)[None]
-        blocked = close.any(axis=2).reshape(-1)[rows]
-        return blocked & (move_ok | orbit_ok)
+    def _separation_blocks(self, a, move_ok, orbit_ok, is_ret) -> np.ndarray:
+        """(R,) bool: the row's move or orbit would end closer than the separation to another pair.
 
-    def _measure(self, rows: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
-        """Mark the clear beams of `rows` measured in their world's map; (len(rows),) new voxels each."""
-        b = self.bearing_idx[rows]
-        lf = self._lflat[rows]
-        wrow = self.row_world[rows]
-        clear = ((self._beam_ok[self.world_idx[wrow] * self._psize + lf] >> b.astype(np.uint8)) & 1).astype(
-            bool
-        )
+        Against every UAV of the world's other pairs still flying (not returning this step), where
+        it is and where it is moving. Only pairs whose leaders are near enough to meet are tested
+        exactly (an (N, K, K) leader distance first).
+        """
+        n, kk = self.num_worlds, self.pairs
+        tries = move_ok | orbit_ok
+        present = self.live & ~is_ret
+        lead = self.leader_vox.reshape(n, kk, 1, 3)
+        d = lead - lead.reshape(n, 1, kk, 3)
+        d *= d
+        near = d.sum(axis=3) < self._near_sq  # (N, K p, K q)
+        near &= tries.reshape(n, kk, 1) & present.reshape(n, 1, kk)
+        near.reshape(n, kk * kk)[:, :: kk + 1] = False  # not against itself
+        wi, pi, qi = np.nonzero(near)
+        blocked = np.zeros(self.num_envs, dtype=bool)
+        if len(wi) == 0:
+            return blocked
+        rows = np.stack([wi * kk + pi, wi * kk + qi])  # (2, M): p, q
+        t = self._tables
+        new_lead = self.leader_vox[rows] + ACTION_DELTA_VOX[a[rows]] * move_ok[rows][..., None]
+        new_b = (self.bearing_idx[rows] + ACTION_BEARING_STEP[a[rows]] * orbit_ok[rows]) % NUM_BEARINGS
+        new_foll = new_lead + t.formation[new_b]
+        mine = np.stack([new_lead[0], new_foll[0]], axis=1)  # (M, 2, 3)
+        theirs = np.stack(
+            [self.leader_vox[rows[1]], self.follower_vox[rows[1]], new_lead[1], new_foll[1]], axis=1
+        )  # (M, 4, 3)
+        dd = mine[:, :, None, :] - theirs[:, None, :, :]
+        dd *= dd
+        close = (dd.sum(axis=3) < self.config.separation_vox**2).any(axis=(1, 2))
+        blocked[rows[0][close]] = True
+        return blocked
+
+    def _measure(self, rows: np.ndarray | None, skip: np.ndarray | None = None):
+        """Mark the clear beams of `rows` (None = every row) measured in their world's map.
+
+        Returns (new voxels per row, hits): hits (row, (n, e, u) voxel) of the new voxels, rows as
+        global row numbers. Two pairs of a world measuring one voxel in the same step: it counts
+        once, for the lower row (the lower pair).
+        """
+        pool, st = self.pool, self.pool.step
+        if self._jit is not None:
+            rr = self._rows if rows is None else rows
+            sk = np.zeros(len(rr), dtype=bool) if skip is None else skip
+            count = self._new_vox[: len(rr)]
+            nh = self._jit.measure(
+                rr,
+                sk,
+                self.bearing_idx,
+                self._lflat,
+                self.leader_vox,
+                self._row_wbase,
+                self._row_mbase,
+                self.row_world,
+                pool.beam_clear,
+                st.line_flat,
+                st.line_valid,
+                self._line_vox,
+                self._meas_flat,
+                self._meas_count,
+                pool.block_of_voxel if self._nb else self._row_mbase,
+                self._nb,
+                self._unmeasured.reshape(-1),
+                count,
+                self._hit_row,
+                self._hit_vox,
+            )
+            return count.copy(), (self._hit_row[:nh], self._hit_vox[:nh])
+        sel = slice(None) if rows is None else rows
+        b = self.bearing_idx[sel]
+        lf = self._lflat[sel]
+        clear = (pool.beam_clear[self._row_wbase[sel] + lf] >> b.astype(np.uint8)) & np.uint8(1)
         if skip is not None:
-            clear &= ~skip
-        cells = (wrow * self._psize + lf)[:, None] + self._line_flat[b]
-        new = self._tables.line_valid[b] & ~self._meas_flat[cells] & clear[:, None]
-        hit_row, hit_j = np.nonzero(new)
-        hit = cells[hit_row, hit_j]
-        if self.pairs > 1 and len(hit):
-            # Two pairs of a world measuring one voxel in the same step: it counts once, for the first.
+            clear[skip] = 0
+        line = st.line_flat[b] + lf[:, None]
+        cells = self._row_mbase[sel, None] + line
+        new = np.greater(st.line_valid[b], self._meas_flat[cells])
+        new &= clear.view(bool)[:, None]
+        fi = np.flatnonzero(new)
+        line_len = new.shape[1]
+        hit = cells.reshape(-1)[fi]
+        hit_row = fi // line_len
+        if self.pairs > 1 and len(hit) > 1:
             _, first = np.unique(hit, return_index=True)
-            first.sort()
-            hit, hit_row = hit[first], hit_row[first]
+            if len(first) < len(hit):
+                first.sort()
+                fi, hit, hit_row = fi[first], hit[first], hit_row[first]
         self._meas_flat[hit] = True
-        if self._use_bits and len(hit):
-            zp = self._pshape[2]
-            col = hit // zp  # world row * ncol + padded column (the world's block of P is ncol columns)
-            np.bitwise_or.at(self._meas_bits, col, self._bit_of_u[hit - col * zp])
-        count = np.bincount(hit_row, minlength=len(rows)).astype(np.int64)
-        hw = wrow[hit_row]
+        if self._bits is not None:
+            if self.pairs > 1:
+                self._bits.mark_shared(hit)
+            else:
+                self._bits.mark(hit)
+        k = len(b)
+        count = np.bincount(hit_row, minlength=k)
+        grow = hit_row if rows is None else rows[hit_row]
+        hw = self.row_world[grow]
         self._meas_count += np.bincount(hw, minlength=self.num_worlds)
+        nb = self._nb
+        if nb:
+            blk = pool.block_of_voxel[line.reshape(-1)[fi]]
+            np.subtract.at(self._unmeasured.reshape(-1), hw * (nb + 1) + blk, 1.0)
+        vox = self.leader_vox[grow] + self._line_vox[b[hit_row], fi - hit_row * line_len]
+        return count, (grow, vox)
+
+    def _update_obs(self, all_live: bool, hits) -> None:
+        """A step's observation update of the rows that acted (`acted`); idle rows keep theirs."""
+        w = self.config.window_vox
+        h = self._h
+        acted = self.acted
+        if self._jit is not None:
+            occ, meas, corner, s0, s1, _ = self._win_args
+            code = self._window_code
+            code[:] = 0
+            d = self._lflat - self._win_lflat
+            moved = acted & (d != 0)
+            if moved.any():
+                # A one-voxel move shifts the window's two channels (one block of 2 W^3 bytes per row,
+                # a numpy copy per direction); the kernel then copies in the new face. What the shift
+                # carries across the channel boundary lands on face voxels. A jump rebuilds.
+                moved &= self._win_lflat >= 0
+                m2 = self._map3.reshape(self.num_envs, -1)
+                n2 = 2 * w**3
+                for k, (delta, sh) in enumerate(self._shifts):
+                    g = np.flatnonzero(moved & (d == delta))
+                    if len(g):
+                        if sh > 0:
+                            m2[g, : n2 - sh] = m2[g, sh:n2]
+                        else:
+                            m2[g, -sh:n2] = m2[g, : n2 + sh]
+                        code[g] = 2 + k
+                code[acted & (d != 0) & (code == 0)] = 1
+            self._jit.update_obs(
+                acted,
+                code,
+                self._face_axis,
+                self._face_at,
+                self._lflat,
+                self._win_lflat,
+                self.leader_vox,
+                self.follower_vox,
+                self.bearing_idx,
+                self.live,
+                self._row_wbase,
+                self._row_mbase,
+                self.row_world,
+                occ,
+                meas,
+                corner,
+                s0,
+                s1,
+                w,
+                h,
+                self._map_flat,
+                self._map_base,
+                hits[0],
+                hits[1],
+                len(hits[0]),
+                self.pool.step.follower_obs,
+                self._follower_at,
+                self._others_at,
+                self._spare_at,
+                self.pairs,
+            )
+            if all_live:
+                self._write_vec(self.obs["vec"], None)
+            else:
+                self._write_vec(self._vec_tmp, None)
+                np.copyto(self.obs["vec"], self._vec_tmp, where=acted[:, None])
+            return
+        rows = None if all_live else np.flatnonzero(acted)
+        sel = slice(None) if rows is None else rows
+        lf = self._lflat[sel]
+        # Obstacle and measured windows: rebuilt where the leader moved ...
+        moved = lf != self._win_lflat[sel]
+        mrows = np.flatnonzero(moved) if rows is None else rows[moved]
+        if len(mrows):
+            self._build_windows(mrows, all_rows=rows is None and len(mrows) == self.num_envs)
+        # ... elsewhere just the step's new voxels of the world inside the window.
+        hit_row, vox = hits
+        if len(hit_row):
+            kk = self.pairs
+            if kk == 1:
+                rr = hit_row
+                rel = vox - self.leader_vox[rr] + h
+            else:
+                rr = (self.row_world[hit_row] * kk)[:, None] + np.arange(kk)  # (H, K) rows of the world
+                rel = vox[:, None, :] - self.leader_vox[rr] + h  # (H, K, 3)
+                inside = np.all((rel >= 0) & (rel < w), axis=2) & acted[rr]
+                rr, rel = rr[inside], rel[inside]
+            self._map_flat[self._map_base[rr] + w**3 + (rel[:, 0] * w + rel[:, 1]) * w + rel[:, 2]] = 1
+        # Follower channel: clear last step's voxel, set this one (after the windows' spill).
+        fat = self._follower_at[sel]
+        self._map_flat[fat] = 0
+        fat = self._follower_base[sel] + self.pool.step.follower_obs[self.bearing_idx[sel]]
+        self._map_flat[fat] = 1
+        self._follower_at[sel] = fat
+        if self.pairs > 1:
+            self._write_others(self._rows if rows is None else rows, clear=True)
+        if rows is None:
+            self._write_vec(self.obs["vec"], None)
+        else:
+            self._write_vec(self._vec_tmp, None)
+            np.copyto(self.obs["vec"], self._vec_tmp, where=acted[:, None])
+
+    def _build_windows(self, rows: np.ndarray, *, all_rows: bool = False) -> None:
+        """Obstacle and measured channels of `rows` from the current state."""
+        if self._jit is not None:
+            self._jit.build_windows(
+                rows,
+                self._lflat,
+                self._row_wbase,
+                self._row_mbase,
+                *self._win_args,
+                self._map_flat,
+                self._map_base,
+            )
+            self._win_lflat[rows] = self._lflat[rows]
+            return
+        start = self._lflat[rows] - self.pool.window_corner
+        wrow = self.row_world[rows]
+        if self._bits is not None:
+            self._bits.build(rows, start, self.world_idx[wrow], all_rows=all_rows, map_rows=wrow)
+        else:
+            occ, meas = self._bytes.windows(wrow, start, self.world_idx[wrow])
+            self._map3[rows, 0] = occ.reshape(len(rows), -1)
+            self._map3[rows, 1] = meas.reshape(len(rows), -1)
+        self._win_lflat[rows] = self._lflat[rows]
+
+    def _write_rows(self, rows: np.ndarray) -> None:
+        """Rewrite the whole observation of `rows` from the current state (resets)."""
+        if len(rows) == 0:
+            return
+        self._build_windows(rows, all_rows=len(rows) == self.num_envs)
+        self._map3[rows, 2] = 0
+        fat = self._follower_base[rows] + self.pool.step.follower_obs[self.bearing_idx[rows]]
+        self._map_flat[fat] = 1
+        self._follower_at[rows] = fat
+        if self.pairs > 1:
+            self._map3[rows, 3] = 0
+            self._write_others(rows, clear=False)
+        vec = np.empty((len(rows), self.obs["vec"].shape[1]), dtype=np.float32)
+        self._write_vec(vec, rows)
+        self.obs["vec"][rows] = vec
+
+    def _write_others(self, rows: np.ndarray, *, clear: bool) -> None:
+        """Channel 3 of `rows`: the leaders and followers of the world's other pairs still flying."""
+        w = self.config.window_vox
+        kk = self.pairs
+        if clear:
+            self._map_flat[self._others_at[rows]] = 0
+        q = (self.row_world[rows] * kk)[:, None] + self._other_pair[self.row_pair[rows]]  # (m, K-1)
+        pos = np.stack([self.leader_vox[q], self.follower_vox[q]], axis=2)  # (m, K-1, 2, 3)
+        rel = pos - (self.leader_vox[rows] - self._h)[:, None, None, :]
+        ok = np.all((rel >= 0) & (rel < w), axis=3) & self.live[q][:, :, None]
+        at = (
+            (self._map_base[rows] + 3 * w**3)[:, None, None]
+            + (rel[..., 0] * w + rel[..., 1]) * w
+            + rel[..., 2]
+        )
+        at = np.where(ok, at, self._spare_at).reshape(len(rows), -1)
+        self._map_flat[at] = 1
+        self._others_at[rows] = at
+
+    def _derive_rows(self, rows: np.ndarray) -> None:
+        """The per-row copies of world and home that the step reads (from world_idx, home_vox)."""
+        self._row_wbase[rows] = self.world_idx[self.row_world[rows]] * self.pool.padded_size
+        self._home_flat[rows] = (self.home_vox[rows] + self._h) @ self.pool.strides
+
+    def _write_vec(self, out: np.ndarray, rows: np.ndarray | None) -> None:
+        """The vec features of `rows` (None = every row) into `out`: BatchedScanEnv's float operations
+        (float64 math, one rounding to float32), the coverage and coarse map of the row's world."""
+        sel = slice(None) if rows is None else rows
+        lay = self._lay
+        pool, st = self.pool, self.pool.step
+        wrow = self.row_world[sel]
+        leader = self.leader_vox[sel]
+        d = self.home_vox[sel] - leader
+        out[:, lay["battery"]] = self.battery_frac[sel]
+        onehot = lay["bearing_onehot"]
+        out[:, onehot] = 0.0
+        out.reshape(-1)[self._vec_row_base[: len(out)] + onehot.start + self.bearing_idx[sel]] = 1.0
+        np.multiply(d, st.inv_shape, out=out[:, lay["home_offset"]])
+        np.multiply(np.sqrt(np.einsum("ij,ij->i", d, d)), st.inv_diag, out=out[:, lay["home_dist"].start])
+        np.multiply(leader, st.inv_shape_m1, out=out[:, lay["position"]])
+        out[:, lay["step_frac"].start] = np.minimum(self.step_idx[sel] * (1.0 / self.config.max_steps), 1.0)
+        np.clip(self.battery_frac[sel] - self._rtl[sel], -1.0, 1.0, out=out[:, lay["battery_margin"]])
+        np.divide(
+            self._meas_count[wrow], pool.free_count[self.world_idx[wrow]], out=out[:, lay["coverage"].start]
+        )
         if self._nb:
-            local = hit - hw * self._psize
-            ids = hw * (self._nb + 1) + self._block_flat[local]
-            self._unmeasured.reshape(-1)[:] -= np.bincount(ids, minlength=self._unmeasured.size)
-        return count
+            np.multiply(
+                self._unmeasured[wrow, : self._nb],
+                pool.block_inv_volume,
+                out=out[:, lay["coarse_unmeasured"]],
+            )
 
     def _reset_worlds(self, wr: np.ndarray, world_idx=None, measured=None, launch=None) -> None:
+        """New episodes (sortie 1) of the worlds `wr`: world and launch drawn (or given), the map given or empty."""
         kk = self.pairs
         nw = len(wr)
+        pool = self.pool
         keys, ep = self._keys[wr], self._episode[wr]
         draws = np.arange(kk + 1, dtype=np.uint64)
         if world_idx is not None:
             widx = np.asarray(world_idx, dtype=np.int64).reshape(-1)
-            if widx.shape != (nw,) or widx.min() < 0 or widx.max() >= len(self.worlds):
-                raise EnvError(f"world_idx must be {nw} indices into {len(self.worlds)} worlds")
-            u_spawn = self._uniform(keys, ep, draws[1:]) if kk > 1 else self._uniform(keys, ep, 1)[:, None]
+            if widx.shape != (nw,) or widx.min() < 0 or widx.max() >= pool.size:
+                raise EnvError(f"world_idx must be {nw} indices into {pool.size} worlds")
+            u_spawn = uniform(keys, ep, draws[1:]) if kk > 1 else uniform(keys, ep, 1)[:, None]
         elif self._procedural:
-            u = self._uniform(keys, ep, draws)
-            widx = np.minimum((u[:, 0] * len(self.worlds)).astype(np.int64), len(self.worlds) - 1)
+            u = uniform(keys, ep, draws)
+            widx = np.minimum((u[:, 0] * pool.size).astype(np.int64), pool.size - 1)
             u_spawn = u[:, 1:]
         else:
             widx = np.zeros(nw, dtype=np.int64)
-            u_spawn = self._uniform(keys, ep, draws[1:]) if kk > 1 else self._uniform(keys, ep, 1)[:, None]
+            u_spawn = uniform(keys, ep, draws[1:]) if kk > 1 else uniform(keys, ep, 1)[:, None]
         self._episode[wr] += np.uint64(1)
         self.world_idx[wr] = widx
         rows = (wr[:, None] * kk + np.arange(kk)).reshape(-1)
@@ -783,45 +1037,43 @@ class SwarmScanEnv:
             cnt = self._cand_count[widx]  # (nw, K)
             pick = self._cand_start[widx] + np.minimum((u_spawn * cnt).astype(np.int64), cnt - 1)
             c = self._cand[pick.reshape(-1)]
-        t = self._tables
-        self.leader_vox[rows] = c[:, 0:3]
-        self.home_vox[rows] = c[:, 0:3]
-        self.bearing_idx[rows] = c[:, 3]
-        self.follower_vox[rows] = c[:, 0:3] + t.formation[c[:, 3]]
-        self._home_bearing[rows] = c[:, 3]
-        self._lflat[rows] = (c[:, 0:3] + self._h) @ self._strides
+        lead, bear = c[:, 0:3], c[:, 3]
+        self.leader_vox[rows] = lead
+        self.home_vox[rows] = lead
+        self.bearing_idx[rows] = bear
+        self._home_bearing[rows] = bear
+        self.follower_vox[rows] = lead + self._tables.formation[bear]
+        self._lflat[rows] = (lead + self._h) @ pool.strides
+        self._derive_rows(rows)
         self.sortie[wr] = 1
         self._start_rows(rows, wr)
         h = self._h
         x, y, z = self._shape
         self._meas_pad[wr] = False
+        m = None
         if measured is not None:
             m = np.asarray(measured, dtype=bool)
             if m.shape != (nw, x, y, z):
                 raise EnvError(f"measured must have shape ({nw}, {x}, {y}, {z}), got {m.shape}")
-            m = m & ~self._pool_occ[widx]
+            m = m & ~pool.occupied[widx]
             self._meas_pad[wr, h : h + x, h : h + y, h : h + z] = m
             self._meas_count[wr] = m.reshape(nw, -1).sum(axis=1)
         else:
             self._meas_count[wr] = 0
-        if self._use_bits:
-            bits = self._meas_bits.reshape(self.num_worlds, self._ncol)
-            if measured is not None:
-                bits[wr] = (
-                    (self._meas_pad[wr].astype(self._bits_dtype) * self._bit_of_u)
-                    .sum(axis=3, dtype=self._bits_dtype)
-                    .reshape(nw, -1)
-                )
+        if self._bits is not None:
+            if m is not None:
+                self._bits.set_maps(wr, self._meas_pad[wr])
             else:
-                bits[wr] = 0
-        if self._nb:
-            unm = self._pool_block_free[widx].copy()
-            if measured is not None:
-                blk = self._block_flat.reshape(self._pshape)[h : h + x, h : h + y, h : h + z].reshape(-1)
-                for i in range(nw):  # construction-time work of a campaign's sortie start
-                    unm[i] -= np.bincount(blk, weights=m[i].reshape(-1), minlength=self._nb)
-            self._unmeasured[wr, : self._nb] = unm
-            self._unmeasured[wr, self._nb] = 0.0
+                self._bits.clear(wr)
+        nb = self._nb
+        if nb:
+            unm = pool.block_free[widx].copy()
+            if m is not None:
+                blk = pool.block_of_voxel.reshape(pool.padded_shape)[h : h + x, h : h + y, h : h + z]
+                ids = (np.arange(nw)[:, None] * nb + blk.reshape(1, -1)).reshape(-1)
+                unm -= np.bincount(ids, weights=m.reshape(-1), minlength=nw * nb).reshape(nw, nb)
+            self._unmeasured[wr, :nb] = unm
+            self._unmeasured[wr, nb] = 0.0
         self._measure(rows)
 
     def _next_sortie(self, wr: np.ndarray) -> None:
@@ -832,13 +1084,13 @@ class SwarmScanEnv:
         self.leader_vox[rows] = self.home_vox[rows]
         self.bearing_idx[rows] = self._home_bearing[rows]
         self.follower_vox[rows] = self.home_vox[rows] + self._tables.formation[self._home_bearing[rows]]
-        self._lflat[rows] = (self.home_vox[rows] + self._h) @ self._strides
+        self._lflat[rows] = self._home_flat[rows]
         self._start_rows(rows, wr)
         self._measure(rows)
 
     def _start_rows(self, rows: np.ndarray, wr: np.ndarray) -> None:
         """Fresh batteries and episode counters for `rows` (all pairs of the worlds `wr`)."""
-        self.battery_frac[rows] = np.asarray(self.config.battery_start_frac, dtype=np.float32)
+        self.battery_frac[rows] = self._battery_start
         self.step_idx[rows] = 0
         self._rtl[rows] = 0.0
         self.live[rows] = True
@@ -850,7 +1102,7 @@ class SwarmScanEnv:
 
     def _check_launch(self, rows: np.ndarray, widx: np.ndarray, c: np.ndarray) -> None:
         shape = np.asarray(self._shape)
-        occ = self._pool_occ[np.repeat(widx, self.pairs)]
+        occ = self.pool.occupied[np.repeat(widx, self.pairs)]
         lead = c[:, 0:3]
         foll = lead + self._tables.formation[c[:, 3]]
         for name, v in (("leader", lead), ("follower", foll)):
@@ -875,7 +1127,7 @@ class SwarmScanEnv:
                 "pair_idx": self.row_pair[rows],
                 "world_idx": self.world_idx[wrow],
                 "sortie": self.sortie[wrow],
-                "coverage": self._meas_count[wrow] / self._pool_free[self.world_idx[wrow]],
+                "coverage": self._meas_count[wrow] / self.pool.free_count[self.world_idx[wrow]],
                 "reward": self._ep_reward[rows].copy(),
                 "steps": self.step_idx[rows].copy(),
                 "collisions": self._ep_coll[rows].copy(),
@@ -900,91 +1152,3 @@ class SwarmScanEnv:
         pts = pos[wi, oi]  # (M, 2, 3)
         pts = pts[:, :, None, :] + offsets[None, None]  # (M, 2, B, 3)
         return np.repeat(row, pts.shape[1] * pts.shape[2]), pts.reshape(-1, 3)
-
-    def _write_others(self, rows: np.ndarray) -> None:
-        """Rewrite channel 3 (other pairs' UAVs in the window) of `rows`."""
-        w = self.config.window_vox
-        self.obs["map"][rows, 3] = 0
-        sel = np.zeros(self.num_envs, dtype=bool)
-        sel[rows] = True
-        r, pts = self._others_points(self.live, np.zeros((1, 3), dtype=np.int64))
-        rel = pts - self.leader_vox[r] + self._h
-        keep = sel[r] & np.all((rel >= 0) & (rel < w), axis=1)
-        r, rel = r[keep], rel[keep]
-        self._map_flat[self._map_base[r] + 3 * w**3 + (rel[:, 0] * w + rel[:, 1]) * w + rel[:, 2]] = 1
-
-    def _write_obs(self, rows: np.ndarray) -> None:
-        """Rewrite the whole observation of `rows` from the current state."""
-        if len(rows) == 0:
-            return
-        w = self.config.window_vox
-        wrow = self.row_world[rows]
-        start = self._lflat[rows] - self._corner
-        m = self.obs["map"]
-        if self._use_bits:
-            k = len(rows)
-            zp = self._pshape[2]
-            col = start // zp
-            u0 = (start - col * zp).astype(self._bits_dtype)[:, None]
-            idx = np.empty((k, 2, w * w), dtype=np.int64)
-            for c, (words, base) in enumerate(
-                ((self._pool_bits, self.world_idx[wrow] * self._ncol), (self._meas_bits, wrow * self._ncol))
-            ):
-                g = words[(base + col)[:, None] + self._win_cols]
-                np.right_shift(g, u0, out=g)
-                np.bitwise_and(g, self._bits_mask, out=idx[:, c])
-            rows16 = np.take(self._lut16, idx.reshape(k, -1))
-            # Onto 16-byte items at stride W: each row written carries 16 - W zero bytes into the next
-            # one, which the copy (in row order) overwrites next; the last row's spill lands in the
-            # follower channel, rewritten below.
-            if k == self.num_envs:
-                np.copyto(self._win_dst, rows16)
-            else:
-                self._win_dst[rows] = rows16
-        else:
-            m[rows, 0] = self._win_occ[self.world_idx[wrow] * self._psize + start]
-            m[rows, 1] = self._win_meas[wrow * self._psize + start]
-        if len(rows) == self.num_envs:
-            m[:, 2] = 0
-        else:
-            m[rows, 2] = 0
-        self._map_flat[self._map_base[rows] + 2 * w**3 + self._follower_pos[self.bearing_idx[rows]]] = 1
-        if self.pairs > 1:
-            self._write_others(rows)
-        vec = np.empty((len(rows), self.obs["vec"].shape[1]), dtype=np.float32)
-        self._write_vec(vec, rows)
-        self.obs["vec"][rows] = vec
-
-    def _write_vec(self, out: np.ndarray, rows: np.ndarray) -> None:
-        # The same float operations as BatchedScanEnv._write_vec (float64 math, one rounding to float32).
-        lay = self._lay
-        wrow = self.row_world[rows]
-        leader = self.leader_vox[rows]
-        d = self.home_vox[rows] - leader
-        out[:, lay["battery"]] = self.battery_frac[rows]
-        onehot = lay["bearing_onehot"]
-        out[:, onehot] = 0.0
-        out[np.arange(len(rows)), onehot.start + self.bearing_idx[rows]] = 1.0
-        np.multiply(d, self._inv_shape, out=out[:, lay["home_offset"]])
-        np.multiply(np.sqrt(np.einsum("ij,ij->i", d, d)), self._inv_diag, out=out[:, lay["home_dist"].start])
-        np.multiply(leader, self._inv_shape_m1, out=out[:, lay["position"]])
-        out[:, lay["step_frac"].start] = np.minimum(self.step_idx[rows] * (1.0 / self.config.max_steps), 1.0)
-        np.clip(self.battery_frac[rows] - self._rtl[rows], -1.0, 1.0, out=out[:, lay["battery_margin"]])
-        np.divide(
-            self._meas_count[wrow], self._pool_free[self.world_idx[wrow]], out=out[:, lay["coverage"].start]
-        )
-        if self._nb:
-            np.multiply(
-                self._unmeasured[wrow, : self._nb], self._block_inv_vol, out=out[:, lay["coarse_unmeasured"]]
-            )
-
-
-def _shifted_free(free: np.ndarray, off: int) -> np.ndarray:
-    """(M, P) bool: out[:, q] = free[:, q + off], False where q + off is outside."""
-    p = free.shape[1]
-    out = np.zeros_like(free)
-    if off >= 0:
-        out[:, : p - off] = free[:, off:]
-    else:
-        out[:, -off:] = free[:, : p + off]
-    return out

@@ -15,7 +15,8 @@ channel, which the env rewrites afterwards (and 16 - W <= W^3 keeps the last pai
 buffer; np.ndarray checks that). Windows wider than 13 or columns taller than 63 voxels use
 `ByteWindows`, a plain byte gather through strided window views.
 
-Rows are pairs; `rows` index the env's pairs and their measured maps alike.
+Rows are pairs; `rows` index the env's pairs and, by default, their measured maps alike. Several pairs
+sharing one map (the swarm env) give `maps` (how many measured maps) and `map_rows` (each row's map).
 """
 
 from __future__ import annotations
@@ -48,10 +49,17 @@ class BitWindows:
     """Measured column words of N pairs and the builder of their windows from words."""
 
     def __init__(
-        self, pool: WorldPool, window_vox: int, obs_map: np.ndarray, chunk: int | None = None
+        self,
+        pool: WorldPool,
+        window_vox: int,
+        obs_map: np.ndarray,
+        chunk: int | None = None,
+        *,
+        maps: int | None = None,
     ) -> None:
         assert pool.column_bits is not None
         n = obs_map.shape[0]
+        n_maps = n if maps is None else maps
         w = self.window_vox = window_vox
         xp, yp, zp = pool.padded_shape
         self._zp = zp
@@ -65,11 +73,11 @@ class BitWindows:
         lut16[:, :w] = (pat[:, None] >> np.arange(w)[None, :]) & 1
         self._lut16 = lut16.view(_V16).reshape(-1)
         self._pattern_mask = np.array((1 << w) - 1, dtype=bd)
-        self.measured_words = np.zeros((n, xp, yp), dtype=bd)
-        """(N, Xp, Yp) bit u set where the pair's padded column is measured."""
+        self.measured_words = np.zeros((n_maps, xp, yp), dtype=bd)
+        """(maps, Xp, Yp) bit u set where the map's padded column is measured."""
         self._words_flat = self.measured_words.reshape(-1)
         self._meas_rows = row_words(self._words_flat, w)
-        self._env_base = np.arange(n, dtype=np.int64) * self._ncol
+        self._env_base = np.arange(n_maps, dtype=np.int64) * self._ncol
         c = self.chunk = min(n, chunk if chunk is not None else WINDOW_CHUNK)
         self._idx = np.empty((c, 2, w * w), dtype=np.int64)
         self._rows16 = np.empty((c, 2 * w * w), dtype=_V16)
@@ -90,14 +98,34 @@ class BitWindows:
         col = hit // self._zp
         self._words_flat[col] |= self._bit_of_u[hit - col * self._zp]
 
-    def build(self, rows: np.ndarray, start: np.ndarray, world_idx: np.ndarray, *, all_rows: bool) -> None:
+    def mark_shared(self, hit: np.ndarray) -> None:
+        """`mark` for voxels of several pairs in one map (two may share a column word: or-ed unbuffered)."""
+        col = hit // self._zp
+        np.bitwise_or.at(self._words_flat, col, self._bit_of_u[hit - col * self._zp])
+
+    def set_maps(self, maps: np.ndarray, measured_padded: np.ndarray) -> None:
+        """Words of the maps `maps` from their padded measured voxels (len(maps), Xp, Yp, Zp) bool."""
+        self.measured_words[maps] = (measured_padded.astype(self.dtype) * self._bit_of_u).sum(
+            axis=3, dtype=self.dtype
+        )
+
+    def build(
+        self,
+        rows: np.ndarray,
+        start: np.ndarray,
+        world_idx: np.ndarray,
+        *,
+        all_rows: bool,
+        map_rows: np.ndarray | None = None,
+    ) -> None:
         """Obstacle and measured channels of `rows` into obs["map"], in cache-sized chunks.
 
         `start` (len(rows),) is the padded flat offset (within a pair's grid) of each window's min
-        corner; `all_rows` says `rows` is every pair in order (one contiguous copy per chunk).
+        corner; `all_rows` says `rows` is every pair in order (one contiguous copy per chunk);
+        `map_rows` the measured map of each row (default: `rows`).
         """
         k = len(rows)
-        gi_occ, gi_meas, u0 = self._corner_words(rows, start, world_idx)
+        gi_occ, gi_meas, u0 = self._corner_words(rows if map_rows is None else map_rows, start, world_idx)
         c = self.chunk
         for s in range(0, k, c):
             e = min(s + c, k)
