@@ -363,6 +363,7 @@ def fly(
         gcs_out=gcs_out,
         no_gcs_failsafe_ok=no_gcs_failsafe_ok,
         gas_file=gas,
+        continue_run=continue_run,
     )
     if gas is not None and pairs != 1:
         raise ConfigError("--gas flies one pair (the beams file is one pair's); leave out --pairs")
@@ -370,12 +371,6 @@ def fly(
         raise ConfigError("--pairs needs --sitl (simulated vehicles); real vehicles fly one pair per command")
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
-    if continue_run is not None:
-        from lfscan_cli.flight.report import load_campaign_map
-
-        plan.inputs.measured, plan.inputs.info["continues"] = load_campaign_map(
-            continue_run, plan.inputs.world
-        )
     if pairs != 1:
         return _fly_pairs(plan, pairs, json_out)
     if not sitl:

@@ -9,6 +9,7 @@ launch column, the follower at its formation position), or two real ArduPilot SI
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections.abc import Callable
@@ -175,17 +176,30 @@ def fly_vehicles(
         )
         if inputs.measured is not None:  # a campaign's next sortie starts from the map so far
             mission.measured = np.array(inputs.measured, dtype=bool, copy=True)
-        if inputs.gas is None:
+            mission.measured_before = mission.measured.copy()
+        carried = carry_campaign_beams(inputs, folder.path)
+        if inputs.gas is None and carried is None:
             return mission.run()
         from lfscan_cli.flight.report import write_summary
-        from lfscan_cli.gas.recorder import GasRecorder
 
-        recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
-        recorder.start(lambda: (leader.state(), follower.state()))
-        try:
+        gas_summary: dict[str, Any] = {"beams": 0}
+        if inputs.gas is None:
             result = mission.run()
-        finally:
-            gas_summary = recorder.stop()
+        else:
+            from lfscan_cli.flight.report import gas_config_digest
+            from lfscan_cli.gas.recorder import GasRecorder
+
+            recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
+            recorder.start(lambda: (leader.state(), follower.state()))
+            try:
+                result = mission.run()
+            finally:
+                gas_summary = recorder.stop()
+            gas_summary["plume"] = inputs.info.get("gas")
+            gas_summary["plume_digest"] = gas_config_digest(inputs.gas)
+        if carried is not None:
+            gas_summary.update(carried)
+            gas_summary["campaign_beams"] = carried["beams_carried"] + int(gas_summary.get("beams") or 0)
         result.summary["gas"] = gas_summary
         write_summary(folder.path, result.summary)
         return result
@@ -194,6 +208,25 @@ def fly_vehicles(
             hub.close()
         if own:
             folder.close()
+
+
+def carry_campaign_beams(inputs: FlightInputs, run_dir: Path) -> dict[str, Any] | None:
+    """`fly --continue RUN` with beams: RUN's beams (its campaign's so far) start this run's beams.csv.
+
+    Returns the summary's record of it (how many, from where, the plume they came from), or None when
+    there are none. This sortie's beams (`--gas`) are appended after them, so `lfscan gas reconstruct
+    RUN` on the campaign's last run uses every beam of the campaign.
+    """
+    from lfscan_cli.flight.report import carry_beams
+
+    if inputs.campaign_beams is None:
+        return None
+    try:
+        n = carry_beams(inputs.campaign_beams, run_dir)
+    except LfscanError as e:
+        raise FlightError(f"cannot carry the campaign's beams into {run_dir}: {e}") from None
+    prev = inputs.info.get("continues") or {}
+    return {"beams_carried": n, "carried_from": str(Path(str(prev.get("run_dir", ""))) / "beams.csv")}
 
 
 def sim_placement(world: World, launch: LaunchPlan, spacing_vox: int) -> dict[str, Any]:
@@ -295,7 +328,7 @@ def fly_sitl(
                         folder.events.log("signing_setup", url=url, sysid=k)
                         setup_signing(url, signing_key, sysid=k, timeout_s=cfg.connect_timeout_s)
                 return fly_vehicles(
-                    FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured, inputs.gas),
+                    dataclasses.replace(inputs, info=info),
                     folder,
                     leader_url=urls[0],
                     follower_url=urls[1],
@@ -323,7 +356,7 @@ def fly_sitl(
                 if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
             }
             return fly_vehicles(
-                FlightInputs(world, inputs.env_config, inputs.policy, info, inputs.measured, inputs.gas),
+                dataclasses.replace(inputs, info=info),
                 folder,
                 leader_url=urls[0],
                 follower_url=urls[1],

@@ -167,6 +167,8 @@ class Mission:
         self.origin = world.origin_lla
         self.tracks = {"leader": _Track(links.leader), "follower": _Track(links.follower)}
         self.measured = np.zeros(world.shape, dtype=bool)
+        self.measured_before: np.ndarray | None = None
+        """A campaign's map at the start of this sortie (`fly --continue`), or None."""
         self.free_count = max(1, world.free_count)
         self.bearing_idx = 0
         self.home_vox = np.zeros(3, dtype=np.int64)
@@ -852,7 +854,10 @@ class Mission:
 
     def _write_coverage(self) -> None:
         tracks = {role: (list(tr.link.track), tr.home_ned) for role, tr in self.tracks.items()}
-        write_coverage(self.run_dir, self.world, self.measured, self.home_vox, self.steps, tracks)
+        write_coverage(
+            self.run_dir, self.world, self.measured, self.home_vox, self.steps, tracks,
+            measured_before=self.measured_before, campaign_sortie=int(self.info.get("campaign_sortie") or 1),
+        )  # fmt: skip
 
     def _write_summary(self, summary: dict[str, Any]) -> None:
         write_summary(self.run_dir, summary)

@@ -77,9 +77,20 @@ def write_coverage(
     home_vox: np.ndarray,
     steps: list[dict[str, Any]],
     tracks: dict[str, tuple[list[Any], np.ndarray]],
+    measured_before: np.ndarray | None = None,
+    campaign_sortie: int = 1,
 ) -> None:
-    """coverage.npz (atomically): grids, voxel size, origin, coverage, the step record and the tracks."""
+    """coverage.npz (atomically): grids, voxel size, origin, coverage, the step record and the tracks.
+
+    A campaign's sortie (`fly --continue`) also stores `measured_before` (the voxels its earlier
+    sorties measured, carried in) and `campaign_sortie` (its number in the campaign), so the coverage
+    figure can tell the campaign's map from this sortie's part of it.
+    """
     free = max(1, world.free_count)
+    extra: dict[str, Any] = {}
+    if measured_before is not None:
+        extra["measured_before"] = np.asarray(measured_before, dtype=bool)
+        extra["campaign_sortie"] = np.int64(campaign_sortie)
     arrays: dict[str, Any] = dict(
         measured=measured,
         occupied=world.occupied,
@@ -96,6 +107,7 @@ def write_coverage(
         step_action=np.array([ACTION_NAMES.index(s["action"]) for s in steps], dtype=np.int64),
         step_t_unix_s=np.array([s["t_unix_s"] for s in steps], dtype=np.float64),
         **tracks_arrays(world, tracks),
+        **extra,
     )
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
@@ -189,3 +201,59 @@ def load_campaign_map(run_dir: Path, world: World) -> tuple[np.ndarray, dict[str
         "continues": before or None,
     }
     return measured & ~world.occupied, record
+
+
+def campaign_sortie(record: dict[str, Any] | None) -> int:
+    """Which sortie of its campaign a run is, from its `continues` record (1: not a continuation)."""
+    n = 1
+    while isinstance(record, dict):
+        n += 1
+        record = record.get("continues")
+    return n
+
+
+def load_campaign_beams(run_dir: Path, gas_digest: str | None) -> Any:
+    """The beams of an earlier run (its beams.csv: its own and, chained, its campaign's), or None.
+
+    `gas_digest` is this flight's plume (`gas_config_digest`, None without --gas): a run that recorded
+    simulated beams of another plume is refused (the campaign's beams would mix two truths).
+    FlightError (one line) for a beams.csv that cannot be read.
+    """
+    from lfscan_cli.errors import FlightError, GasError
+    from lfscan_cli.gas.beamsfile import read_beams
+
+    run_dir = Path(run_dir)
+    path = run_dir / "beams.csv"
+    if not path.exists():
+        return None
+    prev = (read_summary(run_dir) or {}).get("gas") or {}
+    theirs = prev.get("plume_digest") if isinstance(prev, dict) else None
+    if gas_digest is not None and theirs is not None and theirs != gas_digest:
+        raise FlightError(
+            f"--continue {run_dir}: its beams were simulated with another plume ({prev.get('plume')}); "
+            "give the same --gas file to carry the campaign's beams on"
+        )
+    try:
+        return read_beams(path)
+    except GasError as e:
+        raise FlightError(f"--continue {run_dir}: {e}") from None
+
+
+def gas_config_digest(config: Any) -> str:
+    """A short digest of a GasConfig (which plume a run's simulated beams came from)."""
+    import hashlib
+
+    from lfscan_cli.config import to_dict
+
+    text = json.dumps(to_dict(config), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def carry_beams(beams: Any, run_dir: Path) -> int:
+    """Write a campaign's earlier beams as the start of `run_dir`/beams.csv; returns how many (0: none)."""
+    if beams is None or len(beams) == 0:
+        return 0
+    from lfscan_cli.gas.beamsfile import write_beams
+
+    write_beams(Path(run_dir) / "beams.csv", beams)
+    return len(beams)

@@ -63,6 +63,9 @@ class FlightInputs:
     """(X, Y, Z) bool voxels measured before this flight (`fly --continue RUN`), or None."""
     gas: Any = None
     """A GasConfig (`fly --gas PLUME.toml`): simulated beams are recorded to beams.csv while flying."""
+    campaign_beams: Any = None
+    """The campaign's beams so far (`fly --continue RUN`, RUN's beams.csv as gas.Beams), or None: they
+    start this run's beams.csv, so that it holds the whole campaign's beams."""
 
 
 @dataclass
@@ -111,6 +114,8 @@ class FlyRequest:
     """Fly real vehicles whose GCS failsafe (FS_GCS_ENABLE) is off (they would hover if lfscan died)."""
     gas_file: Path | None = None
     """A plume TOML ([gas], examples/plume.toml): record the simulated laser's beams while flying."""
+    continue_run: Path | None = None
+    """Campaign: an earlier run folder of the same world; start from its measured voxels and beams."""
 
     OPTIONS = {
         "sitl": "--sitl",
@@ -133,6 +138,7 @@ class FlyRequest:
         "gcs_out": "--gcs-out",
         "no_gcs_failsafe_ok": "--no-gcs-failsafe-ok",
         "gas_file": "--gas",
+        "continue_run": "--continue",
     }
     """The command-line option of each field (errors name these)."""
 
@@ -187,6 +193,14 @@ class FlyRequest:
                 raise ConfigError(f"--sitl-binary {b}: not executable (chmod +x it)")
         if self.out is not None:
             check_out_folder(self.out, option="--out", force=self.force)
+        if self.continue_run is not None:
+            c = Path(self.continue_run)
+            if not c.is_dir():
+                raise ConfigError(f"--continue {c}: no such run folder")
+            if self.out is not None and Path(self.out).resolve() == c.resolve():
+                raise ConfigError(
+                    f"--continue {c} and --out are the same folder: the new sortie needs its own"
+                )
         if self.gcs_out is not None:
             from lfscan_cli.flight.relay import parse_gcs_out
 
@@ -222,19 +236,29 @@ class FlyRequest:
 
         key = resolve_key(self.signing_key_file)
         gas = None
+        digest = None
         if self.gas_file is not None:
+            from lfscan_cli.flight.report import gas_config_digest
             from lfscan_cli.gas.config import load_gas_config
 
             gas = load_gas_config(self.gas_file)
+            digest = gas_config_digest(gas)
             winfo["gas"] = str(self.gas_file)
+        inputs = FlightInputs(world, env_cfg, policy, {**pinfo, **winfo, "signed": key is not None}, gas=gas)
+        if self.continue_run is not None:
+            from lfscan_cli.flight.report import campaign_sortie, load_campaign_beams, load_campaign_map
+
+            inputs.measured, record = load_campaign_map(Path(self.continue_run), world)
+            inputs.campaign_beams = load_campaign_beams(Path(self.continue_run), digest)
+            record["beams"] = 0 if inputs.campaign_beams is None else len(inputs.campaign_beams)
+            inputs.info["continues"] = record
+            inputs.info["campaign_sortie"] = campaign_sortie(record)
         return FlyPlan(
             request=self,
             config=fcfg,
             safety=scfg,
             sim_overrides=sim_over,
-            inputs=FlightInputs(
-                world, env_cfg, policy, {**pinfo, **winfo, "signed": key is not None}, gas=gas
-            ),
+            inputs=inputs,
             run_dir=run_dir,
             signing_key=key,
         )

@@ -24,8 +24,9 @@ from lfscan_cli.errors import ConfigError, FlightError, LfscanError
 from lfscan_cli.logs.events import EventLog
 from lfscan_cli.logs.tlog_writer import TlogWriter
 
-FLIGHT_FILES = ("flight.tlog", "events.jsonl", "summary.json", "coverage.npz")
-"""The files a flight writes into its run folder (replaced by --force)."""
+FLIGHT_FILES = ("flight.tlog", "events.jsonl", "summary.json", "coverage.npz", "beams.csv")
+"""The files a flight writes into its run folder (replaced by --force: a previous flight's beams.csv
+would otherwise be appended to)."""
 FLIGHT_DIRS = ("sim-logs", "sitl")
 """The folders it writes there (the embedded simulator's logs, the SITL instances)."""
 
@@ -198,7 +199,7 @@ class RunFolder:
         self.events.close()
         self.tlog.close()
         if not self.used:
-            for name in ("flight.tlog", "events.jsonl", "summary.json", "coverage.npz"):
+            for name in FLIGHT_FILES:
                 try:
                     (self.path / name).unlink(missing_ok=True)
                 except OSError:

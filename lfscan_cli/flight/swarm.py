@@ -18,6 +18,7 @@ budget, step limit) returns alone while the others go on.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import threading
 from pathlib import Path
@@ -290,13 +291,7 @@ def _fly_arducopter(
             for proc in procs:
                 proc.check_started()
             urls = [proc.url for proc in procs]
-            inputs = FlightInputs(
-                world,
-                inputs.env_config,
-                inputs.policy,
-                {**inputs.info, "sitl_instances": instances},
-                inputs.measured,
-            )
+            inputs = dataclasses.replace(inputs, info={**inputs.info, "sitl_instances": instances})
             out = _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             out["sitl"] = "arducopter"
             return out
@@ -318,6 +313,9 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
     measured = (
         np.zeros(world.shape, dtype=bool) if inputs.measured is None else np.array(inputs.measured, bool)
     )
+    from lfscan_cli.flight.fly import carry_campaign_beams
+
+    carried = carry_campaign_beams(inputs, folder.path)  # the campaign's beams stay with its last run
     hub = LinkHub(folder.tlog, events)
     missions: list[Mission] = []
     results: list[Any] = [None] * pairs
@@ -396,7 +394,11 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             if p == 1:  # the single-pair keys too, so the single-pair figures still read the run
                 tracks[role] = tracks[f"{role}{p}"]
     if missions:
-        write_coverage(folder.path, world, measured, missions[0].home_vox, steps, tracks)
+        write_coverage(
+            folder.path, world, measured, missions[0].home_vox, steps, tracks,
+            measured_before=None if inputs.measured is None else np.asarray(inputs.measured, dtype=bool),
+            campaign_sortie=int(inputs.info.get("campaign_sortie") or 1),
+        )  # fmt: skip
     codes = {int(s.get("exit_code", 1)) for s in per_pair}
     # An error anywhere is the flight's error (the others were stopped by it: 130); else Ctrl-C; else 0.
     exit_code = 1 if codes - {0, 130} else (130 if 130 in codes else 0)
@@ -439,6 +441,8 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
         "sitl": inputs.info.get("sitl", "arducopter" if "sitl_instances" in inputs.info else "embedded"),
         "seed": seed,
     }
+    if carried is not None:
+        summary["gas"] = {"beams": 0, **carried, "campaign_beams": carried["beams_carried"]}
     write_summary(folder.path, summary)
     return {"run_dir": str(folder.path), **summary}
 

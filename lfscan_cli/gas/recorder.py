@@ -7,7 +7,11 @@ VehicleState), carries each position forward to the sample time with its velocit
 to one update old), and measures the simulated beam between them at that UNIX time (the plume's
 clock): the exact path integral with the sensor model, only when the line of sight is clear. Each
 beam is appended and flushed at once, so a flight that ends any way leaves every beam measured.
-Positions older than `max_age_s` are not used (a silent link measures nothing).
+Positions older than `max_age_s` are not used (a silent link measures nothing). Only while both
+vehicles report armed (from arming for take-off to the disarm after landing: "during flight") is a
+beam measured; samples on the ground are counted as `on_ground`, not written (hundreds of identical
+beams at the launch point would otherwise weigh on the reconstruction). A state without an `armed`
+attribute counts as armed.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ class GasRecorder:
         self.beams = 0
         self.blocked = 0
         self.stale = 0
+        self.on_ground = 0
         self.error: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -65,6 +70,7 @@ class GasRecorder:
             "samples": self.samples,
             "blocked_or_out_of_range": self.blocked,
             "stale_positions": self.stale,
+            "on_ground": self.on_ground,
             "rate_hz": self.config.sensor.rate_hz,
             "error": self.error,
         }
@@ -100,6 +106,9 @@ class GasRecorder:
                 lead, fol = states()
                 a, b = self._local(lead, t), self._local(fol, t)
                 self.samples += 1
+                if not (getattr(lead, "armed", True) and getattr(fol, "armed", True)):
+                    self.on_ground += 1
+                    continue
                 if a is None or b is None:
                     self.stale += 1
                     continue

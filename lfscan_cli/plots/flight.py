@@ -5,7 +5,9 @@ world origin (east, north, up), start (ring) and end (square) marked, equal axes
 obstacle top surface with its colour bar (`terrain=False` leaves it out). `plot_coverage`: the
 measured volume against the world: the measured voxels in 3D over the terrain, per column the share
 of free voxels measured (top view, colour bars for the share and the terrain height, both paths
-drawn above the cells), and per height layer free against measured voxels.
+drawn above the cells), and per height layer free against measured voxels. A campaign's sortie
+(`fly --continue`, its coverage.npz has `measured_before`) shows the whole campaign's map, the voxels
+of the earlier sorties lighter than this sortie's.
 
 Colours and sizes come from `plots/style.py` (leader blue, follower vermillion in every figure;
 column or page width). No title unless `title` is given.
@@ -230,6 +232,10 @@ def plot_coverage(inputs: list[Path], out: Path | None, **options: Any) -> list[
         v = float(d["voxel_m"])
         nx, ny, nz = occ.shape
         cov = meas.sum() / max(1, free.sum())
+        # A campaign's sortie (fly --continue): the map is the whole campaign's; the voxels its earlier
+        # sorties measured are drawn lighter than this sortie's.
+        before = d["measured_before"].astype(bool) & meas if "measured_before" in d else None
+        sortie = int(d["campaign_sortie"]) if "campaign_sortie" in d else 1
         top = _top_m(occ, v)
         terrain_norm = mpl.colors.Normalize(0.0, max(float(top.max()), v))
         with figure_style() as plt:
@@ -238,23 +244,38 @@ def plot_coverage(inputs: list[Path], out: Path | None, **options: Any) -> list[
             ax3 = fig.add_subplot(grid[0], projection="3d")
             if options.get("terrain", True):
                 _terrain(ax3, d, alpha=0.25)
-            idx = np.argwhere(meas)
-            if len(idx):
-                c = (idx + 0.5) * v
-                ax3.scatter(
-                    c[:, 1], c[:, 0], c[:, 2], color=MEASURED_COLOR, s=4, depthshade=False, marker="s", lw=0
-                )
+            shown = [(meas if before is None else meas & ~before, MEASURED_COLOR, 1.0)]
+            if before is not None:
+                shown.insert(0, (before, MEASURED_COLOR, 0.25))
+            for mask, color, alpha in shown:
+                idx = np.argwhere(mask)
+                if len(idx):
+                    c = (idx + 0.5) * v
+                    ax3.scatter(
+                        c[:, 1], c[:, 0], c[:, 2], color=color, alpha=alpha, s=4, depthshade=False,
+                        marker="s", lw=0,
+                    )  # fmt: skip
             ax3.set_xlim(0, ny * v)
             ax3.set_ylim(0, nx * v)
             ax3.set_zlim(0, max(nx, ny) * v)
             ax3.set_box_aspect((1, 1, 1))
             _label_3d(ax3)
-            ax3.set_title(
-                f"(a) measured: {int(meas.sum())} of {int(free.sum())} free voxels ({cov * 100:.1f} %)"
-            )
+            head = f"(a) measured: {int(meas.sum())} of {int(free.sum())} free voxels ({cov * 100:.1f} %)"
+            handles = [Line2D([], [], ls="", marker="s", color=MEASURED_COLOR, ms=4, label="measured voxel")]
+            if before is not None:
+                head = (
+                    f"(a) campaign of {sortie} sorties: {int(meas.sum())} of\n"
+                    f"{int(free.sum())} free voxels ({cov * 100:.1f} %)"
+                )
+                handles = [
+                    Line2D([], [], ls="", marker="s", color=MEASURED_COLOR, alpha=0.25, ms=4, label="earlier sorties"),
+                    Line2D([], [], ls="", marker="s", color=MEASURED_COLOR, ms=4,
+                           label=f"this sortie (+{int((meas & ~before).sum())})"),
+                ]  # fmt: skip
+            ax3.set_title(head)
             ax3.legend(
                 handles=[
-                    Line2D([], [], ls="", marker="s", color=MEASURED_COLOR, ms=4, label="measured voxel"),
+                    *handles,
                     Patch(color=_terrain_cmap()(0.6), alpha=0.5, label="terrain and obstacles"),
                 ],
                 loc="upper center",
@@ -297,7 +318,19 @@ def plot_coverage(inputs: list[Path], out: Path | None, **options: Any) -> list[
             ax1 = fig.add_subplot(grid[2])
             layers = (np.arange(nz) + 0.5) * v
             ax1.barh(layers, free.sum(axis=(0, 1)), height=0.8 * v, color=FREE_COLOR, label="free voxels")
-            ax1.barh(layers, meas.sum(axis=(0, 1)), height=0.8 * v, color=MEASURED_COLOR, label="measured")
+            if before is None:
+                ax1.barh(
+                    layers, meas.sum(axis=(0, 1)), height=0.8 * v, color=MEASURED_COLOR, label="measured"
+                )
+            else:
+                nb = before.sum(axis=(0, 1))
+                ax1.barh(
+                    layers, nb, height=0.8 * v, color=MEASURED_COLOR, alpha=0.35, label="earlier sorties"
+                )
+                ax1.barh(
+                    layers, (meas & ~before).sum(axis=(0, 1)), left=nb, height=0.8 * v, color=MEASURED_COLOR,
+                    label="this sortie",
+                )  # fmt: skip
             ax1.set_xlabel("voxels")
             ax1.set_ylabel("height of the layer (m)")
             ax1.set_title("(c) per height layer")

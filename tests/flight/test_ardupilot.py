@@ -42,6 +42,7 @@ if BINARY is None:
     pytest.skip(NO_ARDUCOPTER, allow_module_level=True)
 
 LOCK = Path("/tmp/lfscan-sitl-ports.lock")
+GAS_TOML = REPO_ROOT / "examples" / "gas" / "plume_fly.toml"
 
 
 def _env() -> dict[str, str]:
@@ -102,7 +103,7 @@ def pair(tmp_path_factory):
     bg_run = d / "sitl-binary-run"
     bg = subprocess.Popen(
         [sys.executable, "-m", "lfscan_cli", "fly", "--sitl", "--sitl-binary", str(BINARY), "--max-steps", "3",
-         "--follower-mode", "mirror", "--out", str(bg_run), "--json"],
+         "--follower-mode", "mirror", "--gas", str(GAS_TOML), "--out", str(bg_run), "--json"],
         cwd=d, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -334,6 +335,24 @@ def test_fly_sitl_binary_shipped_policy_mirror(pair) -> None:
     assert s["sitl"] == "arducopter" and len(set(s["sitl_instances"])) == 2
     waits = [e for e in read_events(run / "events.jsonl") if e["kind"] == "waiting"]
     assert any("GPS" in e["what"] or "EKF" in e["what"] or "pre-arm" in e["what"] for e in waits), waits
+    # --gas on the real autopilot: beams.csv written as it flew, from ArduPilot's own positions.
+    from lfscan_cli.gas.beamsfile import read_beams
+
+    beams = read_beams(run)
+    g = s["gas"]
+    assert g["beams"] == len(beams) > 0 and g["error"] is None, g
+    ev = read_events(run / "events.jsonl")
+    # During flight only: from arming to the disarm after landing (none on the ground before or after).
+    t_start = min(e["t_unix_s"] for e in ev if e["kind"] == "armed")
+    t_end = max(e["t_unix_s"] for e in ev if e["kind"] == "landed") + 1.0
+    assert (
+        t_start <= beams.t_unix_s[0] and beams.t_unix_s[-1] <= t_end and np.all(np.diff(beams.t_unix_s) > 0)
+    )
+    world = _policy_world()[0]  # the world `fly` generated (seed 0 of the policy's world config)
+    extent = np.array(world.shape) * world.voxel_m
+    for p in beams.local_m(world):  # both ends inside the mission volume
+        assert np.all(p >= 0) and np.all(p <= extent), (p.min(axis=0), p.max(axis=0))
+    assert np.all(beams.ppm_m >= 0)
     cmd = (run / "sitl" / "instance0" / "command.txt").read_text()
     assert (
         "--model x" in cmd and "SYSID_THISMAV" not in (run / "sitl" / "instance0" / "lfscan.parm").read_text()
