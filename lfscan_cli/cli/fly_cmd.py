@@ -160,6 +160,8 @@ _WARN_EVENTS = {
         f"warning: the {e.get('role')} (sys {e.get('sysid')}) has no GCS failsafe (FS_GCS_ENABLE "
         f"{e.get('fs_gcs_enable')}): flying anyway (--no-gcs-failsafe-ok); it hovers if lfscan dies"
     ),
+    "sim_clock_slow": lambda e: f"warning: {e.get('message')}",
+    "sim_clock_ok": lambda e: f"{e.get('message')}",
     "gcs_failsafe_unavailable": lambda e: (
         f"warning: could not switch the {e.get('role')}'s GCS failsafe on: {e.get('reason')}"
     ),
@@ -413,6 +415,7 @@ def _fly_pairs(plan: Any, pairs: int, json_out: bool) -> int:
             stop=stop,
             force=r.force,
             binary=str(r.sitl_binary) if r.sitl_binary is not None else None,
+            on_event=_event_printer(plan.config.max_steps, terminal=False),  # warnings only
         )
     if json_out:
         print_json(summary)

@@ -340,7 +340,7 @@ def fly_sitl(
         from lfscan_cli.sim.simulator import Simulator
 
         try:
-            sim = Simulator(sim_cfg)
+            sim = Simulator(sim_cfg, on_event=sim_event_logger(folder.events))
             sim.start()
         except LfscanError:
             raise
@@ -366,6 +366,17 @@ def fly_sitl(
             )
         finally:
             sim.stop()
+
+
+def sim_event_logger(events: Any) -> Callable[[dict[str, Any]], None]:
+    """The embedded simulator's own events (`sim_clock_slow` when it falls behind real time, and
+    `sim_clock_ok`) into the run's events.jsonl, where the CLI shows them as warnings."""
+
+    def log(ev: dict[str, Any]) -> None:
+        fields = {k: v for k, v in ev.items() if k not in ("event", "time_unix_s")}
+        events.log(str(ev.get("event")), t_unix_s=ev.get("time_unix_s"), **fields)
+
+    return log
 
 
 def free_udp_base(start: int, count: int) -> int:

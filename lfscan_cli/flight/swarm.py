@@ -199,15 +199,17 @@ def fly_swarm_sitl(
     force: bool = False,
     sim_hook: Any = None,
     binary: str | None = None,
+    on_event: Any = None,
 ) -> dict[str, Any]:
     """Start 2 * `pairs` copters and fly every pair (module docstring).
 
     The embedded simulator, or with `binary` 2 * `pairs` ArduPilot `arducopter` SITL instances (free
     instance numbers, system ids 1 .. 2K, each on its launch column). Returns the swarm summary
-    (also in run_dir/summary.json); its `exit_code` is the worst pair's.
+    (also in run_dir/summary.json); its `exit_code` is the worst pair's. `on_event(event)` gets every
+    event logged to events.jsonl (the CLI shows the warnings among them).
     """
     from lfscan_cli.config import from_dict
-    from lfscan_cli.flight.fly import free_udp_base
+    from lfscan_cli.flight.fly import free_udp_base, sim_event_logger
     from lfscan_cli.sim.config import SimConfig
     from lfscan_cli.sim.simulator import Simulator
 
@@ -225,7 +227,7 @@ def fly_swarm_sitl(
     stop = stop or threading.Event()
     if binary is not None:
         return _fly_arducopter(
-            inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force
+            inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force, on_event
         )
     fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
     if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
@@ -236,8 +238,11 @@ def fly_swarm_sitl(
     sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
     sim_cfg.world = world
     with RunFolder(Path(run_dir), force=force) as folder:
+        assert folder.events is not None
+        if on_event is not None:
+            folder.events.add_listener(on_event)
         try:
-            sim = Simulator(sim_cfg)
+            sim = Simulator(sim_cfg, on_event=sim_event_logger(folder.events))
             sim.start()
         except LfscanError:
             raise
@@ -253,7 +258,7 @@ def fly_swarm_sitl(
 
 
 def _fly_arducopter(
-    inputs, run_dir, launches, env_cfg, cfg, safety, stop, seed, binary, force
+    inputs, run_dir, launches, env_cfg, cfg, safety, stop, seed, binary, force, on_event=None
 ) -> dict[str, Any]:
     """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
     import pymap3d
@@ -267,6 +272,8 @@ def _fly_arducopter(
     procs: list[SitlProcess] = []
     with RunFolder(run_dir, force=force) as folder:
         assert folder.events is not None
+        if on_event is not None:
+            folder.events.add_listener(on_event)
         try:
             with claimed_instances(2 * len(launches)) as instances:
                 folder.events.log(

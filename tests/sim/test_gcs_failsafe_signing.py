@@ -265,3 +265,29 @@ def test_lfscan_signing_module_and_the_simulator_understand_each_other() -> None
         assert ack.result == mav.MAV_RESULT_ACCEPTED and sim.vehicle(1).mode_name == "GUIDED"
         assert link.verify(bytes(ack.get_msgbuf())) is Verdict.OK
         c.close()
+
+
+def test_a_slow_loop_warns_and_then_recovers() -> None:
+    """The real loop, slowed: each vehicle's telemetry turn takes 150 ms (as with hundreds of vehicles on
+    one core), so the streams fall below their rates; the simulator says so, and says when it is back."""
+    events: list[dict] = []
+    slow = {"on": True}
+    with Simulator(fast_config(vehicles=2, logs_dir=None), on_event=events.append) as sim:
+        for v in sim.vehicles.values():
+
+            def send_due(now: float, orig=v.send_due) -> None:
+                if slow["on"]:
+                    time.sleep(0.15)
+                orig(now)
+
+            v.send_due = send_due  # type: ignore[method-assign]
+        t_end = time.monotonic() + 15.0
+        while not events and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert [e["event"] for e in events] == ["sim_clock_slow"], events
+        assert events[0]["telemetry_factor"] < 0.9 and "2 vehicles" in events[0]["message"]
+        slow["on"] = False
+        t_end = time.monotonic() + 15.0
+        while len(events) < 2 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert events[-1]["event"] == "sim_clock_ok", events
