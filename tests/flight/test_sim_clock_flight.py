@@ -17,7 +17,7 @@ from tests.flight.conftest import FAST_SIM, free_udp_pair
 def test_a_lagging_simulator_is_logged_and_shown_as_a_warning(small_inputs, tmp_path) -> None:
     inputs, _ = small_inputs
 
-    def slow_down(sim) -> None:  # each vehicle 100 ms late every loop turn: the streams fall below their rates
+    def slow_down(sim) -> None:  # 100 ms per vehicle every loop turn: the streams fall below their rates
         for v in sim.vehicles.values():
 
             def send_due(now: float, orig=v.send_due) -> None:
