@@ -18,6 +18,7 @@ budget, step limit) returns alone while the others go on.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import threading
 from pathlib import Path
@@ -198,15 +199,17 @@ def fly_swarm_sitl(
     force: bool = False,
     sim_hook: Any = None,
     binary: str | None = None,
+    on_event: Any = None,
 ) -> dict[str, Any]:
     """Start 2 * `pairs` copters and fly every pair (module docstring).
 
     The embedded simulator, or with `binary` 2 * `pairs` ArduPilot `arducopter` SITL instances (free
     instance numbers, system ids 1 .. 2K, each on its launch column). Returns the swarm summary
-    (also in run_dir/summary.json); its `exit_code` is the worst pair's.
+    (also in run_dir/summary.json); its `exit_code` is the worst pair's. `on_event(event)` gets every
+    event logged to events.jsonl (the CLI shows the warnings among them).
     """
     from lfscan_cli.config import from_dict
-    from lfscan_cli.flight.fly import free_udp_base
+    from lfscan_cli.flight.fly import free_udp_base, sim_event_logger
     from lfscan_cli.sim.config import SimConfig
     from lfscan_cli.sim.simulator import Simulator
 
@@ -224,7 +227,7 @@ def fly_swarm_sitl(
     stop = stop or threading.Event()
     if binary is not None:
         return _fly_arducopter(
-            inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force
+            inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force, on_event
         )
     fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
     if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
@@ -235,8 +238,11 @@ def fly_swarm_sitl(
     sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
     sim_cfg.world = world
     with RunFolder(Path(run_dir), force=force) as folder:
+        assert folder.events is not None
+        if on_event is not None:
+            folder.events.add_listener(on_event)
         try:
-            sim = Simulator(sim_cfg)
+            sim = Simulator(sim_cfg, on_event=sim_event_logger(folder.events))
             sim.start()
         except LfscanError:
             raise
@@ -252,7 +258,7 @@ def fly_swarm_sitl(
 
 
 def _fly_arducopter(
-    inputs, run_dir, launches, env_cfg, cfg, safety, stop, seed, binary, force
+    inputs, run_dir, launches, env_cfg, cfg, safety, stop, seed, binary, force, on_event=None
 ) -> dict[str, Any]:
     """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
     import pymap3d
@@ -266,6 +272,8 @@ def _fly_arducopter(
     procs: list[SitlProcess] = []
     with RunFolder(run_dir, force=force) as folder:
         assert folder.events is not None
+        if on_event is not None:
+            folder.events.add_listener(on_event)
         try:
             with claimed_instances(2 * len(launches)) as instances:
                 folder.events.log(
@@ -290,13 +298,7 @@ def _fly_arducopter(
             for proc in procs:
                 proc.check_started()
             urls = [proc.url for proc in procs]
-            inputs = FlightInputs(
-                world,
-                inputs.env_config,
-                inputs.policy,
-                {**inputs.info, "sitl_instances": instances},
-                inputs.measured,
-            )
+            inputs = dataclasses.replace(inputs, info={**inputs.info, "sitl_instances": instances})
             out = _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             out["sitl"] = "arducopter"
             return out
@@ -318,6 +320,9 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
     measured = (
         np.zeros(world.shape, dtype=bool) if inputs.measured is None else np.array(inputs.measured, bool)
     )
+    from lfscan_cli.flight.fly import carry_campaign_beams
+
+    carried = carry_campaign_beams(inputs, folder.path)  # the campaign's beams stay with its last run
     hub = LinkHub(folder.tlog, events)
     missions: list[Mission] = []
     results: list[Any] = [None] * pairs
@@ -396,7 +401,11 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             if p == 1:  # the single-pair keys too, so the single-pair figures still read the run
                 tracks[role] = tracks[f"{role}{p}"]
     if missions:
-        write_coverage(folder.path, world, measured, missions[0].home_vox, steps, tracks)
+        write_coverage(
+            folder.path, world, measured, missions[0].home_vox, steps, tracks,
+            measured_before=None if inputs.measured is None else np.asarray(inputs.measured, dtype=bool),
+            campaign_sortie=int(inputs.info.get("campaign_sortie") or 1),
+        )  # fmt: skip
     codes = {int(s.get("exit_code", 1)) for s in per_pair}
     # An error anywhere is the flight's error (the others were stopped by it: 130); else Ctrl-C; else 0.
     exit_code = 1 if codes - {0, 130} else (130 if 130 in codes else 0)
@@ -439,6 +448,8 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
         "sitl": inputs.info.get("sitl", "arducopter" if "sitl_instances" in inputs.info else "embedded"),
         "seed": seed,
     }
+    if carried is not None:
+        summary["gas"] = {"beams": 0, **carried, "campaign_beams": carried["beams_carried"]}
     write_summary(folder.path, summary)
     return {"run_dir": str(folder.path), **summary}
 
