@@ -160,6 +160,8 @@ _WARN_EVENTS = {
         f"warning: the {e.get('role')} (sys {e.get('sysid')}) has no GCS failsafe (FS_GCS_ENABLE "
         f"{e.get('fs_gcs_enable')}): flying anyway (--no-gcs-failsafe-ok); it hovers if lfscan dies"
     ),
+    "sim_clock_slow": lambda e: f"warning: {e.get('message')}",
+    "sim_clock_ok": lambda e: f"{e.get('message')}",
     "gcs_failsafe_unavailable": lambda e: (
         f"warning: could not switch the {e.get('role')}'s GCS failsafe on: {e.get('reason')}"
     ),
@@ -363,6 +365,7 @@ def fly(
         gcs_out=gcs_out,
         no_gcs_failsafe_ok=no_gcs_failsafe_ok,
         gas_file=gas,
+        continue_run=continue_run,
     )
     if gas is not None and pairs != 1:
         raise ConfigError("--gas flies one pair (the beams file is one pair's); leave out --pairs")
@@ -370,12 +373,6 @@ def fly(
         raise ConfigError("--pairs needs --sitl (simulated vehicles); real vehicles fly one pair per command")
     # Everything is checked and loaded before a link opens or a vehicle arms.
     plan = request.resolve()
-    if continue_run is not None:
-        from lfscan_cli.flight.report import load_campaign_map
-
-        plan.inputs.measured, plan.inputs.info["continues"] = load_campaign_map(
-            continue_run, plan.inputs.world
-        )
     if pairs != 1:
         return _fly_pairs(plan, pairs, json_out)
     if not sitl:
@@ -418,6 +415,7 @@ def _fly_pairs(plan: Any, pairs: int, json_out: bool) -> int:
             stop=stop,
             force=r.force,
             binary=str(r.sitl_binary) if r.sitl_binary is not None else None,
+            on_event=_event_printer(plan.config.max_steps, terminal=False),  # warnings only
         )
     if json_out:
         print_json(summary)
