@@ -11,11 +11,14 @@ beams see is not the model the inversion fits). Each policy flies `--sorties` ep
 that world (different spawns); the beams are taken along every step's motion at the sensor's rate
 (step time = voxel edge / `--speed-mps`; the follower flies an orbit's arc), with the sensor model of
 `[gas.sensor]` (1 ppm*m + 2 %, 5 ppm*m floor) and only where the line of sight is clear. Then
-`lfscan gas reconstruct` and `lfscan gas flux` (the mean wind speed and direction given, as a met
-station reads them; the stability class is fitted, or given with `--stability-given`) run on those
-beams. Printed: per case and per policy the relative emission error of both methods and
-the field's correlation with the truth (the time-averaged plume on the voxels the beams crossed);
-then the medians. The same campaign machinery writes the example files with `--write-examples DIR`.
+the reconstruction and the emission estimates run on those beams (the mean wind speed and direction
+given, as a met station reads them; the stability class fitted among `--classes`, default C-E, or
+given with `--stability-given`). A policy that observes gas (policies/plume) flies an env that
+carries the case's steady plume. Printed: per case and per policy the relative emission error
+(inversion; mass balance corrected and raw), whether the 95 % interval holds the truth, and the
+field's correlation with the truth (the time-averaged plume on the voxels the beams crossed; the
+model-based reconstruction, and the tomographic one alone); then the table, where a plume no beam
+crossed counts as a 100 % error in the "all" column. The same campaign machinery writes the example files with `--write-examples DIR`.
 """
 
 from __future__ import annotations

@@ -72,7 +72,11 @@ def _draw(d: dict[str, np.ndarray], target: Path, title: str | None) -> Path:
     pk = np.unravel_index(int(np.argmax(field)), field.shape)
     vmax = float(max(field.max(), truth[support].max() if truth is not None and support.any() else 0.0, 1e-6))
     norm = mpl.colors.PowerNorm(0.5, vmin=0.0, vmax=vmax)
-    cmap = mpl.colormaps["magma_r"].with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
+    # The scale is the reconstruction's (and the truth's where beams reach), so the two rows compare;
+    # truth beyond it (the plume's core where no beam flew) gets its own colour instead of
+    # saturating to the scale's darkest, which read as the peak.
+    over = truth is not None and float(truth[~occ].max()) > vmax * 1.0001
+    cmap = mpl.colormaps["magma_r"].with_extremes(bad=(0.0, 0.0, 0.0, 0.0), over="#1f9e89")
     rows = 2 if truth is not None else 1
     with figure_style() as plt:
         fig, axes = plt.subplots(
@@ -98,13 +102,19 @@ def _draw(d: dict[str, np.ndarray], target: Path, title: str | None) -> Path:
                         s[0], s[2], marker="*", ms=9, color=LEADER_COLOR, mec="white", mew=0.6, ls=""
                     )
         sm = mpl.cm.ScalarMappable(norm=norm, cmap=cmap)
-        cb = fig.colorbar(sm, ax=axes.ravel().tolist(), fraction=0.025, pad=0.02)
+        cb = fig.colorbar(
+            sm, ax=axes.ravel().tolist(), fraction=0.025, pad=0.02, extend="max" if over else "neither"
+        )
         cb.set_label("excess CH$_4$ (ppm)")
         bg = float(d["background_ppm"]) if "background_ppm" in d else float("nan")
         if title:
             fig.suptitle(title)
-        fig.text(0.0, -0.02, f"background {bg:.3f} ppm (estimated); blank: no beam informs the voxel; grey: terrain/obstacles",
-                 fontsize=6.5, ha="left", va="top")  # fmt: skip
+        note = (
+            f"background {bg:.3f} ppm (estimated); blank: no beam informs the voxel; grey: terrain/obstacles"
+        )
+        if over:
+            note += f"; teal: true excess above the scale (up to {float(truth[~occ].max()):.2g} ppm where no beam flew)"
+        fig.text(0.0, -0.02, note, fontsize=6.5, ha="left", va="top")
         return save(fig, target)
 
 

@@ -142,3 +142,21 @@ def test_gas_observation_is_off_by_default():
     quiet = EnvConfig(world_pool_size=2, gas=GasConfig())  # a plume, but not observed
     assert vec_size(plain) == vec_size(quiet) == 53
     assert "_gas_sources" not in BatchedScanEnv(plain, num_envs=1, seed=0).snapshot()
+
+
+def test_shipped_plume_policy_loads_and_acts_on_the_gas_env():
+    import dataclasses
+    from pathlib import Path
+
+    from lfscan_cli.rl.policy import load_policy
+
+    pol = load_policy(Path(__file__).resolve().parents[2] / "policies" / "plume")
+    cfg = pol.env_config
+    assert cfg.gas is not None and cfg.gas.observe and cfg.gas.episode.randomize
+    env = BatchedScanEnv(dataclasses.replace(cfg, world_pool_size=2), num_envs=2, seed=0)
+    obs = env.reset()
+    assert obs["vec"].shape == (2, 74)
+    for _ in range(5):
+        a = pol.act(obs, env.state)
+        assert a.shape == (2,) and (a >= 0).all() and (a < 9).all()
+        obs, *_ = env.step(a)
