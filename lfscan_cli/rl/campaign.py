@@ -258,24 +258,33 @@ class ResumingLawnmower:
             mask = valid_action_mask(state, inner.env_config)
             d = self.target - state.leader_vox
             choice = np.full(n, -1, dtype=np.int64)
+            # Descend only once above the target: descending while the way on is blocked would undo
+            # the climb over the obstacle next step, and the pair would bob up and down until its
+            # battery sends it home (every later sortie, from the same launch, the same way).
+            over = (d[:, 0] == 0) & (d[:, 1] == 0)
             rules = (
                 (d[:, 2] > 0, A.UP),
                 (d[:, 0] > 0, A.NORTH),
                 (d[:, 0] < 0, A.SOUTH),
                 (d[:, 1] > 0, A.EAST),
                 (d[:, 1] < 0, A.WEST),
-                (d[:, 2] < 0, A.DOWN),
+                ((d[:, 2] < 0) & over, A.DOWN),
                 (d.any(axis=1), A.UP),  # blocked on the way: climb over it
             )
             for cond, act in rules:
                 pick = (choice < 0) & cond & mask[:, act]
                 choice[pick] = act
-            arrived = transit & ~d.any(axis=1)
+            # Above the target with the way down blocked (the follower's bearing may differ from when
+            # the sweep left): resume the sweep here; its own rule takes it back down to the layer.
+            arrived = transit & (~d.any(axis=1) | (over & (d[:, 2] < 0) & ~mask[:, A.DOWN]))
             stuck = transit & (choice < 0) & ~arrived
-            if arrived.any():  # the sweep goes on from where it was
+            # The sweep goes on from where it was; also when the way there is boxed in (the sweep then
+            # works its way back from here, instead of re-flying the first sortie's lines).
+            resume = arrived | stuck
+            if resume.any():
                 for k in self._STATE:
-                    getattr(inner, k)[arrived] = self.saved[k][arrived]
-                inner.prev[arrived] = -1
+                    getattr(inner, k)[resume] = self.saved[k][resume]
+                inner.prev[resume] = -1
             self.target[arrived | stuck] = -1
             going = transit & ~arrived & ~stuck & ~(a == A.RETURN)
             a = np.where(going, choice, a)

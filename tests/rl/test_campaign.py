@@ -92,3 +92,16 @@ def test_two_pair_baselines_share_the_map_and_split_the_strips() -> None:
     evaluate_campaign(camp_mower, cfg, sorties=1, worlds=2, pairs=2)
     bounds = camp_mower.n_bounds.reshape(2, 2, 2)
     assert [tuple(b) for b in bounds[0]] == [strip_bounds(16, 2, p, cfg.separation_vox) for p in range(2)]
+
+
+def test_resuming_lawnmower_gets_past_obstacles_on_its_way_back() -> None:
+    # Held-out world 0 of the shipped config: on the way back to where sortie 2 left off, the way
+    # east is blocked one voxel above the target. The transit used to descend there, climb again,
+    # descend ... until the battery sent it home, in sortie 3 and every sortie after (0 % each).
+    from lfscan_cli.rl.run import load_train_config
+    from tests.conftest import REPO_ROOT
+
+    cfg = load_train_config(REPO_ROOT / "policies" / "default" / "train.toml").env
+    camp = evaluate_campaign(make_baseline("lawnmower", cfg), cfg, sorties=4, worlds=1, seed=0)
+    gains = np.diff(np.r_[0.0, camp.coverage[0]])
+    assert np.all(gains[2:] > 0.01), gains
