@@ -6,13 +6,18 @@ K = 1 this env is the single-pair BatchedScanEnv step for step (same streams, sa
 rewards; the observation has one more channel, always empty for K = 1): `tests/env/test_swarm.py`
 checks that, and checks K > 1 against the slow reference `env/swarm_reference.py`.
 
-The kernel is BatchedScanEnv's: the read-only tables of the shared `WorldPool` (`env/pool.py`), the
-bit-word window builder of `env/windows.py` (one measured map per world, `map_rows`), the battery
-rules of `env/battery.py`. Per step, only what changed is written: the windows of the pairs whose
-leader moved are rebuilt, every other window gets just the step's new beam voxels of its world
-that fall inside it, the follower and other-pairs channels clear the voxels they set last step and
-set the new ones (2 (K - 1) other UAVs per pair), and the separation test runs only on the pairs of
-a world whose leaders are near enough to meet. Idle pairs are not written at all.
+Two step kernels, bit for bit the same (`tests/env/test_swarm_kernels.py`), chosen by `kernel=`:
+- "numpy": BatchedScanEnv's kernel (the read-only tables of the shared `WorldPool`, `env/pool.py`;
+  the bit-word window builder of `env/windows.py` with one measured map per world, `map_rows`; the
+  motion rule of `env/kernels.py`; the battery rules of `env/battery.py`), as array operations.
+- "numba" (the default when numba is installed): the same step compiled, one pass over the rows
+  (`env/swarm_kernels.py`); about twice the pair-steps/s of the K single-pair envs stepped in turn
+  (`benchmarks/env_throughput.py --pairs 4`).
+Both write per step only what changed: the windows of the pairs whose leader moved (numba: shifted
+by the one voxel and the new face copied in; a jump rebuilds), the step's new beam voxels of the
+world in every other window they fall in, the follower and other-pairs voxels (2 (K - 1) other UAVs
+per pair) cleared where they were and set where they are; the separation test runs only on pairs
+of a world whose leaders are near enough to meet. Idle pairs are not written at all.
 """
 
 from __future__ import annotations
@@ -346,14 +351,6 @@ class SwarmScanEnv:
             self._hit_row = np.zeros(r * lines, dtype=np.int64)
             self._hit_vox = np.zeros((r * lines, 3), dtype=np.int64)
             self._new_vox = np.zeros(r, dtype=np.int64)
-            self._sep = np.zeros(r, dtype=bool)
-            s0, s1 = int(pool.strides[0]), int(pool.strides[1])
-            # Window shifts per one-voxel leader step: (flat delta, obs byte shift); the new face's
-            # axis (0 n, 1 e, 2 u) and index.
-            self._shifts = [(1, 1), (-1, -1), (s1, w), (-s1, -w), (s0, w * w), (-s0, -w * w)]
-            self._face_axis = np.array([2, 2, 1, 1, 0, 0], dtype=np.int64)
-            self._face_at = np.array([w - 1, 0] * 3, dtype=np.int64)
-            self._window_code = np.zeros(r, dtype=np.int64)
             self._win_args = (
                 pool.occupied_flat,
                 self._meas_flat.view(np.uint8),
@@ -377,6 +374,143 @@ class SwarmScanEnv:
         self.truncated = np.zeros(r, dtype=bool)
         self._stats: list[dict[str, np.ndarray]] = []
         self._lay = vec_layout(cfg)
+        if self._jit is not None:
+            self._jit_args = self._pack_jit_args()
+
+    def _pack_jit_args(self) -> tuple:
+        """The arrays and constants of the compiled step (`swarm_kernels.step`), in its order; the
+        arrays are the env's own (written in place), so this is built once."""
+        cfg, pool = self.config, self.pool
+        st, t = pool.step, self._tables
+        r = self.num_envs
+        w = cfg.window_vox
+        self._dep_out = np.zeros(r, dtype=bool)
+        self._ret_out = np.zeros(r, dtype=bool)
+        state = (
+            self.leader_vox,
+            self.follower_vox,
+            self.bearing_idx,
+            self.home_vox,
+            self._home_flat,
+            self._lflat,
+            self.battery_frac,
+            self._rtl,
+            self.step_idx,
+            self.live,
+            self.acted,
+            self._row_wbase,
+            self._row_mbase,
+            self.row_world,
+            self.world_idx,
+            self._win_args[1],
+            self._meas_count,
+            self._unmeasured.reshape(-1),
+            self._ep_reward,
+            self._ep_coll,
+            self._ep_bound,
+            self._ep_sep,
+            self.reward,
+            self.terminated,
+            self.truncated,
+            self._dep_out,
+            self._ret_out,
+        )
+        nb = self._nb
+        # Read-only stand-ins when the coarse map is off: the same array types as the pool's (one
+        # compiled specialisation of the kernel, not two).
+        no_blocks = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.float64)
+        for arr in no_blocks:
+            arr.setflags(write=False)
+        tables = (
+            pool.voxel_code,
+            pool.beam_clear,
+            pool.occupied_flat,
+            pool.block_of_voxel if nb else no_blocks[0],
+            pool.free_count,
+            pool.block_inv_volume if nb else no_blocks[1],
+        )
+        steps = (
+            st.delta_flat,
+            st.formation_flat,
+            st.move_boundary,
+            st.move_collision,
+            st.move_free,
+            st.is_move,
+            st.is_orbit,
+            st.orbit_dir,
+            st.arc_flat,
+            st.line_flat,
+            st.line_valid,
+            self._line_vox,
+            st.follower_obs,
+            ACTION_DELTA_VOX.astype(np.int64),
+            ACTION_BEARING_STEP.astype(np.int64),
+            t.formation,
+            t.step_drain_frac,
+            t.arc_cost_frac,
+            t.rates,
+            st.inv_shape,
+            st.inv_shape_m1,
+        )
+        floats = np.array(
+            [
+                cfg.r_scan,
+                cfg.r_collision,
+                cfg.r_boundary,
+                cfg.r_battery,
+                cfg.r_energy,
+                cfg.r_return,
+                cfg.r_separation,
+                cfg.battery_reserve_frac,
+                st.inv_diag,
+            ],
+            dtype=np.float64,
+        )
+        lay = self._lay
+        names = ("battery", "bearing_onehot", "home_offset", "home_dist", "position", "step_frac")
+        names += ("battery_margin", "coverage", "coarse_unmeasured")
+        ints = np.array(
+            [
+                self.pairs,
+                cfg.max_steps,
+                cfg.separation_vox**2,
+                self._near_sq,
+                nb,
+                w,
+                self._h,
+                pool.window_corner,
+                int(pool.strides[0]),
+                int(pool.strides[1]),
+                self._spare_at,
+            ]
+            + [lay[k].start for k in names],
+            dtype=np.int64,
+        )
+        obs = (
+            self._map_flat,
+            self._map_base,
+            self._win_lflat,
+            self._follower_at,
+            self._others_at,
+            self.obs["vec"],
+        )
+        lines = st.line_flat.shape[1]
+        scratch = (
+            np.zeros(r, dtype=bool),
+            np.zeros(r, dtype=bool),
+            np.zeros(r, dtype=bool),
+            np.zeros(r, dtype=np.int64),
+            np.zeros(r, dtype=np.int64),
+            np.zeros(r, dtype=bool),
+            np.zeros((r, 2), dtype=np.float64),
+            np.zeros(r, dtype=np.int64),
+            self._hit_row,
+            self._hit_vox,
+            np.zeros(2 * w**3, dtype=np.uint8),
+            self._rows,
+        )
+        assert len(self._hit_row) == r * lines
+        return state, tables, steps, floats, ints, obs, scratch
 
     def _make_spaces(self) -> None:
         from gymnasium import spaces
@@ -555,6 +689,13 @@ class SwarmScanEnv:
         if not self._seeded:
             raise EnvError("call reset() before step()")
         a = self._check_actions(actions)
+        if self._jit is not None:
+            self.world_ended[:] = False
+            any_ended = self._jit.step(np.ascontiguousarray(a), *self._jit_args)
+            np.logical_or(self.terminated, self.truncated, out=self.final_mask)
+            if any_ended:
+                self._end_sorties(self.final_mask.copy(), self._dep_out, self._ret_out)
+            return self.obs, self.reward, self.terminated, self.truncated
         cfg, pool = self.config, self.pool
         st = pool.step
         kk = self.pairs
@@ -578,26 +719,7 @@ class SwarmScanEnv:
             collision *= live
         sep_block = None
         if kk > 1:
-            if self._jit is not None:
-                sep_block = self._sep
-                self._jit.separation_blocks(
-                    self.leader_vox,
-                    self.follower_vox,
-                    bearing,
-                    a,
-                    move_ok,
-                    orbit_ok,
-                    live & ~is_ret,
-                    kk,
-                    cfg.separation_vox**2,
-                    self._near_sq,
-                    ACTION_DELTA_VOX,
-                    ACTION_BEARING_STEP,
-                    self._tables.formation,
-                    sep_block,
-                )
-            else:
-                sep_block = self._separation_blocks(a, move_ok, orbit_ok, is_ret)
+            sep_block = self._separation_blocks(a, move_ok, orbit_ok, is_ret)
             move_ok &= ~sep_block
             orbit_ok &= ~sep_block
         drain = step_drain_frac(pool.tables, a, move_ok | orbit_ok, bearing, self._rtl)
@@ -659,22 +781,28 @@ class SwarmScanEnv:
         self._update_obs(all_live, hits)
         self.final_mask[:] = ended
         if any_ended:
-            er = np.flatnonzero(ended)
-            self._record(er, depleted[er], (is_ret & ~depleted)[er])
-            self.final_obs["map"][er] = self.obs["map"][er]
-            self.final_obs["vec"][er] = self.obs["vec"][er]
-            done_w = ~live.reshape(self.num_worlds, kk).any(axis=1) & ~self.world_done
-            self.world_done |= done_w
-            self.world_ended[:] = done_w
-            if self.autoreset and done_w.any():
-                wr = np.flatnonzero(done_w)
-                more = self.sortie[wr] < cfg.campaign_sorties
-                if more.any():
-                    self._next_sortie(wr[more])
-                if not more.all():
-                    self._reset_worlds(wr[~more])
-                self._write_rows((wr[:, None] * kk + np.arange(kk)).reshape(-1))
+            self._end_sorties(ended, depleted, is_ret & ~depleted)
         return self.obs, self.reward, self.terminated, self.truncated
+
+    def _end_sorties(self, ended: np.ndarray, depleted: np.ndarray, returned: np.ndarray) -> None:
+        """After a step: record the sorties that `ended`, keep their terminal obs, and start the next
+        episode (next campaign sortie or a fresh world) of every world none of whose pairs flies."""
+        kk = self.pairs
+        er = np.flatnonzero(ended)
+        self._record(er, depleted[er], returned[er])
+        self.final_obs["map"][er] = self.obs["map"][er]
+        self.final_obs["vec"][er] = self.obs["vec"][er]
+        done_w = ~self.live.reshape(self.num_worlds, kk).any(axis=1) & ~self.world_done
+        self.world_done |= done_w
+        self.world_ended[:] = done_w
+        if self.autoreset and done_w.any():
+            wr = np.flatnonzero(done_w)
+            more = self.sortie[wr] < self.config.campaign_sorties
+            if more.any():
+                self._next_sortie(wr[more])
+            if not more.all():
+                self._reset_worlds(wr[~more])
+            self._write_rows((wr[:, None] * kk + np.arange(kk)).reshape(-1))
 
     def pop_episode_stats(self) -> dict[str, np.ndarray]:
         """Metrics of the sorties ended since the last call, one row per pair (SWARM_STAT_KEYS).
@@ -765,9 +893,9 @@ class SwarmScanEnv:
                 st.line_flat,
                 st.line_valid,
                 self._line_vox,
-                self._meas_flat,
+                self._win_args[1],
                 self._meas_count,
-                pool.block_of_voxel if self._nb else self._row_mbase,
+                pool.block_of_voxel if self._nb else self._jit_args[1][3],
                 self._nb,
                 self._unmeasured.reshape(-1),
                 count,
@@ -817,66 +945,6 @@ class SwarmScanEnv:
         w = self.config.window_vox
         h = self._h
         acted = self.acted
-        if self._jit is not None:
-            occ, meas, corner, s0, s1, _ = self._win_args
-            code = self._window_code
-            code[:] = 0
-            d = self._lflat - self._win_lflat
-            moved = acted & (d != 0)
-            if moved.any():
-                # A one-voxel move shifts the window's two channels (one block of 2 W^3 bytes per row,
-                # a numpy copy per direction); the kernel then copies in the new face. What the shift
-                # carries across the channel boundary lands on face voxels. A jump rebuilds.
-                moved &= self._win_lflat >= 0
-                m2 = self._map3.reshape(self.num_envs, -1)
-                n2 = 2 * w**3
-                for k, (delta, sh) in enumerate(self._shifts):
-                    g = np.flatnonzero(moved & (d == delta))
-                    if len(g):
-                        if sh > 0:
-                            m2[g, : n2 - sh] = m2[g, sh:n2]
-                        else:
-                            m2[g, -sh:n2] = m2[g, : n2 + sh]
-                        code[g] = 2 + k
-                code[acted & (d != 0) & (code == 0)] = 1
-            self._jit.update_obs(
-                acted,
-                code,
-                self._face_axis,
-                self._face_at,
-                self._lflat,
-                self._win_lflat,
-                self.leader_vox,
-                self.follower_vox,
-                self.bearing_idx,
-                self.live,
-                self._row_wbase,
-                self._row_mbase,
-                self.row_world,
-                occ,
-                meas,
-                corner,
-                s0,
-                s1,
-                w,
-                h,
-                self._map_flat,
-                self._map_base,
-                hits[0],
-                hits[1],
-                len(hits[0]),
-                self.pool.step.follower_obs,
-                self._follower_at,
-                self._others_at,
-                self._spare_at,
-                self.pairs,
-            )
-            if all_live:
-                self._write_vec(self.obs["vec"], None)
-            else:
-                self._write_vec(self._vec_tmp, None)
-                np.copyto(self.obs["vec"], self._vec_tmp, where=acted[:, None])
-            return
         rows = None if all_live else np.flatnonzero(acted)
         sel = slice(None) if rows is None else rows
         lf = self._lflat[sel]

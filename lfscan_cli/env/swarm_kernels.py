@@ -1,16 +1,21 @@
-"""SwarmScanEnv's step kernels compiled with numba: one loop over rows in machine code.
+"""SwarmScanEnv's step compiled with numba: one pass over the rows in machine code (`kernel="numba"`).
 
-The numpy step (`SwarmScanEnv(kernel="numpy")`) spends its time in many small array operations
-over all rows (each a pass through memory plus Python's call overhead); these kernels do the same
-work row by row in one compiled pass each. They are integer and byte work only (beam voxels,
-windows, the separation test): every float of the step (batteries, rewards, `vec`) stays in numpy,
-so both kernels give the same bits, which `tests/env/test_swarm_kernels.py` checks step for step.
+The numpy step (`kernel="numpy"`) spends its time in many small array operations over all rows,
+each a pass through memory plus Python's call overhead; `step` here does the same work row by row.
+Its float arithmetic (batteries, the trip home, rewards, `vec`) repeats the numpy kernel's
+operations in the same order and precision (float64 math, float32 where numpy stores float32, one
+rounding each), so both kernels give the same bits: `tests/env/test_swarm_kernels.py` checks that
+step for step (K = 1 .. 4, campaign sorties, both window builders), and through them K = 1 equals
+BatchedScanEnv and K = 2, 3 the slow reference (`tests/env/test_swarm.py`).
 
 Layouts are the env's (see `env/pool.py`): padded flat offsets, row r = pair r % K of world r // K,
-the observation map a flat uint8 buffer with a spare byte at `spare_at` for "no voxel".
+the observation map a flat uint8 buffer with a spare byte at `spare_at` for "no voxel". A window
+whose leader moved one voxel is shifted in place (its two channels as one block; copies through
+a scratch buffer, which numba vectorises) and gets the new face from the padded maps.
 
-numba is optional (`pip install numba`, in the `swarm` and `test` extras): `available()` says
-whether these kernels can run; compiled code is cached beside this module (`cache=True`).
+numba is optional (`pip install numba`; in the `swarm` and `test` extras): `available()` says
+whether these kernels can run. Compiled code is cached beside this module (`cache=True`); the
+first use in a fresh checkout compiles for about 10-40 s (machine load).
 """
 
 from __future__ import annotations
@@ -190,27 +195,13 @@ def _face(src, src_base, dst, dst_base, axis, face, w, s0, s1):
 
 
 @_jit
-def update_obs(
+def _hits_and_uavs(
     acted,
-    window_code,
-    face_axis,
-    face_at,
-    lflat,
-    win_lflat,
     leader,
     follower,
     bearing,
     live,
-    row_wbase,
-    row_mbase,
     row_world,
-    occ_flat,
-    meas_flat,
-    corner,
-    s0,
-    s1,
-    w,
-    half,
     map_flat,
     map_base,
     hit_row,
@@ -221,29 +212,13 @@ def update_obs(
     others_at,
     spare_at,
     kk,
+    w,
+    half,
 ):
-    """The step's map update of the rows that `acted`: the windows of `window_code` 1 rebuilt, those
-    of code 2 + k (already shifted one voxel by the caller, direction k) given their new face (axis
-    face_axis[k], index face_at[k]); then the world's new voxels set in every window they fall in
-    (a shifted window holds the last step's), follower and other-pairs channels moved."""
+    """The world's new voxels set in every window of a row that acted (its windows are current but
+    for them), its follower voxel and the other pairs' UAVs (still flying) moved."""
     n_rows = acted.shape[0]
     w3 = w * w * w
-    one = np.empty(1, dtype=np.int64)
-    for r in range(n_rows):
-        code = window_code[r]
-        if code == 0:
-            continue
-        if code == 1:  # a jump (return to launch): rebuild
-            one[0] = r
-            build_windows(
-                one, lflat, row_wbase, row_mbase, occ_flat, meas_flat, corner, s0, s1, w, map_flat, map_base
-            )
-        else:  # shifted one voxel by the caller: the new face
-            start = lflat[r] - corner
-            ax, face = face_axis[code - 2], face_at[code - 2]
-            _face(occ_flat, row_wbase[r] + start, map_flat, map_base[r], ax, face, w, s0, s1)
-            _face(meas_flat, row_mbase[r] + start, map_flat, map_base[r] + w3, ax, face, w, s0, s1)
-        win_lflat[r] = lflat[r]
     for i in range(n_hits):
         w0 = row_world[hit_row[i]] * kk
         for q in range(w0, w0 + kk):
@@ -286,3 +261,330 @@ def update_obs(
                 map_flat[at] = 1
                 others_at[r, j] = at
                 j += 1
+
+
+@_jit
+def _copy(dst, src):
+    """dst[:] = src for two 1-D views of one length (a loop numba vectorises)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
+
+
+@_jit
+def _shift_window(map_flat, base, d, s0, s1, w, tmp):
+    """Shift a row's two window channels by one voxel for a leader step of flat offset d; returns
+    the direction index k (the new face: FACE_AXIS[k], at w - 1 or 0) or -1 when d is no such step.
+    The two channels are one block of 2 W^3 bytes: what the shift carries across the channel
+    boundary lands on face voxels, which the caller overwrites."""
+    w3 = w * w * w
+    if d == 1 or d == -1:
+        k, sh = 0, 1
+    elif d == s1 or d == -s1:
+        k, sh = 2, w
+    elif d == s0 or d == -s0:
+        k, sh = 4, w * w
+    else:
+        return -1
+    n = 2 * w3 - sh
+    if d > 0:
+        _copy(tmp[:n], map_flat[base + sh : base + sh + n])
+        _copy(map_flat[base : base + n], tmp[:n])
+        return k
+    _copy(tmp[:n], map_flat[base : base + n])
+    _copy(map_flat[base + sh : base + sh + n], tmp[:n])
+    return k + 1
+
+
+@_jit
+def step(a, st, pool, tab, cfg_f, cfg_i, obs, scratch):
+    """One whole step of SwarmScanEnv (the numpy kernel's `step` body, row by row); returns whether
+    a sortie ended. Argument tuples as `SwarmScanEnv._jit_args` packs them."""
+    (
+        leader,
+        follower,
+        bearing,
+        home,
+        home_flat,
+        lflat,
+        battery,
+        rtl,
+        step_idx,
+        live,
+        acted,
+        row_wbase,
+        row_mbase,
+        row_world,
+        world_idx,
+        meas_flat,
+        meas_count,
+        unmeasured,
+        ep_reward,
+        ep_coll,
+        ep_bound,
+        ep_sep,
+        reward,
+        terminated,
+        truncated,
+        depleted_out,
+        returned_out,
+    ) = st
+    code, beam_clear, occ_flat, block_of_voxel, free_count, block_inv_volume = pool
+    (
+        delta_flat,
+        formation_flat,
+        move_boundary,
+        move_collision,
+        move_free,
+        is_move,
+        is_orbit,
+        orbit_dir,
+        arc_flat,
+        line_flat,
+        line_valid,
+        line_vox,
+        follower_obs,
+        delta_vox,
+        bearing_step,
+        formation,
+        step_drain,
+        arc_cost,
+        rates,
+        inv_shape,
+        inv_shape_m1,
+    ) = tab
+    r_scan, r_collision, r_boundary, r_battery = cfg_f[0], cfg_f[1], cfg_f[2], cfg_f[3]
+    r_energy, r_return, r_separation, reserve, inv_diag = cfg_f[4], cfg_f[5], cfg_f[6], cfg_f[7], cfg_f[8]
+    kk, max_steps, sep_sq, near_sq, nb = cfg_i[0], cfg_i[1], cfg_i[2], cfg_i[3], cfg_i[4]
+    w, half, corner, s0, s1, spare_at = cfg_i[5], cfg_i[6], cfg_i[7], cfg_i[8], cfg_i[9], cfg_i[10]
+    lay_bat, lay_hot, lay_home, lay_dist, lay_pos = cfg_i[11], cfg_i[12], cfg_i[13], cfg_i[14], cfg_i[15]
+    lay_step, lay_margin, lay_cov, lay_coarse = cfg_i[16], cfg_i[17], cfg_i[18], cfg_i[19]
+    map_flat, map_base, win_lflat, follower_at, others_at, vec = obs
+    move_ok, orbit_ok, is_ret, n_col, n_bound, sep, drain, new_vox, hit_row, hit_vox, tmp, rows_all = scratch
+    n_rows = a.shape[0]
+    inv_max_steps = 1.0 / max_steps
+
+    # Moves and orbits (idle rows: nothing happens).
+    for r in range(n_rows):
+        acted[r] = live[r]
+        move_ok[r] = orbit_ok[r] = is_ret[r] = False
+        n_col[r] = n_bound[r] = 0
+        if not live[r]:
+            continue
+        ar = a[r]
+        b = bearing[r]
+        wb = row_wbase[r]
+        nxt = lflat[r] + delta_flat[ar]
+        pc = (code[wb + nxt] << 2) | code[wb + nxt + formation_flat[b]]
+        n_bound[r] = move_boundary[pc]
+        n_col[r] = move_collision[pc]
+        move_ok[r] = move_free[pc] and is_move[ar]
+        if is_orbit[ar]:
+            blocked = False
+            outside = False
+            for j in range(arc_flat.shape[2]):
+                c = code[wb + lflat[r] + arc_flat[b, orbit_dir[ar], j]]
+                blocked |= c != 0
+                outside |= (c & 2) != 0
+            orbit_ok[r] = not blocked
+            if outside:
+                n_bound[r] += 1
+            elif blocked:
+                n_col[r] += 1
+        is_ret[r] = ar == 8
+    if kk > 1:
+        present = np.empty(n_rows, dtype=np.bool_)
+        for r in range(n_rows):
+            present[r] = live[r] and not is_ret[r]
+        separation_blocks(
+            leader,
+            follower,
+            bearing,
+            a,
+            move_ok,
+            orbit_ok,
+            present,
+            kk,
+            sep_sq,
+            near_sq,
+            delta_vox,
+            bearing_step,
+            formation,
+            sep,
+        )
+    # Batteries and motion.
+    for r in range(n_rows):
+        if kk > 1 and sep[r]:
+            move_ok[r] = orbit_ok[r] = False
+        if not live[r]:
+            drain[r, 0] = drain[r, 1] = 0.0
+            continue
+        ar = a[r]
+        b = bearing[r]
+        if is_ret[r]:
+            drain[r, 0], drain[r, 1] = rtl[r, 0], rtl[r, 1]
+        else:
+            happened = 1 if (move_ok[r] or orbit_ok[r]) else 0
+            drain[r, 0] = step_drain[ar * 2 + happened, 0]
+            drain[r, 1] = step_drain[ar * 2 + happened, 1]
+            if is_orbit[ar] and happened:
+                drain[r, 1] += arc_cost[b, orbit_dir[ar]]
+        if is_ret[r]:
+            for c in range(3):
+                leader[r, c] = home[r, c]
+            lflat[r] = home_flat[r]
+        elif move_ok[r]:
+            for c in range(3):
+                leader[r, c] += delta_vox[ar, c]
+            lflat[r] += delta_flat[ar]
+        if orbit_ok[r]:
+            b = (b + bearing_step[ar]) % 8
+            bearing[r] = b
+        for c in range(3):
+            follower[r, c] = leader[r, c] + formation[b, c]
+        battery[r, 0] = battery[r, 0] - np.float32(drain[r, 0])
+        battery[r, 1] = battery[r, 1] - np.float32(drain[r, 1])
+    # Beams, in row order (a voxel two pairs measure counts for the first).
+    skip = np.empty(n_rows, dtype=np.bool_)
+    for r in range(n_rows):
+        skip[r] = is_ret[r] or not live[r]
+    n_hits = measure(
+        rows_all,
+        skip,
+        bearing,
+        lflat,
+        leader,
+        row_wbase,
+        row_mbase,
+        row_world,
+        beam_clear,
+        line_flat,
+        line_valid,
+        line_vox,
+        meas_flat,
+        meas_count,
+        block_of_voxel,
+        nb,
+        unmeasured,
+        new_vox,
+        hit_row,
+        hit_vox,
+    )
+    # Depletion, reward, episode ends.
+    any_ended = False
+    for r in range(n_rows):
+        d0 = home[r, 0] - leader[r, 0]
+        d1 = home[r, 1] - leader[r, 1]
+        d2 = home[r, 2] - leader[r, 2]
+        horiz = np.sqrt(np.float64(d0 * d0 + d1 * d1))
+        up = np.float64(max(d2, 0))
+        down = np.float64(max(-d2, 0))
+        for u in range(2):
+            rtl[r, u] = horiz * rates[u, 0] + up * rates[u, 1] + down * rates[u, 2]
+        n_dep = 0
+        for u in range(2):
+            need = 0.0 if is_ret[r] else rtl[r, u] + reserve
+            if np.float64(battery[r, u]) < need:
+                n_dep += 1
+            if battery[r, u] < np.float32(0.0):
+                battery[r, u] = np.float32(0.0)
+        depleted_out[r] = False
+        returned_out[r] = False
+        terminated[r] = False
+        truncated[r] = False
+        if not live[r]:
+            reward[r] = np.float32(0.0)
+            continue
+        dep = n_dep > 0
+        rew = (
+            r_scan * np.float64(new_vox[r])
+            - r_collision * np.float64(n_col[r])
+            - r_boundary * np.float64(n_bound[r])
+            - r_battery * np.float64(n_dep)
+            - r_energy * (drain[r, 0] + drain[r, 1])
+            + r_return * (1.0 if (is_ret[r] and not dep) else 0.0)
+        )
+        if kk > 1:
+            rew = rew - r_separation * (1.0 if sep[r] else 0.0)
+            if sep[r]:
+                ep_sep[r] += 1
+        reward[r] = np.float32(rew)
+        ep_reward[r] += rew
+        ep_coll[r] += n_col[r]
+        ep_bound[r] += n_bound[r]
+        step_idx[r] += 1
+        depleted_out[r] = dep
+        returned_out[r] = is_ret[r] and not dep
+        terminated[r] = is_ret[r] or dep
+        truncated[r] = not terminated[r] and step_idx[r] >= max_steps
+        if terminated[r] or truncated[r]:
+            live[r] = False
+            any_ended = True
+    # The observation of the rows that acted.
+    w3 = w * w * w
+    one = np.empty(1, dtype=np.int64)
+    for r in range(n_rows):
+        if not acted[r] or lflat[r] == win_lflat[r]:
+            continue
+        k = -1
+        if win_lflat[r] >= 0:
+            k = _shift_window(map_flat, map_base[r], lflat[r] - win_lflat[r], s0, s1, w, tmp)
+        if k < 0:
+            one[0] = r
+            build_windows(
+                one, lflat, row_wbase, row_mbase, occ_flat, meas_flat, corner, s0, s1, w, map_flat, map_base
+            )
+        else:
+            start = lflat[r] - corner
+            ax = 2 - k // 2
+            face = w - 1 if k % 2 == 0 else 0
+            _face(occ_flat, row_wbase[r] + start, map_flat, map_base[r], ax, face, w, s0, s1)
+            _face(meas_flat, row_mbase[r] + start, map_flat, map_base[r] + w3, ax, face, w, s0, s1)
+        win_lflat[r] = lflat[r]
+    _hits_and_uavs(
+        acted,
+        leader,
+        follower,
+        bearing,
+        live,
+        row_world,
+        map_flat,
+        map_base,
+        hit_row,
+        hit_vox,
+        n_hits,
+        follower_obs,
+        follower_at,
+        others_at,
+        spare_at,
+        kk,
+        w,
+        half,
+    )
+    # vec: BatchedScanEnv's float operations (float64 math, one rounding to float32).
+    for r in range(n_rows):
+        if not acted[r]:
+            continue
+        wr = row_world[r]
+        v = vec[r]
+        v[lay_bat] = battery[r, 0]
+        v[lay_bat + 1] = battery[r, 1]
+        for j in range(8):
+            v[lay_hot + j] = 0.0
+        v[lay_hot + bearing[r]] = 1.0
+        d0 = home[r, 0] - leader[r, 0]
+        d1 = home[r, 1] - leader[r, 1]
+        d2 = home[r, 2] - leader[r, 2]
+        v[lay_home] = np.float32(np.float64(d0) * inv_shape[0])
+        v[lay_home + 1] = np.float32(np.float64(d1) * inv_shape[1])
+        v[lay_home + 2] = np.float32(np.float64(d2) * inv_shape[2])
+        v[lay_dist] = np.float32(np.sqrt(np.float64(d0 * d0 + d1 * d1 + d2 * d2)) * inv_diag)
+        for c in range(3):
+            v[lay_pos + c] = np.float32(np.float64(leader[r, c]) * inv_shape_m1[c])
+        v[lay_step] = np.float32(min(np.float64(step_idx[r]) * inv_max_steps, 1.0))
+        for u in range(2):
+            m = np.float64(battery[r, u]) - rtl[r, u]
+            v[lay_margin + u] = np.float32(min(max(m, -1.0), 1.0))
+        v[lay_cov] = np.float32(np.float64(meas_count[wr]) / np.float64(free_count[world_idx[wr]]))
+        for j in range(nb):
+            v[lay_coarse + j] = np.float32(unmeasured[wr * (nb + 1) + j] * block_inv_volume[j])
+    return any_ended
