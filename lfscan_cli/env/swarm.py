@@ -165,7 +165,6 @@ class SwarmScanEnv:
         "_lflat",
         "_rtl",
         "_meas_pad",
-        "_meas_words",
         "_meas_count",
         "_unmeasured",
         "_ep_reward",
@@ -636,6 +635,8 @@ class SwarmScanEnv:
         for name, target in targets.items():
             target[...] = snapshot[name]
         self._derive_rows(self._rows)
+        if self._bits is not None:  # the numpy kernel's bit words, from the map (so either kernel restores)
+            self._bits.set_maps(np.arange(self.num_worlds), self._meas_pad)
         self._seeded = bool(snapshot.get("seeded", True))
         self._stats.clear()
 

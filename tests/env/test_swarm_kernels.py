@@ -58,6 +58,23 @@ def test_numba_and_numpy_kernels_agree(pairs: int, window: int, height: int, sor
     assert pairs == 1 or blocks > 0  # the separation test ran and blocked
 
 
+def test_a_snapshot_of_one_kernel_restores_into_the_other() -> None:
+    cfg = small_config(max_steps=15, separation_vox=3)
+    fast, slow = (SwarmScanEnv(cfg, 3, 2, seed=k, kernel=name) for k, name in ((1, "numba"), (2, "numpy")))
+    fast.reset()
+    slow.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(9):
+        fast.step(rng.integers(0, 8, size=6))
+    slow.restore(fast.snapshot())
+    for t in range(40):
+        a = rng.integers(0, 9, size=6)
+        for x, y in zip(fast.step(a)[1:], slow.step(a)[1:], strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {t}")
+        for key in ("map", "vec"):
+            np.testing.assert_array_equal(fast.obs[key], slow.obs[key], err_msg=f"{key} step {t}")
+
+
 def test_the_kernel_choice_is_checked() -> None:
     with pytest.raises(EnvError, match="kernel must be one of"):
         SwarmScanEnv(small_config(), 1, 1, seed=0, kernel="cuda")
