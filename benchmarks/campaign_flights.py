@@ -13,9 +13,15 @@ map, carried over) reached the fraction; and the calibration numbers: seconds pe
 sortie that is not mission steps: take-off, return and landing, and the turnaround to the next
 take-off).
 
+`estimate`: those numbers applied to the campaigns `lfscan eval --sorties S --pairs K` flies in the
+environment (the same library call, `rl.campaign.evaluate_campaign`, on its held-out worlds of the
+shipped world size): per world, T = first climb + mission steps to the target x seconds per step +
+(sorties to the target - 1) x the cycle overhead.
+
     .venv/bin/python benchmarks/campaign_flights.py run --pairs 2 --out /tmp/camp/k2 -- \\
         --baseline greedy --config small.toml --seed 3 --max-steps 1000
     .venv/bin/python benchmarks/campaign_flights.py analyse /tmp/camp/k1 /tmp/camp/k2 /tmp/camp/k4 --json
+    .venv/bin/python benchmarks/campaign_flights.py estimate /tmp/camp/k1 /tmp/camp/k2 /tmp/camp/k4
 """
 
 from __future__ import annotations
@@ -140,6 +146,7 @@ def analyse_campaign(folder: Path, fractions: tuple[float, ...] = (0.25, 0.5)) -
         "overhead_s_per_sortie": overheads,
         "turnaround_s": turnarounds,
         "all_landed": all(r["landed"] for r in rows),
+        "climb_s": rows[0]["mission_start_unix_s"] - rows[0]["takeoff_unix_s"],
         "sortie_wall_s": [
             (r["last_landed_unix_s"] or r["last_event_unix_s"]) - r["takeoff_unix_s"] for r in rows
         ],
@@ -167,6 +174,87 @@ def analyse(args: argparse.Namespace) -> int:
     return 0
 
 
+def calibration(results: list[dict]) -> dict[int, dict]:
+    """Per K: seconds per mission step, the full cycle overhead of a sortie (take-off to the next
+    take-off, less the mission steps) and the first climb (take-off -> mission start), pooled over
+    the campaigns flown with that K (means)."""
+    out: dict[int, dict] = {}
+    for k in sorted({r["pairs"] for r in results}):
+        rs = [r for r in results if r["pairs"] == k]
+        cycles = [o for r in rs for o in r["overhead_s_per_sortie"][: max(0, r["sorties"] - 1)]]
+        out[k] = {
+            "seconds_per_step": sum(r["seconds_per_step"] for r in rs) / len(rs),
+            "cycle_overhead_s": sum(cycles) / len(cycles) if cycles else None,
+            "climb_s": sum(r["climb_s"] for r in rs) / len(rs),
+            "campaigns": len(rs),
+        }
+    pooled = [c["cycle_overhead_s"] for c in out.values() if c["cycle_overhead_s"] is not None]
+    for c in out.values():  # a K whose campaigns all ended within sortie 1 borrows the others' overhead
+        if c["cycle_overhead_s"] is None and pooled:
+            c["cycle_overhead_s"] = sum(pooled) / len(pooled)
+            c["cycle_overhead_from"] = "the other K (no second sortie flown)"
+    return out
+
+
+def estimate(args: argparse.Namespace) -> int:
+    """The flights' calibration applied to `lfscan eval --sorties S --pairs K` campaigns (the library call
+    the command makes): per held-out world, T(target) = first climb + mission steps to the target x
+    seconds per step + (sorties to the target - 1) x the cycle overhead."""
+    import numpy as np
+
+    from lfscan_cli.rl.campaign import evaluate_campaign
+    from lfscan_cli.rl.policy import load_policy, make_baseline
+
+    cal = calibration([analyse_campaign(Path(f)) for f in args.folders])
+    rows = []
+    for name in args.policies:
+        for k in args.pairs:
+            if name.startswith("baseline:"):
+                from lfscan_cli.env.config import EnvConfig
+
+                env_cfg = EnvConfig()
+                pol = make_baseline(name.split(":", 1)[1], env_cfg, args.seed)
+            else:
+                pol = load_policy(name)
+                env_cfg = pol.env_config
+            res = evaluate_campaign(
+                pol, env_cfg, sorties=args.sorties, worlds=args.worlds, seed=args.seed, pairs=k
+            )
+            c = cal[k]
+            st, so = res.steps_to[args.target], res.sorties_to(args.target)
+            ok = (st >= 0) & (so > 0)
+            t = c["climb_s"] + st * c["seconds_per_step"] + (so - 1) * c["cycle_overhead_s"]
+            tt = np.where(ok, t, np.inf)
+            rows.append(
+                {
+                    "policy": name,
+                    "pairs": k,
+                    "reached": int(ok.sum()),
+                    "of": args.worlds,
+                    "median_s": float(np.median(tt)),
+                    "mean_s_reached": float(t[ok].mean()) if ok.any() else None,
+                    "median_steps": float(np.median(np.where(ok, st, np.inf))),
+                    "median_sorties": float(np.median(np.where(ok, so, np.inf))),
+                    "calibration": c,
+                }
+            )
+    base = {r["policy"]: r["median_s"] for r in rows if r["pairs"] == 1}
+    for r in rows:
+        b = base.get(r["policy"])
+        r["ratio_to_one_pair"] = (
+            r["median_s"] / b if b and np.isfinite(b) and np.isfinite(r["median_s"]) else None
+        )
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            print(
+                f"{r['policy']} K={r['pairs']}: median {r['median_s']:.0f} s ({r['median_s'] / 60:.1f} min; {r['median_sorties']} sorties, "
+                f"{r['median_steps']} steps), reached {r['reached']}/{r['of']}, ratio {r['ratio_to_one_pair']}"
+            )
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -178,13 +266,24 @@ def main() -> int:
     a = sub.add_parser("analyse")
     a.add_argument("folders", nargs="+")
     a.add_argument("--json", action="store_true")
+    e = sub.add_parser("estimate")
+    e.add_argument("folders", nargs="+", help="campaign folders flown (the calibration)")
+    e.add_argument("--policies", nargs="+", default=["policies/default", "baseline:greedy"])
+    e.add_argument("--pairs", type=int, nargs="+", default=[1, 2, 4])
+    e.add_argument("--sorties", type=int, default=12)
+    e.add_argument("--worlds", type=int, default=20)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--target", type=float, default=0.5)
+    e.add_argument("--json", action="store_true")
     argv = sys.argv[1:]
     extra: list[str] = []
     if "--" in argv:
         i = argv.index("--")
         argv, extra = argv[:i], argv[i + 1 :]
     args = ap.parse_args(argv)
-    return run(args, extra) if args.cmd == "run" else analyse(args)
+    if args.cmd == "run":
+        return run(args, extra)
+    return analyse(args) if args.cmd == "analyse" else estimate(args)
 
 
 if __name__ == "__main__":

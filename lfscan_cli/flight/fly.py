@@ -287,11 +287,12 @@ def fly_sitl(
     }
     sim_cfg = None
     fields: dict[str, Any] = {}
+    claimed: int | None = None
     if binary is None:
         fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
         if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
             # Two free UDP ports from 14540 up, so that flights (and `lfscan sim`) can run side by side.
-            fields["udp_port_base"] = free_udp_base(14540, 2)
+            fields["udp_port_base"] = claimed = free_udp_base(14540, 2)
         fields.update(sim_placement(world, launch, int(env_cfg.spacing_vox)))
         fields.setdefault("logs_dir", str(run_dir / "sim-logs"))
         fields["vehicles"] = 2
@@ -299,34 +300,65 @@ def fly_sitl(
         sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
         sim_cfg.world = world
         sim_cfg.signing_key = signing_key
-    with RunFolder(run_dir, force=force) as folder:
-        assert folder.events is not None
-        if on_event is not None:
-            folder.events.add_listener(on_event)
-        flown = dict(
-            config=cfg,
-            safety=safety,
-            stop=stop,
-            launch=launch,
-            step_hook=step_hook,
-            progress=progress,
-            signing_key=signing_key,
-            gcs_out=gcs_out,
-            gcs_failsafe="set",
-        )
-        if binary is not None:
-            from lfscan_cli.flight.sitl import ArduCopterPair
+    try:
+        with RunFolder(run_dir, force=force) as folder:
+            assert folder.events is not None
+            if on_event is not None:
+                folder.events.add_listener(on_event)
+            flown = dict(
+                config=cfg,
+                safety=safety,
+                stop=stop,
+                launch=launch,
+                step_hook=step_hook,
+                progress=progress,
+                signing_key=signing_key,
+                gcs_out=gcs_out,
+                gcs_failsafe="set",
+            )
+            if binary is not None:
+                from lfscan_cli.flight.sitl import ArduCopterPair
 
-            folder.events.log("sitl_starting", binary=str(binary), vehicles=2)
-            with ArduCopterPair(binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl") as pair:
-                urls = pair.connection_urls()
-                info["sitl_instances"] = list(pair.instances or ())
-                if signing_key is not None:
-                    from lfscan_cli.flight.signing import setup_signing
+                folder.events.log("sitl_starting", binary=str(binary), vehicles=2)
+                with ArduCopterPair(
+                    binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl"
+                ) as pair:
+                    urls = pair.connection_urls()
+                    info["sitl_instances"] = list(pair.instances or ())
+                    if signing_key is not None:
+                        from lfscan_cli.flight.signing import setup_signing
 
-                    for k, url in enumerate(urls, start=1):
-                        folder.events.log("signing_setup", url=url, sysid=k)
-                        setup_signing(url, signing_key, sysid=k, timeout_s=cfg.connect_timeout_s)
+                        for k, url in enumerate(urls, start=1):
+                            folder.events.log("signing_setup", url=url, sysid=k)
+                            setup_signing(url, signing_key, sysid=k, timeout_s=cfg.connect_timeout_s)
+                    return fly_vehicles(
+                        dataclasses.replace(inputs, info=info),
+                        folder,
+                        leader_url=urls[0],
+                        follower_url=urls[1],
+                        leader_sysid=1,
+                        follower_sysid=2,
+                        written_params=dict(pair.vehicles[0].params),
+                        **flown,  # type: ignore[arg-type]
+                    )
+            from lfscan_cli.sim.simulator import Simulator
+
+            try:
+                sim = Simulator(sim_cfg, on_event=sim_event_logger(folder.events))
+                sim.start()
+            except LfscanError:
+                raise
+            except OSError as e:
+                raise FlightError(f"cannot start the embedded simulator: {e.strerror or e}") from None
+            try:
+                if sim_hook is not None:
+                    sim_hook(sim)
+                urls = sim.connection_urls()
+                info["sim"] = {
+                    k: v
+                    for k, v in fields.items()
+                    if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
+                }
                 return fly_vehicles(
                     dataclasses.replace(inputs, info=info),
                     folder,
@@ -334,38 +366,13 @@ def fly_sitl(
                     follower_url=urls[1],
                     leader_sysid=1,
                     follower_sysid=2,
-                    written_params=dict(pair.vehicles[0].params),
                     **flown,  # type: ignore[arg-type]
                 )
-        from lfscan_cli.sim.simulator import Simulator
-
-        try:
-            sim = Simulator(sim_cfg, on_event=sim_event_logger(folder.events))
-            sim.start()
-        except LfscanError:
-            raise
-        except OSError as e:
-            raise FlightError(f"cannot start the embedded simulator: {e.strerror or e}") from None
-        try:
-            if sim_hook is not None:
-                sim_hook(sim)
-            urls = sim.connection_urls()
-            info["sim"] = {
-                k: v
-                for k, v in fields.items()
-                if k not in ("offsets_m",) and not isinstance(v, list | tuple | dict)
-            }
-            return fly_vehicles(
-                dataclasses.replace(inputs, info=info),
-                folder,
-                leader_url=urls[0],
-                follower_url=urls[1],
-                leader_sysid=1,
-                follower_sysid=2,
-                **flown,  # type: ignore[arg-type]
-            )
-        finally:
-            sim.stop()
+            finally:
+                sim.stop()
+    finally:
+        if claimed is not None:
+            release_udp_ports(claimed, 2)
 
 
 def sim_event_logger(events: Any) -> Callable[[dict[str, Any]], None]:
@@ -379,24 +386,56 @@ def sim_event_logger(events: Any) -> Callable[[dict[str, Any]], None]:
     return log
 
 
+_UDP_CLAIMS: dict[int, list[Any]] = {}
+"""Port -> the open lock file that claims it for this process (see `free_udp_base`)."""
+
+
 def free_udp_base(start: int, count: int) -> int:
-    """The first port P >= `start` with P .. P + count - 1 free for UDP on every address."""
+    """The first port P >= `start` with P .. P + count - 1 free for UDP on every address, claimed.
+
+    Free is not enough when two flights start at once: both would see the same ports free and the
+    second link's bind fails. So each port is also claimed with an exclusive lock on a file
+    (`lfscan-udp-PORT.lock` in the temp folder) that this process holds until `release_udp_ports`
+    (or its exit): another lfscan skips claimed ports.
+    """
+    import fcntl
     import socket
+    import tempfile
 
     for base in range(start, 65535 - count):
-        socks = []
+        socks, locks = [], []
+        ok = False
         try:
             for k in range(count):
+                port = base + k
+                if port in _UDP_CLAIMS:
+                    raise OSError("claimed by this process")
+                f = open(Path(tempfile.gettempdir()) / f"lfscan-udp-{port}.lock", "a")  # noqa: SIM115
+                locks.append(f)
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # OSError when another process holds it
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 socks.append(s)
-                s.bind(("0.0.0.0", base + k))
-            return base
+                s.bind(("0.0.0.0", port))
+            ok = True
         except OSError:
             continue
         finally:
             for s in socks:
                 s.close()
+            if not ok:
+                for f in locks:
+                    f.close()
+        for k, f in enumerate(locks):
+            _UDP_CLAIMS[base + k] = [f]
+        return base
     raise FlightError(f"no {count} free UDP ports from {start} up")
+
+
+def release_udp_ports(base: int, count: int) -> None:
+    """Give up this process's claim on ports `base` .. `base + count - 1` (from `free_udp_base`)."""
+    for port in range(base, base + count):
+        for f in _UDP_CLAIMS.pop(port, []):
+            f.close()
 
 
 def truth_landed_at_launch(sim: Any, sysid: int, tol_m: float = 2.0) -> tuple[bool, float]:

@@ -208,10 +208,7 @@ def fly_swarm_sitl(
     (also in run_dir/summary.json); its `exit_code` is the worst pair's. `on_event(event)` gets every
     event logged to events.jsonl (the CLI shows the warnings among them).
     """
-    from lfscan_cli.config import from_dict
-    from lfscan_cli.flight.fly import free_udp_base, sim_event_logger
-    from lfscan_cli.sim.config import SimConfig
-    from lfscan_cli.sim.simulator import Simulator
+    from lfscan_cli.flight.fly import free_udp_base, release_udp_ports
 
     if not 2 <= pairs <= MAX_PAIRS:
         raise FlightError(f"--pairs must be in 2..{MAX_PAIRS} (one pair: leave --pairs out), got {pairs}")
@@ -230,11 +227,42 @@ def fly_swarm_sitl(
             inputs, Path(run_dir), launches, env_cfg, cfg, safety, stop, seed, binary, force, on_event
         )
     fields = {**SITL_SIM_DEFAULTS, **(sim_overrides or {})}
+    claimed: int | None = None
     if "udp_port_base" not in fields and fields.get("transport", "udp") == "udp":
-        fields["udp_port_base"] = free_udp_base(14540, 2 * pairs)
+        fields["udp_port_base"] = claimed = free_udp_base(14540, 2 * pairs)
+    try:
+        return _fly_embedded(inputs, run_dir, fields, world, launches, spacing, env_cfg, cfg, safety, stop, seed,
+                             force, sim_hook, on_event)  # fmt: skip
+    finally:
+        if claimed is not None:
+            release_udp_ports(claimed, 2 * pairs)
+
+
+def _fly_embedded(
+    inputs,
+    run_dir,
+    fields,
+    world,
+    launches,
+    spacing,
+    env_cfg,
+    cfg,
+    safety,
+    stop,
+    seed,
+    force,
+    sim_hook,
+    on_event,
+) -> dict[str, Any]:
+    """`fly_swarm_sitl` on the embedded simulator (`fields`: its SimConfig fields so far)."""
+    from lfscan_cli.config import from_dict
+    from lfscan_cli.flight.fly import sim_event_logger
+    from lfscan_cli.sim.config import SimConfig
+    from lfscan_cli.sim.simulator import Simulator
+
     fields.update(_sim_fields(world, launches, spacing))
     fields.setdefault("logs_dir", str(Path(run_dir) / "sim-logs"))
-    fields["vehicles"] = 2 * pairs
+    fields["vehicles"] = 2 * len(launches)
     sim_cfg = from_dict(SimConfig, {k: v for k, v in fields.items() if k != "world"}, where="sim")
     sim_cfg.world = world
     with RunFolder(Path(run_dir), force=force) as folder:
