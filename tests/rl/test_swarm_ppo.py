@@ -212,3 +212,19 @@ def test_init_policy_into_a_k_pair_network_starts_as_the_one_pair_source(tmp_pat
         b, vb = model(torch.cat([m, other], dim=1), torch.cat([v, extra], dim=1))
     torch.testing.assert_close(a, b)
     torch.testing.assert_close(va, vb)
+
+
+def test_campaign_policy_folder_loads_and_flies_one_pair_observations() -> None:
+    # The flight loop builds one pair's observation from a ScanState (3 map channels) and calls act.
+    from lfscan_cli.env import BatchedScanEnv, build_observation
+    from lfscan_cli.rl.policy import load_policy
+    from tests.conftest import REPO_ROOT
+
+    folder = REPO_ROOT / "policies" / "campaign"
+    assert (folder / "policy.safetensors").stat().st_size < 400_000
+    pol = load_policy(folder)
+    assert pol.env_config.campaign_sorties == 1 and pol.network_config.unmeasured_pull
+    env = BatchedScanEnv(pol.env_config, 2, 0)
+    env.reset(seed=0)
+    a = pol.act(build_observation(env.state, pol.env_config), env.state)
+    assert a.shape == (2,) and env.action_masks()[np.arange(2), a].all()
