@@ -17,12 +17,15 @@ pytestmark = pytest.mark.skipif(not swarm_kernels.available(), reason="numba is 
 
 @pytest.mark.parametrize(
     ("pairs", "window", "height", "sorties"),
+    # window >= 8: the compiled 8-byte row stores; height 40: int64 column words; 70: no words (bytes)
     [
         (1, 7, 10, 1),
-        (2, 7, 10, 2),
+        (2, 9, 10, 2),
         (3, 5, 10, 1),
         (4, 7, 40, 3),
-    ],  # height 40: the numpy kernel's byte windows
+        (2, 11, 12, 1),
+        (3, 7, 70, 2),
+    ],
 )
 def test_numba_and_numpy_kernels_agree(pairs: int, window: int, height: int, sorties: int) -> None:
     world = WorldConfig(size_n_vox=12, size_e_vox=12, size_u_vox=height, hill_height_vox=3.0, clear_top_vox=2)
