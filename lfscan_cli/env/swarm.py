@@ -345,7 +345,13 @@ class SwarmScanEnv:
         self._vec_tmp = np.zeros_like(self.obs["vec"])
         self._vec_row_base = np.arange(r, dtype=np.int64) * self.obs["vec"].shape[1]
         if self._jit is not None:  # windows are byte copies in the compiled kernel
-            self._bits = self._bytes = self._meas_words = None
+            # The column words (BitWindows keeps the measured ones) when the grid has them: the
+            # compiled kernel reads a window's u face from them.
+            self._bits = (
+                BitWindows(pool, w, self.obs["map"], maps=n) if pool.column_bits is not None else None
+            )
+            self._bytes = None
+            self._meas_words = self._bits.measured_words if self._bits is not None else None
             lines = pool.step.line_flat.shape[1]
             self._hit_row = np.zeros(r * lines, dtype=np.int64)
             self._hit_vox = np.zeros((r * lines, 3), dtype=np.int64)
@@ -509,7 +515,15 @@ class SwarmScanEnv:
             self._rows,
         )
         assert len(self._hit_row) == r * lines
-        return state, tables, steps, floats, ints, obs, scratch
+        _, yp, zp = pool.padded_shape
+        if self._bits is None:  # stand-ins of the same types
+            none = np.zeros(1, dtype=np.uint32)
+            words = (False, none, none.copy(), none.copy(), zp, yp)
+        else:
+            bd = self._bits.dtype
+            bit_of_u = np.ones(1, dtype=bd) << np.arange(zp, dtype=bd)
+            words = (True, pool.column_bits, self._bits.measured_words.reshape(-1), bit_of_u, zp, yp)
+        return state, tables, steps, floats, ints, obs, scratch, words
 
     def _make_spaces(self) -> None:
         from gymnasium import spaces
@@ -902,6 +916,7 @@ class SwarmScanEnv:
                 count,
                 self._hit_row,
                 self._hit_vox,
+                self._jit_args[-1],
             )
             return count.copy(), (self._hit_row[:nh], self._hit_vox[:nh])
         sel = slice(None) if rows is None else rows

@@ -123,11 +123,14 @@ def measure(
     count,
     hit_row,
     hit_vox,
+    words,
 ):
     """Mark the clear beams of `rows` measured, in row order (a voxel two rows measure in one call
     counts for the first); returns the number of hits written to hit_row / hit_vox (global rows,
     voxel n, e, u). count[i]: the new voxels of rows[i]. `unmeasured` (N * (nb + 1),) loses 1.0
-    per new voxel in its coarse block."""
+    per new voxel in its coarse block. `words` (use, pool words, measured words, bit of u, Zp, Yp):
+    when used, the measured column words get the new voxels' bits too."""
+    use_words, meas_words, bit_of_u, zp = words[0], words[2], words[3], words[4]
     nh = 0
     n_line = line_flat.shape[1]
     for i in range(rows.shape[0]):
@@ -148,6 +151,9 @@ def measure(
             if meas_flat[cell]:
                 continue
             meas_flat[cell] = True
+            if use_words:
+                col = cell // zp
+                meas_words[col] |= bit_of_u[cell - col * zp]
             count[i] += 1
             meas_count[wr] += 1
             if nb:
@@ -179,6 +185,15 @@ def build_windows(
                 for c in range(w):
                     map_flat[o + c] = occ_flat[ob + src + c]
                     map_flat[o + w3 + c] = meas_flat[mb + src + c]
+
+
+@_jit
+def _u_face(words, wb, bit, yp, w, map_flat, dst):
+    """The u face of a window channel from column words: voxel (a, b) is bit `bit` of the word of
+    column wb + a * Yp + b (11 words a row: far fewer cache lines than the bytes, a column apart)."""
+    for a in range(w):
+        for b in range(w):
+            map_flat[dst + (a * w + b) * w] = (np.int64(words[wb + a * yp + b]) >> bit) & 1
 
 
 @_jit
@@ -296,7 +311,7 @@ def _shift_window(map_flat, base, d, s0, s1, w, tmp):
 
 
 @_jit
-def step(a, st, pool, tab, cfg_f, cfg_i, obs, scratch):
+def step(a, st, pool, tab, cfg_f, cfg_i, obs, scratch, words):
     """One whole step of SwarmScanEnv (the numpy kernel's `step` body, row by row); returns whether
     a sortie ended. Argument tuples as `SwarmScanEnv._jit_args` packs them."""
     (
@@ -468,6 +483,7 @@ def step(a, st, pool, tab, cfg_f, cfg_i, obs, scratch):
         new_vox,
         hit_row,
         hit_vox,
+        words,
     )
     # Depletion, reward, episode ends.
     any_ended = False
@@ -537,8 +553,16 @@ def step(a, st, pool, tab, cfg_f, cfg_i, obs, scratch):
             start = lflat[r] - corner
             ax = 2 - k // 2
             face = w - 1 if k % 2 == 0 else 0
-            _face(occ_flat, row_wbase[r] + start, map_flat, map_base[r], ax, face, w, s0, s1)
-            _face(meas_flat, row_mbase[r] + start, map_flat, map_base[r] + w3, ax, face, w, s0, s1)
+            if ax == 2 and words[0]:
+                zp, yp = words[4], words[5]
+                col = start // zp
+                bit = start - col * zp + face
+                # A world's padded grid is P / Zp columns: its first word is at its base // Zp.
+                _u_face(words[1], row_wbase[r] // zp + col, bit, yp, w, map_flat, map_base[r] + face)
+                _u_face(words[2], row_mbase[r] // zp + col, bit, yp, w, map_flat, map_base[r] + w3 + face)
+            else:
+                _face(occ_flat, row_wbase[r] + start, map_flat, map_base[r], ax, face, w, s0, s1)
+                _face(meas_flat, row_mbase[r] + start, map_flat, map_base[r] + w3, ax, face, w, s0, s1)
         win_lflat[r] = lflat[r]
     _hits_and_uavs(
         acted,
