@@ -106,6 +106,8 @@ def analyse_campaign(folder: Path, fractions: tuple[float, ...] = (0.25, 0.5)) -
                 "coverage": float(summ["coverage"]),
                 "step_times": [(e["t_unix_s"], float(e["coverage"])) for e in steps],
                 "landed": bool(summ.get("landed")),
+                "world_digest": summ.get("world_digest"),
+                "world": summ.get("world"),
             }
         )
     t0 = rows[0]["takeoff_unix_s"]
@@ -147,6 +149,8 @@ def analyse_campaign(folder: Path, fractions: tuple[float, ...] = (0.25, 0.5)) -
         "turnaround_s": turnarounds,
         "all_landed": all(r["landed"] for r in rows),
         "climb_s": rows[0]["mission_start_unix_s"] - rows[0]["takeoff_unix_s"],
+        "world": rows[0]["world"],
+        "world_digest": rows[0]["world_digest"],
         "sortie_wall_s": [
             (r["last_landed_unix_s"] or r["last_event_unix_s"]) - r["takeoff_unix_s"] for r in rows
         ],
@@ -155,8 +159,8 @@ def analyse_campaign(folder: Path, fractions: tuple[float, ...] = (0.25, 0.5)) -
 
 def analyse(args: argparse.Namespace) -> int:
     res = [analyse_campaign(Path(f)) for f in args.folders]
-    base = next((r for r in res if r["pairs"] == 1), None)
-    for r in res:
+    for r in res:  # against the one-pair campaign on the same world
+        base = next((x for x in res if x["pairs"] == 1 and x["world_digest"] == r["world_digest"]), None)
         h = r["reached"].get("50%")
         b = base["reached"].get("50%") if base else None
         r["ratio_to_one_pair_50%"] = (h["wall_s"] / b["wall_s"]) if (h and b) else None
@@ -166,7 +170,7 @@ def analyse(args: argparse.Namespace) -> int:
     for r in res:
         h = r["reached"].get("50%")
         print(
-            f"K={r['pairs']}: {r['sorties']} sorties, final {r['final_coverage']:.3f}; 50 % at "
+            f"{r['world']}, K={r['pairs']}: {r['sorties']} sorties, final {r['final_coverage']:.3f}; 50 % at "
             + (f"{h['wall_s']:.0f} s (sortie {h['sortie']})" if h else "not reached")
             + f"; ratio {r['ratio_to_one_pair_50%']}; {r['seconds_per_step']:.2f} s/step; overhead "
             f"{[round(x) for x in r['overhead_s_per_sortie']]} s; turnaround {[round(x) for x in r['turnaround_s']]} s"

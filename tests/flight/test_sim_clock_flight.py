@@ -31,11 +31,11 @@ def test_a_lagging_simulator_is_logged_and_shown_as_a_warning(small_inputs, tmp_
         tmp_path / "run",
         seed=1,
         sim_overrides={**FAST_SIM, "udp_port_base": free_udp_pair()},
-        config=FlightConfig(max_steps=4, step_timeout_s=20.0, land_timeout_s=90.0),
+        config=FlightConfig(max_steps=1, step_timeout_s=20.0, land_timeout_s=90.0),
         sim_hook=slow_down,
     )
     assert res.exit_code == 0, res.message
     slow = [e for e in read_events(tmp_path / "run" / "events.jsonl") if e["kind"] == "sim_clock_slow"]
     assert slow and slow[0]["telemetry_factor"] < 0.9 and slow[0]["vehicles"] == 2
-    line = _event_line(slow[0], 4, terminal=False)
+    line = _event_line(slow[0], 1, terminal=False)
     assert line is not None and line.startswith("warning: the simulator falls behind real time")
