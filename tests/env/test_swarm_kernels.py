@@ -17,12 +17,15 @@ pytestmark = pytest.mark.skipif(not swarm_kernels.available(), reason="numba is 
 
 @pytest.mark.parametrize(
     ("pairs", "window", "height", "sorties"),
+    # window >= 8: the compiled 8-byte row stores; height 40: int64 column words; 70: no words (bytes)
     [
         (1, 7, 10, 1),
-        (2, 7, 10, 2),
+        (2, 9, 10, 2),
         (3, 5, 10, 1),
         (4, 7, 40, 3),
-    ],  # height 40: the numpy kernel's byte windows
+        (2, 11, 12, 1),
+        (3, 7, 70, 2),
+    ],
 )
 def test_numba_and_numpy_kernels_agree(pairs: int, window: int, height: int, sorties: int) -> None:
     world = WorldConfig(size_n_vox=12, size_e_vox=12, size_u_vox=height, hill_height_vox=3.0, clear_top_vox=2)
@@ -56,6 +59,23 @@ def test_numba_and_numpy_kernels_agree(pairs: int, window: int, height: int, sor
         np.testing.assert_array_equal(envs[0].final_obs["map"], envs[1].final_obs["map"])
     assert ended > envs[0].num_envs
     assert pairs == 1 or blocks > 0  # the separation test ran and blocked
+
+
+def test_a_snapshot_of_one_kernel_restores_into_the_other() -> None:
+    cfg = small_config(max_steps=15, separation_vox=3)
+    fast, slow = (SwarmScanEnv(cfg, 3, 2, seed=k, kernel=name) for k, name in ((1, "numba"), (2, "numpy")))
+    fast.reset()
+    slow.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(9):
+        fast.step(rng.integers(0, 8, size=6))
+    slow.restore(fast.snapshot())
+    for t in range(40):
+        a = rng.integers(0, 9, size=6)
+        for x, y in zip(fast.step(a)[1:], slow.step(a)[1:], strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {t}")
+        for key in ("map", "vec"):
+            np.testing.assert_array_equal(fast.obs[key], slow.obs[key], err_msg=f"{key} step {t}")
 
 
 def test_the_kernel_choice_is_checked() -> None:
