@@ -312,6 +312,14 @@ class FlyRequest:
             raise PolicyError(
                 f"the shipped policy cannot be used ({e}); pass --policy DIR or --baseline NAME"
             ) from None
+        from lfscan_cli.env.observation import gas_obs_size
+
+        if gas_obs_size(pol.env_config) > 0:
+            raise PolicyError(
+                f"the policy at {path} observes gas ([gas] observe) and the flight loop does not feed it live "
+                "gas features yet: evaluate it with lfscan eval, or fly another policy (--policy "
+                "policies/default or policies/campaign)"
+            )
         conflicts = env_conflicts(doc, pol.env_config)
         if conflicts:
             raise ConfigError(

@@ -244,16 +244,20 @@ def _integrals(
 def _linear_fits(G: np.ndarray, L: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(q >= 0, b, rss) per row of G (C, M): least squares of y = b L + q G."""
     LL, Ly, yy = L @ L, L @ y, y @ y
-    LG, GG, Gy = G @ L, np.einsum("cm,cm->c", G, G), G @ y
-    det = LL * GG - LG * LG
-    ok = det > 1e-12 * LL * np.maximum(GG, 1e-300)
-    q = np.where(ok, (LL * Gy - LG * Ly) / np.where(ok, det, 1.0), 0.0)
-    b = np.where(ok, (GG * Ly - LG * Gy) / np.where(ok, det, 1.0), Ly / LL)
-    neg = q < 0
-    q = np.where(neg, 0.0, q)
-    b = np.where(neg, Ly / LL, b)
-    rss = yy - 2 * (b * Ly + q * Gy) + b * b * LL + 2 * b * q * LG + q * q * GG
-    return q, b, np.maximum(rss, 0.0)
+    # A candidate far off its beams' scale can overflow the normal equations: it is then no fit
+    # (q = 0, residual of the background alone), not a warning.
+    with np.errstate(over="ignore", invalid="ignore"):
+        LG, GG, Gy = G @ L, np.einsum("cm,cm->c", G, G), G @ y
+        det = LL * GG - LG * LG
+        ok = np.isfinite(det) & np.isfinite(Gy) & (det > 1e-12 * LL * np.maximum(GG, 1e-300))
+        q = np.where(ok, (LL * Gy - LG * Ly) / np.where(ok, det, 1.0), 0.0)
+        b = np.where(ok, (GG * Ly - LG * Gy) / np.where(ok, det, 1.0), Ly / LL)
+        neg = q < 0
+        q = np.where(neg, 0.0, q)
+        b = np.where(neg, Ly / LL, b)
+        rss = yy - 2 * (b * Ly + q * Gy) + b * b * LL + 2 * b * q * LG + q * q * GG
+        rss = np.where(ok & ~neg, rss, yy - Ly * Ly / LL)
+    return q, b, np.maximum(np.nan_to_num(rss, nan=np.inf, posinf=np.inf), 0.0)
 
 
 def _distinct_best(rss: np.ndarray, n_m: np.ndarray, e_m: np.ndarray, k: int, sep_m: float) -> list[int]:

@@ -102,9 +102,22 @@ def build_system_local(
 
     The unknowns are the crossed voxels grown by `dilate_vox` free face neighbours (the smoothness
     fills the gaps between beams there, which a cross-section's flux needs)."""
-    flat, seg = segment_voxels(a, b, world.shape, world.voxel_m)
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    # The world is a box, so a segment lies in it exactly when both ends do: a beam with an end
+    # outside is refused before ray tracing (tracing a beam thousands of km long, e.g. one bad
+    # latitude, would cost memory in proportion to its length).
+    extent_m = np.asarray(world.shape, dtype=np.float64) * world.voxel_m
+    ends_in = np.all((a >= 0) & (a <= extent_m) & (b >= 0) & (b <= extent_m), axis=1)
+    flat = np.full((len(a), 1), -1, dtype=np.int64)
+    seg = np.zeros((len(a), 1))
+    if ends_in.any():
+        f_in, s_in = segment_voxels(a[ends_in], b[ends_in], world.shape, world.voxel_m)
+        flat = np.full((len(a), f_in.shape[1]), -1, dtype=np.int64)
+        seg = np.zeros((len(a), f_in.shape[1]))
+        flat[ends_in], seg[ends_in] = f_in, s_in
     real = seg > 0
-    outside = (real & (flat < 0)).any(axis=1)
+    outside = ~ends_in | (real & (flat < 0)).any(axis=1)
     occ = world.occupied.reshape(-1)
     blocked = ~outside & ((flat >= 0) & occ[np.maximum(flat, 0)]).any(axis=1)
     length = np.linalg.norm(b - a, axis=1)

@@ -102,6 +102,18 @@ def test_config_unknown_world_key_and_policy_conflicts_are_errors(run_cli, in_tm
     assert not (in_tmp / "r").exists() and not (in_tmp / "runs").exists()
 
 
+def test_gas_observing_policy_is_refused_before_take_off(run_cli, in_tmp) -> None:
+    """policies/plume reads live gas features the flight loop does not compute: one line, no vehicle, no run."""
+    from lfscan_cli.flight.request import default_policy_dir
+
+    plume = default_policy_dir().parent / "plume"
+    t0 = time.monotonic()
+    r = run_cli("fly", "--sitl", "--policy", plume, "--out", in_tmp / "r")
+    _one_line_error(r)
+    assert "observes gas" in r.err and time.monotonic() - t0 < 10
+    assert not (in_tmp / "r").exists() and not (in_tmp / "runs").exists()
+
+
 def test_failed_connections_leave_no_run_folder(run_cli, in_tmp) -> None:
     from lfscan_cli.flight.commands import orbit
 

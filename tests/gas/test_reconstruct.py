@@ -113,6 +113,25 @@ def test_bad_beams_are_one_line_errors():
         reconstruct_system(system, w)
 
 
+def test_a_beam_thousands_of_km_long_is_dropped_as_outside_without_tracing_it():
+    """One bad latitude made a beam ~5,000 km long; tracing it took 22 GB. It is outside, cheaply."""
+    import resource
+
+    w = _world()
+    rng = np.random.default_rng(4)
+    a, b = _beams(w, 50, rng)
+    b[0] = [-5.3e6, 10.0, 8.0]
+    L = np.linalg.norm(b - a, axis=1)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    system = build_system_local(a, b, 1.9 * L, w)
+    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+    assert grown_kib < 200_000
+    rest = build_system_local(a[1:], b[1:], 1.9 * L[1:], w)
+    assert system.beams_outside == rest.beams_outside + 1 and not system.used[0]
+    assert (system.used[1:] == rest.used).all() and rest.used.any()
+    assert (rest.A != system.A).nnz == 0
+
+
 def test_differences_operator():
     shape = (3, 3, 2)
     vox = np.arange(18)
