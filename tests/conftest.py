@@ -20,6 +20,15 @@ if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
+def shared_path(name: str) -> Path:
+    """A folder of the workplace's shared data: $LFSCAN_SHARED/NAME, <root>/../shared/NAME or
+    /work/shared/NAME, the first that exists (the first candidate when none does, for skip reasons)."""
+    candidates = [REPO_ROOT.parent / "shared" / name, Path("/work/shared") / name]
+    if os.environ.get("LFSCAN_SHARED"):
+        candidates.insert(0, Path(os.environ["LFSCAN_SHARED"]) / name)
+    return next((c for c in candidates if c.exists()), candidates[0])
+
+
 def arducopter_binary() -> Path | None:
     """The real ArduPilot SITL binary: $LFSCAN_ARDUCOPTER, <root>/../shared/ardupilot, /work/shared/ardupilot."""
     for c in (
@@ -36,7 +45,7 @@ NO_ARDUCOPTER = (
     "no ArduPilot arducopter binary (looked at $LFSCAN_ARDUCOPTER, ../shared/ardupilot/arducopter, "
     "/work/shared/ardupilot/arducopter)"
 )
-REAL_LOGS = REPO_ROOT.parent / "shared" / "real-logs"
+REAL_LOGS = shared_path("real-logs")
 
 
 @dataclass

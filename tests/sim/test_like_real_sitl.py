@@ -16,14 +16,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from lfscan_cli.mavlink_signing import key_from_passphrase, signing_timestamp
 from lfscan_cli.sim import Simulator
-from tests.conftest import REPO_ROOT
+from tests.conftest import NO_ARDUCOPTER, arducopter_binary
 from tests.sim.conftest import fast_config
 
-BINARY = (REPO_ROOT / ".." / "shared" / "ardupilot" / "arducopter").resolve()
+BINARY = arducopter_binary()
 KEY = key_from_passphrase("lfscan sitl comparison")
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(not BINARY.is_file(), reason=f"no ArduPilot SITL binary at {BINARY}"),
+    pytest.mark.skipif(BINARY is None, reason=NO_ARDUCOPTER),
 ]
 
 

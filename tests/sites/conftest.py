@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import REPO_ROOT
+from tests.conftest import shared_path
 
-GEODATA = Path(os.environ.get("LFSCAN_GEODATA", REPO_ROOT.parent / "shared" / "real-geodata"))
+GEODATA = Path(os.environ.get("LFSCAN_GEODATA") or shared_path("real-geodata"))
 
 
 def geodata(name: str) -> Path:
