@@ -365,7 +365,11 @@ class BatchedScanEnv:
 
         # Beam measurement from the new positions (not on return: the pair is flying home).
         new_vox, hits = self._measure(self._rows, world_base, skip=is_ret)
-        gas_ppm_m = self._gas_step(world_base, is_ret) if self._gas is not None else 0.0
+        if self._gas is not None:
+            gas_max_before = self._gas_max.copy()
+            gas_ppm_m = self._gas_step(world_base, is_ret)
+        else:
+            gas_ppm_m = 0.0
 
         # Batteries: depleted when below the cost home (plus the reserve); on return, when below zero.
         self._home_cost_frac[:] = rtl_cost_frac_from_rates(self.leader_vox, self.home_vox, pool.tables.rates)
@@ -389,6 +393,8 @@ class BatchedScanEnv:
                 from lfscan_cli.gas.envplume import EXCESS_SCALE_PPM_M
 
                 rew = rew + cfg.gas.r_gas_log * np.log1p(gas_ppm_m / EXCESS_SCALE_PPM_M) * (new_vox > 0)
+            if cfg.gas.r_gas_found or cfg.gas.r_gas_high:
+                rew = rew + self._gas_search_reward(gas_max_before)
         self.reward[:] = rew
         self.step_idx += 1
         np.logical_or(is_ret, depleted, out=self.terminated)
@@ -612,6 +618,19 @@ class BatchedScanEnv:
         np.maximum(self._gas_max, excess, out=self._gas_max)
         return excess
 
+    def _gas_search_reward(self, gas_max_before: np.ndarray) -> np.ndarray:
+        """[gas] r_gas_found, r_gas_high: the bonus for the episode's first beam reaching FOUND_PPM_M, and
+        the penalty for the leader's height above the ground (/ grid height) while no beam had."""
+        from lfscan_cli.gas.envplume import FOUND_PPM_M
+
+        g = self.config.gas
+        searching = gas_max_before < FOUND_PPM_M
+        out = g.r_gas_found * (searching & (self._gas_max >= FOUND_PPM_M))
+        if g.r_gas_high:
+            agl = self._gas.frame(self.world_idx, self.leader_vox, self._gas_wind)[:, 2]
+            out = out - g.r_gas_high * agl * searching
+        return out
+
     def gas_episode_config(self, row: int):
         """[gas]: the GasConfig of pair `row`'s steady plume this episode (with the env's turbulence and
         sensor settings)."""
@@ -798,7 +817,7 @@ class BatchedScanEnv:
 
     def _write_gas_vec(self, out: np.ndarray, rows) -> None:
         """[gas] observe: the gas features of `rows` (gas/envplume.py) into `out`."""
-        from lfscan_cli.gas.envplume import GAS_OBS_FIXED, excess_feature
+        from lfscan_cli.gas.envplume import GAS_OBS_FIXED, GAS_OBS_FRAME, excess_feature
 
         g = self._layout["gas"].start
         wind = self._gas_wind[rows]
@@ -806,7 +825,11 @@ class BatchedScanEnv:
         out[:, g + 2] = np.minimum(wind[:, 2] / 10.0, 1.0)
         out[:, g + 3] = excess_feature(self._gas_last[rows])
         out[:, g + 4] = excess_feature(self._gas_max[rows])
-        out[:, g + GAS_OBS_FIXED : self._layout["gas"].stop] = excess_feature(self._gas_block_max[rows])
+        stop = self._layout["gas"].stop
+        if self.config.gas.observe_frame:
+            stop -= GAS_OBS_FRAME
+            out[:, stop:] = self._gas.frame(self.world_idx[rows], self.leader_vox[rows], wind)
+        out[:, g + GAS_OBS_FIXED : stop] = excess_feature(self._gas_block_max[rows])
 
 
 _GAS_ARRAYS = ("_gas_sources", "_gas_wind", "_gas_last", "_gas_max", "_gas_block_max")

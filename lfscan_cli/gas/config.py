@@ -197,6 +197,14 @@ class GasConfig:
     """Env reward per unit of log1p(excess / 5 ppm*m) on steps whose beam measured new voxels."""
     observe: bool = False
     """Env only: append the gas features to the `vec` observation (wind, beam excess, excess map)."""
+    observe_frame: bool = False
+    """Env only, with `observe`: 3 more features, the leader in the wind's frame (downwind and crosswind
+    offset from the grid's centre / half its edge) and its height above the ground / grid height."""
+    r_gas_found: float = setting(0.0, ge=0.0, le=1e4)
+    """Env reward, once per episode, for the first beam whose excess reaches 5 ppm*m (the plume found)."""
+    r_gas_high: float = setting(0.0, ge=0.0, le=1e4)
+    """Env penalty per step times the leader's height above the ground / grid height, while no beam of
+    the episode has reached 5 ppm*m (search low: ground-level plumes)."""
     episode: EpisodePlumeConfig = setting(default_factory=EpisodePlumeConfig)
     """Env only: a new plume every episode, `[gas.episode]`."""
 
@@ -204,6 +212,10 @@ class GasConfig:
         check(self)
         if not self.sources:
             raise invalid(self, "sources", "must hold at least one source ([[gas.sources]])")
+        if self.observe_frame and not self.observe:
+            raise invalid(
+                self, "observe_frame", "needs observe = true (the frame features follow the gas ones)"
+            )
 
     @property
     def ppm_per_g_m3(self) -> float:

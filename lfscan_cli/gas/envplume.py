@@ -12,7 +12,14 @@ Gas features of the observation (`[gas] observe`, `gas_obs_size`): the downwind 
 grid's frame (north, east: what a met station tells the operator), the wind speed / 10 m/s, the last
 beam's excess, the episode's largest excess, and per coarse horizontal block (the env's
 `coarse_blocks` north x east, 4 x 4 when off) the largest excess of the beams taken with the leader
-in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1).
+in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1). With `[gas]
+observe_frame` 3 more (`frame_features`): the leader's downwind and crosswind offset from the grid's
+centre / half the grid's shorter edge (clipped to [-1, 1]) and its height above the ground of its
+column / grid height (0 at the lowest free voxel): where the pair is relative to a plume released
+upwind of the surveyed area, and how low it flies.
+
+Reward hooks (all 0 by default): `r_gas_found` once per episode for the first beam whose excess
+reaches `FOUND_PPM_M`, `r_gas_high` per step times the height feature while none has (`search_penalty`).
 """
 
 from __future__ import annotations
@@ -29,6 +36,10 @@ EXCESS_SCALE_PPM_M = 5.0
 EXCESS_LOG_MAX = 6.0
 GAS_OBS_FIXED = 5
 """Gas features before the block map: downwind north, east, speed, last excess, largest excess."""
+GAS_OBS_FRAME = 3
+"""`[gas] observe_frame`: downwind offset, crosswind offset, height above ground (after the block map)."""
+FOUND_PPM_M = 5.0
+"""A beam excess at least this (the sensor's default detection floor, ppm*m) finds the plume."""
 
 # Per source: north_m, east_m, ground_up_m, height_m, rate_g_s, transport_speed_mps.
 SRC_FIELDS = 6
@@ -54,7 +65,30 @@ def gas_obs_size(env_config) -> int:
     if g is None or not g.observe:
         return 0
     bn, be = gas_blocks(env_config)
-    return GAS_OBS_FIXED + bn * be
+    return GAS_OBS_FIXED + bn * be + (GAS_OBS_FRAME if g.observe_frame else 0)
+
+
+def frame_features(downwind_ne, leader_vox, ground_top_vox, shape) -> np.ndarray:
+    """(N, 3) the leader in the wind's frame: downwind and crosswind offset of its voxel centre from the
+    grid's centre over half the grid's shorter edge (clipped to [-1, 1]; crosswind = downwind turned 90
+    deg to the right, north-east-up), and its height above its column's ground top / grid height.
+
+    `downwind_ne` (N, 2) downwind unit vector (north, east); `leader_vox` (N, 3); `ground_top_vox` (N,)
+    the ground top of the leader's column (`World.ground_top_vox()`); `shape` the grid (X, Y, Z).
+    Voxel units throughout, so the voxel edge cancels.
+    """
+    w = np.asarray(downwind_ne, dtype=np.float64)
+    lv = np.asarray(leader_vox, dtype=np.float64)
+    x, y, z = shape
+    dn = lv[:, 0] + 0.5 - 0.5 * x
+    de = lv[:, 1] + 0.5 - 0.5 * y
+    half = 0.5 * min(x, y)
+    out = np.empty((len(lv), GAS_OBS_FRAME))
+    out[:, 0] = np.clip((dn * w[:, 0] + de * w[:, 1]) / half, -1.0, 1.0)
+    # Right of downwind in a north-east frame: (n, e) -> (-e, n) (north (1, 0) -> east (0, 1)).
+    out[:, 1] = np.clip((dn * -w[:, 1] + de * w[:, 0]) / half, -1.0, 1.0)
+    out[:, 2] = np.clip((lv[:, 2] - np.asarray(ground_top_vox, dtype=np.float64)) / z, 0.0, 1.0)
+    return out
 
 
 class EnvPlume:
@@ -71,6 +105,8 @@ class EnvPlume:
         self.s0sq = config.source_sigma_m**2
         self.blocks = gas_blocks(env_config)
         self._ground_top = [w.ground_top_vox() for w in worlds]
+        self.ground_top = np.stack(self._ground_top).astype(np.int16)
+        """(worlds, X, Y) the ground top of every column (`World.ground_top_vox`), for the frame features."""
         if not self.randomize:
             # The fixed plume: its sources' grounds per world, its wind once.
             self._fixed_ground = np.array(
@@ -170,3 +206,8 @@ class EnvPlume:
         x, y, _ = self.shape
         en, ee = -(-x // bn), -(-y // be)
         return (leader_vox[:, 0] // en) * be + leader_vox[:, 1] // ee
+
+    def frame(self, world_idx: np.ndarray, leader_vox: np.ndarray, wind: np.ndarray) -> np.ndarray:
+        """(M, 3) `frame_features` of leaders in worlds `world_idx` under winds (M, WIND_FIELDS)."""
+        g = self.ground_top[world_idx, leader_vox[:, 0], leader_vox[:, 1]]
+        return frame_features(wind[:, 0:2], leader_vox, g, self.shape)
