@@ -41,9 +41,115 @@ from lfscan_cli.gas.config import GasConfig, SourceConfig, TurbulenceConfig, Win
 
 
 def fly_campaign(
+    policy,
+    env_config,
+    world,
+    *,
+    sorties: int,
+    seed: int,
+    speed_mps: float,
+    rate_hz: float,
+    t0: float,
+    parallel: bool = False,
+    info: dict | None = None,
+):
+    """(t_s, leader_m, follower_m): positions at the sensor's rate along a campaign of `sorties`.
+
+    Sequential (the default since session 4): ONE pair flies the sorties one after another in one env,
+    as an operator flies a campaign: sortie 1 from the env's seeded spawn; every later sortie from the
+    same launch voxel and bearing, fresh batteries, step 0, with the measured map (and, for a policy
+    that observes gas, the env's gas memory) of the sorties before carried over (`env.place` keeps
+    both). A sortie ends when the policy chooses return (the env is not stepped: the pair flies home,
+    no beams), one step before the env's step limit, or when the env ends it (a depleted battery: the
+    env then resets the map, so the sorties after that one start on a fresh map; counted in
+    `info["map_lost"]`). The beams' times increase across sorties (a sortie starts 60 s after the last
+    one's final step). `info` (a dict) receives the steps of each sortie and how each ended.
+
+    `parallel=True` is the behaviour before session 4 (the numbers in benchmarks/gas_targets_results
+    .jsonl): `sorties` independent episodes in parallel envs, each from its own spawn on an empty map,
+    times offset by 1e4 s per episode.
+    """
+    if parallel:
+        return _fly_parallel(
+            policy, env_config, world, sorties=sorties, seed=seed, speed_mps=speed_mps, rate_hz=rate_hz, t0=t0
+        )
+    from lfscan_cli.env import BatchedScanEnv
+    from lfscan_cli.env.actions import RETURN
+    from lfscan_cli.env.config import config_for_world
+
+    cfg = config_for_world(env_config, world)
+    env = BatchedScanEnv(cfg, num_envs=1, seed=seed, world=world)
+    obs = env.reset(seed=seed)
+    st = env.state
+    launch = st.leader_vox[0].copy()
+    launch_b = int(st.bearing_idx[0])
+    vm = world.voxel_m
+    step_s = vm / speed_mps
+    k = max(int(round(step_s * rate_hz)), 1)
+    frac = (np.arange(k) + 1) / k
+    ts, ls, fs = [], [], []
+    t_next = t0
+    info = info if info is not None else {}
+    info.update(sortie_steps=[], sortie_end=[], map_lost=0)
+    for s in range(sorties):
+        if s > 0:
+            env.step_idx[0] = 0
+            obs = env.place(
+                0, launch, launch_b, home_vox=launch, battery_frac=np.array(cfg.battery_start_frac)
+            )
+        policy.reset(np.ones(1, dtype=bool))
+        steps, end = 0, "steps"
+        while True:
+            if env.step_idx[0] >= cfg.max_steps - 1:
+                break
+            l0 = st.leader_vox[0].copy()
+            f0 = st.follower_vox[0].copy()
+            actions = np.asarray(policy.act(obs, st), dtype=np.int64)
+            if actions[0] == RETURN:
+                end = "return"
+                break
+            obs, _, term, trunc = env.step(actions)
+            steps += 1
+            if term[0] or trunc[0]:
+                end = "depleted" if term[0] else "truncated"
+                info["map_lost"] += 1
+                break
+            seg = _segment(l0, f0, st.leader_vox[0].copy(), st.follower_vox[0].copy(), vm, frac)
+            ts.append(t_next + frac * step_s)
+            ls.append(seg[0])
+            fs.append(seg[1])
+            t_next += step_s
+        info["sortie_steps"].append(steps)
+        info["sortie_end"].append(end)
+        t_next += 60.0
+    if not ts:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(ts), np.concatenate(ls), np.concatenate(fs)
+
+
+def _segment(l0, f0, l1, f1, vm: float, frac: np.ndarray):
+    """(leader, follower) (k, 3) metres at the fractions `frac` of one step from voxels 0 to 1: straight
+    lines, or, for an orbit (leader still, follower moved), the follower on its arc around the leader."""
+    k = len(frac)
+    a0, a1 = (l0 + 0.5) * vm, (l1 + 0.5) * vm
+    b0, b1 = (f0 + 0.5) * vm, (f1 + 0.5) * vm
+    lead = a0[None] + frac[:, None] * (a1 - a0)[None]
+    if np.array_equal(l0, l1) and not np.array_equal(f0, f1):
+        r0, r1 = b0 - a0, b1 - a0
+        ang0, ang1 = math.atan2(r0[1], r0[0]), math.atan2(r1[1], r1[0])
+        d = (ang1 - ang0 + math.pi) % (2 * math.pi) - math.pi
+        rad = np.hypot(r0[0], r0[1])
+        ang = ang0 + frac * d
+        fol = np.stack([a0[0] + rad * np.cos(ang), a0[1] + rad * np.sin(ang), np.full(k, a0[2])], 1)
+    else:
+        fol = b0[None] + frac[:, None] * (b1 - b0)[None]
+    return lead, fol
+
+
+def _fly_parallel(
     policy, env_config, world, *, sorties: int, seed: int, speed_mps: float, rate_hz: float, t0: float
 ):
-    """(t_s, leader_m, follower_m): positions at the sensor's rate along `sorties` env episodes."""
+    """The campaign before session 4: `sorties` independent parallel episodes (different spawns)."""
     from lfscan_cli.env import BatchedScanEnv
     from lfscan_cli.env.config import config_for_world
 
@@ -69,21 +175,7 @@ def fly_campaign(
         f1 = st.follower_vox.copy()
         rows = np.flatnonzero(active & ~done & (actions != 8))  # 8 = return: the pair flies home
         for i in rows:
-            a0 = (l0[i] + 0.5) * vm
-            a1 = (l1[i] + 0.5) * vm
-            b0 = (f0[i] + 0.5) * vm
-            b1 = (f1[i] + 0.5) * vm
-            lead = a0[None] + frac[:, None] * (a1 - a0)[None]
-            if np.array_equal(l0[i], l1[i]) and not np.array_equal(f0[i], f1[i]):
-                # orbit: the follower flies the arc around the hovering leader
-                r0, r1 = b0 - a0, b1 - a0
-                ang0, ang1 = math.atan2(r0[1], r0[0]), math.atan2(r1[1], r1[0])
-                d = (ang1 - ang0 + math.pi) % (2 * math.pi) - math.pi
-                rad = np.hypot(r0[0], r0[1])
-                ang = ang0 + frac * d
-                fol = np.stack([a0[0] + rad * np.cos(ang), a0[1] + rad * np.sin(ang), np.full(k, a0[2])], 1)
-            else:
-                fol = b0[None] + frac[:, None] * (b1 - b0)[None]
+            lead, fol = _segment(l0[i], f0[i], l1[i], f1[i], vm, frac)
             ts.append(t0 + i * 1e4 + step * step_s + frac * step_s)
             ls.append(lead)
             fs.append(fol)
@@ -261,17 +353,33 @@ def rows_from_output(paths: list[Path]) -> list[dict]:
     return out
 
 
-def load_policy_by_name(name: str, env_config):
+def load_policy_by_name(name: str, env_config, gas: GasConfig | None = None, *, parallel: bool = False):
+    """A policy by name: a baseline (random, lawnmower, greedy, plume-survey), else a policy folder
+    (policies/NAME or a path). The lawnmower of a sequential campaign resumes each sortie where the
+    last one turned home (rl/campaign.py's ResumingLawnmower, as `lfscan eval --sorties`).
+    plume-survey gets the case's mean wind (speed and direction, a met station's reading; the class
+    is not given: D), never the source: its env config carries `gas` only for the wind."""
+    from lfscan_cli.rl.campaign import ResumingLawnmower
     from lfscan_cli.rl.policy import load_policy, make_baseline
 
+    if name == "plume-survey":
+        if gas is None:
+            raise SystemExit("plume-survey needs the case's wind")
+        # The source is replaced by the config's default (a [gas] needs one; the survey never reads it).
+        wind = dataclasses.replace(gas.wind, stability="D")
+        met = dataclasses.replace(gas, wind=wind, sources=(SourceConfig(),))
+        return make_baseline(name, dataclasses.replace(env_config, gas=met), 0)
     if name in ("random", "lawnmower", "greedy"):
-        return make_baseline(name, env_config, 0)
+        pol = make_baseline(name, env_config, 0)
+        return ResumingLawnmower(pol) if name == "lawnmower" and not parallel else pol
     return load_policy(REPO / "policies" / name if not Path(name).exists() else name)
 
 
 def campaign_env_config(pol, base_config, gas: GasConfig):
     """The env a policy flies a case in: a policy that observes gas gets the case's plume (steady, no
-    draws: the env's beams feed its observation; the recorded beams come from the unsteady plume)."""
+    draws: the env's beams feed its observation; the recorded beams come from the unsteady plume).
+    Every other policy (plume-survey too: it reads the wind from its own config) flies the env
+    without gas."""
     cfg = getattr(pol, "env_config", None)
     if cfg is None or cfg.gas is None or not cfg.gas.observe:
         return base_config
@@ -290,7 +398,16 @@ def main() -> int:
     ap.add_argument("--cases", type=int, default=24)
     ap.add_argument("--first-case", type=int, default=0)
     ap.add_argument("--sorties", type=int, default=2)
-    ap.add_argument("--policies", default="default,lawnmower")
+    ap.add_argument(
+        "--policies",
+        default="default,lawnmower",
+        help="comma-separated: plume-survey, plume, lawnmower, default, ...",
+    )
+    ap.add_argument(
+        "--parallel-sorties",
+        action="store_true",
+        help="the campaign before session 4: sorties as independent parallel episodes on empty maps",
+    )
     ap.add_argument("--speed-mps", type=float, default=4.0)
     ap.add_argument("--rate-hz", type=float, default=5.0)
     ap.add_argument("--json", type=Path, default=None, help="write every case's numbers here")
@@ -320,8 +437,9 @@ def main() -> int:
         world = generate_world(env_config.world, int(1e9) + k)
         gas = make_case(k, world)
         for name in names:
-            pol = load_policy_by_name(name, env_config)
+            pol = load_policy_by_name(name, env_config, gas, parallel=args.parallel_sorties)
             t0 = time.perf_counter()
+            flown: dict = {}
             t, lead, fol = fly_campaign(
                 pol,
                 campaign_env_config(pol, env_config, gas),
@@ -331,6 +449,8 @@ def main() -> int:
                 speed_mps=args.speed_mps,
                 rate_hz=args.rate_hz,
                 t0=1.7e9 + k * 1e5,
+                parallel=args.parallel_sorties,
+                info=flown,
             )
             beams = simulate_beams(gas, world, t, lead, fol)
             r = evaluate_case(beams, gas, world, stability_given=args.stability_given, classes=args.classes)
@@ -341,6 +461,7 @@ def main() -> int:
                 wind_mps=gas.wind.speed_mps,
                 stability=gas.wind.stability,
                 seconds=time.perf_counter() - t0,
+                **flown,
             )
             rows.append(r)
             print(

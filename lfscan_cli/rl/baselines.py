@@ -42,6 +42,8 @@ def make_baseline(name: str, env_config: EnvConfig, seed: int = 0):
         return LawnmowerPolicy(env_config, seed)
     if name == "greedy":
         return GreedyPolicy(env_config, seed)
+    if name == "plume-survey":  # needs the wind: env_config.gas (lfscan_cli/rl/plume_survey.py)
+        return __import__("lfscan_cli.rl.plume_survey", fromlist=["_"]).PlumeSurveyPolicy(env_config, seed)
     raise ConfigError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
 
 

@@ -1,0 +1,336 @@
+"""A wind-aware plume survey: stacked crosswind transects downwind of the expected release.
+
+The way a mass-balance operator flies (Fosco et al., Methane 2025: stacked crosswind transects
+downwind of a controlled release). The policy knows what a user knows: the mean wind (speed and the
+direction it blows FROM, as a met station reads it) and roughly where the release is (the survey
+area: `upwind_frac` x the world's width upwind of the world's centre, `side_frac` across the wind;
+the defaults are the envelope of benchmarks/gas_targets.py's cases). It never sees the source.
+
+Plan (per pair, made at the first step of a sortie from the world, the wind and the measured map):
+- Planes perpendicular to the wind at `planes_m` metres downwind of the world's centre (negative =
+  upwind of it, still downwind of every release in the area). A release 0.25-0.4 widths upwind is
+  then crossed 8..80 m downwind of it: close enough for a weak, stable (class E) plume to stay above
+  the sensor's floor near the ground, far enough that it has spread to a beam's height.
+- In each plane, a crosswind line (a 4-connected staircase on the grid for an oblique wind) spanning
+  `half_width_m` either side of the wind axis, flown at absolute layers: the model's plume keeps the
+  altitude of its source's ground, so the layers start at the lowest ground of the release area and
+  stack upward (`extra_layers` above the highest ground of the area). Where the terrain rises above a
+  layer the pair climbs over it (the lowest layer where both UAVs are free) and comes back down.
+- The follower flies at the bearing (one of the 8) nearest to the crosswind direction, so every beam
+  lies along the transect: a beam is a crosswind line integral, what mass balance sums.
+- Legs are flown lowest layer first, zig-zagging between the planes, then the next layer. A leg most
+  of whose voxels are already measured (the campaign's map carried over: `fly --continue`, or the
+  env reset with a measured map) is skipped, so each sortie flies the next planes and heights.
+- With `[gas] observe`, the wind comes from the observation's gas features (downwind unit vector and
+  speed, gas/envplume.py); otherwise from `env_config.gas.wind`. No other gas feature is used.
+
+Moves are only those `valid_action_mask` allows (blocked: climb); a target not reached within its
+distance plus `stall_steps` is skipped. Returns to launch by the baselines' battery rule
+(`_return_needed`), or when the plan is done.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lfscan_cli.env import EnvConfig, valid_action_mask
+from lfscan_cli.env.actions import DOWN, EAST, NORTH, ORBIT_CCW, ORBIT_CW, RETURN, SOUTH, UP, WEST
+from lfscan_cli.env.state import ScanState
+from lfscan_cli.errors import ConfigError
+from lfscan_cli.rl.baselines import _return_needed
+from lfscan_cli.world.geometry import NUM_BEARINGS, formation_offsets_table
+
+PLANES_M = (-8.0, 4.0, 16.0, 28.0)
+"""Default plane positions, metres downwind of the world's centre."""
+
+
+def wind_from_env(env_config: EnvConfig, obs: dict[str, np.ndarray] | None, n: int) -> np.ndarray:
+    """(N, 2) downwind unit vector (north, east) per pair: the gas features of `obs` when the config
+    observes gas, else `env_config.gas.wind`."""
+    from lfscan_cli.env.observation import gas_obs_size, vec_layout
+    from lfscan_cli.gas.plume import wind_to_unit
+
+    gas = env_config.gas
+    if gas is None:
+        raise ConfigError(
+            "the plume-survey policy needs the wind: give the env config a [gas] table (its wind is "
+            "what a met station reads; the source is not used)"
+        )
+    if gas.observe and obs is not None and gas_obs_size(env_config):
+        g = vec_layout(env_config)["gas"].start
+        d = np.asarray(obs["vec"][:, g : g + 2], dtype=np.float64)
+        norm = np.hypot(d[:, 0], d[:, 1])
+        ok = norm > 1e-6
+        out = np.zeros((n, 2))
+        out[ok] = d[ok] / norm[ok, None]
+        if ok.all():
+            return out
+        fallback = np.array(wind_to_unit(gas.wind.from_deg), dtype=np.float64)
+        out[~ok] = fallback
+        return out
+    wn, we = wind_to_unit(gas.wind.from_deg)
+    return np.tile(np.array([float(wn), float(we)]), (n, 1))
+
+
+def crosswind_bearing(downwind: np.ndarray) -> int:
+    """The bearing index (0 = north, clockwise 45 deg steps) nearest to the crosswind direction
+    90 deg clockwise of `downwind` (north, east)."""
+    cn, ce = -downwind[1], downwind[0]
+    ang = math.degrees(math.atan2(ce, cn)) % 360.0
+    return int(round(ang / 45.0)) % NUM_BEARINGS
+
+
+def staircase(p0: np.ndarray, p1: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(K, 2) int64: the 4-connected voxel columns (n, e) along the segment p0 -> p1 (metres)."""
+    length = float(np.hypot(*(p1 - p0)))
+    k = max(int(math.ceil(length / (0.25 * voxel_m))), 1)
+    pts = p0[None] + (np.arange(k + 1) / k)[:, None] * (p1 - p0)[None]
+    cells = np.floor(pts / voxel_m).astype(np.int64)
+    out = [cells[0]]
+    for c in cells[1:]:
+        last = out[-1]
+        if np.array_equal(c, last):
+            continue
+        if c[0] != last[0] and c[1] != last[1]:
+            out.append(np.array([c[0], last[1]]))  # one axis at a time: the pair moves N/S/E/W
+        out.append(c)
+    return np.array(out, dtype=np.int64)
+
+
+class PlumeSurveyPolicy:
+    """Stacked crosswind transects downwind of the expected release (module docstring)."""
+
+    name = "plume-survey"
+
+    def __init__(
+        self,
+        env_config: EnvConfig,
+        seed: int = 0,
+        *,
+        planes_m: tuple[float, ...] = PLANES_M,
+        half_width_m: float = 40.0,
+        upwind_frac: tuple[float, float] = (0.25, 0.4),
+        side_frac: float = 0.15,
+        extra_layers: int = 1,
+        skip_measured_frac: float = 0.6,
+        stall_steps: int = 8,
+    ) -> None:
+        if env_config.gas is None:
+            wind_from_env(env_config, None, 1)  # the one clear error
+        self.env_config = env_config
+        self.planes_m = tuple(float(s) for s in planes_m)
+        self.half_width_m = float(half_width_m)
+        self.upwind_frac = upwind_frac
+        self.side_frac = float(side_frac)
+        self.extra_layers = int(extra_layers)
+        self.skip_measured_frac = float(skip_measured_frac)
+        self.stall_steps = int(stall_steps)
+        self.offsets = formation_offsets_table(env_config.spacing_vox)
+        self.n = -1
+        self.paths: list[np.ndarray] = []
+        self.legs: list[list[np.ndarray]] = []
+        """Per pair: the legs of its current sortie's plan (each (K, 3) leader voxels, in flight order)."""
+
+    # --- the interface of rl/baselines.py ----------------------------------------------------------
+
+    def reset(self, done_mask: np.ndarray) -> None:
+        if self.n >= 0 and len(done_mask) == self.n:
+            self.fresh |= np.asarray(done_mask, dtype=bool)
+
+    def act(self, obs: dict[str, np.ndarray], state: ScanState) -> np.ndarray:
+        cfg = self.env_config
+        n = state.num
+        if n != self.n:
+            self._alloc(n)
+        if self.fresh.any():
+            down = wind_from_env(cfg, obs, n)
+            for i in np.flatnonzero(self.fresh):
+                self._plan(i, state, down[i])
+            self.fresh[:] = False
+        mask = valid_action_mask(state, cfg)
+        rows = np.arange(n)
+        lead = state.leader_vox
+        # Targets reached: on to the next (a loop: consecutive path voxels may coincide after clipping).
+        for _ in range(4):
+            tgt = self._target()
+            at = (self.idx < self.path_len) & np.all(lead == tgt, axis=1)
+            if not at.any():
+                break
+            self._advance(at, lead)
+        self.stall += state.bearing_idx == self.bearing  # orbiting onto the bearing is no stall
+        stuck = (self.idx < self.path_len) & (self.stall > self.budget)
+        if stuck.any():
+            self._advance(stuck, lead)
+        tgt = self._target()
+        done = self.idx >= self.path_len
+        d = tgt - lead
+        action = np.full(n, -1, dtype=np.int64)
+        undecided = np.ones(n, dtype=bool)
+
+        def choose(cond: np.ndarray, a) -> None:
+            nonlocal undecided
+            pick = undecided & cond
+            action[pick] = a if np.isscalar(a) else np.asarray(a)[pick]
+            undecided = undecided & ~pick
+
+        choose(_return_needed(state, cfg) | done, RETURN)
+        # The follower onto the crosswind bearing first (climbing where the arc is blocked).
+        diff = (self.bearing - state.bearing_idx) % NUM_BEARINGS
+        orbit = np.where(diff <= 4, ORBIT_CW, ORBIT_CCW)
+        wrong_b = (diff != 0) & (self.orbit_tries < 12)
+        self.orbit_tries += wrong_b
+        choose(wrong_b & mask[rows, orbit], orbit)
+        choose(wrong_b & mask[:, UP] & (lead[:, 2] < state.occupied.shape[3] - 1), UP)
+        # Towards the target: climb first, then across (the longer axis first), then down.
+        choose((d[:, 2] > 0) & mask[:, UP], UP)
+        ns = np.where(d[:, 0] > 0, NORTH, SOUTH)
+        ew = np.where(d[:, 1] > 0, EAST, WEST)
+        n_first = np.abs(d[:, 0]) >= np.abs(d[:, 1])
+        want_n, want_e = d[:, 0] != 0, d[:, 1] != 0
+        choose(n_first & want_n & mask[rows, ns], ns)
+        choose(want_e & mask[rows, ew], ew)
+        choose(want_n & mask[rows, ns], ns)
+        horiz = want_n | want_e
+        choose(horiz & mask[:, UP], UP)  # blocked: over it
+        choose(~horiz & (d[:, 2] < 0) & mask[:, DOWN], DOWN)
+        # Boxed in or the target unreachable: skip it, make any valid move, else go home.
+        if undecided.any():
+            self._advance(undecided & ~done, lead)
+        for a in (UP, NORTH, SOUTH, EAST, WEST, DOWN):
+            choose(mask[:, a], a)
+        choose(np.ones(n, dtype=bool), RETURN)
+        return action
+
+    # --- plan ---------------------------------------------------------------------------------------
+
+    def _alloc(self, n: int) -> None:
+        self.n = n
+        self.fresh = np.ones(n, dtype=bool)
+        self.paths = [np.zeros((0, 3), dtype=np.int64) for _ in range(n)]
+        self.legs = [[] for _ in range(n)]
+        self.path = np.zeros((n, 1, 3), dtype=np.int64)
+        self.path_len = np.zeros(n, dtype=np.int64)
+        self.idx = np.zeros(n, dtype=np.int64)
+        self.stall = np.zeros(n, dtype=np.int64)
+        self.budget = np.zeros(n, dtype=np.int64)
+        self.bearing = np.zeros(n, dtype=np.int64)
+        self.orbit_tries = np.zeros(n, dtype=np.int64)
+
+    def _target(self) -> np.ndarray:
+        i = np.minimum(self.idx, np.maximum(self.path_len - 1, 0))
+        return self.path[np.arange(self.n), i]
+
+    def _advance(self, rows: np.ndarray, lead: np.ndarray) -> None:
+        self.idx[rows] += 1
+        self.stall[rows] = 0
+        tgt = self._target()
+        self.budget[rows] = np.abs(tgt[rows] - lead[rows]).sum(axis=1) + self.stall_steps
+
+    def plan_legs(self, occupied: np.ndarray, downwind: np.ndarray) -> tuple[int, list[np.ndarray]]:
+        """(bearing, legs) for one pair in world `occupied` (X, Y, Z) with wind towards `downwind`:
+        every leg a (K, 3) array of leader voxels along one crosswind line at one layer, in the
+        priority order (lowest layer first, zig-zag over the planes), each 6-connected except where
+        the terrain makes a column unusable."""
+        cfg = self.env_config
+        vm = cfg.world.voxel_m
+        x, y, z = occupied.shape
+        d = np.asarray(downwind, dtype=np.float64)
+        c = np.array([-d[1], d[0]])  # crosswind, 90 deg clockwise of downwind
+        b = crosswind_bearing(d)
+        off = self.offsets[b]
+        centre = np.array([0.5 * x * vm, 0.5 * y * vm])
+        # Beams reach from the leader along the follower's offset: the leader's line is shifted back.
+        proj = float(off[0] * c[0] + off[1] * c[1]) * vm
+        ground = _ground_top(occupied)
+        layers = self._layers(ground, centre, d, c, vm, z)
+        legs: list[np.ndarray] = []
+        for li, u in enumerate(layers):
+            order = self.planes_m if li % 2 == 0 else self.planes_m[::-1]
+            for pi, s in enumerate(order):
+                p0 = centre + s * d - self.half_width_m * c
+                p1 = centre + s * d + (self.half_width_m - proj) * c
+                if (li * len(order) + pi) % 2 == 1:
+                    p0, p1 = p1, p0
+                leg = self._leg(occupied, staircase(p0, p1, vm), off, u)
+                if len(leg) >= 3:
+                    legs.append(leg)
+        return b, legs
+
+    def _layers(self, ground, centre, d, c, vm, z) -> list[int]:
+        """Absolute layers (up index) from the lowest ground of the release area upward."""
+        w = min(ground.shape) * vm
+        up = np.linspace(self.upwind_frac[0], self.upwind_frac[1], 8) * w
+        side = np.linspace(-self.side_frac, self.side_frac, 9) * w
+        pts = centre[None, None] - up[:, None, None] * d + side[None, :, None] * c
+        ij = np.floor(pts.reshape(-1, 2) / vm).astype(np.int64)
+        inside = (
+            (ij[:, 0] >= 0) & (ij[:, 0] < ground.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < ground.shape[1])
+        )
+        g = ground[ij[inside, 0], ij[inside, 1]]
+        g = g[g < z - 1]
+        if not len(g):
+            g = ground[ground < z - 1]
+        lo = int(g.min()) if len(g) else 0
+        hi = int(np.percentile(g, 90)) if len(g) else 0
+        return list(range(lo, min(hi + 1 + self.extra_layers, z - 1) + 1))
+
+    def _leg(self, occupied: np.ndarray, cells: np.ndarray, off: np.ndarray, u: int) -> np.ndarray:
+        """Leader voxels of one line at layer >= u: per column the lowest layer from u up with open sky
+        above the leader and the follower (both inside); columns without one are left out."""
+        x, y, z = occupied.shape
+        fol = cells + off[None, :2]
+        inside = (
+            (cells[:, 0] >= 0)
+            & (cells[:, 0] < x)
+            & (cells[:, 1] >= 0)
+            & (cells[:, 1] < y)
+            & (fol[:, 0] >= 0)
+            & (fol[:, 0] < x)
+            & (fol[:, 1] >= 0)
+            & (fol[:, 1] < y)
+        )
+        cells, fol = cells[inside], fol[inside]
+        if not len(cells):
+            return np.zeros((0, 3), dtype=np.int64)
+        # Open sky above both (never under a canopy or an overhang): from the higher column top up.
+        ground = _ground_top(occupied)
+        lay = np.maximum(np.maximum(ground[cells[:, 0], cells[:, 1]], ground[fol[:, 0], fol[:, 1]]), u)
+        ok = lay < z
+        return np.concatenate([cells[ok], lay[ok, None]], axis=1).astype(np.int64)
+
+    def _plan(self, i: int, state: ScanState, downwind: np.ndarray) -> None:
+        """Pair i's path for this sortie: the legs not yet measured, each from its end nearer to the
+        pair (the previous leg's end)."""
+        b, legs = self.plan_legs(state.occupied[i], downwind)
+        meas = state.measured[i]
+        todo = [leg for leg in legs if meas[leg[:, 0], leg[:, 1], leg[:, 2]].mean() < self.skip_measured_frac]
+        pos = state.leader_vox[i].copy()
+        out = []
+        for leg in todo:
+            if np.abs(leg[-1] - pos).sum() < np.abs(leg[0] - pos).sum():
+                leg = leg[::-1]
+            out.append(leg)
+            pos = leg[-1]
+        self.legs[i] = out
+        path = np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+        self.paths[i] = path
+        if len(path) > self.path.shape[1]:
+            grown = np.zeros((self.n, len(path), 3), dtype=np.int64)
+            grown[:, : self.path.shape[1]] = self.path
+            self.path = grown
+        self.path[i, : len(path)] = path
+        self.path_len[i] = len(path)
+        self.idx[i] = 0
+        self.stall[i] = 0
+        self.budget[i] = (np.abs(path[0] - state.leader_vox[i]).sum() if len(path) else 0) + self.stall_steps
+        self.bearing[i] = b
+        self.orbit_tries[i] = 0
+
+
+def _ground_top(occupied: np.ndarray) -> np.ndarray:
+    """(X, Y) 1 + the highest occupied up index per column (0 if none), as World.ground_top_vox."""
+    z = occupied.shape[2]
+    top = z - np.argmax(occupied[:, :, ::-1], axis=2)
+    return np.where(occupied.any(axis=2), top, 0).astype(np.int64)

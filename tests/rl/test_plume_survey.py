@@ -1,0 +1,149 @@
+"""The plume-survey policy: a safe plan, crosswind transects, home in time, beams through a real plume."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from lfscan_cli.env import BatchedScanEnv, EnvConfig
+from lfscan_cli.env.actions import RETURN
+from lfscan_cli.errors import ConfigError
+from lfscan_cli.gas.config import GasConfig, SourceConfig, WindConfig
+from lfscan_cli.gas.plume import wind_to_unit
+from lfscan_cli.rl.baselines import make_baseline
+from lfscan_cli.rl.plume_survey import PlumeSurveyPolicy
+from lfscan_cli.world import WorldConfig, generate_world
+from lfscan_cli.world.geometry import formation_offsets_table
+
+WORLD = WorldConfig(
+    size_n_vox=32,
+    size_e_vox=32,
+    size_u_vox=16,
+    voxel_m=4.0,
+    hill_height_vox=5.0,
+    hill_scale_vox=12.0,
+    tree_density=0.02,
+    building_density=0.004,
+)
+
+
+def gas_config(from_deg: float, *, north_m: float = 64.0, east_m: float = 64.0, rate_g_s: float = 1.0):
+    wind = WindConfig(speed_mps=4.0, from_deg=from_deg, stability="D")
+    return GasConfig(sources=(SourceConfig(north_m=north_m, east_m=east_m, rate_g_s=rate_g_s),), wind=wind)
+
+
+def env_config(from_deg: float, **kw) -> EnvConfig:
+    return EnvConfig(world=WORLD, procedural=False, max_steps=400, gas=gas_config(from_deg, **kw))
+
+
+@pytest.fixture(scope="module")
+def world():
+    return generate_world(WORLD, 1_000_000_007)
+
+
+def test_needs_the_wind():
+    with pytest.raises(ConfigError, match="needs the wind"):
+        make_baseline("plume-survey", EnvConfig(world=WORLD))
+    assert isinstance(make_baseline("plume-survey", env_config(270.0)), PlumeSurveyPolicy)
+
+
+@pytest.mark.parametrize("from_deg", [0.0, 37.0, 90.0, 135.0, 200.0, 290.0])
+def test_plan_is_inside_free_and_crosswind(world, from_deg):
+    cfg = env_config(from_deg)
+    pol = PlumeSurveyPolicy(cfg)
+    down = np.array(wind_to_unit(from_deg))
+    b, legs = pol.plan_legs(world.occupied, down)
+    assert len(legs) >= 4
+    off = formation_offsets_table(cfg.spacing_vox)[b]
+    # The follower points crosswind (within the 22.5 deg of the 8 bearings).
+    along = (off[0] * down[0] + off[1] * down[1]) / np.hypot(off[0], off[1])
+    assert abs(along) <= math.sin(math.radians(22.5)) + 1e-9
+    shape = np.array(world.shape)
+    ground = world.ground_top_vox()
+    for leg in legs:
+        fol = leg + off
+        for v in (leg, fol):
+            assert (v >= 0).all() and (v < shape).all()
+            assert not world.occupied[v[:, 0], v[:, 1], v[:, 2]].any()
+        assert (leg[:, 2] >= ground[leg[:, 0], leg[:, 1]]).all()  # above terrain (and trees)
+        # The line runs crosswind: its end-to-end direction is perpendicular to the wind.
+        span = (leg[-1, :2] - leg[0, :2]).astype(float)
+        assert np.hypot(*span) >= 8
+        assert abs(span @ down) / np.hypot(*span) < 0.3
+        # Horizontal steps are 4-connected (one axis at a time), as the pair moves.
+        steps = np.abs(np.diff(leg[:, :2], axis=0)).sum(axis=1)
+        assert (steps <= 1).mean() > 0.9
+    # Lowest layers first: the layers flown never go down along the plan by more than the terrain makes.
+    lows = [int(np.percentile(leg[:, 2], 25)) for leg in legs]
+    assert lows[0] <= np.median(lows)
+
+
+def fly(cfg: EnvConfig, world, sorties: int = 1, seed: int = 3):
+    """One pair, the sorties in sequence with the map carried over; (leader, follower) voxels, stats."""
+    env = BatchedScanEnv(dataclasses.replace(cfg, gas=None), num_envs=1, seed=seed, world=world)
+    obs = env.reset(seed=seed)
+    st = env.state
+    launch, bearing = st.leader_vox[0].copy(), int(st.bearing_idx[0])
+    pol = PlumeSurveyPolicy(cfg)
+    lead, fol, stats, legs = [], [], [], []
+    for s in range(sorties):
+        if s:
+            env.step_idx[0] = 0
+            obs = env.place(0, launch, bearing, home_vox=launch, battery_frac=np.ones(2))
+        pol.reset(np.ones(1, dtype=bool))
+        while True:
+            a = pol.act(obs, st)
+            if len(legs) == s:  # the plan of sortie s, made at its first step
+                legs.append([leg.copy() for leg in pol.legs[0]])
+            if a[0] == RETURN and s < sorties - 1:
+                break
+            obs, _, term, trunc = env.step(a)
+            if term[0] or trunc[0]:
+                stats.append(env.pop_episode_stats())
+                break
+            lead.append(st.leader_vox[0].copy())
+            fol.append(st.follower_vox[0].copy())
+    return np.array(lead), np.array(fol), stats, legs
+
+
+def test_flies_home_in_time_without_collisions(world):
+    lead, fol, stats, _ = fly(env_config(250.0), world)
+    s = stats[0]
+    assert s["returned_home"][0] and not s["depleted"][0]
+    assert s["collisions"][0] == 0 and s["boundary_hits"][0] == 0
+    assert len(lead) > 150  # it used the battery, not only the first minutes of it
+
+
+def test_next_sortie_flies_the_next_legs(world):
+    _, _, _, legs = fly(env_config(120.0), world, sorties=2)
+
+    def ends(leg):
+        return frozenset([tuple(leg[0]), tuple(leg[-1])])
+
+    plan = [ends(leg) for leg in legs[0]]
+    # Sortie 2 skips the legs sortie 1 measured: it starts several legs into the plan.
+    assert len(legs[1]) < len(legs[0])
+    assert plan.index(ends(legs[1][0])) >= 4
+
+
+def test_beams_cross_a_real_plume(world):
+    from lfscan_cli.gas.beams import BeamSimulator
+    from lfscan_cli.gas.plume import Plume
+
+    from_deg = 300.0
+    wn, we = wind_to_unit(from_deg)
+    # A weak release on the ground 40 m upwind of the world's centre, 10 m off the wind axis.
+    n = 64.0 - 40.0 * wn - 10.0 * we
+    e = 64.0 - 40.0 * we + 10.0 * wn
+    cfg = env_config(from_deg, north_m=n, east_m=e, rate_g_s=0.3)
+    lead, fol, _, _ = fly(cfg, world)
+    vm = world.voxel_m
+    sim = BeamSimulator(Plume(cfg.gas, world), world)
+    a, b = (lead + 0.5) * vm, (fol + 0.5) * vm
+    ok = sim.clear(a, b)
+    total = sim.true_ppm_m(None, a[ok], b[ok])
+    excess = total - cfg.gas.background_ppm * np.linalg.norm(a[ok] - b[ok], axis=1)
+    assert (excess > cfg.gas.sensor.floor_ppm_m).sum() >= 10 and excess.max() > 3 * cfg.gas.sensor.floor_ppm_m
