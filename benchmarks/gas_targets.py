@@ -386,8 +386,11 @@ def campaign_env_config(pol, base_config, gas: GasConfig):
     case = dataclasses.replace(
         gas,
         observe=True,
+        observe_frame=cfg.gas.observe_frame,
         r_gas_log=cfg.gas.r_gas_log,
         r_gas_per_ppm_m=cfg.gas.r_gas_per_ppm_m,
+        r_gas_found=cfg.gas.r_gas_found,
+        r_gas_high=cfg.gas.r_gas_high,
         episode=dataclasses.replace(cfg.gas.episode, randomize=False),
     )
     return dataclasses.replace(cfg, gas=case)
