@@ -149,7 +149,7 @@ def evaluate_case(
 ) -> dict:
     from lfscan_cli.errors import GasError
     from lfscan_cli.gas.analysis import truth_field
-    from lfscan_cli.gas.flux import FluxConfig, invert_source, mass_balance, model_field
+    from lfscan_cli.gas.flux import FluxConfig, estimate_emission
     from lfscan_cli.gas.reconstruct import ReconstructConfig, build_system, reconstruct_system, truth_metrics
 
     q = gas.sources[0].rate_g_s
@@ -171,31 +171,42 @@ def evaluate_case(
     # --stability-given hands it the true class.
     mean_wind = gas.wind if stability_given else dataclasses.replace(gas.wind, stability="D")
     fc = FluxConfig(fit_stabilities=classes)
-    inv = invert_source(
-        system, world, gas, mean_wind, stability=gas.wind.stability if stability_given else None, cfg=fc
+    est = estimate_emission(
+        system,
+        world,
+        gas,
+        mean_wind,
+        stability=gas.wind.stability if stability_given else None,
+        cfg=fc,
+        rconfig=rc,
+        rec=rec,
     )
-    model = model_field(inv, world, gas, mean_wind)
+    inv, mb, mbm = est["inversion"], est["mass_balance"], est["model_mass_balance"]
     # Model-based reconstruction: the fitted plume as the prior, the beams correct it where they reach.
-    rec_m = reconstruct_system(system, world, rc, prior_ppm=model, check_plume=False)
+    rec_m = est["model_reconstruction"]
     mm = truth_metrics(rec_m, true, world.voxel_m, plume.ppm_per_g_m3)
     out["correlation"] = mm["correlation"]
     out["mass_recovery"] = mm["mass_recovery"]
     free = ~world.occupied
     out["correlation_all_free"] = float(np.corrcoef(rec_m.excess_ppm[free], true[free])[0, 1])
-    mb = mass_balance(rec, world, mean_wind, plume.ppm_per_g_m3, fc, model_ppm=model)
-    out["inversion_g_s"] = inv["emission_g_s"]
-    out["ci95_g_s"] = inv["ci95_g_s"]
-    lo, hi = inv["ci95_g_s"]
-    out["ci_covers"] = bool(lo is not None and lo <= q <= hi)
-    out["mass_balance_g_s"] = mb["emission_g_s"]
-    out["inversion_err"] = (inv["emission_g_s"] - q) / q
 
     def rel(v):
         return (v - q) / q if v is not None and math.isfinite(v) else float("nan")
 
+    out["method"] = est["method"]
+    out["emission_g_s"] = est["emission_g_s"]
+    out["emission_err"] = rel(est["emission_g_s"])
+    out["ci95_g_s"] = est["ci95_g_s"]
+    lo, hi = est["ci95_g_s"]
+    out["ci_covers"] = bool(lo is not None and lo <= q <= hi)
+    out["inversion_g_s"] = inv["emission_g_s"]
+    out["inversion_ci95_g_s"] = inv["ci95_g_s"]
+    out["inversion_err"] = rel(inv["emission_g_s"])
+    out["mass_balance_g_s"] = mb["emission_g_s"]
     out["mass_balance_err"] = rel(mb["emission_g_s"])
     out["mass_balance_raw_err"] = rel(mb["emission_uncorrected_g_s"])
-    out["sampled_flux_share"] = mb["sampled_flux_share"]
+    out["model_mass_balance_err"] = rel(mbm["emission_g_s"])
+    out["sampled_flux_share"] = mbm["sampled_flux_share"]
     s = plume.sources[0]
     out["source_offset_m"] = float(
         np.hypot(inv["source_north_m"] - s.north_m, inv["source_east_m"] - s.east_m)
@@ -211,9 +222,10 @@ def print_table(rows: list[dict], names: list[str]) -> None:
         "| policy | plumes | beams per campaign (median) | crossed | emission: median abs error (crossed) "
         "| emission: median abs error (all; not crossed = 100 %) | within 20 % | 95 % CI covers the truth "
         "| correlation (model-based): median | correlation >= 0.8 (all cases) | tomographic only: >= 0.8 "
-        "| mass balance corrected / raw: median abs error | sampled flux share (median) |"
+        "| mass balance corrected / raw: median abs error | sampled flux share (median) "
+        "| inversion alone: median abs error (crossed) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         rr = [r for r in rows if r["policy"] == name]
         ok = [r for r in rr if "error" not in r]
@@ -221,7 +233,9 @@ def print_table(rows: list[dict], names: list[str]) -> None:
         def fin(key, ok=ok):
             return np.array([r[key] for r in ok if r.get(key) is not None and math.isfinite(r[key])])
 
-        inv = np.abs(fin("inversion_err"))
+        # The headline estimate (`method` per row); rows saved before it existed carry the inversion.
+        inv = np.abs(np.array([_headline_err(r) for r in ok if math.isfinite(_headline_err(r))]))
+        inv_only = np.abs(fin("inversion_err"))
         all_inv = np.concatenate([inv, np.ones(len(rr) - len(ok))])
         corr, tomo = fin("correlation"), fin("correlation_tomo")
         cover = [r["ci_covers"] for r in ok if "ci_covers" in r]
@@ -236,16 +250,21 @@ def print_table(rows: list[dict], names: list[str]) -> None:
             f"| {np.median(corr) if len(corr) else float('nan'):.2f} | {int(np.sum(corr >= 0.8))} of {len(rr)} "
             f"| {int(np.sum(tomo >= 0.8))} of {len(rr)} "
             f"| {pct(np.abs(fin('mass_balance_err')))} / {pct(np.abs(fin('mass_balance_raw_err')))} "
-            f"| {np.median(share) if len(share) else float('nan'):.2f} |"
+            f"| {np.median(share) if len(share) else float('nan'):.2f} | {pct(inv_only)} |"
         )
         both = [
             r
             for r in ok
-            if abs(r["inversion_err"]) <= 0.2 and r.get("correlation") is not None and r["correlation"] >= 0.8
+            if abs(_headline_err(r)) <= 0.2 and r.get("correlation") is not None and r["correlation"] >= 0.8
         ]
         print(
             f"<!-- {name}: error <= 20 % and correlation >= 0.8 in the same case: {len(both)} of {len(rr)} -->"
         )
+
+
+def _headline_err(r: dict) -> float:
+    v = r.get("emission_err", r.get("inversion_err"))
+    return float(v) if v is not None else float("nan")
 
 
 def rows_from_output(paths: list[Path]) -> list[dict]:

@@ -45,6 +45,23 @@ def reconstruct(
     noise_ppm_m: Annotated[
         float | None, typer.Option(help="Beam noise, ppm*m (default: estimated from the beams).")
     ] = None,
+    model_based: Annotated[
+        bool,
+        typer.Option(
+            "--model-based",
+            help="Fit the plume model first (needs --wind-speed-mps and --wind-from-deg) and use it as "
+            "the prior: the beams correct it where they reach, it stands elsewhere.",
+        ),
+    ] = False,
+    wind_speed_mps: Annotated[
+        float | None, typer.Option("--wind-speed-mps", help="Mean wind speed (for --model-based), m/s.")
+    ] = None,
+    wind_from_deg: Annotated[
+        float | None, typer.Option(help="Direction the wind blows FROM, degrees (for --model-based).")
+    ] = None,
+    stability: Annotated[
+        str | None, typer.Option(help="Pasquill-Gifford class A-F for --model-based (default: fitted).")
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Reconstruct the 3D excess-methane field on the world's voxels from all beams.
@@ -67,13 +84,31 @@ def reconstruct(
         {"smooth": smooth, "sparsity_sigma": sparsity_sigma, "noise_ppm_m": noise_ppm_m},
         where="gas reconstruct",
     )
+    from lfscan_cli.errors import ConfigError
+
+    model_wind = None
+    if model_based:
+        if wind_speed_mps is None or wind_from_deg is None:
+            raise ConfigError("--model-based needs the mean wind: give --wind-speed-mps and --wind-from-deg")
+        model_wind = _wind(wind_speed_mps, wind_from_deg, 10.0, "rural", stability)
+    elif wind_speed_mps is not None or wind_from_deg is not None or stability is not None:
+        raise ConfigError("--wind-speed-mps, --wind-from-deg and --stability go with --model-based")
     if out is None and beams.is_dir():
         out = beams / "field.npz"
-    s = reconstruct_beams(beams, world_path=world, truth_path=truth, out=out, config=cfg)
+    s = reconstruct_beams(
+        beams,
+        world_path=world,
+        truth_path=truth,
+        out=out,
+        config=cfg,
+        model_wind=model_wind,
+        stability_known=stability is not None,
+    )
     if json_out:
         print_json(s)
         return
     rows = [
+        ("reconstruction", s["reconstruction"]),
         ("background", f"{s['background_ppm']:.4f} ppm"),
         ("peak excess", f"{s['peak_ppm']:.3f} ppm"),
         ("peak at", _fmt_lla(s["peak_lla"])),
@@ -83,6 +118,11 @@ def reconstruct(
         ("voxels crossed / solved", f"{s['observed_voxels']} / {s['unknown_voxels']}"),
         ("solve time", f"{s['solve_s']:.2f} s"),
     ]
+    if "model_emission_g_s" in s:
+        rows += [
+            ("prior: fitted plume", f"{s['model_emission_g_s']:.4g} g/s, class {s['model_stability']}"),
+            ("prior source", _fmt_lla(s["model_source_lla"])),
+        ]
     if "correlation" in s:
         rows += [
             ("rmse vs truth", f"{s['rmse_ppm']:.4f} ppm"),
@@ -92,6 +132,29 @@ def reconstruct(
     print_kv("gas field", rows)
     if "field_file" in s:
         info(f"wrote {s['field_file']}")
+
+
+_METHODS = ("auto", "inversion", "mass-balance", "model-mass-balance")
+
+
+def _wind(speed_mps: float, from_deg: float, reference_height_m: float, terrain: str, stability: str | None):
+    from lfscan_cli.config import from_dict
+    from lfscan_cli.errors import GasError
+    from lfscan_cli.gas.config import WindConfig
+
+    if not speed_mps > 0:
+        raise GasError(
+            f"--wind-speed-mps must be > 0 (a mass balance and a plume need wind), got {speed_mps:g}"
+        )
+    table = {
+        "speed_mps": speed_mps,
+        "from_deg": from_deg,
+        "reference_height_m": reference_height_m,
+        "terrain": terrain,
+    }
+    if stability is not None:
+        table["stability"] = stability.upper()
+    return from_dict(WindConfig, table, where="wind")
 
 
 @gas_app.command("flux")
@@ -110,7 +173,13 @@ def flux(
         str | None, typer.Option(help="Pasquill-Gifford class A-F (default: chosen by the inversion's fit).")
     ] = None,
     terrain: Annotated[str, typer.Option(help="Dispersion coefficients: rural or urban.")] = "rural",
-    method: Annotated[str, typer.Option(help="Headline estimate: inversion or mass-balance.")] = "inversion",
+    method: Annotated[
+        str,
+        typer.Option(
+            help="Headline estimate: auto (the model-based mass balance where the beams sample the "
+            "cross-section, else the inversion), inversion, mass-balance or model-mass-balance."
+        ),
+    ] = "auto",
     truth: Annotated[
         Path | None, typer.Option(help="The true plume ([gas] TOML): adds each method's relative error.")
     ] = None,
@@ -127,31 +196,17 @@ def flux(
       lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-speed-mps 4 --wind-from-deg 270
       lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-speed-mps 4 --wind-from-deg 270 --stability D --json
     """
-    from lfscan_cli.config import from_dict
-    from lfscan_cli.errors import ConfigError, GasError
+    from lfscan_cli.errors import ConfigError
     from lfscan_cli.gas.analysis import emission
-    from lfscan_cli.gas.config import WindConfig
 
-    if not wind_speed_mps > 0:
-        raise GasError(
-            f"--wind-speed-mps must be > 0 (a mass balance and a plume need wind), got {wind_speed_mps:g}"
-        )
-    if method not in ("inversion", "mass-balance"):
-        raise ConfigError(f"--method must be inversion or mass-balance, got {method!r}")
-    table = {
-        "speed_mps": wind_speed_mps,
-        "from_deg": wind_from_deg,
-        "reference_height_m": reference_height_m,
-        "terrain": terrain,
-    }
-    if stability is not None:
-        table["stability"] = stability.upper()
-    wind = from_dict(WindConfig, table, where="wind")
+    if method not in _METHODS:
+        raise ConfigError(f"--method must be one of {', '.join(_METHODS)}, got {method!r}")
+    wind = _wind(wind_speed_mps, wind_from_deg, reference_height_m, terrain, stability)
     s = emission(
         beams,
         world_path=world,
         wind=wind,
-        method="inversion" if method == "inversion" else "mass_balance",
+        method=method.replace("-", "_"),
         stability_known=stability is not None,
         truth_path=truth,
     )
@@ -163,9 +218,12 @@ def flux(
     def ci(c) -> str:
         return "-" if c[0] is None else f"[{c[0]:.3g}, {c[1]:.3g}]"
 
+    mbm = s["estimates"]["model_mass_balance"]
     rows = [
+        (f"headline ({s['method']})", f"{s['emission_g_s']:.4g} g/s", ci(s["ci95_g_s"])),
         ("inversion", f"{inv['emission_g_s']:.4g} g/s", ci(inv["ci95_g_s"])),
-        ("mass balance", f"{mb['emission_g_s']:.4g} g/s", ci(mb["ci95_g_s"])),
+        ("mass balance (model-based field)", f"{mbm['emission_g_s']:.4g} g/s", ci(mbm["ci95_g_s"])),
+        ("mass balance (tomographic field)", f"{mb['emission_g_s']:.4g} g/s", ci(mb["ci95_g_s"])),
     ]
     if truth is not None:
         rows.append(("truth", f"{s['true_emission_g_s']:.4g} g/s", ""))

@@ -20,7 +20,7 @@ import numpy as np
 from lfscan_cli.errors import GasError
 from lfscan_cli.gas.beamsfile import read_beams, resolve_beams_path, write_beams
 from lfscan_cli.gas.config import GasConfig, WindConfig, load_gas_config
-from lfscan_cli.gas.flux import FluxConfig, invert_source, mass_balance, model_field
+from lfscan_cli.gas.flux import FluxConfig, estimate_emission, invert_source, model_field
 from lfscan_cli.gas.plume import Plume, voxel_mean_excess_ppm
 from lfscan_cli.gas.reconstruct import (
     ReconstructConfig,
@@ -74,17 +74,41 @@ def reconstruct_beams(
     truth_path: str | Path | None = None,
     out: str | Path | None = None,
     config: ReconstructConfig | None = None,
+    model_wind: WindConfig | None = None,
+    stability_known: bool = False,
+    fconfig: FluxConfig | None = None,
 ) -> dict:
-    """Reconstruct the field of a run's or a file's beams; with a truth plume, the error metrics."""
+    """Reconstruct the field of a run's or a file's beams; with a truth plume, the error metrics.
+
+    `model_wind` (the mean wind): the model-based reconstruction - the plume fitted to the beams
+    (`invert_source`, the class given when `stability_known`) is the prior, the beams correct it
+    where they reach and it stands elsewhere; without it the purely tomographic field."""
     config = config or ReconstructConfig()
     world = load_world_for(input_path, world_path)
     beams = read_beams(input_path)
     truth_cfg = load_gas_config(truth_path) if truth_path is not None else None
     system = build_system(beams, world, dilate_vox=config.support_vox)
     rec = reconstruct_system(system, world, config)
+    model_info: dict = {}
+    if model_wind is not None:
+        gas = dataclasses.replace(GasConfig(), wind=model_wind)  # the sensor's ppm at 288 K, 1 atm
+        inv = invert_source(
+            system, world, gas, model_wind, stability=model_wind.stability if stability_known else None,
+            cfg=fconfig,
+        )  # fmt: skip
+        prior = model_field(inv, world, gas, model_wind)
+        rec = reconstruct_system(system, world, config, prior_ppm=prior, check_plume=False)
+        model_info = {
+            "model_emission_g_s": inv["emission_g_s"],
+            "model_source_lla": inv["source_lla"],
+            "model_stability": inv["stability"],
+            "model_meander_deg": inv["meander_deg"],
+        }
     pk, pk_lla = peak(rec, world)
     summary: dict = {
         "beams_file": str(resolve_beams_path(input_path)),
+        "reconstruction": "model-based" if model_wind is not None else "tomographic",
+        **model_info,
         "background_ppm": rec.background_ppm,
         "peak_ppm": pk,
         "peak_lla": list(pk_lla),
@@ -120,14 +144,16 @@ def emission(
     *,
     world_path: str | Path | None = None,
     wind: WindConfig,
-    method: Literal["inversion", "mass_balance"] = "inversion",
+    method: Literal["auto", "inversion", "mass_balance", "model_mass_balance"] = "auto",
     stability_known: bool = False,
     truth_path: str | Path | None = None,
     gas: GasConfig | None = None,
     rconfig: ReconstructConfig | None = None,
     fconfig: FluxConfig | None = None,
 ) -> dict:
-    """Emission rate by both methods; the top-level numbers are those of `method`."""
+    """Emission rate by every method (`flux.estimate_emission`); the top-level numbers are the
+    headline's (`auto`: the model-based mass balance where the beams sample the cross-section, else
+    the inversion) or those of `method`."""
     if not (math.isfinite(wind.speed_mps) and wind.speed_mps > 0):
         raise GasError("wind speed must be > 0 m/s")
     world = load_world_for(input_path, world_path)
@@ -136,19 +162,26 @@ def emission(
     gas = dataclasses.replace(gas or GasConfig(), wind=wind)
     system = build_system(beams, world, dilate_vox=rconfig.support_vox)
     rec = reconstruct_system(system, world, rconfig)
-    inv = invert_source(
-        system, world, gas, wind, stability=wind.stability if stability_known else None, cfg=fconfig
+    est = estimate_emission(
+        system,
+        world,
+        gas,
+        wind,
+        stability=wind.stability if stability_known else None,
+        cfg=fconfig,
+        rconfig=rconfig,
+        rec=rec,
     )
-    # The mass balance divides each cross-section's flux by the share the beams' support holds of the
-    # fitted plume's flux there (its shape, not its rate): `sampled_flux_share`.
-    mb = mass_balance(
-        rec, world, wind, gas.ppm_per_g_m3, fconfig, model_ppm=model_field(inv, world, gas, wind)
-    )
-    chosen = inv if method == "inversion" else mb
+    inv = est["inversion"]
+    estimates = {k: est[k] for k in ("inversion", "mass_balance", "model_mass_balance")}
+    if method == "auto":
+        value, ci, name = est["emission_g_s"], est["ci95_g_s"], est["method"]
+    else:
+        value, ci, name = estimates[method]["emission_g_s"], estimates[method]["ci95_g_s"], method
     out = {
-        "emission_g_s": chosen["emission_g_s"],
-        "ci95_g_s": chosen["ci95_g_s"],
-        "method": method,
+        "emission_g_s": value,
+        "ci95_g_s": ci,
+        "method": name,
         "source_lla": inv["source_lla"],
         "source_north_m": inv["source_north_m"],
         "source_east_m": inv["source_east_m"],
@@ -156,13 +189,14 @@ def emission(
         "stability": inv["stability"],
         "beams_used": rec.beams_used,
         "background_ppm": rec.background_ppm,
-        "estimates": {"inversion": inv, "mass_balance": mb},
+        "estimates": estimates,
     }
     if truth_path is not None:
         truth = load_gas_config(truth_path)
         q = sum(s.rate_g_s for s in truth.sources)
         out["true_emission_g_s"] = q
-        for k in ("inversion", "mass_balance"):
+        out["relative_error"] = (value - q) / q if math.isfinite(value) else None
+        for k in estimates:
             e = out["estimates"][k]["emission_g_s"]
             out["estimates"][k]["relative_error"] = (e - q) / q if math.isfinite(e) else None
     return out

@@ -72,6 +72,8 @@ class FluxConfig:
     """Largest wander the fit allows, degrees."""
     ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
     """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
+    combine_min_share: float = setting(0.5, ge=0.0, le=1.0)
+    """Headline: the model-based mass balance when the beams' support holds this share of the flux."""
 
     def __post_init__(self) -> None:
         check(self)
@@ -90,12 +92,21 @@ def check_wind(wind: WindConfig) -> None:
 
 
 def slab_fluxes(
-    rec: Reconstruction, world, wind: WindConfig, ppm_per_g_m3: float, *, field=None, mask=None
+    rec: Reconstruction,
+    world,
+    wind: WindConfig,
+    ppm_per_g_m3: float,
+    *,
+    field=None,
+    mask=None,
+    min_wind_height_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(distance_m (K,) of each slab's centre along the wind, flux_g_s (K,), observed share (K,)).
 
     `field` (X, Y, Z) ppm and `mask` (X, Y, Z) bool replace the reconstruction's field and support
-    (the flux of a model field, or of its part inside the support)."""
+    (the flux of a model field, or of its part inside the support). The wind of a voxel is the power
+    law at max(its height above the ground, `min_wind_height_m`; default the wind's
+    `min_transport_height_m`: the speed the plume model carries a ground release with)."""
     vm = world.voxel_m
     shape = world.shape
     wn, we = wind_to_unit(wind.from_deg)
@@ -107,7 +118,8 @@ def slab_fluxes(
     k = np.floor((s - s.min()) / vm).astype(np.int64)
     ground = world.ground_top_vox()[idx[:, 0], idx[:, 1]]
     height = (idx[:, 2] - ground + 0.5) * vm
-    u = wind.speed_at(np.maximum(height, 0.5))
+    floor = wind.min_transport_height_m if min_wind_height_m is None else min_wind_height_m
+    u = wind.speed_at(np.maximum(height, max(floor, 0.5)))
     fld = rec.excess_ppm if field is None else field
     x = fld[free]
     if mask is not None:
@@ -128,7 +140,8 @@ def _mass_balance_point(rec: Reconstruction, world, wind: WindConfig, ppm_per_g_
     wn, we = wind_to_unit(wind.from_deg)
     pk = np.unravel_index(int(np.argmax(rec.excess_ppm)), world.shape)
     s_peak = (pk[0] + 0.5) * world.voxel_m * wn + (pk[1] + 0.5) * world.voxel_m * we
-    down = dist >= s_peak
+    # The slab holding the peak counts (slab centres are half a voxel from its edges).
+    down = dist + 0.5 * world.voxel_m > s_peak
     if not down.any() or share[down].max() <= 0:
         return float("nan"), np.zeros(0, dtype=np.int64), dist, flux, share
     sel = np.nonzero(down & (share >= cfg.min_coverage_rel * share[down].max()))[0]
@@ -143,6 +156,7 @@ def mass_balance(
     cfg: FluxConfig | None = None,
     *,
     model_ppm: np.ndarray | None = None,
+    model_rate_g_s: float | None = None,
 ) -> dict:
     """Mass-balance emission (see the module docstring): emission_g_s, ci95_g_s, slabs used.
 
@@ -156,23 +170,33 @@ def mass_balance(
     raw_q = q
     sampled = None
     if model_ppm is not None and len(sel):
-        _, m_all, _ = slab_fluxes(rec, world, wind, ppm_per_g_m3, field=model_ppm)
         _, m_in, _ = slab_fluxes(rec, world, wind, ppm_per_g_m3, field=model_ppm, mask=rec.support)
+        if model_rate_g_s is not None and model_rate_g_s > 0:
+            # Relative to what the model emits: also the part of the plume the terrain swallows (the
+            # flat-ground plume runs into rising ground) and the part outside the free section.
+            m_all = np.full_like(m_in, model_rate_g_s)
+        else:
+            _, m_all, _ = slab_fluxes(rec, world, wind, ppm_per_g_m3, field=model_ppm)
         sh = np.where(m_all > 0, m_in / np.where(m_all > 0, m_all, 1.0), 0.0)
         keep = sel[sh[sel] >= cfg.min_sampled_share]
         sampled = float(np.median(sh[sel]))
         if len(keep):
+            # The median of the corrected sections weighted by their share: a section that sees a
+            # sliver of the plume (far, lifted and diluted) counts less than one across its core.
             flux = flux.copy()
             flux[keep] = flux[keep] / sh[keep]
             sel = keep
-            q = float(np.median(flux[sel]))
+            q = _weighted_median(flux[sel], sh[sel])
         else:
             q = float("nan")
     ci: list[float | None] = [None, None]
     if cfg.bootstrap and len(sel) >= 3:
         rng = np.random.default_rng([cfg.seed, 0xF1])
-        f = flux[sel]
-        boots = np.median(f[rng.integers(0, len(f), (cfg.bootstrap, len(f)))], axis=1)
+        pick = rng.integers(0, len(sel), (cfg.bootstrap, len(sel)))
+        if sampled is not None:
+            boots = np.array([_weighted_median(flux[sel][p], sh[sel][p]) for p in pick])
+        else:
+            boots = np.median(flux[sel][pick], axis=1)
         ci = [float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))]
     return {
         "method": "mass_balance",
@@ -185,6 +209,12 @@ def mass_balance(
         "slab_flux_g_s": [float(f) for f in flux[sel]],
         "slab_observed_share": [float(s) for s in share[sel]],
     }
+
+
+def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
+    o = np.argsort(v)
+    c = np.cumsum(w[o])
+    return float(v[o][np.searchsorted(c, 0.5 * c[-1])])
 
 
 # --- source inversion -------------------------------------------------------------------------------
@@ -509,3 +539,75 @@ def _local_to_lla(world, n_m: float, e_m: float, up_m: float) -> tuple[float, fl
     lat0, lon0, alt0 = world.origin_lla
     lat, lon, alt = pymap3d.ned2geodetic(n_m, e_m, -up_m, lat0, lon0, alt0)
     return float(lat), float(lon), float(alt)
+
+
+# --- the reported estimate ----------------------------------------------------------------------------
+
+
+def estimate_emission(
+    system: BeamSystem,
+    world,
+    gas: GasConfig,
+    wind: WindConfig,
+    *,
+    stability: str | None = None,
+    cfg: FluxConfig | None = None,
+    rconfig=None,
+    rec: Reconstruction | None = None,
+) -> dict:
+    """Every emission estimate of a campaign's beams and the headline one.
+
+    - `inversion`: `invert_source` (the plume model fitted to all beams).
+    - `mass_balance`: the flux through the downwind cross-sections of the tomographic field (`rec`,
+      reconstructed here when not given), corrected by the fitted plume's sampled share.
+    - `model_mass_balance`: the same flux through the model-based field (the fitted plume as the prior,
+      the beams correcting it where they reach: `reconstruct_system(prior_ppm=...)`) inside the beams'
+      support, divided by the share of the fitted plume's emission that passes there. Where the beams
+      sample the cross-section this is the beams' flux; the model supplies only the unsampled part's
+      shape. It does not carry the tomographic field's low bias (the L1 term and the background trade
+      mass for background) nor the inversion's all-or-nothing rate.
+
+    The headline (`method`): `model_mass_balance` when the beams' support holds at least
+    `cfg.combine_min_share` of the fitted plume's flux in its cross-sections, else `inversion`.
+    Returns {"emission_g_s", "ci95_g_s", "method", "inversion", "mass_balance", "model_mass_balance",
+    "model_ppm", "model_reconstruction"}."""
+    from lfscan_cli.gas.reconstruct import ReconstructConfig, reconstruct_system
+
+    cfg = cfg or FluxConfig()
+    rconfig = rconfig or ReconstructConfig()
+    if rec is None:
+        rec = reconstruct_system(system, world, rconfig)
+    inv = invert_source(system, world, gas, wind, stability=stability, cfg=cfg)
+    model = model_field(inv, world, gas, wind)
+    q_inv = inv["emission_g_s"]
+    mb = mass_balance(rec, world, wind, gas.ppm_per_g_m3, cfg, model_ppm=model, model_rate_g_s=q_inv)
+    rec_m = reconstruct_system(system, world, rconfig, prior_ppm=model, check_plume=False)
+    mbm = mass_balance(rec_m, world, wind, gas.ppm_per_g_m3, cfg, model_ppm=model, model_rate_g_s=q_inv)
+    mbm["method"] = "model_mass_balance"
+    share = mbm["sampled_flux_share"]
+    use_mb = (
+        q_inv > 0
+        and math.isfinite(mbm["emission_g_s"])
+        and share is not None
+        and share >= cfg.combine_min_share
+    )
+    head = mbm if use_mb else inv
+    ci = _scaled_ci(inv["ci95_g_s"], q_inv, head["emission_g_s"])
+    mbm["ci95_g_s"] = _scaled_ci(inv["ci95_g_s"], q_inv, mbm["emission_g_s"])
+    return {
+        "emission_g_s": head["emission_g_s"],
+        "ci95_g_s": ci,
+        "method": head["method"],
+        "inversion": inv,
+        "mass_balance": mb,
+        "model_mass_balance": mbm,
+        "model_ppm": model,
+        "model_reconstruction": rec_m,
+    }
+
+
+def _scaled_ci(ci: list, q_ref: float, q: float) -> list:
+    """The inversion's relative interval carried over to another estimate of the same plume."""
+    if ci[0] is None or not (q_ref > 0 and math.isfinite(q)):
+        return [None, None]
+    return [float(ci[0] * q / q_ref), float(ci[1] * q / q_ref)]

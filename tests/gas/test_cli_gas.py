@@ -56,6 +56,33 @@ def test_reconstruct_json_fields_truth_and_field_file(run_cli, tmp_path):
     assert (tmp_path / "g.png").stat().st_size > 10_000
 
 
+def test_reconstruct_model_based_says_so_and_fills_the_field_from_the_prior(run_cli, tmp_path):
+    """`--model-based`: the fitted plume is the prior; the JSON says which field it is. ~6 s."""
+    common = [
+        "gas",
+        "reconstruct",
+        EX / "beams.csv",
+        "--world",
+        WORLD,
+        "--truth",
+        REPO / "examples" / "plume.toml",
+    ]
+    wind = ["--wind-speed-mps", "4", "--wind-from-deg", "270", "--stability", "D"]
+    t = json.loads(_run(run_cli, *common, "--json").out)
+    r = _run(run_cli, *common, "--model-based", *wind, "-o", tmp_path / "f.npz", "--json")
+    assert r.code == 0, r.err
+    m = json.loads(r.out)
+    assert t["reconstruction"] == "tomographic" and m["reconstruction"] == "model-based"
+    assert m["model_stability"] == "D" and m["model_emission_g_s"] > 0
+    assert m["correlation"] > 0.5  # on this lawnmower flight the tomographic field is better (0.94 / 0.60)
+    f = np.load(tmp_path / "f.npz")
+    # The prior stands where no beam reaches: the model-based field is not 0 outside the support.
+    assert f["excess_ppm"][~f["support"] & ~f["occupied"]].max() > 0.01
+    for extra, needle in [(["--model-based"], "--wind-speed-mps"), (wind, "--model-based")]:
+        b = _run(run_cli, "gas", "reconstruct", EX / "beams.csv", "--world", WORLD, *extra)
+        assert b.code == 1 and needle in b.err and b.err.count("\n") == 1, b.err
+
+
 def test_flux_json_and_bad_input(run_cli, tmp_path):
     r = _run(
         run_cli,
@@ -74,10 +101,12 @@ def test_flux_json_and_bad_input(run_cli, tmp_path):
     )
     assert r.code == 0, r.err
     d = json.loads(r.out)
-    assert d["method"] == "inversion"
-    assert d["emission_g_s"] == pytest.approx(1.0, rel=0.2)  # examples/plume.toml: 1 g/s
+    assert d["method"] in ("inversion", "model_mass_balance")  # auto: the headline says which
+    # examples/plume.toml: 1 g/s; one lawnmower sortie at 20-24 m sees only the lifted plume
+    assert 0.5 < d["emission_g_s"] < 2.0
+    assert d["estimates"]["inversion"]["emission_g_s"] == pytest.approx(1.0, rel=0.2)
     assert len(d["ci95_g_s"]) == 2 and len(d["source_lla"]) == 3
-    assert set(d["estimates"]) == {"inversion", "mass_balance"}
+    assert set(d["estimates"]) == {"inversion", "mass_balance", "model_mass_balance"}
     bad = [
         (["--wind-speed-mps", "0", "--wind-from-deg", "270"], "wind"),
         (["--wind-speed-mps", "4", "--wind-from-deg", "270", "--stability", "Q"], "stability"),

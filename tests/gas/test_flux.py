@@ -136,5 +136,23 @@ def test_mass_balance_reports_and_corrects_the_unsampled_cross_section():
     model = model_field(inv, w, cfg, cfg.wind)
     r = mass_balance(rec, w, cfg.wind, plume.ppm_per_g_m3, model_ppm=model)
     assert 0.0 < r["sampled_flux_share"] < 1.0
-    assert abs(r["emission_g_s"] - 2.0) < abs(r["emission_uncorrected_g_s"] - 2.0)
     assert r["emission_g_s"] == pytest.approx(2.0, rel=0.3)
+
+
+def test_mass_balance_of_the_true_field_is_the_rate():
+    """The flux of the true (voxel-mean) plume through the downwind sections is the emission: the old
+    mass balance took the wind at each voxel's height (2 m up for the ground layer: 0.79 of the speed
+    that carries the plume) and gave 0.8 x the rate here (1.61 g/s of 2). ~1 s."""
+    from lfscan_cli.gas.flux import _mass_balance_point
+    from lfscan_cli.gas.plume import voxel_mean_excess_ppm
+
+    w, cfg, plume, system = _case(rate=2.0)
+    rec = reconstruct_system(system, w)
+    true = voxel_mean_excess_ppm(plume, w, points=3)
+    dist, flux, _ = slab_fluxes(rec, w, cfg.wind, plume.ppm_per_g_m3, field=true)
+    down = dist > 30.0  # 18 m and more downwind of the source (east 12 m, wind from the west)
+    assert np.median(flux[down]) == pytest.approx(2.0, rel=0.05)
+    # The section holding the field's peak counts (it was left out: slab centres vs the peak voxel's).
+    _, sel, d, *_ = _mass_balance_point(rec, w, cfg.wind, plume.ppm_per_g_m3, FluxConfig())
+    pk = np.unravel_index(int(np.argmax(rec.excess_ppm)), w.shape)
+    assert abs(d[sel].min() - (pk[1] + 0.5) * w.voxel_m) < w.voxel_m
