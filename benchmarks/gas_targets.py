@@ -244,6 +244,7 @@ def evaluate_case(
     from lfscan_cli.gas.flux import FluxConfig, estimate_emission
     from lfscan_cli.gas.reconstruct import ReconstructConfig, build_system, reconstruct_system, truth_metrics
 
+    t_start = time.perf_counter()
     q = gas.sources[0].rate_g_s
     out = {"beams": len(beams)}
     try:
@@ -293,6 +294,7 @@ def evaluate_case(
     out["ci_covers"] = bool(lo is not None and lo <= q <= hi)
     out["inversion_g_s"] = inv["emission_g_s"]
     out["inversion_ci95_g_s"] = inv["ci95_g_s"]
+    out["inversion_ci95_bootstrap_g_s"] = inv["ci95_bootstrap_g_s"]
     out["inversion_err"] = rel(inv["emission_g_s"])
     out["mass_balance_g_s"] = mb["emission_g_s"]
     out["mass_balance_err"] = rel(mb["emission_g_s"])
@@ -303,6 +305,7 @@ def evaluate_case(
     out["source_offset_m"] = float(
         np.hypot(inv["source_north_m"] - s.north_m, inv["source_east_m"] - s.east_m)
     )
+    out["eval_seconds"] = time.perf_counter() - t_start
     out["stability_fit"] = inv["stability"]
     out["meander_fit_deg"] = inv["meander_deg"]
     return out

@@ -121,7 +121,7 @@ def reconstruct_beams(
         "solve_s": rec.solve_s,
         "iterations": rec.iterations,
     }
-    extra: dict = {}
+    extra: dict = {"model_based": np.bool_(model_wind is not None)}
     if truth_cfg is not None:
         plume, true = truth_field(truth_cfg, world, beams.t_unix_s)
         m = truth_metrics(rec, true, world.voxel_m, plume.ppm_per_g_m3)

@@ -62,8 +62,12 @@ class FluxConfig:
     """With a model: a slab counts when the support holds at least this share of the model's flux."""
     fit_stabilities: str = "ABCDEF"
     """Pasquill-Gifford classes the inversion fits (each refined; the least residual wins) unless given."""
-    starts: int = setting(3, ge=1, le=50)
+    starts: int = setting(2, ge=1, le=50)
     """Distinct grid cells refined per stability class (multi-start least squares)."""
+    refine_nfev: int = setting(40, ge=1, le=10_000)
+    """Most residual evaluations of one least-squares refinement."""
+    refine_ftol: float = setting(1e-4, gt=0.0, le=1.0)
+    """The refinement stops when the residual's relative decrease is below this."""
     fit_meander: bool = True
     """Fit the wind's direction wander (the mean plume widens by sigma_theta * x; Gifford 1959)."""
     meander_start_deg: float = setting(3.0, ge=0.0, le=45.0)
@@ -72,6 +76,8 @@ class FluxConfig:
     """Largest wander the fit allows, degrees."""
     ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
     """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
+    model_error_rel: float = setting(0.15, ge=0.0, le=5.0)
+    """Model error (log std: meander, puffs, the class) added to the bootstrap's 95 % interval."""
     combine_min_share: float = setting(0.5, ge=0.0, le=1.0)
     """Headline: the model-based mass balance when the beams' support holds this share of the flux."""
 
@@ -408,7 +414,13 @@ def invert_source(
             p0 = np.clip([cn[c0], ce[c0], ch[c0], theta0 if cfg.fit_meander else 0.0], lo, hi)
             sols.append(
                 least_squares(
-                    resid, p0, bounds=(lo, hi), x_scale=[vm, vm, 2.0, 0.05], diff_step=1e-3, max_nfev=40
+                    resid,
+                    p0,
+                    bounds=(lo, hi),
+                    x_scale=[vm, vm, 2.0, 0.05],
+                    diff_step=1e-3,
+                    max_nfev=cfg.refine_nfev,
+                    ftol=cfg.refine_ftol,
                 )
             )
         p = min(sols, key=lambda r: r.cost).x
@@ -592,11 +604,18 @@ def estimate_emission(
         and share >= cfg.combine_min_share
     )
     head = mbm if use_mb else inv
-    ci = _scaled_ci(inv["ci95_g_s"], q_inv, head["emission_g_s"])
-    mbm["ci95_g_s"] = _scaled_ci(inv["ci95_g_s"], q_inv, mbm["emission_g_s"])
+    boot = inv["ci95_g_s"]
+    inv = dict(inv, ci95_bootstrap_g_s=boot, ci95_g_s=_calibrated_ci(boot, q_inv, q_inv, cfg.model_error_rel))
+    mbm["ci95_g_s"] = _calibrated_ci(boot, q_inv, mbm["emission_g_s"], cfg.model_error_rel)
+    ci = inv["ci95_g_s"] if head is not mbm else mbm["ci95_g_s"]
+    ci_method = (
+        f"{inv['ci_method']}, widened by a model error of {cfg.model_error_rel:g} (log std, added in "
+        "quadrature on each side; calibrated on the dev cases 1000+ of benchmarks/gas_targets.py)"
+    )
     return {
         "emission_g_s": head["emission_g_s"],
         "ci95_g_s": ci,
+        "ci_method": ci_method,
         "method": head["method"],
         "inversion": inv,
         "mass_balance": mb,
@@ -606,8 +625,12 @@ def estimate_emission(
     }
 
 
-def _scaled_ci(ci: list, q_ref: float, q: float) -> list:
-    """The inversion's relative interval carried over to another estimate of the same plume."""
-    if ci[0] is None or not (q_ref > 0 and math.isfinite(q)):
+def _calibrated_ci(ci: list, q_ref: float, q: float, model_error: float) -> list:
+    """The bootstrap interval of the rate `q_ref` (its relative spread, each side in log space) carried
+    to the estimate `q` and widened by the model error in quadrature: q exp(-+sqrt(w^2 + (1.96 s)^2))."""
+    if ci[0] is None or not (q_ref > 0 and math.isfinite(q) and q > 0):
         return [None, None]
-    return [float(ci[0] * q / q_ref), float(ci[1] * q / q_ref)]
+    z = 1.959964 * model_error
+    w_hi = math.hypot(math.log(max(ci[1], q_ref) / q_ref), z)
+    lo = 0.0 if ci[0] <= 0 else q * math.exp(-math.hypot(math.log(q_ref / min(ci[0], q_ref)), z))
+    return [float(lo), float(q * math.exp(w_hi))]

@@ -1,7 +1,10 @@
 """`lfscan plot gas field.npz|RUN`: the reconstructed methane field in slices, the beams, the source.
 
-Panels: (a) the horizontal slice through the field's peak (north up, east right) with the beams
-flown within a voxel of that height, (b) the vertical slice along east and (c) along north through
+Panels: (a) the terrain-following layer through the field's peak - in every column the voxel as
+many layers above that column's ground as the peak is above its own (north up, east right), so a
+ground-hugging plume stays in view over hills and hollows instead of a fixed altitude that is
+underground on the hills and far above the low ground - with the beams flown within a voxel of that
+height above the ground, (b) the vertical slice along east and (c) along north through
 the peak, excess ppm on one colour scale; voxels no beam informs are left blank, terrain and
 obstacles grey. When the field file carries the truth (`lfscan gas reconstruct --truth`), a second
 row shows the true field in the same slices and scale, and the source is marked (a star).
@@ -65,7 +68,10 @@ def _draw(d: dict[str, np.ndarray], target: Path, title: str | None) -> Path:
 
     field = d["excess_ppm"].astype(float)
     occ = d["occupied"].astype(bool)
+    model_based = bool(d["model_based"]) if "model_based" in d else False
     support = d["support"].astype(bool) if "support" in d else d["observed"].astype(bool)
+    if model_based:  # the fitted plume stands where no beam reaches: the field is defined everywhere
+        support = ~d["occupied"].astype(bool)
     v = float(d["voxel_m"])
     nx, ny, nz = field.shape
     truth = d["true_excess_ppm"].astype(float) if "true_excess_ppm" in d else None
@@ -86,9 +92,13 @@ def _draw(d: dict[str, np.ndarray], target: Path, title: str | None) -> Path:
         for r in range(rows):
             f = field if r == 0 else truth
             mask = support if r == 0 else ~occ
-            label = "reconstructed" if r == 0 else "true (time-averaged)"
+            label = (
+                ("reconstructed (model-based)" if model_based else "reconstructed")
+                if r == 0
+                else "true (time-averaged)"
+            )
             _slices(axes[r], f, mask, occ, pk, v, norm, cmap, label)
-        _beams(axes[0][0], d, pk[2], v)
+        _beams(axes[0][0], d, int(pk[2] - ground_top(occ)[pk[0], pk[1]]), occ, v)
         if "sources_m" in d:
             for ax_row in axes:
                 for s in np.atleast_2d(d["sources_m"]):
@@ -109,18 +119,35 @@ def _draw(d: dict[str, np.ndarray], target: Path, title: str | None) -> Path:
         bg = float(d["background_ppm"]) if "background_ppm" in d else float("nan")
         if title:
             fig.suptitle(title)
-        note = (
-            f"background {bg:.3f} ppm (estimated); blank: no beam informs the voxel; grey: terrain/obstacles"
-        )
+        blank = "" if model_based else "blank: no beam informs the voxel; "
+        note = f"background {bg:.3f} ppm (estimated); {blank}grey: terrain/obstacles"
         if over:
             note += f"; teal: true excess above the scale (up to {float(truth[~occ].max()):.2g} ppm where no beam flew)"
         fig.text(0.0, -0.02, note, fontsize=6.5, ha="left", va="top")
         return save(fig, target)
 
 
+def ground_top(occ: np.ndarray) -> np.ndarray:
+    """(X, Y) per column the index of its lowest voxel with free sky above (as World.ground_top_vox)."""
+    z = occ.shape[2]
+    top = z - np.argmax(occ[:, :, ::-1], axis=2)
+    return np.where(occ.any(axis=2), top, 0).astype(np.int64)
+
+
+def terrain_layer(a: np.ndarray, occ: np.ndarray, above: int) -> tuple[np.ndarray, np.ndarray]:
+    """(values (X, Y), inside (X, Y)): per column the voxel `above` layers over its ground; `inside`
+    is False where that is above the grid's top."""
+    k = ground_top(occ) + above
+    inside = k < a.shape[2]
+    kk = np.minimum(k, a.shape[2] - 1)
+    vals = np.take_along_axis(a, kk[:, :, None], axis=2)[:, :, 0]
+    return vals, inside
+
+
 def _slices(axs, f, mask, occ, pk, v, norm, cmap, label) -> None:
     nx, ny, nz = f.shape
     n0, e0, u0 = pk
+    above = int(u0 - ground_top(occ)[n0, e0])
     grey = np.array([0.55, 0.55, 0.55, 1.0])
 
     def show(ax, img, occ2d, extent, xl, yl, ttl):
@@ -136,21 +163,27 @@ def _slices(axs, f, mask, occ, pk, v, norm, cmap, label) -> None:
         ax.set_ylabel(yl)
         ax.set_title(ttl)
 
-    show(axs[0], (f[:, :, u0], mask[:, :, u0]), occ[:, :, u0], (0, ny * v, 0, nx * v), "east (m)", "north (m)",
-         f"({'a' if label.startswith('r') else 'd'}) {label}, {u0 * v:.0f}-{(u0 + 1) * v:.0f} m up")  # fmt: skip
+    fl, inside = terrain_layer(f, occ, above)
+    ml, _ = terrain_layer(mask, occ, above)
+    show(axs[0], (fl, ml & inside), ~inside, (0, ny * v, 0, nx * v), "east (m)", "north (m)",
+         f"({'a' if label.startswith('r') else 'd'}) {label}, {above * v:.0f}-{(above + 1) * v:.0f} m "
+         "above ground")  # fmt: skip
     show(axs[1], (f[n0, :, :].T, mask[n0, :, :].T), occ[n0, :, :].T, (0, ny * v, 0, nz * v), "east (m)", "up (m)",
          f"({'b' if label.startswith('r') else 'e'}) north {n0 * v:.0f}-{(n0 + 1) * v:.0f} m")  # fmt: skip
     show(axs[2], (f[:, e0, :].T, mask[:, e0, :].T), occ[:, e0, :].T, (0, nx * v, 0, nz * v), "north (m)", "up (m)",
          f"({'c' if label.startswith('r') else 'f'}) east {e0 * v:.0f}-{(e0 + 1) * v:.0f} m")  # fmt: skip
 
 
-def _beams(ax, d, u0: int, v: float) -> None:
+def _beams(ax, d, above: int, occ: np.ndarray, v: float) -> None:
     if "beams_leader_m" not in d:
         return
     a = d["beams_leader_m"].astype(float)
     b = d["beams_follower_m"].astype(float)
-    zmid = 0.5 * (a[:, 2] + b[:, 2])
-    near = np.abs(zmid - (u0 + 0.5) * v) <= v
+    mid = 0.5 * (a + b)
+    i = np.clip((mid[:, 0] // v).astype(np.int64), 0, occ.shape[0] - 1)
+    j = np.clip((mid[:, 1] // v).astype(np.int64), 0, occ.shape[1] - 1)
+    agl = mid[:, 2] - ground_top(occ)[i, j] * v  # the beam's height above the ground under it
+    near = np.abs(agl - (above + 0.5) * v) <= v
     if not near.any():
         return
     from matplotlib.collections import LineCollection

@@ -156,3 +156,24 @@ def test_mass_balance_of_the_true_field_is_the_rate():
     _, sel, d, *_ = _mass_balance_point(rec, w, cfg.wind, plume.ppm_per_g_m3, FluxConfig())
     pk = np.unravel_index(int(np.argmax(rec.excess_ppm)), w.shape)
     assert abs(d[sel].min() - (pk[1] + 0.5) * w.voxel_m) < w.voxel_m
+
+
+def test_headline_estimate_says_its_method_and_widens_the_bootstrap_interval():
+    """estimate_emission on a well-sampled plume: the model-based mass balance is the headline, near the
+    rate, its interval the bootstrap's widened by the model error (and holding the truth). ~4 s."""
+    from lfscan_cli.gas.flux import estimate_emission
+
+    w, cfg, plume, system = _case(rate=2.0)
+    fc = FluxConfig(grid_step_vox=2, search_heights_m=(1.0,), fit_stabilities="CDE", bootstrap=200)
+    est = estimate_emission(system, w, cfg, cfg.wind, cfg=fc)
+    assert est["method"] == "model_mass_balance"
+    assert est["model_mass_balance"]["sampled_flux_share"] >= fc.combine_min_share
+    assert est["emission_g_s"] == pytest.approx(2.0, rel=0.2)
+    inv = est["inversion"]
+    b_lo, b_hi = inv["ci95_bootstrap_g_s"]
+    lo, hi = inv["ci95_g_s"]
+    assert lo < b_lo and hi > b_hi
+    # each side at least the model error's 1.96 sigma in log space
+    assert np.log(hi / inv["emission_g_s"]) >= 1.95 * fc.model_error_rel
+    lo, hi = est["ci95_g_s"]
+    assert lo < 2.0 < hi
