@@ -309,7 +309,9 @@ def fly(
     gas: Annotated[
         Path | None,
         typer.Option(
-            "--gas", help="Plume TOML ([gas], examples/plume.toml): write the laser's beams.csv as it flies."
+            "--gas",
+            help="Plume TOML ([gas], examples/plume.toml): write the laser's beams.csv as it flies; a policy "
+            "that observes gas (policies/plume) gets its gas features from these beams and [gas.wind].",
         ),
     ] = None,
     pairs: Annotated[

@@ -798,15 +798,17 @@ class BatchedScanEnv:
 
     def _write_gas_vec(self, out: np.ndarray, rows) -> None:
         """[gas] observe: the gas features of `rows` (gas/envplume.py) into `out`."""
-        from lfscan_cli.gas.envplume import GAS_OBS_FIXED, excess_feature
+        from lfscan_cli.gas.live import write_gas_features  # the one definition, shared with flights
 
-        g = self._layout["gas"].start
         wind = self._gas_wind[rows]
-        out[:, g : g + 2] = wind[:, 0:2]
-        out[:, g + 2] = np.minimum(wind[:, 2] / 10.0, 1.0)
-        out[:, g + 3] = excess_feature(self._gas_last[rows])
-        out[:, g + 4] = excess_feature(self._gas_max[rows])
-        out[:, g + GAS_OBS_FIXED : self._layout["gas"].stop] = excess_feature(self._gas_block_max[rows])
+        write_gas_features(
+            out[:, self._layout["gas"]],
+            wind[:, 0:2],
+            wind[:, 2],
+            self._gas_last[rows],
+            self._gas_max[rows],
+            self._gas_block_max[rows],
+        )
 
 
 _GAS_ARRAYS = ("_gas_sources", "_gas_wind", "_gas_last", "_gas_max", "_gas_block_max")

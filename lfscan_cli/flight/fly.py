@@ -190,12 +190,15 @@ def fly_vehicles(
             from lfscan_cli.gas.recorder import GasRecorder
 
             recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
+            live = live_gas_features(mission, inputs, recorder.path, carried)
             recorder.start(lambda: (leader.state(), follower.state()))
             try:
                 result = mission.run()
             finally:
                 gas_summary = recorder.stop()
             gas_summary["plume"] = inputs.info.get("gas")
+            if live is not None:
+                gas_summary["live_features"] = live
             gas_summary["plume_digest"] = gas_config_digest(inputs.gas)
         if carried is not None:
             gas_summary.update(carried)
@@ -208,6 +211,33 @@ def fly_vehicles(
             hub.close()
         if own:
             folder.close()
+
+
+def live_gas_features(
+    mission: Mission, inputs: FlightInputs, beams_path: Path, carried: dict[str, Any] | None
+) -> dict[str, Any] | None:
+    """A gas-observing policy's features from this flight's beams.csv (gas/live.py), set on the
+    mission; returns the summary's record of how they are made, or None when the policy needs none.
+
+    The wind is the `--gas` plume's `[gas.wind]` (the operator's met station); a campaign's carried
+    beams feed the block map and the largest excess (not the last beam: that is this sortie's)."""
+    from lfscan_cli.env.observation import gas_obs_size
+    from lfscan_cli.gas.live import LiveGasFeatures
+
+    if inputs.gas is None or gas_obs_size(mission.env_config) == 0:
+        return None
+    n_carried = int(carried["beams_carried"]) if carried is not None else 0
+    live = LiveGasFeatures(beams_path, inputs.world, mission.env_config, inputs.gas.wind, carried=n_carried)
+    mission.gas_live = live
+    return {
+        "features": gas_obs_size(mission.env_config),
+        "background_ppm": live.background_ppm,
+        "wind_from_deg": float(inputs.gas.wind.from_deg),
+        "wind_speed_mps": live.speed_mps,
+        "blocks": list(live.blocks),
+        "carried_beams_in_map": n_carried,
+        "per_decision": "beams written since the previous decision (events.jsonl gas_features)",
+    }
 
 
 def carry_campaign_beams(inputs: FlightInputs, run_dir: Path) -> dict[str, Any] | None:

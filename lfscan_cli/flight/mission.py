@@ -188,6 +188,9 @@ class Mission:
         """Index of this pair's leader in the staggered return altitudes (several pairs: 2 * (p - 1))."""
         self._leader_target: np.ndarray | None = None
         self._leader_target_t = 0.0
+        self.gas_live: Any = None
+        """A gas-observing policy's live features (gas.live.LiveGasFeatures over the run's beams.csv)."""
+        self._gas_rec: dict[str, Any] | None = None
 
     # --- helpers ------------------------------------------------------------------------------
 
@@ -449,6 +452,16 @@ class Mission:
             except FlightError as e:
                 raise SafetyError(f"cannot set the {role}'s return altitude: {e}") from None
 
+    def _check_gas_feed(self) -> None:
+        """A policy that observes gas flies only with live gas features (before anything arms)."""
+        from lfscan_cli.env.observation import gas_obs_size
+
+        if gas_obs_size(self.env_config) > 0 and self.gas_live is None:
+            raise FlightError(
+                "this policy observes gas ([gas] observe) and the flight has no live gas features "
+                "(fly --gas PLUME.toml records the simulated laser's beams and feeds them)"
+            )
+
     def _wait_ready(self, timeout_s: float) -> None:
         links = {role: tr.link for role, tr in self.tracks.items()}
 
@@ -578,7 +591,12 @@ class Mission:
         """(action flown, action the policy chose, shield mask)."""
         from lfscan_cli.env import build_observation
 
-        obs = build_observation(state, self.env_config)
+        gas = None
+        if self.gas_live is not None:  # the beams since the previous decision, as the env's features
+            feats, self._gas_rec = self.gas_live.decide()
+            self.events.log("gas_features", step=int(state.step_idx[0]), **self._gas_rec)
+            gas = feats[None]
+        obs = build_observation(state, self.env_config, gas_features=gas)
         chosen = int(np.asarray(self.policy.act(obs, state)).reshape(-1)[0])
         mask = self.shield.action_mask(
             state.leader_vox[0], state.follower_vox[0], self.bearing_idx, self.spacing_vox
@@ -621,8 +639,9 @@ class Mission:
                 mask=[ACTION_NAMES[a] for a in range(NUM_ACTIONS) if mask[a]],
             )
         name = ACTION_NAMES[action]
+        gas = {"gas": self._gas_rec} if self._gas_rec is not None else {}
         if action == RETURN:
-            self.steps.append({"step": k, "action": name, "t_unix_s": time.time(), "new_voxels": 0})
+            self.steps.append({"step": k, "action": name, "t_unix_s": time.time(), "new_voxels": 0, **gas})
             raise MissionEnd("return_action", "the policy chose to return", 0)
         leader_path_vox, follower_path_vox, bearing_after = self.shield.action_targets(
             state.leader_vox[0], state.follower_vox[0], self.bearing_idx, self.spacing_vox, action
@@ -667,6 +686,7 @@ class Mission:
             "new_voxels": new,
             "coverage": self.coverage(),
             "budget": self.budget.tolist(),
+            **gas,
         }
         self.steps.append(rec)
         self.events.log("step", **rec)
@@ -813,6 +833,7 @@ class Mission:
         self.events.log("flight_start", follower_mode=self.config.follower_mode, **self.info)
         try:
             self._write_summary({"status": "flying", **self.info})
+            self._check_gas_feed()
             self._preflight()
             self._takeoff()
             self._formation()

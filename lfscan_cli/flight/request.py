@@ -68,6 +68,29 @@ class FlightInputs:
     start this run's beams.csv, so that it holds the whole campaign's beams."""
 
 
+def check_live_gas(env_config: Any, gas: Any, who: str) -> None:
+    """PolicyError (one line, before take-off) when a gas-observing policy cannot get its features in
+    flight: without `--gas` (no live sensor feed exists: a real laser's readings reach lfscan only
+    afterwards, through `lfscan gas ingest`), or with gas features the flight loop does not compute."""
+    from lfscan_cli.env.observation import gas_obs_size
+    from lfscan_cli.gas.live import gas_feature_count
+
+    n = gas_obs_size(env_config)
+    if n == 0:
+        return
+    if gas is None:
+        raise PolicyError(
+            f"{who} observes gas ([gas] observe) and lfscan has no live gas sensor feed (a real laser's "
+            "readings come in afterwards, with lfscan gas ingest): fly it with the simulated laser, --gas "
+            "PLUME.toml (e.g. examples/gas/plume_fly.toml), or fly a policy that does not observe gas"
+        )
+    if n != gas_feature_count(env_config):
+        raise PolicyError(
+            f"{who} observes {n} gas features, and the flight loop computes {gas_feature_count(env_config)} "
+            "(lfscan_cli/gas/live.py): it cannot fly this policy"
+        )
+
+
 @dataclass
 class FlyRequest:
     """One `lfscan fly`: the vehicles (or a simulator), what flies them, and the overrides."""
@@ -229,12 +252,6 @@ class FlyRequest:
             if self.response_delay_s is not None:
                 sim_over["response_delay_s"] = self.response_delay_s
             check_sim_table(sim_over)
-        policy, env_cfg, pinfo = self._policy_and_env(doc)
-        world, winfo = self._world(env_cfg)
-        run_dir = Path(self.out) if self.out is not None else default_run_dir()
-        from lfscan_cli.mavlink_signing import resolve_key
-
-        key = resolve_key(self.signing_key_file)
         gas = None
         digest = None
         if self.gas_file is not None:
@@ -243,7 +260,14 @@ class FlyRequest:
 
             gas = load_gas_config(self.gas_file)
             digest = gas_config_digest(gas)
+        policy, env_cfg, pinfo = self._policy_and_env(doc, gas)
+        world, winfo = self._world(env_cfg)
+        if gas is not None:
             winfo["gas"] = str(self.gas_file)
+        run_dir = Path(self.out) if self.out is not None else default_run_dir()
+        from lfscan_cli.mavlink_signing import resolve_key
+
+        key = resolve_key(self.signing_key_file)
         inputs = FlightInputs(world, env_cfg, policy, {**pinfo, **winfo, "signed": key is not None}, gas=gas)
         if self.continue_run is not None:
             from lfscan_cli.flight.report import campaign_sortie, load_campaign_beams, load_campaign_map
@@ -283,13 +307,21 @@ class FlyRequest:
             )
         return doc
 
-    def _policy_and_env(self, doc: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:
+    def _policy_and_env(self, doc: dict[str, Any], gas: Any = None) -> tuple[Any, Any, dict[str, Any]]:
+        """The policy (or baseline), the env config it flies with, and its summary record. `gas`: the
+        flight's `--gas` GasConfig: a baseline's env config without a plume gets it (a wind-aware
+        baseline reads the wind the operator is told from it), a gas-observing policy needs it."""
+        import dataclasses
+
         from lfscan_cli.env.config import EnvConfig, env_config_from_toml
 
         if self.baseline is not None:
             from lfscan_cli.rl.policy import make_baseline
 
             env_cfg = env_config_from_toml(doc) if ("env" in doc or "world" in doc) else EnvConfig()
+            if gas is not None and env_cfg.gas is None:
+                env_cfg = dataclasses.replace(env_cfg, gas=gas)
+            check_live_gas(env_cfg, gas, f"--baseline {self.baseline}")
             return (
                 make_baseline(self.baseline, env_cfg, self.seed),
                 env_cfg,
@@ -312,14 +344,7 @@ class FlyRequest:
             raise PolicyError(
                 f"the shipped policy cannot be used ({e}); pass --policy DIR or --baseline NAME"
             ) from None
-        from lfscan_cli.env.observation import gas_obs_size
-
-        if gas_obs_size(pol.env_config) > 0:
-            raise PolicyError(
-                f"the policy at {path} observes gas ([gas] observe) and the flight loop does not feed it live "
-                "gas features yet: evaluate it with lfscan eval, or fly another policy (--policy "
-                "policies/default or policies/campaign)"
-            )
+        check_live_gas(pol.env_config, gas, f"the policy at {path}")
         conflicts = env_conflicts(doc, pol.env_config)
         if conflicts:
             raise ConfigError(

@@ -12,7 +12,8 @@ Gas features of the observation (`[gas] observe`, `gas_obs_size`): the downwind 
 grid's frame (north, east: what a met station tells the operator), the wind speed / 10 m/s, the last
 beam's excess, the episode's largest excess, and per coarse horizontal block (the env's
 `coarse_blocks` north x east, 4 x 4 when off) the largest excess of the beams taken with the leader
-in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1).
+in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1). The definitions
+are in `gas/live.py` (`write_gas_features`), which flights use too.
 """
 
 from __future__ import annotations
@@ -21,14 +22,19 @@ import numpy as np
 
 from lfscan_cli.gas.beams import beam_excess_ppm_m
 from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, SourceConfig, WindConfig
+from lfscan_cli.gas.live import (  # noqa: F401 - the feature definitions, shared with flights
+    EXCESS_LOG_MAX,
+    EXCESS_SCALE_PPM_M,
+    GAS_OBS_FIXED,
+    block_index,
+    excess_feature,
+    gas_blocks,
+    gas_feature_count,
+)
 from lfscan_cli.gas.plume import _ground_up_m, gaussian_ppm, wind_row, wind_to_unit
 
 GAS_DRAW_BASE = 16
 """First draw index of the per-episode plume in the env's streams (the reset uses 0 and 1)."""
-EXCESS_SCALE_PPM_M = 5.0
-EXCESS_LOG_MAX = 6.0
-GAS_OBS_FIXED = 5
-"""Gas features before the block map: downwind north, east, speed, last excess, largest excess."""
 
 # Per source: north_m, east_m, ground_up_m, height_m, rate_g_s, transport_speed_mps.
 SRC_FIELDS = 6
@@ -36,25 +42,12 @@ SRC_FIELDS = 6
 WIND_FIELDS = 10
 
 
-def excess_feature(excess_ppm_m) -> np.ndarray:
-    """Beam excess (ppm*m) -> the observation's [0, 1] feature, min(log1p(x / 5) / 6, 1)."""
-    x = np.maximum(np.asarray(excess_ppm_m, dtype=np.float64), 0.0)
-    return np.minimum(np.log1p(x / EXCESS_SCALE_PPM_M) / EXCESS_LOG_MAX, 1.0)
-
-
-def gas_blocks(env_config) -> tuple[int, int]:
-    """(north, east) blocks of the gas excess map: the env's coarse blocks, or 4 x 4 when those are off."""
-    b = env_config.coarse_blocks
-    return (int(b[0]), int(b[1])) if b[0] > 0 else (4, 4)
-
-
 def gas_obs_size(env_config) -> int:
     """Gas features in `vec` (0 without `[gas]` or without `observe`)."""
     g = env_config.gas
     if g is None or not g.observe:
         return 0
-    bn, be = gas_blocks(env_config)
-    return GAS_OBS_FIXED + bn * be
+    return gas_feature_count(env_config)
 
 
 class EnvPlume:
@@ -166,7 +159,4 @@ class EnvPlume:
 
     def block_of(self, leader_vox: np.ndarray) -> np.ndarray:
         """(M,) horizontal block (north-major) of the leader voxels in the gas excess map."""
-        bn, be = self.blocks
-        x, y, _ = self.shape
-        en, ee = -(-x // bn), -(-y // be)
-        return (leader_vox[:, 0] // en) * be + leader_vox[:, 1] // ee
+        return block_index(leader_vox, self.shape, self.blocks)

@@ -102,15 +102,20 @@ def test_config_unknown_world_key_and_policy_conflicts_are_errors(run_cli, in_tm
     assert not (in_tmp / "r").exists() and not (in_tmp / "runs").exists()
 
 
-def test_gas_observing_policy_is_refused_before_take_off(run_cli, in_tmp) -> None:
-    """policies/plume reads live gas features the flight loop does not compute: one line, no vehicle, no run."""
+def test_gas_observing_policy_without_gas_is_refused_before_take_off(run_cli, in_tmp) -> None:
+    """policies/plume needs live gas features; without --gas there is no feed: one line, no vehicle, no run."""
     from lfscan_cli.flight.request import default_policy_dir
 
     plume = default_policy_dir().parent / "plume"
     t0 = time.monotonic()
     r = run_cli("fly", "--sitl", "--policy", plume, "--out", in_tmp / "r")
     _one_line_error(r)
-    assert "observes gas" in r.err and time.monotonic() - t0 < 10
+    assert "observes gas" in r.err and "no live gas sensor feed" in r.err and "--gas" in r.err
+    assert time.monotonic() - t0 < 10
+    r = run_cli("fly", "--leader", "udpin://0.0.0.0:14590", "--follower", "udpin://0.0.0.0:14591",
+                "--policy", plume, "--out", in_tmp / "r")  # fmt: skip
+    _one_line_error(r)
+    assert "no live gas sensor feed" in r.err
     assert not (in_tmp / "r").exists() and not (in_tmp / "runs").exists()
 
 

@@ -1,0 +1,205 @@
+"""The gas features of a policy's observation, one definition for the env and for flights.
+
+A policy trained with `[gas] observe` reads `GAS_OBS_FIXED + bn * be` features at the end of `vec`
+(`gas_feature_count`):
+
+- the downwind unit vector in the grid's frame (north, east): where the wind blows to;
+- the wind speed at the reference height / 10 m/s, at most 1;
+- the last beam's excess over background, as `excess_feature`;
+- the largest excess of the sortie so far;
+- per horizontal block (`gas_blocks`: the env's `coarse_blocks` north x east, 4 x 4 when those are
+  off; north-major) the largest excess of the beams taken with the leader in that block.
+
+Excess features are `excess_feature(x) = min(log1p(max(x, 0) / 5 ppm*m) / 6, 1)`. `write_gas_features`
+turns the five quantities into the features; the batched env (`env/batched.py`) and the flight loop
+both call it, so the two cannot drift apart.
+
+In the env every step has one beam (at the pair's new voxels; its excess is 0 when the line is
+blocked). In flight the laser measures at its own rate (10 Hz) while the pair moves: `LiveGasFeatures`
+reads the run's `beams.csv` as the recorder writes it and, at each decision of the policy, folds in
+the beams written since the previous decision: "last" is the excess of the newest of them (0 when
+none was measured since the previous decision: all blocked, stale or out of range, as the env's
+blocked beam), the largest excess and the block map take all of them. The excess is the beam's
+`ppm_m` minus the background the policy's env assumes (`[gas] background_ppm`) times the beam's
+length (from its two ends as written), the block is that of the leader's voxel at the beam. The
+wind is what the operator is told (a met station): the flight's `--gas` `[gas.wind]`, speed and
+direction as configured (the simulated turbulence's meander is not known to the operator).
+
+A campaign's later sortie (`fly --continue`) has the earlier sorties' beams at the head of its
+beams.csv (`carried`): they feed the largest excess and the block map from the first decision on
+(the same plume: `fly --continue` refuses a run simulated with another one; the block map is the
+campaign's memory of where the plume was found, as the measured map is its memory of what was
+seen), but never "last", which is this sortie's newest beam.
+
+`replay_features` recomputes every decision's features from a finished run's beams.csv and the
+counts the flight logged, for checks and analysis.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+EXCESS_SCALE_PPM_M = 5.0
+"""Excess scale of `excess_feature`, ppm*m."""
+EXCESS_LOG_MAX = 6.0
+"""log1p(excess / scale) at which `excess_feature` saturates at 1."""
+GAS_OBS_FIXED = 5
+"""Gas features before the block map: downwind north, east, speed, last excess, largest excess."""
+WIND_SPEED_SCALE_MPS = 10.0
+"""The speed feature is speed / this, at most 1."""
+
+
+def excess_feature(excess_ppm_m) -> np.ndarray:
+    """Beam excess (ppm*m) -> the observation's [0, 1] feature, min(log1p(x / 5) / 6, 1)."""
+    x = np.maximum(np.asarray(excess_ppm_m, dtype=np.float64), 0.0)
+    return np.minimum(np.log1p(x / EXCESS_SCALE_PPM_M) / EXCESS_LOG_MAX, 1.0)
+
+
+def gas_blocks(env_config) -> tuple[int, int]:
+    """(north, east) blocks of the gas excess map: the env's coarse blocks, or 4 x 4 when those are off."""
+    b = env_config.coarse_blocks
+    return (int(b[0]), int(b[1])) if b[0] > 0 else (4, 4)
+
+
+def gas_feature_count(env_config) -> int:
+    """Features `write_gas_features` writes for this env config (observing or not)."""
+    bn, be = gas_blocks(env_config)
+    return GAS_OBS_FIXED + bn * be
+
+
+def block_index(leader_vox, shape, blocks: tuple[int, int]) -> np.ndarray:
+    """(M,) horizontal block (north-major) of leader voxels (M, 3) in a grid of `shape`; voxels
+    outside the grid count in the nearest block."""
+    v = np.asarray(leader_vox, dtype=np.int64).reshape(-1, 3)
+    bn, be = blocks
+    x, y = int(shape[0]), int(shape[1])
+    en, ee = -(-x // bn), -(-y // be)
+    n = np.clip(v[:, 0], 0, x - 1)
+    e = np.clip(v[:, 1], 0, y - 1)
+    return (n // en) * be + e // ee
+
+
+def write_gas_features(out: np.ndarray, downwind_ne, speed_mps, last_excess, max_excess, block_max) -> None:
+    """Write the gas features of N pairs into `out` (N, GAS_OBS_FIXED + B), in place.
+
+    `downwind_ne` (N, 2) unit vector the wind blows towards (north, east); `speed_mps` (N,) at the
+    reference height; `last_excess`, `max_excess` (N,) and `block_max` (N, B) in ppm*m.
+    """
+    out[:, 0:2] = downwind_ne
+    out[:, 2] = np.minimum(np.asarray(speed_mps) / WIND_SPEED_SCALE_MPS, 1.0)
+    out[:, 3] = excess_feature(last_excess)
+    out[:, 4] = excess_feature(max_excess)
+    out[:, GAS_OBS_FIXED:] = excess_feature(block_max)
+
+
+def beam_excess(beams, world, background_ppm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(excess ppm*m (M,), leader voxel (M, 3)) of beams (gas.Beams) over a background in ppm."""
+    a, b = beams.local_m(world)
+    length_m = np.linalg.norm(b - a, axis=1)
+    excess = np.asarray(beams.ppm_m, dtype=np.float64) - float(background_ppm) * length_m
+    v = world.voxel_m
+    vox = np.floor(a / v).astype(np.int64)
+    return excess, vox
+
+
+class LiveGasFeatures:
+    """A policy's gas features from the beams of a flight as they are written (module docstring).
+
+    `beams_path`: the run's beams.csv (may not exist yet); `env_config`: the policy's (blocks,
+    background); `wind`: the operator's WindConfig; `carried`: rows at the head of the file from
+    earlier sorties.
+    """
+
+    def __init__(self, beams_path: str | Path, world, env_config, wind, *, carried: int = 0) -> None:
+        from lfscan_cli.gas.plume import wind_to_unit
+
+        self.path = Path(beams_path)
+        self.world = world
+        self.blocks = gas_blocks(env_config)
+        gas = getattr(env_config, "gas", None)
+        self.background_ppm = float(gas.background_ppm) if gas is not None else 1.9
+        wn, we = wind_to_unit(wind.from_deg)
+        self.downwind_ne = np.array([float(wn), float(we)])
+        self.speed_mps = float(wind.speed_mps)
+        self.carried = int(carried)
+        self.rows = 0
+        """Beams read so far (carried ones included)."""
+        self.last_ppm_m = 0.0
+        self.max_ppm_m = 0.0
+        self.block_max = np.zeros(self.blocks[0] * self.blocks[1])
+        self._offset = 0
+        self._header = True
+
+    def _read_new(self):
+        """The complete rows appended to the file since the last call, as gas.Beams (maybe empty)."""
+        from lfscan_cli.errors import GasError
+        from lfscan_cli.gas.beamsfile import BEAMS_COLUMNS, Beams
+
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._offset)
+                chunk = f.read()
+        except FileNotFoundError:
+            chunk = b""
+        except OSError as e:
+            raise GasError(f"cannot read the flight's beams {self.path}: {e.strerror or e}") from None
+        end = chunk.rfind(b"\n") + 1  # a row being written is read at the next decision
+        lines = chunk[:end].splitlines()
+        self._offset += end
+        if self._header and lines:
+            if lines[0].decode("utf-8", "replace").strip() != ",".join(BEAMS_COLUMNS):
+                raise GasError(f"{self.path}: not a beams file written by lfscan (header {lines[0][:80]!r})")
+            lines = lines[1:]
+            self._header = False
+        rows = np.array([[float(x) for x in ln.split(b",")] for ln in lines if ln.strip()], dtype=np.float64)
+        rows = rows.reshape(-1, len(BEAMS_COLUMNS))
+        return Beams(rows[:, 0], rows[:, 1:4], rows[:, 4:7], rows[:, 7])
+
+    def feed(self, beams) -> int:
+        """Fold beams (gas.Beams, in file order, continuing the rows so far) in; returns this
+        sortie's beams among them."""
+        m = len(beams)
+        if m == 0:
+            return 0
+        excess, vox = beam_excess(beams, self.world, self.background_ppm)
+        blk = block_index(vox, self.world.shape, self.blocks)
+        np.maximum.at(self.block_max, blk, excess)
+        self.max_ppm_m = max(self.max_ppm_m, float(np.max(excess)))
+        own = np.arange(self.rows, self.rows + m) >= self.carried
+        self.rows += m
+        if own.any():
+            self.last_ppm_m = float(excess[np.flatnonzero(own)[-1]])
+        return int(own.sum())
+
+    def step(self, beams) -> tuple[np.ndarray, dict[str, Any]]:
+        """One decision from the beams since the previous one (gas.Beams): (features (F,) float32, the
+        record for the step log: rows read, this sortie's new beams, the features)."""
+        new = self.feed(beams)
+        if new == 0:
+            self.last_ppm_m = 0.0  # nothing measured since the previous decision (the env's blocked beam)
+        out = np.zeros((1, GAS_OBS_FIXED + self.block_max.size), dtype=np.float32)
+        write_gas_features(
+            out,
+            self.downwind_ne[None],
+            np.array([self.speed_mps]),
+            np.array([self.last_ppm_m]),
+            np.array([self.max_ppm_m]),
+            self.block_max[None],
+        )
+        rec = {"beams_read": self.rows, "new_beams": new, "features": [float(x) for x in out[0]]}
+        return out[0], rec
+
+    def decide(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """At a decision of the flight: `step` with the rows written to the file since the previous one."""
+        return self.step(self._read_new())
+
+
+def replay_features(beams, world, env_config, wind, decisions, *, carried: int = 0) -> np.ndarray:
+    """(D, F) the features of each decision from a run's beams (gas.Beams) and, per decision, the rows
+    it had read (`beams_read` of the step log, in order)."""
+    live = LiveGasFeatures(Path("beams.csv"), world, env_config, wind, carried=carried)
+    out = [live.step(beams.subset(np.arange(live.rows, int(n))))[0] for n in decisions]
+    return np.array(out, dtype=np.float32).reshape(len(out), -1)

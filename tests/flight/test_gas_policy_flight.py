@@ -1,0 +1,112 @@
+"""A gas-observing policy in flight: `lfscan fly --sitl --policy policies/plume --gas PLUME.toml`.
+
+One real flight on the embedded simulator (real MAVSDK links, the shipped world and plume of the
+README's gas example, ~35 s): it exits 0, both land at launch, beams.csv is written, and the gas
+features the policy saw at each decision (events.jsonl `gas_features`) are recomputed from beams.csv
+by a slow per-beam reference written here (pymap3d and the feature formulas of the env's docstring).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lfscan_cli.flight.runlog import read_events
+from lfscan_cli.gas.beamsfile import read_beams
+
+REPO = Path(__file__).resolve().parents[2]
+PLUME_POLICY = REPO / "policies" / "plume"
+PLUME_FLY = REPO / "examples" / "gas" / "plume_fly.toml"
+WORLD = REPO / "examples" / "world.npz"
+
+FAST = """
+[flight]
+step_timeout_s = 20.0
+land_timeout_s = 90.0
+
+[sim]
+udp_port_base = {port}
+speed_m_s = 8.0
+speed_up_m_s = 6.0
+speed_down_m_s = 6.0
+accel_m_s2 = 6.0
+accel_z_m_s2 = 6.0
+land_speed_m_s = 3.0
+land_alt_low_m = 2.0
+rtl_loiter_s = 0.0
+land_disarm_s = 0.3
+gps_warmup_s = 0.5
+wind_gust_m_s = 0.05
+"""
+
+
+def reference_features(rows, world, decisions, background_ppm, from_deg, speed_mps, blocks=(4, 4)):
+    """The features of each decision, beam by beam (the env's definitions, written out again)."""
+    import pymap3d
+
+    lat0, lon0, alt0 = world.origin_lla
+    x, y, _ = world.shape
+    en, ee = -(-x // blocks[0]), -(-y // blocks[1])
+
+    def feat(v: float) -> float:
+        return min(math.log1p(max(v, 0.0) / 5.0) / 6.0, 1.0)
+
+    best, block = 0.0, [0.0] * (blocks[0] * blocks[1])
+    out, done = [], 0
+    for n in decisions:
+        last = 0.0
+        for i in range(done, n):
+            t, la, lo, al, fla, flo, fal, ppm_m = rows[i]
+            a = pymap3d.geodetic2ned(la, lo, al, lat0, lon0, alt0)
+            b = pymap3d.geodetic2ned(fla, flo, fal, lat0, lon0, alt0)
+            excess = ppm_m - background_ppm * math.dist(a, b)
+            k = min(max(int(a[0] // world.voxel_m), 0), x - 1) // en * blocks[1]
+            k += min(max(int(a[1] // world.voxel_m), 0), y - 1) // ee
+            block[k] = max(block[k], excess)
+            best = max(best, excess)
+            last = excess
+        done = n
+        wn, we = -math.cos(math.radians(from_deg)), -math.sin(math.radians(from_deg))
+        out.append([wn, we, min(speed_mps / 10.0, 1.0), feat(last), feat(best), *(feat(v) for v in block)])
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_plume_policy_flies_on_live_gas_features(run_cli, tmp_path) -> None:
+    from lfscan_cli.world import load_world
+    from tests.flight.conftest import free_udp_pair
+
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text(FAST.format(port=free_udp_pair()))
+    run = tmp_path / "run"
+    r = run_cli(
+        "fly", "--sitl", "--policy", PLUME_POLICY, "--gas", PLUME_FLY, "--world", WORLD, "--config", cfg,
+        "--max-steps", "4", "--out", run, "--json",
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    s = json.loads(r.out)
+    assert s["landed"] and s["steps"] >= 1
+    for role in ("leader", "follower"):
+        assert s["vehicles"][role]["distance_from_launch_m"] < 1.5, s["vehicles"]
+    g = s["gas"]
+    assert g["live_features"]["features"] == 21 and g["live_features"]["carried_beams_in_map"] == 0
+    beams = read_beams(run)
+    assert len(beams) == g["beams"] > 0
+    decisions = [e for e in read_events(run / "events.jsonl") if e["kind"] == "gas_features"]
+    assert s["steps"] <= len(decisions) <= s["steps"] + 1  # each step, and a last decision to return
+    counts = [int(e["beams_read"]) for e in decisions]
+    assert counts == sorted(counts) and counts[-1] <= len(beams) and counts[0] > 0  # take-off beams count
+    seen = np.array([e["features"] for e in decisions])
+    rows = np.loadtxt(run / "beams.csv", delimiter=",", skiprows=1, ndmin=2)
+    ref = reference_features(rows, load_world(WORLD), counts, 1.9, 180.0, 4.0)
+    np.testing.assert_allclose(seen, ref, atol=2e-6)
+    np.testing.assert_allclose(
+        seen[:, 0:3], np.tile([1.0, 0.0, 0.4], (len(seen), 1)), atol=1e-7
+    )  # wind from the south, 4 m/s
+    # The features moved with the beams: new beams at every decision, the map holds the sortie's largest.
+    assert all(int(e["new_beams"]) > 0 for e in decisions)
+    assert seen[-1, 4] == pytest.approx(seen[-1, 5:].max(), abs=1e-7)

@@ -1,0 +1,128 @@
+"""Live gas features (gas/live.py): the env's definitions, from a beams.csv as it is written.
+
+Cheap (under a second): beams written row by row with the flight's BeamsWriter into a file that the
+live reader tails; the features against the formulas written out here; a campaign's carried rows
+feed the map but never "last"; the env still writes its gas features through the same function.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lfscan_cli.env.config import EnvConfig
+from lfscan_cli.errors import GasError
+from lfscan_cli.gas.beamsfile import BeamsWriter
+from lfscan_cli.gas.config import WindConfig
+from lfscan_cli.gas.live import LiveGasFeatures, excess_feature, replay_features
+from lfscan_cli.world import WorldConfig, generate_world
+
+
+@pytest.fixture(scope="module")
+def world():
+    return generate_world(WorldConfig(size_n_vox=16, size_e_vox=16, size_u_vox=8, voxel_m=4.0), 0)
+
+
+def _lla(world, n, e, up):
+    import pymap3d
+
+    return pymap3d.ned2geodetic(n, e, -up, *world.origin_lla)
+
+
+def _beam(world, leader_ne, ppm_m, t, length_m=12.0):
+    """One row: leader at (north, east) 20 m up, follower `length_m` east of it."""
+    n, e = leader_ne
+    return [t], [_lla(world, n, e, 20.0)], [_lla(world, n, e + length_m, 20.0)], [ppm_m]
+
+
+def test_features_follow_the_rows_written_since_the_previous_decision(world, tmp_path) -> None:
+    cfg = EnvConfig()  # coarse blocks off: 4 x 4
+    wind = WindConfig(speed_mps=12.0, from_deg=270.0)
+    path = tmp_path / "beams.csv"
+    live = LiveGasFeatures(path, world, cfg, wind)
+    f, rec = live.decide()  # no file yet: only the wind
+    np.testing.assert_allclose(
+        f[:3], [-math.cos(math.radians(270)), -math.sin(math.radians(270)), 1.0], atol=1e-7
+    )
+    assert rec == {"beams_read": 0, "new_beams": 0, "features": [float(x) for x in f]} and f[3:].max() == 0
+    bg = 1.9 * 12.0
+    w = BeamsWriter(path)
+    w.write(*_beam(world, (5.0, 5.0), bg + 40.0, 1.0))  # block 0: excess 40
+    w.write(*_beam(world, (40.0, 20.0), bg + 3.0, 2.0))  # north block 2, east block 1 -> 9: excess 3
+    f, rec = live.decide()
+    assert rec["beams_read"] == 2 and rec["new_beams"] == 2
+    assert f[3] == pytest.approx(excess_feature(3.0), abs=1e-4)  # the newest beam
+    assert f[4] == pytest.approx(excess_feature(40.0), abs=1e-4)  # the largest so far
+    blocks = np.zeros(16)
+    blocks[0], blocks[2 * 4 + 1] = 40.0, 3.0
+    np.testing.assert_allclose(f[5:], excess_feature(blocks), atol=1e-4)
+    # A row half written when the policy decides is read at the next decision.
+    w.close()
+    with path.open("a") as fh:
+        fh.write("3.000,47.3")
+        fh.flush()
+        f, rec = live.decide()
+        assert rec["new_beams"] == 0 and f[3] == 0.0 and f[4] == pytest.approx(excess_feature(40.0), abs=1e-4)
+    path.write_text(path.read_text()[: -len("3.000,47.3")])
+    w = BeamsWriter(path)
+    w.write(*_beam(world, (5.0, 5.0), bg - 2.0, 3.0))  # below background: feature 0, the maxima stay
+    w.close()
+    f, rec = live.decide()
+    assert rec == {"beams_read": 3, "new_beams": 1, "features": [float(x) for x in f]}
+    assert f[3] == 0.0 and f[5] == pytest.approx(excess_feature(40.0), abs=1e-4)
+
+
+def test_carried_beams_feed_the_map_not_the_last_beam(world, tmp_path) -> None:
+    from lfscan_cli.gas.beamsfile import read_beams
+
+    cfg = EnvConfig(coarse_blocks=(2, 2, 2))
+    wind = WindConfig(speed_mps=4.0, from_deg=180.0)
+    path = tmp_path / "beams.csv"
+    with BeamsWriter(path) as w:
+        w.write(*_beam(world, (50.0, 50.0), 1.9 * 12 + 80.0, 1.0))  # an earlier sortie's: block 3
+    live = LiveGasFeatures(path, world, cfg, wind, carried=1)
+    f, rec = live.decide()
+    assert f.shape == (9,) and rec["beams_read"] == 1 and rec["new_beams"] == 0
+    assert f[3] == 0.0 and f[4] == pytest.approx(excess_feature(80.0), abs=1e-4)
+    assert f[8] == pytest.approx(excess_feature(80.0), abs=1e-4) and f[5:8].max() == 0.0
+    with BeamsWriter(path) as w:
+        w.write(*_beam(world, (5.0, 5.0), 1.9 * 12 + 10.0, 2.0))
+    f2, rec2 = live.decide()
+    assert rec2["new_beams"] == 1 and f2[3] == pytest.approx(excess_feature(10.0), abs=1e-4)
+    # The replay from the finished file gives what the flight saw, decision by decision.
+    np.testing.assert_array_equal(
+        replay_features(read_beams(path), world, cfg, wind, [1, 2], carried=1), np.stack([f, f2])
+    )
+
+
+def test_a_file_that_is_not_a_beams_file_is_one_error(world, tmp_path) -> None:
+    path = tmp_path / "beams.csv"
+    path.write_text("time,value\n1,2\n")
+    with pytest.raises(GasError, match="not a beams file"):
+        LiveGasFeatures(path, world, EnvConfig(), WindConfig()).decide()
+
+
+def test_env_gas_features_use_the_shared_function(monkeypatch) -> None:
+    """The batched env writes its gas features through gas.live.write_gas_features (one definition)."""
+    import lfscan_cli.gas.live as live
+    from lfscan_cli.env.batched import BatchedScanEnv
+    from lfscan_cli.gas.config import gas_config_from_dict
+
+    calls = []
+    real = live.write_gas_features
+
+    def spy(out, *args):
+        calls.append(out.shape)
+        real(out, *args)
+
+    monkeypatch.setattr(live, "write_gas_features", spy)
+    gas = gas_config_from_dict({"observe": True, "episode": {"randomize": True}})
+    env = BatchedScanEnv(EnvConfig(max_steps=10, world_pool_size=2, gas=gas), num_envs=3, seed=0)
+    env.reset()
+    obs, *_ = env.step(np.zeros(3, dtype=np.int64))
+    assert calls and all(c[1] == 21 for c in calls)
+    want = np.zeros((3, 21), dtype=np.float32)
+    real(want, env._gas_wind[:, :2], env._gas_wind[:, 2], env._gas_last, env._gas_max, env._gas_block_max)
+    np.testing.assert_array_equal(obs["vec"][:, -21:], want)
