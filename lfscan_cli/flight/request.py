@@ -25,7 +25,7 @@ from lfscan_cli.flight.run_folder import check_out_folder
 from lfscan_cli.flight.safety import SafetyConfig
 from lfscan_cli.world import World
 
-BASELINES = ("random", "lawnmower", "greedy")
+BASELINES = ("random", "lawnmower", "greedy", "plume-survey")
 CONFIG_TABLES = ("flight", "safety", "sim", "env", "world")
 
 
@@ -110,7 +110,7 @@ class FlyRequest:
     policy: Path | None = None
     """Policy folder (None: the shipped policies/default, unless `baseline`)."""
     baseline: str | None = None
-    """Fly a rule-based policy instead: random, lawnmower or greedy."""
+    """Fly a rule-based policy instead: random, lawnmower, greedy or plume-survey (needs --gas: the wind)."""
     seed: int = 0
     """World seed (generated world) and launch pick (simulators)."""
     world_file: Path | None = None

@@ -12,8 +12,15 @@ Gas features of the observation (`[gas] observe`, `gas_obs_size`): the downwind 
 grid's frame (north, east: what a met station tells the operator), the wind speed / 10 m/s, the last
 beam's excess, the episode's largest excess, and per coarse horizontal block (the env's
 `coarse_blocks` north x east, 4 x 4 when off) the largest excess of the beams taken with the leader
-in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1). The definitions
-are in `gas/live.py` (`write_gas_features`), which flights use too.
+in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1). With `[gas]
+observe_frame` 3 more (`frame_features`): the leader's downwind and crosswind offset from the grid's
+centre / half the grid's shorter edge (clipped to [-1, 1]) and its height above the ground of its
+column / grid height (0 at the lowest free voxel): where the pair is relative to a plume released
+upwind of the surveyed area, and how low it flies. The feature definitions are in `gas/live.py`
+(`write_gas_features`), which flights use too.
+
+Reward hooks (all 0 by default): `r_gas_found` once per episode for the first beam whose excess
+reaches `FOUND_PPM_M`, `r_gas_high` per step times the height feature while none has (`search_penalty`).
 """
 
 from __future__ import annotations
@@ -26,8 +33,10 @@ from lfscan_cli.gas.live import (  # noqa: F401 - the feature definitions, share
     EXCESS_LOG_MAX,
     EXCESS_SCALE_PPM_M,
     GAS_OBS_FIXED,
+    GAS_OBS_FRAME,
     block_index,
     excess_feature,
+    frame_features,
     gas_blocks,
     gas_feature_count,
 )
@@ -35,6 +44,8 @@ from lfscan_cli.gas.plume import _ground_up_m, gaussian_ppm, wind_row, wind_to_u
 
 GAS_DRAW_BASE = 16
 """First draw index of the per-episode plume in the env's streams (the reset uses 0 and 1)."""
+FOUND_PPM_M = 5.0
+"""A beam excess at least this (the sensor's default detection floor, ppm*m) finds the plume."""
 
 # Per source: north_m, east_m, ground_up_m, height_m, rate_g_s, transport_speed_mps.
 SRC_FIELDS = 6
@@ -64,6 +75,8 @@ class EnvPlume:
         self.s0sq = config.source_sigma_m**2
         self.blocks = gas_blocks(env_config)
         self._ground_top = [w.ground_top_vox() for w in worlds]
+        self.ground_top = np.stack(self._ground_top).astype(np.int16)
+        """(worlds, X, Y) the ground top of every column (`World.ground_top_vox`), for the frame features."""
         if not self.randomize:
             # The fixed plume: its sources' grounds per world, its wind once.
             self._fixed_ground = np.array(
@@ -160,3 +173,8 @@ class EnvPlume:
     def block_of(self, leader_vox: np.ndarray) -> np.ndarray:
         """(M,) horizontal block (north-major) of the leader voxels in the gas excess map."""
         return block_index(leader_vox, self.shape, self.blocks)
+
+    def frame(self, world_idx: np.ndarray, leader_vox: np.ndarray, wind: np.ndarray) -> np.ndarray:
+        """(M, 3) `frame_features` of leaders in worlds `world_idx` under winds (M, WIND_FIELDS)."""
+        g = self.ground_top[world_idx, leader_vox[:, 0], leader_vox[:, 1]]
+        return frame_features(wind[:, 0:2], leader_vox, g, self.shape)

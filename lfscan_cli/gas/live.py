@@ -8,7 +8,10 @@ A policy trained with `[gas] observe` reads `GAS_OBS_FIXED + bn * be` features a
 - the last beam's excess over background, as `excess_feature`;
 - the largest excess of the sortie so far;
 - per horizontal block (`gas_blocks`: the env's `coarse_blocks` north x east, 4 x 4 when those are
-  off; north-major) the largest excess of the beams taken with the leader in that block.
+  off; north-major) the largest excess of the beams taken with the leader in that block;
+- with `[gas] observe_frame`, 3 more (`frame_features`): the leader's downwind and crosswind offset
+  from the grid's centre and its height above the ground of its column (in flight: the leader's
+  voxel at the decision, as the policy's state has it).
 
 Excess features are `excess_feature(x) = min(log1p(max(x, 0) / 5 ppm*m) / 6, 1)`. `write_gas_features`
 turns the five quantities into the features; the batched env (`env/batched.py`) and the flight loop
@@ -48,6 +51,8 @@ EXCESS_LOG_MAX = 6.0
 """log1p(excess / scale) at which `excess_feature` saturates at 1."""
 GAS_OBS_FIXED = 5
 """Gas features before the block map: downwind north, east, speed, last excess, largest excess."""
+GAS_OBS_FRAME = 3
+"""`[gas] observe_frame`: downwind offset, crosswind offset, height above ground (after the block map)."""
 WIND_SPEED_SCALE_MPS = 10.0
 """The speed feature is speed / this, at most 1."""
 
@@ -67,7 +72,32 @@ def gas_blocks(env_config) -> tuple[int, int]:
 def gas_feature_count(env_config) -> int:
     """Features `write_gas_features` writes for this env config (observing or not)."""
     bn, be = gas_blocks(env_config)
-    return GAS_OBS_FIXED + bn * be
+    g = getattr(env_config, "gas", None)
+    frame = g is not None and bool(getattr(g, "observe_frame", False))
+    return GAS_OBS_FIXED + bn * be + (GAS_OBS_FRAME if frame else 0)
+
+
+def frame_features(downwind_ne, leader_vox, ground_top_vox, shape) -> np.ndarray:
+    """(N, 3) the leader in the wind's frame: downwind and crosswind offset of its voxel centre from the
+    grid's centre over half the grid's shorter edge (clipped to [-1, 1]; crosswind = downwind turned 90
+    deg to the right, north-east-up), and its height above its column's ground top / grid height.
+
+    `downwind_ne` (N, 2) downwind unit vector (north, east); `leader_vox` (N, 3); `ground_top_vox` (N,)
+    the ground top of the leader's column (`World.ground_top_vox()`); `shape` the grid (X, Y, Z).
+    Voxel units throughout, so the voxel edge cancels.
+    """
+    w = np.asarray(downwind_ne, dtype=np.float64)
+    lv = np.asarray(leader_vox, dtype=np.float64)
+    x, y, z = shape
+    dn = lv[:, 0] + 0.5 - 0.5 * x
+    de = lv[:, 1] + 0.5 - 0.5 * y
+    half = 0.5 * min(x, y)
+    out = np.empty((len(lv), GAS_OBS_FRAME))
+    out[:, 0] = np.clip((dn * w[:, 0] + de * w[:, 1]) / half, -1.0, 1.0)
+    # Right of downwind in a north-east frame: (n, e) -> (-e, n) (north (1, 0) -> east (0, 1)).
+    out[:, 1] = np.clip((dn * -w[:, 1] + de * w[:, 0]) / half, -1.0, 1.0)
+    out[:, 2] = np.clip((lv[:, 2] - np.asarray(ground_top_vox, dtype=np.float64)) / z, 0.0, 1.0)
+    return out
 
 
 def block_index(leader_vox, shape, blocks: tuple[int, int]) -> np.ndarray:
@@ -82,17 +112,23 @@ def block_index(leader_vox, shape, blocks: tuple[int, int]) -> np.ndarray:
     return (n // en) * be + e // ee
 
 
-def write_gas_features(out: np.ndarray, downwind_ne, speed_mps, last_excess, max_excess, block_max) -> None:
-    """Write the gas features of N pairs into `out` (N, GAS_OBS_FIXED + B), in place.
+def write_gas_features(
+    out: np.ndarray, downwind_ne, speed_mps, last_excess, max_excess, block_max, frame=None
+) -> None:
+    """Write the gas features of N pairs into `out` (N, GAS_OBS_FIXED + B [+ GAS_OBS_FRAME]), in place.
 
     `downwind_ne` (N, 2) unit vector the wind blows towards (north, east); `speed_mps` (N,) at the
-    reference height; `last_excess`, `max_excess` (N,) and `block_max` (N, B) in ppm*m.
+    reference height; `last_excess`, `max_excess` (N,) and `block_max` (N, B) in ppm*m; `frame`
+    (N, 3) `frame_features` when the config observes the frame, else None.
     """
     out[:, 0:2] = downwind_ne
     out[:, 2] = np.minimum(np.asarray(speed_mps) / WIND_SPEED_SCALE_MPS, 1.0)
     out[:, 3] = excess_feature(last_excess)
     out[:, 4] = excess_feature(max_excess)
-    out[:, GAS_OBS_FIXED:] = excess_feature(block_max)
+    nb = np.shape(block_max)[1]
+    out[:, GAS_OBS_FIXED : GAS_OBS_FIXED + nb] = excess_feature(block_max)
+    if frame is not None:
+        out[:, GAS_OBS_FIXED + nb :] = frame
 
 
 def beam_excess(beams, world, background_ppm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -125,6 +161,9 @@ class LiveGasFeatures:
         self.downwind_ne = np.array([float(wn), float(we)])
         self.speed_mps = float(wind.speed_mps)
         self.carried = int(carried)
+        self.frame = bool(getattr(gas, "observe_frame", False)) if gas is not None else False
+        self.count = gas_feature_count(env_config)
+        self._ground_top = world.ground_top_vox() if self.frame else None
         self.rows = 0
         """Beams read so far (carried ones included)."""
         self.last_ppm_m = 0.0
@@ -174,13 +213,22 @@ class LiveGasFeatures:
             self.last_ppm_m = float(excess[np.flatnonzero(own)[-1]])
         return int(own.sum())
 
-    def step(self, beams) -> tuple[np.ndarray, dict[str, Any]]:
-        """One decision from the beams since the previous one (gas.Beams): (features (F,) float32, the
-        record for the step log: rows read, this sortie's new beams, the features)."""
+    def step(self, beams, leader_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
+        """One decision from the beams since the previous one (gas.Beams) and the leader's voxel (3,)
+        (needed with `observe_frame`): (features (F,) float32, the record for the step log: rows read,
+        this sortie's new beams, the features)."""
         new = self.feed(beams)
         if new == 0:
             self.last_ppm_m = 0.0  # nothing measured since the previous decision (the env's blocked beam)
-        out = np.zeros((1, GAS_OBS_FIXED + self.block_max.size), dtype=np.float32)
+        frame = None
+        if self.frame:
+            if leader_vox is None:
+                raise ValueError("observe_frame: the gas features need the leader's voxel")
+            lv = np.asarray(leader_vox, dtype=np.int64).reshape(1, 3)
+            x, y, _ = self.world.shape
+            g = self._ground_top[min(max(int(lv[0, 0]), 0), x - 1), min(max(int(lv[0, 1]), 0), y - 1)]
+            frame = frame_features(self.downwind_ne[None], lv, np.array([g]), self.world.shape)
+        out = np.zeros((1, self.count), dtype=np.float32)
         write_gas_features(
             out,
             self.downwind_ne[None],
@@ -188,18 +236,27 @@ class LiveGasFeatures:
             np.array([self.last_ppm_m]),
             np.array([self.max_ppm_m]),
             self.block_max[None],
+            frame,
         )
         rec = {"beams_read": self.rows, "new_beams": new, "features": [float(x) for x in out[0]]}
+        if self.frame:
+            rec["leader_vox"] = [int(v) for v in np.asarray(leader_vox).reshape(3)]
         return out[0], rec
 
-    def decide(self) -> tuple[np.ndarray, dict[str, Any]]:
+    def decide(self, leader_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
         """At a decision of the flight: `step` with the rows written to the file since the previous one."""
-        return self.step(self._read_new())
+        return self.step(self._read_new(), leader_vox)
 
 
-def replay_features(beams, world, env_config, wind, decisions, *, carried: int = 0) -> np.ndarray:
+def replay_features(
+    beams, world, env_config, wind, decisions, *, carried: int = 0, leader_vox=None
+) -> np.ndarray:
     """(D, F) the features of each decision from a run's beams (gas.Beams) and, per decision, the rows
-    it had read (`beams_read` of the step log, in order)."""
+    it had read (`beams_read` of the step log, in order) and, with `observe_frame`, the leader's voxel."""
     live = LiveGasFeatures(Path("beams.csv"), world, env_config, wind, carried=carried)
-    out = [live.step(beams.subset(np.arange(live.rows, int(n))))[0] for n in decisions]
-    return np.array(out, dtype=np.float32).reshape(len(out), -1)
+    lvs = [None] * len(decisions) if leader_vox is None else list(leader_vox)
+    out = [
+        live.step(beams.subset(np.arange(live.rows, int(n))), lv)[0]
+        for n, lv in zip(decisions, lvs, strict=True)
+    ]
+    return np.array(out, dtype=np.float32).reshape(len(out), live.count)
