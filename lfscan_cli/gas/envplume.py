@@ -16,7 +16,8 @@ in that block; excesses as `excess_feature` = min(log1p(excess / 5 ppm*m) / 6, 1
 observe_frame` 3 more (`frame_features`): the leader's downwind and crosswind offset from the grid's
 centre / half the grid's shorter edge (clipped to [-1, 1]) and its height above the ground of its
 column / grid height (0 at the lowest free voxel): where the pair is relative to a plume released
-upwind of the surveyed area, and how low it flies.
+upwind of the surveyed area, and how low it flies. The feature definitions are in `gas/live.py`
+(`write_gas_features`), which flights use too.
 
 Reward hooks (all 0 by default): `r_gas_found` once per episode for the first beam whose excess
 reaches `FOUND_PPM_M`, `r_gas_high` per step times the height feature while none has (`search_penalty`).
@@ -28,16 +29,21 @@ import numpy as np
 
 from lfscan_cli.gas.beams import beam_excess_ppm_m
 from lfscan_cli.gas.config import STABILITY_CLASSES, GasConfig, SourceConfig, WindConfig
+from lfscan_cli.gas.live import (  # noqa: F401 - the feature definitions, shared with flights
+    EXCESS_LOG_MAX,
+    EXCESS_SCALE_PPM_M,
+    GAS_OBS_FIXED,
+    GAS_OBS_FRAME,
+    block_index,
+    excess_feature,
+    frame_features,
+    gas_blocks,
+    gas_feature_count,
+)
 from lfscan_cli.gas.plume import _ground_up_m, gaussian_ppm, wind_row, wind_to_unit
 
 GAS_DRAW_BASE = 16
 """First draw index of the per-episode plume in the env's streams (the reset uses 0 and 1)."""
-EXCESS_SCALE_PPM_M = 5.0
-EXCESS_LOG_MAX = 6.0
-GAS_OBS_FIXED = 5
-"""Gas features before the block map: downwind north, east, speed, last excess, largest excess."""
-GAS_OBS_FRAME = 3
-"""`[gas] observe_frame`: downwind offset, crosswind offset, height above ground (after the block map)."""
 FOUND_PPM_M = 5.0
 """A beam excess at least this (the sensor's default detection floor, ppm*m) finds the plume."""
 
@@ -47,48 +53,12 @@ SRC_FIELDS = 6
 WIND_FIELDS = 10
 
 
-def excess_feature(excess_ppm_m) -> np.ndarray:
-    """Beam excess (ppm*m) -> the observation's [0, 1] feature, min(log1p(x / 5) / 6, 1)."""
-    x = np.maximum(np.asarray(excess_ppm_m, dtype=np.float64), 0.0)
-    return np.minimum(np.log1p(x / EXCESS_SCALE_PPM_M) / EXCESS_LOG_MAX, 1.0)
-
-
-def gas_blocks(env_config) -> tuple[int, int]:
-    """(north, east) blocks of the gas excess map: the env's coarse blocks, or 4 x 4 when those are off."""
-    b = env_config.coarse_blocks
-    return (int(b[0]), int(b[1])) if b[0] > 0 else (4, 4)
-
-
 def gas_obs_size(env_config) -> int:
     """Gas features in `vec` (0 without `[gas]` or without `observe`)."""
     g = env_config.gas
     if g is None or not g.observe:
         return 0
-    bn, be = gas_blocks(env_config)
-    return GAS_OBS_FIXED + bn * be + (GAS_OBS_FRAME if g.observe_frame else 0)
-
-
-def frame_features(downwind_ne, leader_vox, ground_top_vox, shape) -> np.ndarray:
-    """(N, 3) the leader in the wind's frame: downwind and crosswind offset of its voxel centre from the
-    grid's centre over half the grid's shorter edge (clipped to [-1, 1]; crosswind = downwind turned 90
-    deg to the right, north-east-up), and its height above its column's ground top / grid height.
-
-    `downwind_ne` (N, 2) downwind unit vector (north, east); `leader_vox` (N, 3); `ground_top_vox` (N,)
-    the ground top of the leader's column (`World.ground_top_vox()`); `shape` the grid (X, Y, Z).
-    Voxel units throughout, so the voxel edge cancels.
-    """
-    w = np.asarray(downwind_ne, dtype=np.float64)
-    lv = np.asarray(leader_vox, dtype=np.float64)
-    x, y, z = shape
-    dn = lv[:, 0] + 0.5 - 0.5 * x
-    de = lv[:, 1] + 0.5 - 0.5 * y
-    half = 0.5 * min(x, y)
-    out = np.empty((len(lv), GAS_OBS_FRAME))
-    out[:, 0] = np.clip((dn * w[:, 0] + de * w[:, 1]) / half, -1.0, 1.0)
-    # Right of downwind in a north-east frame: (n, e) -> (-e, n) (north (1, 0) -> east (0, 1)).
-    out[:, 1] = np.clip((dn * -w[:, 1] + de * w[:, 0]) / half, -1.0, 1.0)
-    out[:, 2] = np.clip((lv[:, 2] - np.asarray(ground_top_vox, dtype=np.float64)) / z, 0.0, 1.0)
-    return out
+    return gas_feature_count(env_config)
 
 
 class EnvPlume:
@@ -202,10 +172,7 @@ class EnvPlume:
 
     def block_of(self, leader_vox: np.ndarray) -> np.ndarray:
         """(M,) horizontal block (north-major) of the leader voxels in the gas excess map."""
-        bn, be = self.blocks
-        x, y, _ = self.shape
-        en, ee = -(-x // bn), -(-y // be)
-        return (leader_vox[:, 0] // en) * be + leader_vox[:, 1] // ee
+        return block_index(leader_vox, self.shape, self.blocks)
 
     def frame(self, world_idx: np.ndarray, leader_vox: np.ndarray, wind: np.ndarray) -> np.ndarray:
         """(M, 3) `frame_features` of leaders in worlds `world_idx` under winds (M, WIND_FIELDS)."""
