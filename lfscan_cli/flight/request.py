@@ -321,6 +321,11 @@ class FlyRequest:
             env_cfg = env_config_from_toml(doc) if ("env" in doc or "world" in doc) else EnvConfig()
             if gas is not None and env_cfg.gas is None:
                 env_cfg = dataclasses.replace(env_cfg, gas=gas)
+            if self.baseline == "plume-survey" and env_cfg.gas is None:
+                raise ConfigError(
+                    "--baseline plume-survey flies downwind of the release and needs the wind: give --gas "
+                    "PLUME.toml (its [gas.wind] is what the operator's met station reads)"
+                )
             check_live_gas(env_cfg, gas, f"--baseline {self.baseline}")
             return (
                 make_baseline(self.baseline, env_cfg, self.seed),

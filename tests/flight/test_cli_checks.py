@@ -119,6 +119,14 @@ def test_gas_observing_policy_without_gas_is_refused_before_take_off(run_cli, in
     assert not (in_tmp / "r").exists() and not (in_tmp / "runs").exists()
 
 
+def test_plume_survey_without_the_wind_is_refused_before_take_off(run_cli, in_tmp) -> None:
+    t0 = time.monotonic()
+    r = run_cli("fly", "--sitl", "--baseline", "plume-survey", "--out", in_tmp / "r")
+    _one_line_error(r)
+    assert "needs the wind" in r.err and "--gas" in r.err and time.monotonic() - t0 < 10
+    assert not (in_tmp / "r").exists() and not (in_tmp / "runs").exists()
+
+
 def test_failed_connections_leave_no_run_folder(run_cli, in_tmp) -> None:
     from lfscan_cli.flight.commands import orbit
 

@@ -110,3 +110,27 @@ def test_plume_policy_flies_on_live_gas_features(run_cli, tmp_path) -> None:
     # The features moved with the beams: new beams at every decision, the map holds the sortie's largest.
     assert all(int(e["new_beams"]) > 0 for e in decisions)
     assert seen[-1, 4] == pytest.approx(seen[-1, 5:].max(), abs=1e-7)
+
+
+@pytest.mark.slow
+def test_plume_survey_flies_crosswind_of_the_flights_wind(run_cli, tmp_path) -> None:
+    """`fly --baseline plume-survey --gas`: the baseline gets the --gas wind (here from the west, not the
+    example's south) and turns the formation across it before its transects."""
+    from tests.flight.conftest import free_udp_pair
+
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text(FAST.format(port=free_udp_pair()))
+    plume = tmp_path / "west.toml"
+    plume.write_text(PLUME_FLY.read_text().replace("from_deg = 180.0", "from_deg = 270.0"))
+    run = tmp_path / "run"
+    r = run_cli(
+        "fly", "--sitl", "--baseline", "plume-survey", "--gas", plume, "--world", WORLD, "--config", cfg,
+        "--max-steps", "4", "--out", run, "--json",
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    s = json.loads(r.out)
+    assert s["landed"] and s["policy"] == "baseline:plume-survey" and s["gas"]["beams"] > 0
+    steps = [e for e in read_events(run / "events.jsonl") if e["kind"] == "step"]
+    # Wind from the west blows east: crosswind is north-south, bearing 4 (south) or 0 (north).
+    assert steps and steps[-1]["bearing_idx"] in (0, 4), [(e["action"], e["bearing_idx"]) for e in steps]
+    assert "gas_features" not in {e["kind"] for e in read_events(run / "events.jsonl")}  # not observing

@@ -126,3 +126,27 @@ def test_env_gas_features_use_the_shared_function(monkeypatch) -> None:
     want = np.zeros((3, 21), dtype=np.float32)
     real(want, env._gas_wind[:, :2], env._gas_wind[:, 2], env._gas_last, env._gas_max, env._gas_block_max)
     np.testing.assert_array_equal(obs["vec"][:, -21:], want)
+
+
+def test_frame_features_in_flight_are_the_envs(world, tmp_path) -> None:
+    """`[gas] observe_frame`: 3 more features from the leader's voxel at the decision, as the env has them."""
+    from lfscan_cli.gas.config import gas_config_from_dict
+    from lfscan_cli.gas.live import frame_features, gas_feature_count
+
+    cfg = EnvConfig(gas=gas_config_from_dict({"observe": True, "observe_frame": True}))
+    wind = WindConfig(speed_mps=4.0, from_deg=200.0)
+    live = LiveGasFeatures(tmp_path / "beams.csv", world, cfg, wind)
+    assert gas_feature_count(cfg) == live.count == 5 + cfg.coarse_blocks[0] * cfg.coarse_blocks[1] + 3
+    lv = np.array([3, 11, 6])
+    f, rec = live.decide(lv)
+    g = world.ground_top_vox()[3, 11]
+    want = frame_features(live.downwind_ne[None], lv[None], np.array([g]), world.shape)[0]
+    np.testing.assert_allclose(f[-3:], want, atol=1e-7)
+    # By hand: downwind from 200 deg is (cos 20, sin 20) north-east; the leader's centre is (-4.5, 3.5)
+    # voxels from the grid's centre; half the shorter edge is 8 voxels.
+    dn, de = np.cos(np.radians(20.0)), np.sin(np.radians(20.0))
+    assert f[-3] == pytest.approx((-4.5 * dn + 3.5 * de) / 8.0, abs=1e-6)
+    assert f[-2] == pytest.approx((-4.5 * -de + 3.5 * dn) / 8.0, abs=1e-6)
+    assert f[-1] == pytest.approx(max(6 - g, 0) / 8.0, abs=1e-6) and rec["leader_vox"] == [3, 11, 6]
+    with pytest.raises(ValueError, match="leader's voxel"):
+        live.decide()
