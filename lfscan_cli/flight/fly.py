@@ -353,6 +353,15 @@ def fly_sitl(
                 with ArduCopterPair(
                     binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl"
                 ) as pair:
+                    from lfscan_cli.flight.sitl import sitl_safety
+
+                    flown["safety"] = sitl_safety(safety, pair.ground_up_m(), world.voxel_m)
+                    folder.events.log(
+                        "sitl_floor",
+                        ground_up_m=pair.ground_up_m(),
+                        min_up_m=flown["safety"].min_up_m,
+                        why="ArduPilot SITL's ground is flat at the home altitude: no target below it",
+                    )
                     urls = pair.connection_urls()
                     info["sitl_instances"] = list(pair.instances or ())
                     if signing_key is not None:

@@ -280,15 +280,26 @@ class ArduCopterPair:
     def procs(self) -> list[subprocess.Popen]:
         return [v.proc for v in self.vehicles if v.proc is not None]
 
+    def home_columns(self) -> list[tuple[int, int]]:
+        """(north, east) voxel columns of the two instances' homes: the launch column and the formation's."""
+        lv = self.launch.leader_vox
+        dn, de = (int(x) for x in formation_offset_vox(self.launch.bearing_idx, self.spacing_vox))
+        return [(int(lv[0]), int(lv[1])), (int(lv[0]) + dn, int(lv[1]) + de)]
+
+    def ground_up_m(self) -> list[float]:
+        """Each instance's ground (its home's altitude) in metres above the world origin.
+
+        ArduPilot SITL has no terrain: its ground is a flat plane at the home altitude, everywhere. Where
+        the world's terrain is lower than the homes, a voxel that is free in the world is under the
+        SITL's ground (see `sitl_safety`)."""
+        top = self.world.ground_top_vox()
+        return [float(top[n, e]) * self.world.voxel_m for n, e in self.home_columns()]
+
     def homes(self) -> list[str]:
         """--home values 'lat,lon,alt,heading' of the two instances (ground AMSL from the world)."""
         v = self.world.voxel_m
-        top = self.world.ground_top_vox()
-        lv = self.launch.leader_vox
-        dn, de = (int(x) for x in formation_offset_vox(self.launch.bearing_idx, self.spacing_vox))
         out = []
-        for n, e in ((int(lv[0]), int(lv[1])), (int(lv[0]) + dn, int(lv[1]) + de)):
-            ground_up = float(top[n, e]) * v
+        for (n, e), ground_up in zip(self.home_columns(), self.ground_up_m(), strict=True):
             lat, lon, alt = pymap3d.ned2geodetic(
                 (n + 0.5) * v, (e + 0.5) * v, -ground_up, *self.world.origin_lla
             )
@@ -326,3 +337,18 @@ class ArduCopterPair:
         for v in self.vehicles:
             v.stop()
         self.vehicles = []
+
+
+def sitl_safety(safety: Any, ground_up_m: list[float], voxel_m: float) -> Any:
+    """The SafetyConfig for ArduPilot SITL: no target below the SITL's flat ground (the higher of the
+    two homes) plus a quarter voxel, so the lowest voxel above that ground (centre half a voxel up)
+    stays flyable and the one below it is refused (a policy that flies low, such as policies/plume,
+    would otherwise descend into the SITL's ground over lower terrain and land there)."""
+    import dataclasses
+
+    from lfscan_cli.flight.safety import SafetyConfig
+
+    cfg = safety or SafetyConfig()
+    floor_m = max(ground_up_m) + 0.25 * float(voxel_m)
+    own = voxel_m if cfg.min_up_m is None else float(cfg.min_up_m)
+    return dataclasses.replace(cfg, min_up_m=max(own, floor_m))

@@ -291,13 +291,14 @@ def _fly_arducopter(
     """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
     import pymap3d
 
-    from lfscan_cli.flight.sitl import SitlProcess, claimed_instances
+    from lfscan_cli.flight.sitl import SitlProcess, claimed_instances, sitl_safety
 
     world = inputs.world
     v = world.voxel_m
     top = world.ground_top_vox()
     spacing = int(env_cfg.spacing_vox)
     procs: list[SitlProcess] = []
+    homes: list[tuple[int, int]] = []
     with RunFolder(run_dir, force=force) as folder:
         assert folder.events is not None
         if on_event is not None:
@@ -313,6 +314,7 @@ def _fly_arducopter(
                         (int(lp.leader_vox[0]), int(lp.leader_vox[1])),
                         (int(lp.leader_vox[0]) + dn, int(lp.leader_vox[1]) + de),
                     )
+                    homes.extend(cols)
                     for sid, (n, e) in zip(pair_sysids(p), cols, strict=True):
                         lat, lon, alt = pymap3d.ned2geodetic(
                             (n + 0.5) * v, (e + 0.5) * v, -float(top[n, e]) * v, *world.origin_lla
@@ -327,6 +329,10 @@ def _fly_arducopter(
                 proc.check_started()
             urls = [proc.url for proc in procs]
             inputs = dataclasses.replace(inputs, info={**inputs.info, "sitl_instances": instances})
+            # ArduPilot SITL's ground is flat at each home's altitude: no target below the highest.
+            grounds = [float(top[n, e]) * v for n, e in homes]
+            safety = sitl_safety(safety, grounds, v)
+            folder.events.log("sitl_floor", ground_up_m=grounds, min_up_m=safety.min_up_m)
             out = _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
             out["sitl"] = "arducopter"
             return out

@@ -31,3 +31,31 @@ def test_sitl_command_and_homes(tmp_path) -> None:
 
 
 # The flights on the real binary are tests/flight/test_ardupilot.py (both modes, a baseline, orbit, rtl, SIGKILL).
+
+
+def test_sitl_safety_keeps_targets_above_the_sitls_flat_ground(tmp_path) -> None:
+    """ArduPilot SITL's ground is flat at the home altitude: a voxel free in the world but below that
+    plane (lower terrain elsewhere) is refused; the lowest voxel above it stays flyable."""
+    from lfscan_cli.flight.safety import SafetyConfig, Shield
+    from lfscan_cli.flight.sitl import sitl_safety
+
+    occ = np.zeros((8, 8, 6), dtype=bool)
+    occ[:, :, :1] = True
+    occ[2:6, 2:6, 1] = True  # the homes stand on a 2 m rise; the terrain around it is a layer lower
+    world = World(occupied=occ, voxel_m=2.0, origin_lla=(47.0, 8.0, 400.0))
+    fake = tmp_path / "arducopter"
+    fake.write_text("")
+    pair = ArduCopterPair(
+        str(fake), world, LaunchPlan(np.array([3, 3, 3]), 1, np.array([4, 4, 3])), 2, tmp_path
+    )
+    assert pair.ground_up_m() == [4.0, 4.0]
+    plain = Shield(world, SafetyConfig())
+    sitl = Shield(world, sitl_safety(None, pair.ground_up_m(), world.voxel_m))
+    below = (1 * 2.0 + 1.0, 1 * 2.0 + 1.0, -(1 * 2.0 + 1.0))  # voxel (1, 1, 1): free, 1 m above its terrain
+    assert plain.violation(below, None) is None  # the world alone would send it
+    assert "outside the mission volume" in (sitl.violation(below, None) or "")
+    assert sitl.is_flyable(np.array([1, 1, 2])) and not sitl.is_flyable(np.array([1, 1, 1]))
+    assert (
+        sitl_safety(SafetyConfig(min_up_m=9.0), [4.0, 6.0], 2.0).min_up_m == 9.0
+    )  # a higher own bound stays
+    assert sitl_safety(SafetyConfig(), [4.0, 6.0], 2.0).min_up_m == pytest.approx(6.5)  # the higher home
