@@ -193,8 +193,15 @@ class LiveGasFeatures:
                 raise GasError(f"{self.path}: not a beams file written by lfscan (header {lines[0][:80]!r})")
             lines = lines[1:]
             self._header = False
-        rows = np.array([[float(x) for x in ln.split(b",")] for ln in lines if ln.strip()], dtype=np.float64)
-        rows = rows.reshape(-1, len(BEAMS_COLUMNS))
+        try:
+            rows = np.array(
+                [[float(x) for x in ln.split(b",")] for ln in lines if ln.strip()], dtype=np.float64
+            )
+            rows = rows.reshape(-1, len(BEAMS_COLUMNS))
+        except ValueError:
+            raise GasError(
+                f"{self.path}: a row after byte {self._offset - end} is not {len(BEAMS_COLUMNS)} numbers"
+            ) from None
         return Beams(rows[:, 0], rows[:, 1:4], rows[:, 4:7], rows[:, 7])
 
     def feed(self, beams) -> int:

@@ -43,6 +43,7 @@ if BINARY is None:
 
 LOCK = Path("/tmp/lfscan-sitl-ports.lock")
 GAS_TOML = REPO_ROOT / "examples" / "gas" / "plume_fly.toml"
+PLUME_POLICY = REPO_ROOT / "policies" / "plume"  # observes gas: flies on the live features of --gas
 
 
 def _env() -> dict[str, str]:
@@ -103,7 +104,8 @@ def pair(tmp_path_factory):
     bg_run = d / "sitl-binary-run"
     bg = subprocess.Popen(
         [sys.executable, "-m", "lfscan_cli", "fly", "--sitl", "--sitl-binary", str(BINARY), "--max-steps", "3",
-         "--follower-mode", "mirror", "--gas", str(GAS_TOML), "--out", str(bg_run), "--json"],
+         "--policy", str(PLUME_POLICY), "--follower-mode", "mirror", "--gas", str(GAS_TOML), "--out", str(bg_run),
+         "--json"],
         cwd=d, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -325,9 +327,10 @@ def test_sigkill_mid_flight_both_land_at_launch_on_their_own(pair, tmp_path) -> 
     assert r.returncode in (0, 1) and "internal error" not in r.stderr, r.stderr
 
 
-def test_fly_sitl_binary_shipped_policy_mirror(pair) -> None:
+def test_fly_sitl_binary_plume_policy_mirror(pair) -> None:
     """lfscan starts both SITL instances itself (free instance numbers), waits for GPS/EKF/pre-arm and
-    flies the shipped policy in mirror mode (started in the background by the `pair` fixture)."""
+    flies policies/plume (gas features live from --gas) in mirror mode (started in the background by the
+    `pair` fixture)."""
     _, _, (bg, run, t0) = pair
     out, err = bg.communicate(timeout=400)
     r = subprocess.CompletedProcess(bg.args, bg.returncode, out, err)
@@ -353,6 +356,24 @@ def test_fly_sitl_binary_shipped_policy_mirror(pair) -> None:
     for p in beams.local_m(world):  # both ends inside the mission volume
         assert np.all(p >= 0) and np.all(p <= extent), (p.min(axis=0), p.max(axis=0))
     assert np.all(beams.ppm_m >= 0)
+    # policies/plume flew on live gas features from these beams: every decision's, recomputed.
+    from lfscan_cli.gas.config import load_gas_config
+    from lfscan_cli.gas.live import replay_features
+    from lfscan_cli.rl.policy import load_policy
+
+    dec = [e for e in ev if e["kind"] == "gas_features"]
+    assert 3 <= len(dec) <= 4 and all(e["new_beams"] > 0 for e in dec), dec
+    got = np.array([e["features"] for e in dec])
+    want = replay_features(
+        beams,
+        world,
+        load_policy(PLUME_POLICY).env_config,
+        load_gas_config(GAS_TOML).wind,
+        [e["beams_read"] for e in dec],
+    )
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    floor = [e for e in ev if e["kind"] == "sitl_floor"]
+    assert len(floor) == 1 and floor[0]["min_up_m"] > max(floor[0]["ground_up_m"])
     cmd = (run / "sitl" / "instance0" / "command.txt").read_text()
     assert (
         "--model x" in cmd and "SYSID_THISMAV" not in (run / "sitl" / "instance0" / "lfscan.parm").read_text()

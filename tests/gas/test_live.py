@@ -150,3 +150,13 @@ def test_frame_features_in_flight_are_the_envs(world, tmp_path) -> None:
     assert f[-1] == pytest.approx(max(6 - g, 0) / 8.0, abs=1e-6) and rec["leader_vox"] == [3, 11, 6]
     with pytest.raises(ValueError, match="leader's voxel"):
         live.decide()
+
+
+def test_a_damaged_row_is_one_error(world, tmp_path) -> None:
+    path = tmp_path / "beams.csv"
+    with BeamsWriter(path) as w:
+        w.write(*_beam(world, (5.0, 5.0), 30.0, 1.0))
+    with path.open("a") as fh:
+        fh.write("2.0,47.1,8.5,500\n")  # 4 of 8 columns
+    with pytest.raises(GasError, match="not 8 numbers"):
+        LiveGasFeatures(path, world, EnvConfig(), WindConfig()).decide()
