@@ -109,13 +109,15 @@ def fly_vehicles(
     gcs_out: str | None = None,
     gcs_failsafe: str = "require",
     written_params: dict[str, float] | None = None,
+    floor_vox: int = 0,
 ) -> FlightResult:
     """Connect to both vehicles, fly the mission, return both to launch; always closes the logs.
 
     `run` is an open RunFolder (the caller closes it) or a path (opened and closed here).
     `signing_key`: sign every frame sent and refuse unsigned ones; `gcs_out`: copy every frame of
     both vehicles to a ground station (`udp:HOST:PORT`, read-only); `gcs_failsafe`: what to do about
-    a vehicle's FS_GCS_ENABLE (require / set / override, see Mission).
+    a vehicle's FS_GCS_ENABLE (require / set / override, see Mission); `floor_vox`: voxels below this
+    up index are ground for the policy (ArduPilot SITL's flat ground, `Mission.floor_vox`).
     """
     cfg = config or FlightConfig()
     cfg.validate()
@@ -174,6 +176,7 @@ def fly_vehicles(
             gcs_failsafe=gcs_failsafe,
             written_params=written_params,
         )
+        mission.floor_vox = int(floor_vox)
         if inputs.measured is not None:  # a campaign's next sortie starts from the map so far
             mission.measured = np.array(inputs.measured, dtype=bool, copy=True)
             mission.measured_before = mission.measured.copy()
@@ -353,13 +356,15 @@ def fly_sitl(
                 with ArduCopterPair(
                     binary, world, launch, int(env_cfg.spacing_vox), run_dir / "sitl"
                 ) as pair:
-                    from lfscan_cli.flight.sitl import sitl_safety
+                    from lfscan_cli.flight.sitl import floor_vox, sitl_safety
 
                     flown["safety"] = sitl_safety(safety, pair.ground_up_m(), world.voxel_m)
+                    flown["floor_vox"] = floor_vox(flown["safety"].min_up_m, world.voxel_m)
                     folder.events.log(
                         "sitl_floor",
                         ground_up_m=pair.ground_up_m(),
                         min_up_m=flown["safety"].min_up_m,
+                        floor_vox=flown["floor_vox"],
                         why="ArduPilot SITL's ground is flat at the home altitude: no target below it",
                     )
                     urls = pair.connection_urls()

@@ -188,6 +188,10 @@ class Mission:
         """Index of this pair's leader in the staggered return altitudes (several pairs: 2 * (p - 1))."""
         self._leader_target: np.ndarray | None = None
         self._leader_target_t = 0.0
+        self.floor_vox = 0
+        """Voxels with an up index below this are ground for the policy's state (obstacles in its
+        observation and action masks): ArduPilot SITL's flat ground (`sitl.floor_vox`); 0 = the world's."""
+        self._occupied_floor: np.ndarray | None = None
         self.gas_live: Any = None
         """A gas-observing policy's live features (gas.live.LiveGasFeatures over the run's beams.csv)."""
         self._gas_rec: dict[str, Any] | None = None
@@ -576,7 +580,7 @@ class Mission:
         lv = self._vox(self._ned(ls))
         fv = self._vox(self._ned(fs))
         return ScanState(
-            occupied=self.world.occupied[None],
+            occupied=self._occupied()[None],
             measured=self.measured[None],
             leader_vox=lv[None].astype(np.int64),
             follower_vox=fv[None].astype(np.int64),
@@ -586,6 +590,16 @@ class Mission:
             step_idx=np.array([len(self.steps)], dtype=np.int64),
             spacing_vox=self.spacing_vox,
         )
+
+    def _occupied(self) -> np.ndarray:
+        """The world's occupancy as the policy sees it: with `floor_vox`, everything below it is ground."""
+        if self.floor_vox <= 0:
+            return self.world.occupied
+        if self._occupied_floor is None:
+            occ = self.world.occupied.copy()
+            occ[:, :, : self.floor_vox] = True
+            self._occupied_floor = occ
+        return self._occupied_floor
 
     def _choose(self, state: Any) -> tuple[int, int, np.ndarray]:
         """(action flown, action the policy chose, shield mask)."""

@@ -352,3 +352,13 @@ def sitl_safety(safety: Any, ground_up_m: list[float], voxel_m: float) -> Any:
     floor_m = max(ground_up_m) + 0.25 * float(voxel_m)
     own = voxel_m if cfg.min_up_m is None else float(cfg.min_up_m)
     return dataclasses.replace(cfg, min_up_m=max(own, floor_m))
+
+
+def floor_vox(min_up_m: float, voxel_m: float) -> int:
+    """The lowest up index whose voxel centre is at or above `min_up_m` (with the shield's send
+    tolerance): the voxels below it are ground for the policy's state in a SITL flight."""
+    import math
+
+    from lfscan_cli.flight.safety import SEND_TOL_M
+
+    return max(0, math.ceil((float(min_up_m) + SEND_TOL_M) / float(voxel_m) - 0.5))

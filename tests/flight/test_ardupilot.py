@@ -374,6 +374,7 @@ def test_fly_sitl_binary_plume_policy_mirror(pair) -> None:
     np.testing.assert_allclose(got, want, atol=1e-6)
     floor = [e for e in ev if e["kind"] == "sitl_floor"]
     assert len(floor) == 1 and floor[0]["min_up_m"] > max(floor[0]["ground_up_m"])
+    assert floor[0]["floor_vox"] * world.voxel_m >= max(floor[0]["ground_up_m"])
     cmd = (run / "sitl" / "instance0" / "command.txt").read_text()
     assert (
         "--model x" in cmd and "SYSID_THISMAV" not in (run / "sitl" / "instance0" / "lfscan.parm").read_text()

@@ -37,7 +37,7 @@ def test_sitl_safety_keeps_targets_above_the_sitls_flat_ground(tmp_path) -> None
     """ArduPilot SITL's ground is flat at the home altitude: a voxel free in the world but below that
     plane (lower terrain elsewhere) is refused; the lowest voxel above it stays flyable."""
     from lfscan_cli.flight.safety import SafetyConfig, Shield
-    from lfscan_cli.flight.sitl import sitl_safety
+    from lfscan_cli.flight.sitl import floor_vox, sitl_safety
 
     occ = np.zeros((8, 8, 6), dtype=bool)
     occ[:, :, :1] = True
@@ -59,3 +59,6 @@ def test_sitl_safety_keeps_targets_above_the_sitls_flat_ground(tmp_path) -> None
         sitl_safety(SafetyConfig(min_up_m=9.0), [4.0, 6.0], 2.0).min_up_m == 9.0
     )  # a higher own bound stays
     assert sitl_safety(SafetyConfig(), [4.0, 6.0], 2.0).min_up_m == pytest.approx(6.5)  # the higher home
+    # The policy's state: voxels below the lowest flyable layer are ground (the SITL's plane).
+    assert floor_vox(sitl_safety(None, pair.ground_up_m(), 2.0).min_up_m, 2.0) == 2
+    assert floor_vox(17.0, 4.0) == 4 and floor_vox(4.0, 4.0) == 1
