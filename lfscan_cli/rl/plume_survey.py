@@ -8,17 +8,20 @@ the defaults are the envelope of benchmarks/gas_targets.py's cases). It never se
 
 Plan (per pair, made at the first step of a sortie from the world, the wind and the measured map):
 - Planes perpendicular to the wind at `planes_m` metres downwind of the world's centre (negative =
-  upwind of it, still downwind of every release in the area). A release 0.25-0.4 widths upwind is
-  then crossed 8..80 m downwind of it: close enough for a weak, stable (class E) plume to stay above
-  the sensor's floor near the ground, far enough that it has spread to a beam's height.
+  upwind of it, still downwind of every release in the area). A release 0.25-0.4 widths upwind
+  (32-51 m in a 128 m world) is then crossed 20-87 m downwind of it: close enough for a weak, stable
+  (class E) plume to stay above the sensor's floor near the ground, far enough that it has spread to
+  a beam's height; several distances let the source inversion place the release along the wind.
+  Once those legs are flown (later sorties), the planes between them and one beyond.
 - In each plane, a crosswind line (a 4-connected staircase on the grid for an oblique wind) spanning
   `half_width_m` either side of the wind axis, flown at absolute layers: the model's plume keeps the
-  altitude of its source's ground, so the layers start at the lowest ground of the release area and
-  stack upward (`extra_layers` above the highest ground of the area). Where the terrain rises above a
-  layer the pair climbs over it (the lowest layer where both UAVs are free) and comes back down.
+  altitude of its source's ground, so the layers are the release area's ground levels and up to
+  `stack_layers` - 1 above each, lowest first. Where the terrain rises above a layer the pair climbs
+  over it (the lowest layer with open sky above both UAVs) and comes back down; a line the terrain
+  lifts almost everywhere (less than `min_on_layer_frac` on its layer) is left out.
 - The follower flies at the bearing (one of the 8) nearest to the crosswind direction, so every beam
   lies along the transect: a beam is a crosswind line integral, what mass balance sums.
-- Legs are flown lowest layer first, zig-zagging between the planes, then the next layer. A leg most
+- Legs are flown lowest layer first, zig-zagging between the planes, then the next layer up. A leg most
   of whose voxels are already measured (the campaign's map carried over: `fly --continue`, or the
   env reset with a measured map) is skipped, so each sortie flies the next planes and heights.
 - With `[gas] observe`, the wind comes from the observation's gas features (downwind unit vector and
@@ -42,7 +45,7 @@ from lfscan_cli.errors import ConfigError
 from lfscan_cli.rl.baselines import _return_needed
 from lfscan_cli.world.geometry import NUM_BEARINGS, formation_offsets_table
 
-PLANES_M = (-8.0, 4.0, 16.0, 28.0)
+PLANES_M = (-12.0, 0.0, 12.0, 24.0, 36.0)
 """Default plane positions, metres downwind of the world's centre."""
 
 
@@ -113,9 +116,10 @@ class PlumeSurveyPolicy:
         half_width_m: float = 40.0,
         upwind_frac: tuple[float, float] = (0.25, 0.4),
         side_frac: float = 0.15,
-        extra_layers: int = 1,
+        stack_layers: int = 3,
         skip_measured_frac: float = 0.6,
         stall_steps: int = 8,
+        min_on_layer_frac: float = 0.1,
     ) -> None:
         if env_config.gas is None:
             wind_from_env(env_config, None, 1)  # the one clear error
@@ -124,9 +128,10 @@ class PlumeSurveyPolicy:
         self.half_width_m = float(half_width_m)
         self.upwind_frac = upwind_frac
         self.side_frac = float(side_frac)
-        self.extra_layers = int(extra_layers)
+        self.stack_layers = int(stack_layers)
         self.skip_measured_frac = float(skip_measured_frac)
         self.stall_steps = int(stall_steps)
+        self.min_on_layer_frac = float(min_on_layer_frac)
         self.offsets = formation_offsets_table(env_config.spacing_vox)
         self.n = -1
         self.paths: list[np.ndarray] = []
@@ -159,7 +164,8 @@ class PlumeSurveyPolicy:
             if not at.any():
                 break
             self._advance(at, lead)
-        self.stall += state.bearing_idx == self.bearing  # orbiting onto the bearing is no stall
+        # Orbiting onto the bearing is no stall (unless the orbit has been given up).
+        self.stall += (state.bearing_idx == self.bearing) | (self.orbit_tries >= 12)
         stuck = (self.idx < self.path_len) & (self.stall > self.budget)
         if stuck.any():
             self._advance(stuck, lead)
@@ -246,35 +252,50 @@ class PlumeSurveyPolicy:
         ground = _ground_top(occupied)
         layers = self._layers(ground, centre, d, c, vm, z)
         legs: list[np.ndarray] = []
-        for li, u in enumerate(layers):
-            order = self.planes_m if li % 2 == 0 else self.planes_m[::-1]
-            for pi, s in enumerate(order):
-                p0 = centre + s * d - self.half_width_m * c
-                p1 = centre + s * d + (self.half_width_m - proj) * c
-                if (li * len(order) + pi) % 2 == 1:
-                    p0, p1 = p1, p0
-                leg = self._leg(occupied, staircase(p0, p1, vm), off, u)
-                if len(leg) >= 3:
-                    legs.append(leg)
+        # Then, for the sorties after the plan: the planes between (and one beyond) at the same layers.
+        mid = [0.5 * (a + b_) for a, b_ in zip(self.planes_m[:-1], self.planes_m[1:], strict=True)]
+        beyond = (
+            [self.planes_m[-1] + (self.planes_m[-1] - self.planes_m[-2])] if len(self.planes_m) > 1 else []
+        )
+        for planes in (self.planes_m, tuple(mid + beyond)):
+            for li, u in enumerate(layers):
+                order = planes if li % 2 == 0 else planes[::-1]
+                for pi, s in enumerate(order):
+                    p0 = centre + s * d - self.half_width_m * c
+                    p1 = centre + s * d + (self.half_width_m - proj) * c
+                    if (li * len(order) + pi) % 2 == 1:
+                        p0, p1 = p1, p0
+                    leg = self._leg(occupied, staircase(p0, p1, vm), off, u)
+                    # A line the terrain lifts almost everywhere is a higher layer's line (or flies
+                    # over a hill that hides the plume at this layer): left out.
+                    if len(leg) >= 3 and (leg[:, 2] == u).mean() >= self.min_on_layer_frac:
+                        legs.append(leg)
         return b, legs
 
     def _layers(self, ground, centre, d, c, vm, z) -> list[int]:
-        """Absolute layers (up index) from the lowest ground of the release area upward."""
-        w = min(ground.shape) * vm
-        up = np.linspace(self.upwind_frac[0], self.upwind_frac[1], 8) * w
-        side = np.linspace(-self.side_frac, self.side_frac, 9) * w
-        pts = centre[None, None] - up[:, None, None] * d + side[None, :, None] * c
-        ij = np.floor(pts.reshape(-1, 2) / vm).astype(np.int64)
-        inside = (
-            (ij[:, 0] >= 0) & (ij[:, 0] < ground.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < ground.shape[1])
-        )
-        g = ground[ij[inside, 0], ij[inside, 1]]
-        g = g[g < z - 1]
+        """Absolute layers (up index) for the release area, in the order flown: the area's ground
+        levels and up to `stack_layers` - 1 above each, lowest first."""
+        x, y = ground.shape
+        w = min(x, y) * vm
+        n_c = (np.arange(x) + 0.5) * vm
+        e_c = (np.arange(y) + 0.5) * vm
+        rel = np.stack(np.meshgrid(n_c, e_c, indexing="ij"), -1) - centre
+        up = -(rel @ d)
+        side = rel @ c
+        # Every column a release in the area can stand on (a voxel's margin: its centre may be outside).
+        area = (up >= self.upwind_frac[0] * w - vm) & (up <= self.upwind_frac[1] * w + vm)
+        area &= np.abs(side) <= self.side_frac * w + vm
+        g = ground[area & (ground < z - 1)]
         if not len(g):
             g = ground[ground < z - 1]
-        lo = int(g.min()) if len(g) else 0
-        hi = int(np.percentile(g, 90)) if len(g) else 0
-        return list(range(lo, min(hi + 1 + self.extra_layers, z - 1) + 1))
+        if not len(g):
+            return []
+        # A release's plume stays at its ground's altitude: the layers of the area's ground levels and
+        # up to `stack_layers` - 1 above each, lowest first (a low plume shows in the valleys of a
+        # line the terrain lifts elsewhere; the stack then follows it up).
+        levels = np.unique(g)
+        layers = {int(lv) + k for lv in levels for k in range(self.stack_layers)}
+        return sorted(u for u in layers if u < z - 1)
 
     def _leg(self, occupied: np.ndarray, cells: np.ndarray, off: np.ndarray, u: int) -> np.ndarray:
         """Leader voxels of one line at layer >= u: per column the lowest layer from u up with open sky
