@@ -380,17 +380,22 @@ def load_policy_by_name(name: str, env_config, gas: GasConfig | None = None, *, 
     (policies/NAME or a path). The lawnmower of a sequential campaign resumes each sortie where the
     last one turned home (rl/campaign.py's ResumingLawnmower, as `lfscan eval --sorties`).
     plume-survey gets the case's mean wind (speed and direction, a met station's reading; the class
-    is not given: D), never the source: its env config carries `gas` only for the wind."""
+    is not given: D), never the source: its env config carries `gas` for the wind and, unless
+    "plume-survey-blind", `observe` (the live beam readings, from the env's steady plume of the case)."""
     from lfscan_cli.rl.campaign import ResumingLawnmower
     from lfscan_cli.rl.policy import load_policy, make_baseline
 
-    if name == "plume-survey":
+    if name in ("plume-survey", "plume-survey-blind"):
         if gas is None:
             raise SystemExit("plume-survey needs the case's wind")
         # The source is replaced by the config's default (a [gas] needs one; the survey never reads it).
+        # "plume-survey" reads the laser live (observe: the env carries the case's steady plume and the
+        # gas features tell the survey where it read excess); "-blind" flies the plan without it.
         wind = dataclasses.replace(gas.wind, stability="D")
-        met = dataclasses.replace(gas, wind=wind, sources=(SourceConfig(),))
-        return make_baseline(name, dataclasses.replace(env_config, gas=met), 0)
+        met = dataclasses.replace(
+            gas, wind=wind, sources=(SourceConfig(),), observe=name == "plume-survey", observe_frame=False
+        )
+        return make_baseline("plume-survey", dataclasses.replace(env_config, gas=met), 0)
     if name in ("random", "lawnmower", "greedy"):
         pol = make_baseline(name, env_config, 0)
         return ResumingLawnmower(pol) if name == "lawnmower" and not parallel else pol

@@ -25,7 +25,10 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   of whose voxels are already measured (the campaign's map carried over: `fly --continue`, or the
   env reset with a measured map) is skipped, so each sortie flies the next planes and heights.
 - With `[gas] observe`, the wind comes from the observation's gas features (downwind unit vector and
-  speed, gas/envplume.py); otherwise from `env_config.gas.wind`. No other gas feature is used.
+  speed, gas/live.py); otherwise from `env_config.gas.wind`. And the last beam's excess is read: once
+  the plume has shown on some layers, the rest of the campaign flies the layers from one below to
+  one above those first, on every plane (the stack grows while the top layer still reads the plume),
+  and the layers beyond after them (an operator stacks transects until the plume's top is passed).
 
 Moves are only those `valid_action_mask` allows (blocked: climb); a target not reached within its
 distance plus `stall_steps` is skipped. Returns to launch by the baselines' battery rule
@@ -120,6 +123,7 @@ class PlumeSurveyPolicy:
         skip_measured_frac: float = 0.6,
         stall_steps: int = 8,
         min_on_layer_frac: float = 0.1,
+        found_ppm_m: float = 5.0,
     ) -> None:
         if env_config.gas is None:
             wind_from_env(env_config, None, 1)  # the one clear error
@@ -132,6 +136,7 @@ class PlumeSurveyPolicy:
         self.skip_measured_frac = float(skip_measured_frac)
         self.stall_steps = int(stall_steps)
         self.min_on_layer_frac = float(min_on_layer_frac)
+        self.found_ppm_m = float(found_ppm_m)
         self.offsets = formation_offsets_table(env_config.spacing_vox)
         self.n = -1
         self.paths: list[np.ndarray] = []
@@ -152,8 +157,11 @@ class PlumeSurveyPolicy:
         if self.fresh.any():
             down = wind_from_env(cfg, obs, n)
             for i in np.flatnonzero(self.fresh):
+                self.downwind[i] = down[i]
                 self._plan(i, state, down[i])
             self.fresh[:] = False
+        if self._observes_gas():
+            self._note_gas(obs, state)
         mask = valid_action_mask(state, cfg)
         rows = np.arange(n)
         lead = state.leader_vox
@@ -211,8 +219,40 @@ class PlumeSurveyPolicy:
 
     # --- plan ---------------------------------------------------------------------------------------
 
+    def _observes_gas(self) -> bool:
+        g = self.env_config.gas
+        return g is not None and bool(g.observe)
+
+    def _note_gas(self, obs: dict[str, np.ndarray], state: ScanState) -> None:
+        """With `[gas] observe`: the last beam's excess (the gas features) is credited to the layer of
+        the leg being flown; when a leg ends and the layers where the plume was read have changed, the
+        rest of the sortie is planned again around them (`_plan`)."""
+        from lfscan_cli.env.observation import vec_layout
+        from lfscan_cli.gas.live import EXCESS_LOG_MAX, EXCESS_SCALE_PPM_M
+
+        g = vec_layout(self.env_config)["gas"].start
+        f = np.asarray(obs["vec"][:, g + 3], dtype=np.float64)
+        excess = EXCESS_SCALE_PPM_M * np.expm1(np.minimum(f, 1.0) * EXCESS_LOG_MAX)
+        for i in range(self.n):
+            if self.path_len[i] == 0 or self.idx[i] >= self.path_len[i]:
+                continue
+            j = int(self.idx[i])
+            leg = int(self.path_leg[i, j])
+            u = self.leg_layer[i][leg]
+            if excess[i] >= self.found_ppm_m:
+                self.found[i].add(u)
+            prev = int(self.path_leg[i, j - 1]) if j > 0 else leg
+            if leg != prev and self.found[i] != self.planned_found[i]:
+                self._plan(i, state, self.downwind[i])
+
     def _alloc(self, n: int) -> None:
         self.n = n
+        self.found: list[set[int]] = [set() for _ in range(n)]
+        """Per pair: nominal layers of the legs on which a beam read the plume (this campaign)."""
+        self.planned_found: list[set[int]] = [set() for _ in range(n)]
+        self.leg_layer: list[list[int]] = [[] for _ in range(n)]
+        self.path_leg = np.zeros((n, 1), dtype=np.int64)
+        self.downwind = np.zeros((n, 2))
         self.fresh = np.ones(n, dtype=bool)
         self.paths = [np.zeros((0, 3), dtype=np.int64) for _ in range(n)]
         self.legs = [[] for _ in range(n)]
@@ -252,6 +292,7 @@ class PlumeSurveyPolicy:
         ground = _ground_top(occupied)
         layers = self._layers(ground, centre, d, c, vm, z)
         legs: list[np.ndarray] = []
+        self._last_layers: list[int] = []
         # Then, for the sorties after the plan: the planes between (and one beyond) at the same layers.
         mid = [0.5 * (a + b_) for a, b_ in zip(self.planes_m[:-1], self.planes_m[1:], strict=True)]
         beyond = (
@@ -270,6 +311,7 @@ class PlumeSurveyPolicy:
                     # over a hill that hides the plume at this layer): left out.
                     if len(leg) >= 3 and (leg[:, 2] == u).mean() >= self.min_on_layer_frac:
                         legs.append(leg)
+                        self._last_layers.append(int(u))
         return b, legs
 
     def _layers(self, ground, centre, d, c, vm, z) -> list[int]:
@@ -322,26 +364,46 @@ class PlumeSurveyPolicy:
         return np.concatenate([cells[ok], lay[ok, None]], axis=1).astype(np.int64)
 
     def _plan(self, i: int, state: ScanState, downwind: np.ndarray) -> None:
-        """Pair i's path for this sortie: the legs not yet measured, each from its end nearer to the
-        pair (the previous leg's end)."""
+        """Pair i's path from here: the legs not yet measured, each from its end nearer to the pair
+        (the previous leg's end). Once the plume has been read on some layers (`[gas] observe`), the
+        legs from one layer below the lowest of them to one above the highest go first (all planes,
+        the in-between ones too), the others after them."""
         b, legs = self.plan_legs(state.occupied[i], downwind)
+        layers = self._last_layers
         meas = state.measured[i]
-        todo = [leg for leg in legs if meas[leg[:, 0], leg[:, 1], leg[:, 2]].mean() < self.skip_measured_frac]
+        todo = [
+            k
+            for k, leg in enumerate(legs)
+            if meas[leg[:, 0], leg[:, 1], leg[:, 2]].mean() < self.skip_measured_frac
+        ]
+        found = self.found[i]
+        if found:
+            lo, hi = min(found) - 1, max(found) + 1
+            todo.sort(key=lambda k: not lo <= layers[k] <= hi)  # stable: the plan's order within
+        self.planned_found[i] = set(found)
         pos = state.leader_vox[i].copy()
-        out = []
-        for leg in todo:
+        out, out_layer = [], []
+        for k in todo:
+            leg = legs[k]
             if np.abs(leg[-1] - pos).sum() < np.abs(leg[0] - pos).sum():
                 leg = leg[::-1]
             out.append(leg)
+            out_layer.append(layers[k])
             pos = leg[-1]
         self.legs[i] = out
+        self.leg_layer[i] = out_layer
         path = np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+        path_leg = np.repeat(np.arange(len(out)), [len(leg) for leg in out]) if out else np.zeros(0, np.int64)
         self.paths[i] = path
         if len(path) > self.path.shape[1]:
             grown = np.zeros((self.n, len(path), 3), dtype=np.int64)
             grown[:, : self.path.shape[1]] = self.path
             self.path = grown
+            grown_leg = np.zeros((self.n, len(path)), dtype=np.int64)
+            grown_leg[:, : self.path_leg.shape[1]] = self.path_leg
+            self.path_leg = grown_leg
         self.path[i, : len(path)] = path
+        self.path_leg[i, : len(path)] = path_leg
         self.path_len[i] = len(path)
         self.idx[i] = 0
         self.stall[i] = 0

@@ -81,13 +81,15 @@ def test_plan_is_inside_free_and_crosswind(world, from_deg):
     assert lows[0] <= np.median(lows)
 
 
-def fly(cfg: EnvConfig, world, sorties: int = 1, seed: int = 3):
-    """One pair, the sorties in sequence with the map carried over; (leader, follower) voxels, stats."""
-    env = BatchedScanEnv(dataclasses.replace(cfg, gas=None), num_envs=1, seed=seed, world=world)
+def fly(cfg: EnvConfig, world, sorties: int = 1, seed: int = 3, pol=None):
+    """One pair, the sorties in sequence with the map carried over; (leader, follower) voxels, stats.
+    The env carries the plume only when the config observes gas."""
+    env_cfg = cfg if cfg.gas is not None and cfg.gas.observe else dataclasses.replace(cfg, gas=None)
+    env = BatchedScanEnv(env_cfg, num_envs=1, seed=seed, world=world)
     obs = env.reset(seed=seed)
     st = env.state
     launch, bearing = st.leader_vox[0].copy(), int(st.bearing_idx[0])
-    pol = PlumeSurveyPolicy(cfg)
+    pol = PlumeSurveyPolicy(cfg) if pol is None else pol
     lead, fol, stats, legs = [], [], [], []
     for s in range(sorties):
         if s:
@@ -129,21 +131,45 @@ def test_next_sortie_flies_the_next_legs(world):
     assert plan.index(ends(legs[1][0])) >= 4
 
 
-def test_beams_cross_a_real_plume(world):
-    from lfscan_cli.gas.beams import BeamSimulator
-    from lfscan_cli.gas.plume import Plume
-
-    from_deg = 300.0
+def plume_case(from_deg: float = 300.0, **kw) -> EnvConfig:
+    """A weak release on the ground 40 m upwind of the world's centre, 10 m off the wind axis."""
     wn, we = wind_to_unit(from_deg)
-    # A weak release on the ground 40 m upwind of the world's centre, 10 m off the wind axis.
     n = 64.0 - 40.0 * wn - 10.0 * we
     e = 64.0 - 40.0 * we + 10.0 * wn
     cfg = env_config(from_deg, north_m=n, east_m=e, rate_g_s=0.3)
-    lead, fol, _, _ = fly(cfg, world)
+    return dataclasses.replace(cfg, gas=dataclasses.replace(cfg.gas, **kw)) if kw else cfg
+
+
+def beam_excess(cfg: EnvConfig, world, lead, fol) -> np.ndarray:
+    from lfscan_cli.gas.beams import BeamSimulator
+    from lfscan_cli.gas.plume import Plume
+
     vm = world.voxel_m
     sim = BeamSimulator(Plume(cfg.gas, world), world)
     a, b = (lead + 0.5) * vm, (fol + 0.5) * vm
     ok = sim.clear(a, b)
-    total = sim.true_ppm_m(None, a[ok], b[ok])
-    excess = total - cfg.gas.background_ppm * np.linalg.norm(a[ok] - b[ok], axis=1)
+    return sim.true_ppm_m(None, a[ok], b[ok]) - cfg.gas.background_ppm * np.linalg.norm(a[ok] - b[ok], axis=1)
+
+
+def test_beams_cross_a_real_plume(world):
+    cfg = plume_case()
+    lead, fol, _, _ = fly(cfg, world)
+    excess = beam_excess(cfg, world, lead, fol)
     assert (excess > cfg.gas.sensor.floor_ppm_m).sum() >= 10 and excess.max() > 3 * cfg.gas.sensor.floor_ppm_m
+
+
+def test_reading_the_plume_stacks_around_it(world):
+    """With [gas] observe (the env carries the plume, the survey reads the gas features): the layers
+    where the laser read the plume are noted, the rest of the campaign flies around them first, and
+    more beams of a two-sortie campaign read the plume than on the blind plan."""
+    seeing = plume_case(observe=True)
+    pol = PlumeSurveyPolicy(seeing)
+    lead, fol, _, _ = fly(seeing, world, sorties=2, pol=pol)
+    assert pol.found[0]
+    lo, hi = min(pol.found[0]) - 1, max(pol.found[0]) + 1
+    assert all(lo <= u <= hi for u in pol.leg_layer[0][:3])  # the plan after the last replan
+    blind = plume_case()
+    floor = blind.gas.sensor.floor_ppm_m
+    seen = (beam_excess(blind, world, lead, fol) > floor).sum()
+    lead_b, fol_b, _, _ = fly(blind, world, sorties=2)
+    assert seen > (beam_excess(blind, world, lead_b, fol_b) > floor).sum()
