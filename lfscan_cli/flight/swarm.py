@@ -291,7 +291,7 @@ def _fly_arducopter(
     """2K `arducopter` SITL processes (one per vehicle), flown like the embedded simulator's."""
     import pymap3d
 
-    from lfscan_cli.flight.sitl import SitlProcess, claimed_instances, sitl_safety
+    from lfscan_cli.flight.sitl import SitlProcess, claimed_instances, floor_vox, sitl_safety
 
     world = inputs.world
     v = world.voxel_m
@@ -332,8 +332,11 @@ def _fly_arducopter(
             # ArduPilot SITL's ground is flat at each home's altitude: no target below the highest.
             grounds = [float(top[n, e]) * v for n, e in homes]
             safety = sitl_safety(safety, grounds, v)
-            folder.events.log("sitl_floor", ground_up_m=grounds, min_up_m=safety.min_up_m)
-            out = _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
+            floor = floor_vox(safety.min_up_m, v)
+            folder.events.log("sitl_floor", ground_up_m=grounds, min_up_m=safety.min_up_m, floor_vox=floor)
+            out = _fly_pairs(
+                inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed, floor_vox=floor
+            )
             out["sitl"] = "arducopter"
             return out
         finally:
@@ -341,7 +344,9 @@ def _fly_arducopter(
                 proc.stop()
 
 
-def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed) -> dict[str, Any]:
+def _fly_pairs(
+    inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed, floor_vox: int = 0
+) -> dict[str, Any]:
     from lfscan_cli.flight.report import write_coverage, write_summary
     from lfscan_cli.rl.baselines import LawnmowerPolicy
 
@@ -403,6 +408,7 @@ def _fly_pairs(inputs, folder, urls, launches, env_cfg, cfg, safety, stop, seed)
                 gcs_failsafe="set",  # simulated vehicles: lfscan switches their GCS failsafe on
             )
             m.measured = measured  # one map for the world
+            m.floor_vox = floor_vox  # ArduPilot SITL: its flat ground, for the policy's state
             m.rtl_slot = 2 * (p - 1)
             m.shield = SwarmShield(m.shield, sep, (lid, fid))  # type: ignore[assignment]
             missions.append(m)
