@@ -120,7 +120,8 @@ def build_system_local(
     outside = ~ends_in | (real & (flat < 0)).any(axis=1)
     occ = world.occupied.reshape(-1)
     blocked = ~outside & ((flat >= 0) & occ[np.maximum(flat, 0)]).any(axis=1)
-    length = np.linalg.norm(b - a, axis=1)
+    # Only beams inside the world have a length worth computing (1e308 m squared overflows).
+    length = np.linalg.norm(np.where(ends_in[:, None], b - a, 0.0), axis=1)
     used = ~outside & ~blocked & (length > 0)
     if not used.any():
         if outside.all():

@@ -163,3 +163,17 @@ def test_model_based_reconstruction_keeps_a_right_prior_and_fills_the_gaps():
     assert np.corrcoef(rec.excess_ppm[free], true[free])[0, 1] > 0.98
     np.testing.assert_array_equal(rec.excess_ppm[free & ~rec.support], true[free & ~rec.support])
     assert rec.background_ppm == pytest.approx(1.9, abs=0.05)
+
+
+def test_an_altitude_of_1e308_m_is_outside_without_an_overflow_warning():
+    """The fuzz suite found `gas flux` printing "overflow encountered in multiply" for one such cell."""
+    import warnings
+
+    w = _world()
+    rng = np.random.default_rng(5)
+    a, b = _beams(w, 30, rng)
+    a[2, 2] = 1e308
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        system = build_system_local(a, b, np.full(len(a), 30.0), w)
+    assert not system.used[2] and system.used.sum() >= 20
