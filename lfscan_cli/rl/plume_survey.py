@@ -8,21 +8,27 @@ the defaults are the envelope of benchmarks/gas_targets.py's cases). It never se
 
 Plan (per pair, made at the first step of a sortie from the world, the wind and the measured map):
 - Planes perpendicular to the wind at `planes_m` metres downwind of the world's centre (negative =
-  upwind of it, still downwind of every release in the area). A release 0.25-0.4 widths upwind is
-  then crossed 8..80 m downwind of it: close enough for a weak, stable (class E) plume to stay above
-  the sensor's floor near the ground, far enough that it has spread to a beam's height.
+  upwind of it, still downwind of every release in the area). A release 0.25-0.4 widths upwind
+  (32-51 m in a 128 m world) is then crossed 20-87 m downwind of it: close enough for a weak, stable
+  (class E) plume to stay above the sensor's floor near the ground, far enough that it has spread to
+  a beam's height; several distances let the source inversion place the release along the wind.
+  Once those legs are flown (later sorties), the planes between them and one beyond.
 - In each plane, a crosswind line (a 4-connected staircase on the grid for an oblique wind) spanning
   `half_width_m` either side of the wind axis, flown at absolute layers: the model's plume keeps the
-  altitude of its source's ground, so the layers start at the lowest ground of the release area and
-  stack upward (`extra_layers` above the highest ground of the area). Where the terrain rises above a
-  layer the pair climbs over it (the lowest layer where both UAVs are free) and comes back down.
+  altitude of its source's ground, so the layers are the release area's ground levels and up to
+  `stack_layers` - 1 above each, lowest first. Where the terrain rises above a layer the pair climbs
+  over it (the lowest layer with open sky above both UAVs) and comes back down; a line the terrain
+  lifts almost everywhere (less than `min_on_layer_frac` on its layer) is left out.
 - The follower flies at the bearing (one of the 8) nearest to the crosswind direction, so every beam
   lies along the transect: a beam is a crosswind line integral, what mass balance sums.
-- Legs are flown lowest layer first, zig-zagging between the planes, then the next layer. A leg most
+- Legs are flown lowest layer first, zig-zagging between the planes, then the next layer up. A leg most
   of whose voxels are already measured (the campaign's map carried over: `fly --continue`, or the
   env reset with a measured map) is skipped, so each sortie flies the next planes and heights.
 - With `[gas] observe`, the wind comes from the observation's gas features (downwind unit vector and
-  speed, gas/envplume.py); otherwise from `env_config.gas.wind`. No other gas feature is used.
+  speed, gas/live.py); otherwise from `env_config.gas.wind`. And the last beam's excess is read: once
+  the plume has shown on some layers, the rest of the campaign flies the layers from one below to
+  one above those first, on every plane (the stack grows while the top layer still reads the plume),
+  and the layers beyond after them (an operator stacks transects until the plume's top is passed).
 
 Moves are only those `valid_action_mask` allows (blocked: climb); a target not reached within its
 distance plus `stall_steps` is skipped. Returns to launch by the baselines' battery rule
@@ -42,7 +48,7 @@ from lfscan_cli.errors import ConfigError
 from lfscan_cli.rl.baselines import _return_needed
 from lfscan_cli.world.geometry import NUM_BEARINGS, formation_offsets_table
 
-PLANES_M = (-8.0, 4.0, 16.0, 28.0)
+PLANES_M = (-12.0, 0.0, 12.0, 24.0, 36.0)
 """Default plane positions, metres downwind of the world's centre."""
 
 
@@ -113,9 +119,11 @@ class PlumeSurveyPolicy:
         half_width_m: float = 40.0,
         upwind_frac: tuple[float, float] = (0.25, 0.4),
         side_frac: float = 0.15,
-        extra_layers: int = 1,
+        stack_layers: int = 3,
         skip_measured_frac: float = 0.6,
         stall_steps: int = 8,
+        min_on_layer_frac: float = 0.1,
+        found_ppm_m: float = 5.0,
     ) -> None:
         if env_config.gas is None:
             wind_from_env(env_config, None, 1)  # the one clear error
@@ -124,9 +132,11 @@ class PlumeSurveyPolicy:
         self.half_width_m = float(half_width_m)
         self.upwind_frac = upwind_frac
         self.side_frac = float(side_frac)
-        self.extra_layers = int(extra_layers)
+        self.stack_layers = int(stack_layers)
         self.skip_measured_frac = float(skip_measured_frac)
         self.stall_steps = int(stall_steps)
+        self.min_on_layer_frac = float(min_on_layer_frac)
+        self.found_ppm_m = float(found_ppm_m)
         self.offsets = formation_offsets_table(env_config.spacing_vox)
         self.n = -1
         self.paths: list[np.ndarray] = []
@@ -147,8 +157,11 @@ class PlumeSurveyPolicy:
         if self.fresh.any():
             down = wind_from_env(cfg, obs, n)
             for i in np.flatnonzero(self.fresh):
+                self.downwind[i] = down[i]
                 self._plan(i, state, down[i])
             self.fresh[:] = False
+        if self._observes_gas():
+            self._note_gas(obs, state)
         mask = valid_action_mask(state, cfg)
         rows = np.arange(n)
         lead = state.leader_vox
@@ -159,7 +172,8 @@ class PlumeSurveyPolicy:
             if not at.any():
                 break
             self._advance(at, lead)
-        self.stall += state.bearing_idx == self.bearing  # orbiting onto the bearing is no stall
+        # Orbiting onto the bearing is no stall (unless the orbit has been given up).
+        self.stall += (state.bearing_idx == self.bearing) | (self.orbit_tries >= 12)
         stuck = (self.idx < self.path_len) & (self.stall > self.budget)
         if stuck.any():
             self._advance(stuck, lead)
@@ -205,8 +219,40 @@ class PlumeSurveyPolicy:
 
     # --- plan ---------------------------------------------------------------------------------------
 
+    def _observes_gas(self) -> bool:
+        g = self.env_config.gas
+        return g is not None and bool(g.observe)
+
+    def _note_gas(self, obs: dict[str, np.ndarray], state: ScanState) -> None:
+        """With `[gas] observe`: the last beam's excess (the gas features) is credited to the layer of
+        the leg being flown; when a leg ends and the layers where the plume was read have changed, the
+        rest of the sortie is planned again around them (`_plan`)."""
+        from lfscan_cli.env.observation import vec_layout
+        from lfscan_cli.gas.live import EXCESS_LOG_MAX, EXCESS_SCALE_PPM_M
+
+        g = vec_layout(self.env_config)["gas"].start
+        f = np.asarray(obs["vec"][:, g + 3], dtype=np.float64)
+        excess = EXCESS_SCALE_PPM_M * np.expm1(np.minimum(f, 1.0) * EXCESS_LOG_MAX)
+        for i in range(self.n):
+            if self.path_len[i] == 0 or self.idx[i] >= self.path_len[i]:
+                continue
+            j = int(self.idx[i])
+            leg = int(self.path_leg[i, j])
+            u = self.leg_layer[i][leg]
+            if excess[i] >= self.found_ppm_m:
+                self.found[i].add(u)
+            prev = int(self.path_leg[i, j - 1]) if j > 0 else leg
+            if leg != prev and self.found[i] != self.planned_found[i]:
+                self._plan(i, state, self.downwind[i])
+
     def _alloc(self, n: int) -> None:
         self.n = n
+        self.found: list[set[int]] = [set() for _ in range(n)]
+        """Per pair: nominal layers of the legs on which a beam read the plume (this campaign)."""
+        self.planned_found: list[set[int]] = [set() for _ in range(n)]
+        self.leg_layer: list[list[int]] = [[] for _ in range(n)]
+        self.path_leg = np.zeros((n, 1), dtype=np.int64)
+        self.downwind = np.zeros((n, 2))
         self.fresh = np.ones(n, dtype=bool)
         self.paths = [np.zeros((0, 3), dtype=np.int64) for _ in range(n)]
         self.legs = [[] for _ in range(n)]
@@ -246,35 +292,52 @@ class PlumeSurveyPolicy:
         ground = _ground_top(occupied)
         layers = self._layers(ground, centre, d, c, vm, z)
         legs: list[np.ndarray] = []
-        for li, u in enumerate(layers):
-            order = self.planes_m if li % 2 == 0 else self.planes_m[::-1]
-            for pi, s in enumerate(order):
-                p0 = centre + s * d - self.half_width_m * c
-                p1 = centre + s * d + (self.half_width_m - proj) * c
-                if (li * len(order) + pi) % 2 == 1:
-                    p0, p1 = p1, p0
-                leg = self._leg(occupied, staircase(p0, p1, vm), off, u)
-                if len(leg) >= 3:
-                    legs.append(leg)
+        self._last_layers: list[int] = []
+        # Then, for the sorties after the plan: the planes between (and one beyond) at the same layers.
+        mid = [0.5 * (a + b_) for a, b_ in zip(self.planes_m[:-1], self.planes_m[1:], strict=True)]
+        beyond = (
+            [self.planes_m[-1] + (self.planes_m[-1] - self.planes_m[-2])] if len(self.planes_m) > 1 else []
+        )
+        for planes in (self.planes_m, tuple(mid + beyond)):
+            for li, u in enumerate(layers):
+                order = planes if li % 2 == 0 else planes[::-1]
+                for pi, s in enumerate(order):
+                    p0 = centre + s * d - self.half_width_m * c
+                    p1 = centre + s * d + (self.half_width_m - proj) * c
+                    if (li * len(order) + pi) % 2 == 1:
+                        p0, p1 = p1, p0
+                    leg = self._leg(occupied, staircase(p0, p1, vm), off, u)
+                    # A line the terrain lifts almost everywhere is a higher layer's line (or flies
+                    # over a hill that hides the plume at this layer): left out.
+                    if len(leg) >= 3 and (leg[:, 2] == u).mean() >= self.min_on_layer_frac:
+                        legs.append(leg)
+                        self._last_layers.append(int(u))
         return b, legs
 
     def _layers(self, ground, centre, d, c, vm, z) -> list[int]:
-        """Absolute layers (up index) from the lowest ground of the release area upward."""
-        w = min(ground.shape) * vm
-        up = np.linspace(self.upwind_frac[0], self.upwind_frac[1], 8) * w
-        side = np.linspace(-self.side_frac, self.side_frac, 9) * w
-        pts = centre[None, None] - up[:, None, None] * d + side[None, :, None] * c
-        ij = np.floor(pts.reshape(-1, 2) / vm).astype(np.int64)
-        inside = (
-            (ij[:, 0] >= 0) & (ij[:, 0] < ground.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < ground.shape[1])
-        )
-        g = ground[ij[inside, 0], ij[inside, 1]]
-        g = g[g < z - 1]
+        """Absolute layers (up index) for the release area, in the order flown: the area's ground
+        levels and up to `stack_layers` - 1 above each, lowest first."""
+        x, y = ground.shape
+        w = min(x, y) * vm
+        n_c = (np.arange(x) + 0.5) * vm
+        e_c = (np.arange(y) + 0.5) * vm
+        rel = np.stack(np.meshgrid(n_c, e_c, indexing="ij"), -1) - centre
+        up = -(rel @ d)
+        side = rel @ c
+        # Every column a release in the area can stand on (a voxel's margin: its centre may be outside).
+        area = (up >= self.upwind_frac[0] * w - vm) & (up <= self.upwind_frac[1] * w + vm)
+        area &= np.abs(side) <= self.side_frac * w + vm
+        g = ground[area & (ground < z - 1)]
         if not len(g):
             g = ground[ground < z - 1]
-        lo = int(g.min()) if len(g) else 0
-        hi = int(np.percentile(g, 90)) if len(g) else 0
-        return list(range(lo, min(hi + 1 + self.extra_layers, z - 1) + 1))
+        if not len(g):
+            return []
+        # A release's plume stays at its ground's altitude: the layers of the area's ground levels and
+        # up to `stack_layers` - 1 above each, lowest first (a low plume shows in the valleys of a
+        # line the terrain lifts elsewhere; the stack then follows it up).
+        levels = np.unique(g)
+        layers = {int(lv) + k for lv in levels for k in range(self.stack_layers)}
+        return sorted(u for u in layers if u < z - 1)
 
     def _leg(self, occupied: np.ndarray, cells: np.ndarray, off: np.ndarray, u: int) -> np.ndarray:
         """Leader voxels of one line at layer >= u: per column the lowest layer from u up with open sky
@@ -301,26 +364,46 @@ class PlumeSurveyPolicy:
         return np.concatenate([cells[ok], lay[ok, None]], axis=1).astype(np.int64)
 
     def _plan(self, i: int, state: ScanState, downwind: np.ndarray) -> None:
-        """Pair i's path for this sortie: the legs not yet measured, each from its end nearer to the
-        pair (the previous leg's end)."""
+        """Pair i's path from here: the legs not yet measured, each from its end nearer to the pair
+        (the previous leg's end). Once the plume has been read on some layers (`[gas] observe`), the
+        legs from one layer below the lowest of them to one above the highest go first (all planes,
+        the in-between ones too), the others after them."""
         b, legs = self.plan_legs(state.occupied[i], downwind)
+        layers = self._last_layers
         meas = state.measured[i]
-        todo = [leg for leg in legs if meas[leg[:, 0], leg[:, 1], leg[:, 2]].mean() < self.skip_measured_frac]
+        todo = [
+            k
+            for k, leg in enumerate(legs)
+            if meas[leg[:, 0], leg[:, 1], leg[:, 2]].mean() < self.skip_measured_frac
+        ]
+        found = self.found[i]
+        if found:
+            lo, hi = min(found) - 1, max(found) + 1
+            todo.sort(key=lambda k: not lo <= layers[k] <= hi)  # stable: the plan's order within
+        self.planned_found[i] = set(found)
         pos = state.leader_vox[i].copy()
-        out = []
-        for leg in todo:
+        out, out_layer = [], []
+        for k in todo:
+            leg = legs[k]
             if np.abs(leg[-1] - pos).sum() < np.abs(leg[0] - pos).sum():
                 leg = leg[::-1]
             out.append(leg)
+            out_layer.append(layers[k])
             pos = leg[-1]
         self.legs[i] = out
+        self.leg_layer[i] = out_layer
         path = np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+        path_leg = np.repeat(np.arange(len(out)), [len(leg) for leg in out]) if out else np.zeros(0, np.int64)
         self.paths[i] = path
         if len(path) > self.path.shape[1]:
             grown = np.zeros((self.n, len(path), 3), dtype=np.int64)
             grown[:, : self.path.shape[1]] = self.path
             self.path = grown
+            grown_leg = np.zeros((self.n, len(path)), dtype=np.int64)
+            grown_leg[:, : self.path_leg.shape[1]] = self.path_leg
+            self.path_leg = grown_leg
         self.path[i, : len(path)] = path
+        self.path_leg[i, : len(path)] = path_leg
         self.path_len[i] = len(path)
         self.idx[i] = 0
         self.stall[i] = 0
