@@ -64,8 +64,8 @@ def wind_from_env(env_config: EnvConfig, obs: dict[str, np.ndarray] | None, n: i
             "the plume-survey policy needs the wind: give the env config a [gas] table (its wind is "
             "what a met station reads; the source is not used)"
         )
-    if gas.observe and obs is not None and gas_obs_size(env_config):
-        g = vec_layout(env_config)["gas"].start
+    g = vec_layout(env_config)["gas"].start
+    if gas.observe and obs is not None and gas_obs_size(env_config) and np.shape(obs["vec"])[1] >= g + 2:
         d = np.asarray(obs["vec"][:, g : g + 2], dtype=np.float64)
         norm = np.hypot(d[:, 0], d[:, 1])
         ok = norm > 1e-6
@@ -231,6 +231,8 @@ class PlumeSurveyPolicy:
         from lfscan_cli.gas.live import EXCESS_LOG_MAX, EXCESS_SCALE_PPM_M
 
         g = vec_layout(self.env_config)["gas"].start
+        if np.shape(obs["vec"])[1] < g + 4:
+            return  # an observation without the gas features (the env does not carry the plume)
         f = np.asarray(obs["vec"][:, g + 3], dtype=np.float64)
         excess = EXCESS_SCALE_PPM_M * np.expm1(np.minimum(f, 1.0) * EXCESS_LOG_MAX)
         for i in range(self.n):
