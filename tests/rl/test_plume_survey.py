@@ -173,3 +173,39 @@ def test_reading_the_plume_stacks_around_it(world):
     seen = (beam_excess(blind, world, lead, fol) > floor).sum()
     lead_b, fol_b, _, _ = fly(blind, world, sorties=2)
     assert seen > (beam_excess(blind, world, lead_b, fol_b) > floor).sum()
+
+
+def test_gas_targets_flies_the_sorties_in_sequence(world):
+    """benchmarks/gas_targets.py's campaign: one pair, sortie after sortie from the same launch, the
+    map carried over (the second sortie flies other legs), beam times increasing throughout."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "gas_targets.py"
+    spec = importlib.util.spec_from_file_location("gas_targets_under_test", path)
+    gt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gt)
+    cfg = env_config(200.0)
+    pol = gt.load_policy_by_name("plume-survey-blind", dataclasses.replace(cfg, gas=None), cfg.gas)
+    info: dict = {}
+    t, lead, fol = gt.fly_campaign(
+        pol,
+        dataclasses.replace(cfg, gas=None),
+        world,
+        sorties=2,
+        seed=5,
+        speed_mps=4.0,
+        rate_hz=5.0,
+        t0=1.7e9,
+        info=info,
+    )
+    assert info["sortie_end"] == ["return", "return"] and info["map_lost"] == 0
+    assert np.all(np.diff(t) > 0)
+    assert len(t) == 5 * sum(info["sortie_steps"])  # one sample per 0.2 s of every step flown
+
+    # The plan now held is the second sortie's: it starts several legs into the full plan.
+    def ends(leg):
+        return frozenset([tuple(leg[0]), tuple(leg[-1])])
+
+    _, full = pol.plan_legs(world.occupied, np.array(wind_to_unit(200.0)))
+    assert [ends(g) for g in full].index(ends(pol.legs[0][0])) >= 4
