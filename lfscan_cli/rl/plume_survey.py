@@ -29,6 +29,8 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   the plume has shown on some layers, the rest of the campaign flies the layers from one below to
   one above those first, on every plane (the stack grows while the top layer still reads the plume),
   and the layers beyond after them (an operator stacks transects until the plume's top is passed).
+  What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
+  afresh); a new object (`lfscan fly --continue` in a new process) has only the measured map.
 
 Moves are only those `valid_action_mask` allows (blocked: climb); a target not reached within its
 distance plus `stall_steps` is skipped. Returns to launch by the baselines' battery rule
@@ -157,6 +159,9 @@ class PlumeSurveyPolicy:
         if self.fresh.any():
             down = wind_from_env(cfg, obs, n)
             for i in np.flatnonzero(self.fresh):
+                # A fresh map (no more than the spawn's beam measured): a new campaign, nothing read yet.
+                if np.count_nonzero(state.measured[i]) <= 2 * (cfg.spacing_vox + 1):
+                    self.found[i] = set()
                 self.downwind[i] = down[i]
                 self._plan(i, state, down[i])
             self.fresh[:] = False
