@@ -7,8 +7,10 @@ stability C, D or E, wind 2-8 m/s from any direction, rate 0.1-5 g/s (log-unifor
 0.5-2 m above the ground 32-51 m upwind of the world's centre (+-19 m across the wind: a campaign is
 planned around where the release is, so its plume crosses the surveyed area; the policies do not
 know where it is), meandering 5 deg and puffs 0.3 (so the plume the
-beams see is not the model the inversion fits). Each policy flies `--sorties` episodes of the env in
-that world (different spawns); the beams are taken along every step's motion at the sensor's rate
+beams see is not the model the inversion fits). Each policy flies a campaign of `--sorties` sorties of
+the env in that world, one after another from the same launch with the measured map carried over
+(see `fly_campaign`; since session 4 - `--parallel-sorties` flies them as before, independent episodes
+from different spawns); the beams are taken along every step's motion at the sensor's rate
 (step time = voxel edge / `--speed-mps`; the follower flies an orbit's arc), with the sensor model of
 `[gas.sensor]` (1 ppm*m + 2 %, 5 ppm*m floor) and only where the line of sight is clear. Then
 the reconstruction and the emission estimates run on those beams (the mean wind speed and direction
