@@ -571,7 +571,8 @@ def estimate_emission(
 
     - `inversion`: `invert_source` (the plume model fitted to all beams).
     - `mass_balance`: the flux through the downwind cross-sections of the tomographic field (`rec`,
-      reconstructed here when not given), corrected by the fitted plume's sampled share.
+      reconstructed here when not given; refitted without the L1 shrinkage, `reconstruct.debiased`),
+      corrected by the fitted plume's sampled share.
     - `model_mass_balance`: the same flux through the model-based field (the fitted plume as the prior,
       the beams correcting it where they reach: `reconstruct_system(prior_ppm=...)`) inside the beams'
       support, divided by the share of the fitted plume's emission that passes there. Where the beams
@@ -583,7 +584,7 @@ def estimate_emission(
     `cfg.combine_min_share` of the fitted plume's flux in its cross-sections, else `inversion`.
     Returns {"emission_g_s", "ci95_g_s", "method", "inversion", "mass_balance", "model_mass_balance",
     "model_ppm", "model_reconstruction"}."""
-    from lfscan_cli.gas.reconstruct import ReconstructConfig, reconstruct_system
+    from lfscan_cli.gas.reconstruct import ReconstructConfig, debiased, reconstruct_system
 
     cfg = cfg or FluxConfig()
     rconfig = rconfig or ReconstructConfig()
@@ -592,7 +593,16 @@ def estimate_emission(
     inv = invert_source(system, world, gas, wind, stability=stability, cfg=cfg)
     model = model_field(inv, world, gas, wind)
     q_inv = inv["emission_g_s"]
-    mb = mass_balance(rec, world, wind, gas.ppm_per_g_m3, cfg, model_ppm=model, model_rate_g_s=q_inv)
+    # The tomographic field's mass without the L1 term's shrinkage (its active set and background kept).
+    mb = mass_balance(
+        debiased(rec, world, rconfig),
+        world,
+        wind,
+        gas.ppm_per_g_m3,
+        cfg,
+        model_ppm=model,
+        model_rate_g_s=q_inv,
+    )
     rec_m = reconstruct_system(system, world, rconfig, prior_ppm=model, check_plume=False)
     mbm = mass_balance(rec_m, world, wind, gas.ppm_per_g_m3, cfg, model_ppm=model, model_rate_g_s=q_inv)
     mbm["method"] = "model_mass_balance"

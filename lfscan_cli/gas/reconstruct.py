@@ -358,6 +358,48 @@ def reconstruct_system(
     )
 
 
+def debiased(rec: Reconstruction, world, config: ReconstructConfig | None = None) -> Reconstruction:
+    """The field refitted without the L1 term on its active set (the voxels the L1 solution left > 0),
+    the background held at the L1 solution's: the L1 term shrinks every active voxel (a low bias of
+    the mass, measured 0.76 of the truth's on dev campaigns, 0.94 after), the active set and the
+    background it chose are kept (the L1 term's job: noise stays out, the background stays honest).
+    Smoothness and ridge as in the solve. For the mass balance; the reconstruction itself is unchanged."""
+    from scipy.optimize import minimize
+    from threadpoolctl import threadpool_limits
+
+    config = config or ReconstructConfig()
+    system = rec.system
+    A = system.A
+    At = A.T.tocsr()
+    y = system.y_ppm_m - rec.background_ppm * system.length_m
+    DtD = (lambda D: (D.T @ D).tocsr())(neighbour_differences(system.voxels, world.shape))
+    lam_s, lam_d, _ = regularisation_weights(A, config)
+    x0 = rec.excess_ppm.reshape(-1)[system.voxels]
+    scale = float(y @ y) or 1.0
+
+    def fg(x: np.ndarray) -> tuple[float, np.ndarray]:
+        r = A @ x - y
+        dx = DtD @ x
+        f = 0.5 * (r @ r) + 0.5 * lam_s * (x @ dx) + 0.5 * lam_d * (x @ x)
+        return f / scale, (At @ r + lam_s * dx + lam_d * x) / scale
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = minimize(
+            fg,
+            x0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(0.0, None) if v > 0 else (0.0, 0.0) for v in x0],
+            options={"maxiter": config.max_iter, "ftol": config.rel_tol, "gtol": 1e-12, "maxcor": 20},
+        )
+    field_ = rec.excess_ppm.reshape(-1).copy()
+    field_[system.voxels] = res.x
+    r = A @ res.x + system.length_m * rec.background_ppm - system.y_ppm_m
+    return dataclasses.replace(
+        rec, excess_ppm=field_.reshape(world.shape), residual_rms_ppm_m=float(np.sqrt(np.mean(r * r)))
+    )
+
+
 def peak(rec: Reconstruction, world) -> tuple[float, tuple[float, float, float]]:
     """(peak_ppm, (lat_deg, lon_deg, alt_m AMSL) of the peak voxel's centre)."""
     i = int(np.argmax(rec.excess_ppm))

@@ -177,3 +177,22 @@ def test_headline_estimate_says_its_method_and_widens_the_bootstrap_interval():
     assert np.log(hi / inv["emission_g_s"]) >= 1.95 * fc.model_error_rel
     lo, hi = est["ci95_g_s"]
     assert lo < 2.0 < hi
+
+
+def test_debiased_field_recovers_the_mass_the_l1_term_shrinks():
+    """A weakly sampled plume (0.2 g/s, 1,000 beams): the L1 term shrinks the field's mass (0.73 of the
+    truth's on the crossed voxels); refitting its active set without it lifts the mass towards the
+    truth's (1.06), keeps the background and the zeros. (With dense beams it can overshoot: 2,500
+    beams of 0.1 g/s go 0.87 -> 1.27.) Real plume and beams; ~1 s."""
+    from lfscan_cli.gas.plume import voxel_mean_excess_ppm
+    from lfscan_cli.gas.reconstruct import debiased, truth_metrics
+
+    w, cfg, plume, system = _case(rate=0.2, m=1000)
+    rec = reconstruct_system(system, w)
+    deb = debiased(rec, w)
+    true = voxel_mean_excess_ppm(plume, w, points=3)
+    m0 = truth_metrics(rec, true, w.voxel_m, plume.ppm_per_g_m3)["mass_recovery"]
+    m1 = truth_metrics(deb, true, w.voxel_m, plume.ppm_per_g_m3)["mass_recovery"]
+    assert m0 < m1 and abs(m1 - 1.0) < abs(m0 - 1.0)
+    assert deb.background_ppm == rec.background_ppm
+    assert np.all(deb.excess_ppm[rec.excess_ppm == 0] == 0)
