@@ -29,6 +29,8 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   the plume has shown on some layers, the rest of the campaign flies the layers from one below to
   one above those first, on every plane (the stack grows while the top layer still reads the plume),
   and the layers beyond after them (an operator stacks transects until the plume's top is passed).
+  What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
+  afresh); a new object (`lfscan fly --continue` in a new process) has only the measured map.
 
 Moves are only those `valid_action_mask` allows (blocked: climb); a target not reached within its
 distance plus `stall_steps` is skipped. Returns to launch by the baselines' battery rule
@@ -64,8 +66,8 @@ def wind_from_env(env_config: EnvConfig, obs: dict[str, np.ndarray] | None, n: i
             "the plume-survey policy needs the wind: give the env config a [gas] table (its wind is "
             "what a met station reads; the source is not used)"
         )
-    if gas.observe and obs is not None and gas_obs_size(env_config):
-        g = vec_layout(env_config)["gas"].start
+    g = vec_layout(env_config)["gas"].start
+    if gas.observe and obs is not None and gas_obs_size(env_config) and np.shape(obs["vec"])[1] >= g + 2:
         d = np.asarray(obs["vec"][:, g : g + 2], dtype=np.float64)
         norm = np.hypot(d[:, 0], d[:, 1])
         ok = norm > 1e-6
@@ -157,6 +159,9 @@ class PlumeSurveyPolicy:
         if self.fresh.any():
             down = wind_from_env(cfg, obs, n)
             for i in np.flatnonzero(self.fresh):
+                # A fresh map (no more than the spawn's beam measured): a new campaign, nothing read yet.
+                if np.count_nonzero(state.measured[i]) <= 2 * (cfg.spacing_vox + 1):
+                    self.found[i] = set()
                 self.downwind[i] = down[i]
                 self._plan(i, state, down[i])
             self.fresh[:] = False
@@ -231,6 +236,8 @@ class PlumeSurveyPolicy:
         from lfscan_cli.gas.live import EXCESS_LOG_MAX, EXCESS_SCALE_PPM_M
 
         g = vec_layout(self.env_config)["gas"].start
+        if np.shape(obs["vec"])[1] < g + 4:
+            return  # an observation without the gas features (the env does not carry the plume)
         f = np.asarray(obs["vec"][:, g + 3], dtype=np.float64)
         excess = EXCESS_SCALE_PPM_M * np.expm1(np.minimum(f, 1.0) * EXCESS_LOG_MAX)
         for i in range(self.n):
