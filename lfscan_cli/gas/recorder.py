@@ -99,10 +99,12 @@ class GasRecorder:
             delay = next_t - time.monotonic()
             if delay > 0 and self._stop.wait(delay):
                 break
-            if delay < -self.period_s:  # fell behind (a busy machine): skip, do not burst
-                next_t = time.monotonic()
             try:
                 t = time.time()
+                # The schedule follows the samples' real times: a sample taken late (a busy machine, the
+                # thread descheduled after its wait) is followed by the next one a full period later,
+                # never in a burst (catching up put two samples 3 ms apart: a flaky test).
+                next_t = max(next_t, time.monotonic())
                 lead, fol = states()
                 a, b = self._local(lead, t), self._local(fol, t)
                 self.samples += 1
