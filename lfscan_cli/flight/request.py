@@ -320,7 +320,10 @@ class FlyRequest:
 
             env_cfg = env_config_from_toml(doc) if ("env" in doc or "world" in doc) else EnvConfig()
             if gas is not None and env_cfg.gas is None:
-                env_cfg = dataclasses.replace(env_cfg, gas=gas)
+                # plume-survey reads the wind and each decision's last beam excess from the gas
+                # features: it observes them, live from this flight's beams.
+                g = dataclasses.replace(gas, observe=True) if self.baseline == "plume-survey" else gas
+                env_cfg = dataclasses.replace(env_cfg, gas=g)
             if self.baseline == "plume-survey" and env_cfg.gas is None:
                 raise ConfigError(
                     "--baseline plume-survey flies downwind of the release and needs the wind: give --gas "

@@ -133,4 +133,7 @@ def test_plume_survey_flies_crosswind_of_the_flights_wind(run_cli, tmp_path) -> 
     steps = [e for e in read_events(run / "events.jsonl") if e["kind"] == "step"]
     # Wind from the west blows east: crosswind is north-south, bearing 4 (south) or 0 (north).
     assert steps and steps[-1]["bearing_idx"] in (0, 4), [(e["action"], e["bearing_idx"]) for e in steps]
-    assert "gas_features" not in {e["kind"] for e in read_events(run / "events.jsonl")}  # not observing
+    # It observes the live gas features (the wind, and the last beam's excess for its layer stacking).
+    dec = [e for e in read_events(run / "events.jsonl") if e["kind"] == "gas_features"]
+    assert len(steps) <= len(dec) <= len(steps) + 1 and s["gas"]["live_features"]["features"] > 5
+    np.testing.assert_allclose([e["features"][:3] for e in dec], [[0.0, 1.0, 0.4]] * len(dec), atol=1e-7)
