@@ -189,7 +189,10 @@ def flux(
 
     Mass balance: the flux (wind x excess) through the cross-sections downwind of the plume's peak
     that the beams span. Inversion: source position and rate by least squares on the Gaussian plume
-    with this wind. Both are shown; --method picks the headline (emission_g_s, ci95_g_s).
+    with this wind. Model-based mass balance: the flux of the fitted plume corrected by the beams
+    where they sample it. All are shown; the headline (emission_g_s, ci95_g_s, method) is the
+    model-based mass balance where the beams hold half the plume's flux, else the inversion
+    (--method picks another). The 95 % interval adds a model error to the bootstrap's.
 
     \b
     Examples:
