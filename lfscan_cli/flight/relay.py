@@ -324,7 +324,11 @@ class Relay:
         self.name = name
         self._tlog = tlog
         self._on_vehicle_frame = on_vehicle_frame
+        # MAVSDK's port comes from the kernel's ephemeral range; a vehicle port not yet bound (this
+        # relay binds it in start()) can be handed out again, and then MAVSDK's bind fails.
         self._mavsdk_port = free_udp_port()
+        while self._mavsdk_port == self.endpoint.port:
+            self._mavsdk_port = free_udp_port()
         self.mavsdk_url = f"udpin://127.0.0.1:{self._mavsdk_port}"
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import socket
 from pathlib import Path
 
@@ -63,13 +64,16 @@ FAST_SIM = {
 
 
 def free_udp_pair() -> int:
-    """A port P with P and P + 1 free for UDP (the two simulated vehicles), away from 14540."""
+    """A port P with P and P + 1 free for UDP (the two simulated vehicles), away from 14540 and below
+    the kernel's ephemeral range (32768+), so that no socket opened meanwhile (a relay's MAVSDK port,
+    another worker's) is handed the same port before the flight binds it."""
+    rng = random.Random()
     for _ in range(200):
+        p = rng.randrange(20000, 32000)
         a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            a.bind(("0.0.0.0", 0))
-            p = a.getsockname()[1]
+            a.bind(("0.0.0.0", p))
             b.bind(("0.0.0.0", p + 1))
             return p
         except OSError:
