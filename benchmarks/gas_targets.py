@@ -377,13 +377,16 @@ def rows_from_output(paths: list[Path]) -> list[dict]:
     return out
 
 
-def load_policy_by_name(name: str, env_config, gas: GasConfig | None = None, *, parallel: bool = False):
+def load_policy_by_name(
+    name: str, env_config, gas: GasConfig | None = None, *, parallel: bool = False, survey=None
+):
     """A policy by name: a baseline (random, lawnmower, greedy, plume-survey), else a policy folder
     (policies/NAME or a path). The lawnmower of a sequential campaign resumes each sortie where the
     last one turned home (rl/campaign.py's ResumingLawnmower, as `lfscan eval --sorties`).
     plume-survey gets the case's mean wind (speed and direction, a met station's reading; the class
     is not given: D), never the source: its env config carries `gas` for the wind and, unless
-    "plume-survey-blind", `observe` (the live beam readings, from the env's steady plume of the case)."""
+    "plume-survey-blind", `observe` (the live beam readings, from the env's steady plume of the case);
+    `survey`: its SurveyConfig (`--survey FILE`'s [survey] table; None: the defaults, the cases' envelope)."""
     from lfscan_cli.rl.campaign import ResumingLawnmower
     from lfscan_cli.rl.policy import load_policy, make_baseline
 
@@ -397,7 +400,9 @@ def load_policy_by_name(name: str, env_config, gas: GasConfig | None = None, *, 
         met = dataclasses.replace(
             gas, wind=wind, sources=(SourceConfig(),), observe=name == "plume-survey", observe_frame=False
         )
-        return make_baseline("plume-survey", dataclasses.replace(env_config, gas=met), 0)
+        from lfscan_cli.rl.baselines import make_baseline as make_survey
+
+        return make_survey("plume-survey", dataclasses.replace(env_config, gas=met), 0, survey=survey)
     if name in ("random", "lawnmower", "greedy"):
         pol = make_baseline(name, env_config, 0)
         return ResumingLawnmower(pol) if name == "lawnmower" and not parallel else pol
@@ -440,6 +445,7 @@ def main() -> int:
         action="store_true",
         help="the campaign before session 4: sorties as independent parallel episodes on empty maps",
     )
+    ap.add_argument("--survey", type=Path, default=None, help="plume-survey's [survey] table from this TOML")
     ap.add_argument("--speed-mps", type=float, default=4.0)
     ap.add_argument("--rate-hz", type=float, default=5.0)
     ap.add_argument("--json", type=Path, default=None, help="write every case's numbers here")
@@ -461,6 +467,11 @@ def main() -> int:
     if args.write_examples is not None:
         return write_examples(args, env_config)
     names = args.policies.split(",")
+    survey = None
+    if args.survey is not None:
+        from lfscan_cli.rl.survey_config import load_survey_file
+
+        survey = load_survey_file(args.survey)
     if args.table_from:
         print_table(rows_from_output(args.table_from), names)
         return 0
@@ -469,7 +480,7 @@ def main() -> int:
         world = generate_world(env_config.world, int(1e9) + k)
         gas = make_case(k, world)
         for name in names:
-            pol = load_policy_by_name(name, env_config, gas, parallel=args.parallel_sorties)
+            pol = load_policy_by_name(name, env_config, gas, parallel=args.parallel_sorties, survey=survey)
             t0 = time.perf_counter()
             flown: dict = {}
             t, lead, fol = fly_campaign(

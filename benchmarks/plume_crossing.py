@@ -1,7 +1,7 @@
 """Does a policy's campaign cross the plume? The fast proxy of gas_targets.py's "crossed" column.
 
     .venv/bin/python benchmarks/plume_crossing.py [--first-case 1000] [--cases 24] [--sorties 2]
-        [--policies plume2,plume,lawnmower]
+        [--policies plume2,plume,lawnmower] [--per-case] [--survey FILE]
 
 The same cases and campaigns as benchmarks/gas_targets.py (its `make_case`, `fly_campaign`, the
 sensor's rate along every step; sequential sorties unless `--parallel-sorties`), without the
@@ -29,14 +29,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import gas_targets as gt  # noqa: E402
 
 
-def campaign_crossing(name: str, env_config, k: int, *, sorties: int, parallel: bool, threshold: float):
+def campaign_crossing(
+    name: str, env_config, k: int, *, sorties: int, parallel: bool, threshold: float, survey=None
+):
     """(beams above threshold, median leader height above ground in voxels, largest excess) of case k."""
     from lfscan_cli.gas.plume import Plume
     from lfscan_cli.world.grid import generate_world
 
     world = generate_world(env_config.world, int(1e9) + k)
     gas = gt.make_case(k, world)
-    pol = gt.load_policy_by_name(name, env_config, gas, parallel=parallel)
+    pol = gt.load_policy_by_name(name, env_config, gas, parallel=parallel, survey=survey)
     t, lead, fol = gt.fly_campaign(
         pol,
         gt.campaign_env_config(pol, env_config, gas),
@@ -68,11 +70,18 @@ def main() -> int:
     ap.add_argument("--policies", default="plume2,plume,lawnmower")
     ap.add_argument("--threshold", type=float, default=6.0, help="beam excess that crosses, ppm*m")
     ap.add_argument("--parallel-sorties", action="store_true", help="the campaigns before session 4")
+    ap.add_argument("--survey", type=Path, default=None, help="plume-survey's [survey] table from this TOML")
+    ap.add_argument("--per-case", action="store_true", help="also one JSON line per case (beams above)")
     args = ap.parse_args()
 
     from lfscan_cli.rl.policy import load_policy
 
     env_config = load_policy(gt.REPO / "policies" / "default").env_config
+    survey = None
+    if args.survey is not None:
+        from lfscan_cli.rl.survey_config import load_survey_file
+
+        survey = load_survey_file(args.survey)
     for name in args.policies.split(","):
         t0 = time.perf_counter()
         per = [
@@ -83,10 +92,16 @@ def main() -> int:
                 sorties=args.sorties,
                 parallel=args.parallel_sorties,
                 threshold=args.threshold,
+                survey=survey,
             )
             for k in range(args.first_case, args.first_case + args.cases)
         ]
         n, agl, mx = (np.array(v) for v in zip(*per, strict=True))
+        if args.per_case:
+            for k, (nk, ak, mk) in enumerate(per, start=args.first_case):
+                print(
+                    json.dumps({"policy": name, "case": k, "beams_above": nk, "agl_vox": ak, "max_ppm_m": mk})
+                )
         row = {
             "policy": name,
             "first_case": args.first_case,

@@ -26,7 +26,7 @@ from lfscan_cli.flight.safety import SafetyConfig
 from lfscan_cli.world import World
 
 BASELINES = ("random", "lawnmower", "greedy", "plume-survey")
-CONFIG_TABLES = ("flight", "safety", "sim", "env", "world")
+CONFIG_TABLES = ("flight", "safety", "sim", "env", "world", "survey")
 
 
 def default_policy_dir() -> Path:
@@ -262,6 +262,8 @@ class FlyRequest:
             digest = gas_config_digest(gas)
         policy, env_cfg, pinfo = self._policy_and_env(doc, gas)
         world, winfo = self._world(env_cfg)
+        if "survey" in doc:
+            policy, pinfo["survey"] = self._survey_policy(doc["survey"], env_cfg, world)
         if gas is not None:
             winfo["gas"] = str(self.gas_file)
         run_dir = Path(self.out) if self.out is not None else default_run_dir()
@@ -361,6 +363,22 @@ class FlyRequest:
                 "[env]/[world] (use --world FILE for another map)"
             )
         return pol, pol.env_config, {"policy": str(path)}
+
+    def _survey_policy(self, table: Any, env_cfg: Any, world: World) -> tuple[Any, dict[str, Any]]:
+        """--baseline plume-survey with the --config file's [survey] table (release area, planes:
+        rl/survey_config.py), the area placed in `world`; the table as flown, for summary.json."""
+        if self.baseline != "plume-survey":
+            raise ConfigError(
+                "the --config file's [survey] table sets up --baseline plume-survey; this flight flies "
+                f"{'--baseline ' + self.baseline if self.baseline else 'a policy'}: remove [survey] or fly "
+                "--baseline plume-survey"
+            )
+        from lfscan_cli.config import to_dict
+        from lfscan_cli.rl.baselines import make_baseline
+        from lfscan_cli.rl.survey_config import load_survey_config
+
+        survey = load_survey_config(table).in_world(world)
+        return make_baseline("plume-survey", env_cfg, self.seed, survey=survey), to_dict(survey)
 
     def _world(self, env_cfg: Any) -> tuple[World, dict[str, Any]]:
         from lfscan_cli.world import generate_world, load_world

@@ -32,8 +32,9 @@ from lfscan_cli.world.geometry import NUM_BEARINGS
 BASELINES = ("random", "lawnmower", "greedy")
 
 
-def make_baseline(name: str, env_config: EnvConfig, seed: int = 0):
-    """A baseline policy by name (random, lawnmower, greedy)."""
+def make_baseline(name: str, env_config: EnvConfig, seed: int = 0, *, survey=None):
+    """A baseline policy by name (random, lawnmower, greedy, plume-survey; `survey`: the latter's
+    SurveyConfig, rl/survey_config.py, None for its defaults)."""
     if seed < 0:
         raise ConfigError(f"a baseline seed must be >= 0, got {seed}")
     if name == "random":
@@ -43,7 +44,9 @@ def make_baseline(name: str, env_config: EnvConfig, seed: int = 0):
     if name == "greedy":
         return GreedyPolicy(env_config, seed)
     if name == "plume-survey":  # needs the wind: env_config.gas (lfscan_cli/rl/plume_survey.py)
-        return __import__("lfscan_cli.rl.plume_survey", fromlist=["_"]).PlumeSurveyPolicy(env_config, seed)
+        from lfscan_cli.rl.plume_survey import PlumeSurveyPolicy
+
+        return PlumeSurveyPolicy(env_config, seed, survey=survey)
     raise ConfigError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
 
 

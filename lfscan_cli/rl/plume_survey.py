@@ -2,20 +2,22 @@
 
 The way a mass-balance operator flies (Fosco et al., Methane 2025: stacked crosswind transects
 downwind of a controlled release). The policy knows what a user knows: the mean wind (speed and the
-direction it blows FROM, as a met station reads it) and roughly where the release is (the survey
-area: `upwind_frac` x the world's width upwind of the world's centre, `side_frac` across the wind;
-the defaults are the envelope of benchmarks/gas_targets.py's cases). It never sees the source.
+direction it blows FROM, as a met station reads it) and roughly where the release is (the suspected
+release area of its `SurveyConfig`, the `[survey]` table of rl/survey_config.py: a box in the world's
+metres or in lat/lon; by default the envelope of benchmarks/gas_targets.py's cases, 0.25-0.4 world
+widths upwind of the world's centre and 0.15 widths across the wind). It never sees the source.
 
 Plan (per pair, made at the first step of a sortie from the world, the wind and the measured map):
-- Planes perpendicular to the wind at `planes_m` metres downwind of the world's centre (negative =
-  upwind of it, still downwind of every release in the area). A release 0.25-0.4 widths upwind
-  (32-51 m in a 128 m world) is then crossed 20-87 m downwind of it: close enough for a weak, stable
-  (class E) plume to stay above the sensor's floor near the ground, far enough that it has spread to
-  a beam's height; several distances let the source inversion place the release along the wind.
-  Once those legs are flown (later sorties), the planes between them and one beyond.
+- Planes perpendicular to the wind at `planes_m` metres downwind of the area's centre (default 6-78 m:
+  8 m apart near the release, 12 m farther on). A ground release in stable air (class E), or a weak
+  one in a fast wind, shows only within a few tens of metres of it before its plume (which keeps its
+  source's ground altitude) runs into rising ground or falls under the sensor's floor: the near planes
+  catch it, whichever part of the area it is in; several distances let the source inversion place the
+  release along the wind, the far planes see a wider, taller plume for the mass balance. Once those
+  legs are flown (later sorties), the planes between them and one beyond.
 - In each plane, a crosswind line (a 4-connected staircase on the grid for an oblique wind) spanning
-  `half_width_m` either side of the wind axis, flown at absolute layers: the model's plume keeps the
-  altitude of its source's ground, so the layers are the release area's ground levels and up to
+  the area's crosswind extent and `margin_m` beyond either side, flown at absolute layers: the
+  model's plume keeps the altitude of its source's ground, so the layers are the release area's ground levels and up to
   `stack_layers` - 1 above each, lowest first. Where the terrain rises above a layer the pair climbs
   over it (the lowest layer with open sky above both UAVs) and comes back down; a line the terrain
   lifts almost everywhere (less than `min_on_layer_frac` on its layer) is left out.
@@ -27,8 +29,10 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
 - With `[gas] observe`, the wind comes from the observation's gas features (downwind unit vector and
   speed, gas/live.py); otherwise from `env_config.gas.wind`. And the last beam's excess is read: once
   the plume has shown on some layers, the rest of the campaign flies the layers from one below to
-  one above those first, on every plane (the stack grows while the top layer still reads the plume),
-  and the layers beyond after them (an operator stacks transects until the plume's top is passed).
+  one above those first, on every configured plane (the stack grows while the top layer still reads
+  the plume), the layers beyond after them, the planes in between last (an operator stacks
+  transects until the plume's top is passed). With the eight default planes this reorders little:
+  the test cases read as many plume beams as the blind plan.
   What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
   afresh); a new object (`lfscan fly --continue` in a new process) has only the measured map.
 
@@ -48,10 +52,8 @@ from lfscan_cli.env.actions import DOWN, EAST, NORTH, ORBIT_CCW, ORBIT_CW, RETUR
 from lfscan_cli.env.state import ScanState
 from lfscan_cli.errors import ConfigError
 from lfscan_cli.rl.baselines import _return_needed
+from lfscan_cli.rl.survey_config import SurveyConfig
 from lfscan_cli.world.geometry import NUM_BEARINGS, formation_offsets_table
-
-PLANES_M = (-12.0, 0.0, 12.0, 24.0, 36.0)
-"""Default plane positions, metres downwind of the world's centre."""
 
 
 def wind_from_env(env_config: EnvConfig, obs: dict[str, np.ndarray] | None, n: int) -> np.ndarray:
@@ -117,11 +119,7 @@ class PlumeSurveyPolicy:
         env_config: EnvConfig,
         seed: int = 0,
         *,
-        planes_m: tuple[float, ...] = PLANES_M,
-        half_width_m: float = 40.0,
-        upwind_frac: tuple[float, float] = (0.25, 0.4),
-        side_frac: float = 0.15,
-        stack_layers: int = 3,
+        survey: SurveyConfig | None = None,
         skip_measured_frac: float = 0.6,
         stall_steps: int = 8,
         min_on_layer_frac: float = 0.1,
@@ -130,11 +128,14 @@ class PlumeSurveyPolicy:
         if env_config.gas is None:
             wind_from_env(env_config, None, 1)  # the one clear error
         self.env_config = env_config
-        self.planes_m = tuple(float(s) for s in planes_m)
-        self.half_width_m = float(half_width_m)
-        self.upwind_frac = upwind_frac
-        self.side_frac = float(side_frac)
-        self.stack_layers = int(stack_layers)
+        self.survey = SurveyConfig() if survey is None else survey
+        if self.survey.release_lat_deg is not None:
+            raise ConfigError(
+                "survey.release_lat_deg needs the world's origin: convert the area with "
+                "SurveyConfig.in_world(world) before building the policy"
+            )
+        self.planes_m = tuple(float(s) for s in self.survey.planes_m)
+        self.stack_layers = int(self.survey.stack_layers)
         self.skip_measured_frac = float(skip_measured_frac)
         self.stall_steps = int(stall_steps)
         self.min_on_layer_frac = float(min_on_layer_frac)
@@ -258,6 +259,8 @@ class PlumeSurveyPolicy:
         """Per pair: nominal layers of the legs on which a beam read the plume (this campaign)."""
         self.planned_found: list[set[int]] = [set() for _ in range(n)]
         self.leg_layer: list[list[int]] = [[] for _ in range(n)]
+        self.leg_mid: list[list[bool]] = [[] for _ in range(n)]
+        """Per pair: whether each planned leg is on a plane between the configured ones (or beyond)."""
         self.path_leg = np.zeros((n, 1), dtype=np.int64)
         self.downwind = np.zeros((n, 2))
         self.fresh = np.ones(n, dtype=bool)
@@ -293,24 +296,26 @@ class PlumeSurveyPolicy:
         c = np.array([-d[1], d[0]])  # crosswind, 90 deg clockwise of downwind
         b = crosswind_bearing(d)
         off = self.offsets[b]
-        centre = np.array([0.5 * x * vm, 0.5 * y * vm])
+        centre, (side_lo, side_hi), inside = self.survey.area(occupied.shape, vm, d)
+        margin = float(self.survey.margin_m)
         # Beams reach from the leader along the follower's offset: the leader's line is shifted back.
         proj = float(off[0] * c[0] + off[1] * c[1]) * vm
         ground = _ground_top(occupied)
-        layers = self._layers(ground, centre, d, c, vm, z)
+        layers = self._layers(ground, inside, vm, z)
         legs: list[np.ndarray] = []
         self._last_layers: list[int] = []
+        self._last_mid: list[bool] = []
         # Then, for the sorties after the plan: the planes between (and one beyond) at the same layers.
         mid = [0.5 * (a + b_) for a, b_ in zip(self.planes_m[:-1], self.planes_m[1:], strict=True)]
         beyond = (
             [self.planes_m[-1] + (self.planes_m[-1] - self.planes_m[-2])] if len(self.planes_m) > 1 else []
         )
-        for planes in (self.planes_m, tuple(mid + beyond)):
+        for is_mid, planes in ((False, self.planes_m), (True, tuple(mid + beyond))):
             for li, u in enumerate(layers):
                 order = planes if li % 2 == 0 else planes[::-1]
                 for pi, s in enumerate(order):
-                    p0 = centre + s * d - self.half_width_m * c
-                    p1 = centre + s * d + (self.half_width_m - proj) * c
+                    p0 = centre + s * d + (side_lo - margin) * c
+                    p1 = centre + s * d + (side_hi + margin - proj) * c
                     if (li * len(order) + pi) % 2 == 1:
                         p0, p1 = p1, p0
                     leg = self._leg(occupied, staircase(p0, p1, vm), off, u)
@@ -319,21 +324,17 @@ class PlumeSurveyPolicy:
                     if len(leg) >= 3 and (leg[:, 2] == u).mean() >= self.min_on_layer_frac:
                         legs.append(leg)
                         self._last_layers.append(int(u))
+                        self._last_mid.append(is_mid)
         return b, legs
 
-    def _layers(self, ground, centre, d, c, vm, z) -> list[int]:
+    def _layers(self, ground, inside, vm, z) -> list[int]:
         """Absolute layers (up index) for the release area, in the order flown: the area's ground
         levels and up to `stack_layers` - 1 above each, lowest first."""
         x, y = ground.shape
-        w = min(x, y) * vm
         n_c = (np.arange(x) + 0.5) * vm
         e_c = (np.arange(y) + 0.5) * vm
-        rel = np.stack(np.meshgrid(n_c, e_c, indexing="ij"), -1) - centre
-        up = -(rel @ d)
-        side = rel @ c
-        # Every column a release in the area can stand on (a voxel's margin: its centre may be outside).
-        area = (up >= self.upwind_frac[0] * w - vm) & (up <= self.upwind_frac[1] * w + vm)
-        area &= np.abs(side) <= self.side_frac * w + vm
+        # Every column a release in the area can stand on.
+        area = inside(np.stack(np.meshgrid(n_c, e_c, indexing="ij"), -1))
         g = ground[area & (ground < z - 1)]
         if not len(g):
             g = ground[ground < z - 1]
@@ -373,10 +374,10 @@ class PlumeSurveyPolicy:
     def _plan(self, i: int, state: ScanState, downwind: np.ndarray) -> None:
         """Pair i's path from here: the legs not yet measured, each from its end nearer to the pair
         (the previous leg's end). Once the plume has been read on some layers (`[gas] observe`), the
-        legs from one layer below the lowest of them to one above the highest go first (all planes,
-        the in-between ones too), the others after them."""
+        legs from one layer below the lowest of them to one above the highest go first on the planes,
+        then the others; the planes in between stay after all of these."""
         b, legs = self.plan_legs(state.occupied[i], downwind)
-        layers = self._last_layers
+        layers, mids = self._last_layers, self._last_mid
         meas = state.measured[i]
         todo = [
             k
@@ -386,19 +387,23 @@ class PlumeSurveyPolicy:
         found = self.found[i]
         if found:
             lo, hi = min(found) - 1, max(found) + 1
-            todo.sort(key=lambda k: not lo <= layers[k] <= hi)  # stable: the plan's order within
+            # Stable: the plan's order within. The planes in between stay last: with the plume found,
+            # heights on the planes (its top) matter more than more distances.
+            todo.sort(key=lambda k: (mids[k], not lo <= layers[k] <= hi))
         self.planned_found[i] = set(found)
         pos = state.leader_vox[i].copy()
-        out, out_layer = [], []
+        out, out_layer, out_mid = [], [], []
         for k in todo:
             leg = legs[k]
             if np.abs(leg[-1] - pos).sum() < np.abs(leg[0] - pos).sum():
                 leg = leg[::-1]
             out.append(leg)
             out_layer.append(layers[k])
+            out_mid.append(mids[k])
             pos = leg[-1]
         self.legs[i] = out
         self.leg_layer[i] = out_layer
+        self.leg_mid[i] = out_mid
         path = np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
         path_leg = np.repeat(np.arange(len(out)), [len(leg) for leg in out]) if out else np.zeros(0, np.int64)
         self.paths[i] = path

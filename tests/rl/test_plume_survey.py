@@ -160,19 +160,22 @@ def test_beams_cross_a_real_plume(world):
 
 def test_reading_the_plume_stacks_around_it(world):
     """With [gas] observe (the env carries the plume, the survey reads the gas features): the layers
-    where the laser read the plume are noted, the rest of the campaign flies around them first, and
-    more beams of a two-sortie campaign read the plume than on the blind plan."""
+    where the laser read the plume are noted, and the rest of the campaign flies the layers around
+    them first on the configured planes, before the other layers, and the planes in between last.
+    (Since session 5's nine planes, this reordering reads as many beams in the plume as the blind plan
+    in these cases: it no longer adds crossings, it must not cost them either.)"""
     seeing = plume_case(observe=True)
     pol = PlumeSurveyPolicy(seeing)
     lead, fol, _, _ = fly(seeing, world, sorties=2, pol=pol)
     assert pol.found[0]
     lo, hi = min(pol.found[0]) - 1, max(pol.found[0]) + 1
-    assert all(lo <= u <= hi for u in pol.leg_layer[0][:3])  # the plan after the last replan
+    rank = [(mid, not lo <= u <= hi) for u, mid in zip(pol.leg_layer[0], pol.leg_mid[0], strict=True)]
+    assert rank == sorted(rank) and not rank[0][1]  # the plan after the last replan
     blind = plume_case()
     floor = blind.gas.sensor.floor_ppm_m
     seen = (beam_excess(blind, world, lead, fol) > floor).sum()
     lead_b, fol_b, _, _ = fly(blind, world, sorties=2)
-    assert seen > (beam_excess(blind, world, lead_b, fol_b) > floor).sum()
+    assert seen >= (beam_excess(blind, world, lead_b, fol_b) > floor).sum() > 10
 
 
 def test_gas_targets_flies_the_sorties_in_sequence(world):
@@ -209,3 +212,118 @@ def test_gas_targets_flies_the_sorties_in_sequence(world):
 
     _, full = pol.plan_legs(world.occupied, np.array(wind_to_unit(200.0)))
     assert [ends(g) for g in full].index(ends(pol.legs[0][0])) >= 4
+
+
+# --- [survey]: the release area and the planes as a user setting (rl/survey_config.py) --------------
+
+
+def _leg_positions(legs, down):
+    """(along-wind, crosswind) metres of every leader voxel centre of `legs`."""
+    p = np.concatenate([leg[:, :2] for leg in legs]).astype(float) * WORLD.voxel_m + 0.5 * WORLD.voxel_m
+    return p @ down, p @ np.array([-down[1], down[0]])
+
+
+def test_survey_release_area_moves_the_transects(world):
+    from lfscan_cli.rl.survey_config import SurveyConfig
+
+    down = np.array(wind_to_unit(270.0))  # the wind from the west: downwind is east, crosswind south
+    cfg = env_config(270.0)
+    one = SurveyConfig(release_north_m=(20.0, 40.0), release_east_m=(8.0, 24.0), planes_m=(8.0, 20.0))
+    two = dataclasses.replace(one, release_north_m=(80.0, 100.0), release_east_m=(30.0, 46.0))
+    a_along, a_cross = _leg_positions(
+        PlumeSurveyPolicy(cfg, survey=one).plan_legs(world.occupied, down)[1], down
+    )
+    b_along, b_cross = _leg_positions(
+        PlumeSurveyPolicy(cfg, survey=two).plan_legs(world.occupied, down)[1], down
+    )
+    # The planes are 8 and 20 m downwind (east) of the area's centre (east 16 m): east 24 and 36 m;
+    # later sorties' planes between them (30 m) and one beyond (48 m). Voxel centres: within 2 m.
+    planes = np.array([24.0, 36.0, 30.0, 48.0])
+    assert (np.abs(a_along[:, None] - planes[None]).min(axis=1) <= 2.01).all()
+    assert abs(np.median(b_along) - np.median(a_along) - 22.0) <= 4.0
+    # Across the wind (south), the beams span the area's 20 m and the 21 m margin on both sides: the
+    # leader's line 62 m less the follower's 12 m offset, centred on the area.
+    assert abs(np.median(b_cross) - np.median(a_cross) - (-60.0)) <= 6.0
+    assert 44.0 <= np.ptp(a_cross) <= 54.0
+    # The same area as latitude and longitude plans the same transects.
+    import pymap3d
+
+    lat0, lon0, alt0 = world.origin_lla
+    lat, lon, _ = pymap3d.ned2geodetic(np.array([20.0, 40.0]), np.array([8.0, 24.0]), 0.0, lat0, lon0, alt0)
+    by_lla = SurveyConfig(release_lat_deg=tuple(lat), release_lon_deg=tuple(lon), planes_m=(8.0, 20.0))
+    local = by_lla.in_world(world)
+    assert np.allclose(local.release_north_m, (20.0, 40.0), atol=0.05)
+    assert np.allclose(local.release_east_m, (8.0, 24.0), atol=0.3)
+    c_along, _ = _leg_positions(PlumeSurveyPolicy(cfg, survey=local).plan_legs(world.occupied, down)[1], down)
+    assert np.median(c_along) == np.median(a_along)
+
+
+@pytest.mark.parametrize("from_deg", [20.0, 160.0, 250.0])
+def test_survey_targets_stay_inside_and_above_terrain(world, from_deg):
+    """A user's area near the world's edge: legs that would leave the world are cut, every leader and
+    follower voxel is inside, free and on or above the ground."""
+    from lfscan_cli.rl.survey_config import SurveyConfig
+
+    survey = SurveyConfig(release_north_m=(100.0, 126.0), release_east_m=(2.0, 30.0), margin_m=40.0)
+    cfg = env_config(from_deg)
+    pol = PlumeSurveyPolicy(cfg, survey=survey)
+    b, legs = pol.plan_legs(world.occupied, np.array(wind_to_unit(from_deg)))
+    assert legs
+    off = formation_offsets_table(cfg.spacing_vox)[b]
+    shape, ground = np.array(world.shape), world.ground_top_vox()
+    for leg in legs:
+        for v in (leg, leg + off):
+            assert (v >= 0).all() and (v < shape).all()
+            assert not world.occupied[v[:, 0], v[:, 1], v[:, 2]].any()
+            assert (v[:, 2] >= ground[v[:, 0], v[:, 1]]).all()
+
+
+def test_survey_config_refuses_bad_settings(world):
+    from lfscan_cli.config import from_dict
+    from lfscan_cli.rl.survey_config import SurveyConfig
+
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) in \[survey\]: planes"):
+        from_dict(SurveyConfig, {"planes": [10.0]})
+    with pytest.raises(ConfigError, match="release_east_m must be given with release_north_m"):
+        SurveyConfig(release_north_m=(10.0, 20.0))
+    with pytest.raises(ConfigError, match="low <= high"):
+        SurveyConfig(release_north_m=(30.0, 20.0), release_east_m=(1.0, 2.0))
+    with pytest.raises(ConfigError, match="at least one plane"):
+        SurveyConfig(planes_m=())
+    with pytest.raises(ConfigError, match="outside the world"):
+        SurveyConfig(release_north_m=(120.0, 140.0), release_east_m=(10.0, 20.0)).in_world(world)
+    with pytest.raises(ConfigError, match="release_lat_deg .* outside the world"):
+        SurveyConfig(release_lat_deg=(10.0, 10.001), release_lon_deg=(8.0, 8.001)).in_world(world)
+
+
+def test_fly_takes_the_survey_table(run_cli, tmp_path):
+    """`lfscan fly --baseline plume-survey --gas PLUME.toml --config FILE` with a [survey] table: the
+    flight's policy surveys that area (and summary.json will record it); a bad table, or a [survey]
+    for another policy, is one line on stderr and exit 1 before anything flies."""
+    from pathlib import Path
+
+    from lfscan_cli.flight.request import FlyRequest
+
+    repo = Path(__file__).resolve().parents[2]
+    gas, world_file = repo / "examples" / "plume.toml", repo / "examples" / "world.npz"
+    table = {"release_north_m": [54.0, 74.0], "release_east_m": [10.0, 30.0], "planes_m": [10.0, 30.0]}
+    plan = FlyRequest(
+        sitl=True, baseline="plume-survey", gas_file=gas, world_file=world_file, tables={"survey": table}
+    ).resolve()
+    pol = plan.inputs.policy
+    assert isinstance(pol, PlumeSurveyPolicy) and pol.survey.release_north_m == (54.0, 74.0)
+    assert plan.inputs.info["survey"]["planes_m"] == [10.0, 30.0]
+    for body, said in (
+        ("[survey]\nrelease_north_m = [54.0, 74.0]\nrelease_east_m = [100.0, 300.0]\n", "outside the world"),
+        ("[survey]\nplanes_downwind = [10.0]\n", "unknown key"),
+        ("[survey]\nmargin_m = -3.0\n", "survey.margin_m"),
+    ):
+        f = tmp_path / "survey.toml"
+        f.write_text(body)
+        r = run_cli(
+            "fly", "--sitl", "--baseline", "plume-survey", "--gas", gas, "--world", world_file, "--config", f
+        )
+        assert r.code == 1 and said in r.err and len(r.err.strip().splitlines()) == 1, r.err
+    f.write_text("[survey]\nplanes_m = [10.0]\n")
+    r = run_cli("fly", "--sitl", "--baseline", "greedy", "--world", world_file, "--config", f)
+    assert r.code == 1 and "[survey]" in r.err and len(r.err.strip().splitlines()) == 1, r.err
