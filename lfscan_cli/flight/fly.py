@@ -189,7 +189,7 @@ def fly_vehicles(
         if inputs.gas is None:
             result = mission.run()
         else:
-            from lfscan_cli.flight.report import gas_config_digest
+            from lfscan_cli.flight.report import gas_config_digest, plume_record
             from lfscan_cli.gas.recorder import GasRecorder
 
             recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
@@ -202,7 +202,8 @@ def fly_vehicles(
             gas_summary["plume"] = inputs.info.get("gas")
             if live is not None:
                 gas_summary["live_features"] = live
-            gas_summary["plume_digest"] = gas_config_digest(inputs.gas)
+            gas_summary["plume_digest"] = gas_config_digest(inputs.gas)  # the plume and sensor only
+            gas_summary["plume_config"] = plume_record(inputs.gas)  # what --continue compares
         if carried is not None:
             gas_summary.update(carried)
             gas_summary["campaign_beams"] = carried["beams_carried"] + int(gas_summary.get("beams") or 0)
@@ -225,12 +226,19 @@ def live_gas_features(
     The wind is the `--gas` plume's `[gas.wind]` (the operator's met station); a campaign's carried
     beams feed the block map and the largest excess (not the last beam: that is this sortie's)."""
     from lfscan_cli.env.observation import gas_obs_size
-    from lfscan_cli.gas.live import LiveGasFeatures
+    from lfscan_cli.gas.live import NOISE_GATE_SIGMA, LiveGasFeatures
 
     if inputs.gas is None or gas_obs_size(mission.env_config) == 0:
         return None
     n_carried = int(carried["beams_carried"]) if carried is not None else 0
-    live = LiveGasFeatures(beams_path, inputs.world, mission.env_config, inputs.gas.wind, carried=n_carried)
+    live = LiveGasFeatures(
+        beams_path,
+        inputs.world,
+        mission.env_config,
+        inputs.gas.wind,
+        carried=n_carried,
+        sensor=inputs.gas.sensor,
+    )
     mission.gas_live = live
     return {
         "features": gas_obs_size(mission.env_config),
@@ -240,6 +248,8 @@ def live_gas_features(
         "blocks": list(live.blocks),
         "carried_beams_in_map": n_carried,
         "per_decision": "beams written since the previous decision (events.jsonl gas_features)",
+        "step_beam": "mean of the step's beams in the decision's voxels (else the newest)",
+        "noise_gate_sigma": NOISE_GATE_SIGMA,
     }
 
 

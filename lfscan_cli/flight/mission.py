@@ -607,7 +607,7 @@ class Mission:
 
         gas = None
         if self.gas_live is not None:  # the beams since the previous decision, as the env's features
-            feats, self._gas_rec = self.gas_live.decide(state.leader_vox[0])
+            feats, self._gas_rec = self.gas_live.decide(state.leader_vox[0], state.follower_vox[0])
             self.events.log("gas_features", step=int(state.step_idx[0]), **self._gas_rec)
             gas = feats[None]
         obs = build_observation(state, self.env_config, gas_features=gas)

@@ -212,12 +212,15 @@ def campaign_sortie(record: dict[str, Any] | None) -> int:
     return n
 
 
-def load_campaign_beams(run_dir: Path, gas_digest: str | None) -> Any:
+def load_campaign_beams(run_dir: Path, gas: Any) -> Any:
     """The beams of an earlier run (its beams.csv: its own and, chained, its campaign's), or None.
 
-    `gas_digest` is this flight's plume (`gas_config_digest`, None without --gas): a run that recorded
-    simulated beams of another plume is refused (the campaign's beams would mix two truths).
-    FlightError (one line) for a beams.csv that cannot be read.
+    `gas` is this flight's GasConfig (None without --gas): a run that recorded simulated beams of
+    another plume is refused (the campaign's beams would mix two truths). Only what makes the beams
+    counts (`PLUME_FIELDS`: sources, wind, turbulence, air, sensor, seed), not the env-only settings
+    (observation, rewards, `[gas.episode]`): `plume_mismatch` reads what the run recorded, in this
+    version's form or an older one. FlightError (one line) for another plume or a beams.csv that
+    cannot be read.
     """
     from lfscan_cli.errors import FlightError, GasError
     from lfscan_cli.gas.beamsfile import read_beams
@@ -226,11 +229,23 @@ def load_campaign_beams(run_dir: Path, gas_digest: str | None) -> Any:
     path = run_dir / "beams.csv"
     if not path.exists():
         return None
-    prev = (read_summary(run_dir) or {}).get("gas") or {}
-    theirs = prev.get("plume_digest") if isinstance(prev, dict) else None
-    if gas_digest is not None and theirs is not None and theirs != gas_digest:
+    summary = read_summary(run_dir) or {}
+    why = None
+    if gas is not None:
+        # A sortie flown without --gas only carried its predecessor's beams on: that one's plume counts.
+        doc, seen = summary, {run_dir.resolve()}
+        while not _has_plume_record(doc) and isinstance(doc.get("continues"), dict):
+            before = Path(str(doc["continues"].get("run_dir", "")))
+            if not before.is_dir() or before.resolve() in seen:
+                break
+            seen.add(before.resolve())
+            doc = read_summary(before) or {}
+        why = plume_mismatch(doc, gas)
+    if why is not None:
+        prev = summary.get("gas")
+        name = prev.get("plume") if isinstance(prev, dict) else prev
         raise FlightError(
-            f"--continue {run_dir}: its beams were simulated with another plume ({prev.get('plume')}); "
+            f"--continue {run_dir}: its beams were simulated with another plume ({name}: {why}); "
             "give the same --gas file to carry the campaign's beams on"
         )
     try:
@@ -239,14 +254,137 @@ def load_campaign_beams(run_dir: Path, gas_digest: str | None) -> Any:
         raise FlightError(f"--continue {run_dir}: {e}") from None
 
 
-def gas_config_digest(config: Any) -> str:
-    """A short digest of a GasConfig (which plume a run's simulated beams came from)."""
+PLUME_FIELDS = (
+    "sources",
+    "wind",
+    "turbulence",
+    "sensor",
+    "background_ppm",
+    "temperature_k",
+    "pressure_pa",
+    "molar_mass_g_mol",
+    "source_sigma_m",
+    "seed",
+)
+"""The GasConfig fields that make a flight's simulated beams: the plume and the sensor. The others
+(`r_gas_*`, `observe*`, `episode`) are the env's observation and reward settings."""
+
+# GasConfig's top-level fields in the versions whose runs stored the digest of the whole config
+# (`legacy_gas_digests`): from fly --continue with beams (6945207) on, then with the env's gas
+# observation (afdf819), then with observe_frame and the search rewards (6c65bb1). The nested tables
+# (sources, wind, turbulence, sensor) have not changed since the first.
+_LEGACY_SCHEMAS = (
+    PLUME_FIELDS + ("r_gas_per_ppm_m",),
+    PLUME_FIELDS + ("r_gas_per_ppm_m", "r_gas_log", "observe", "episode"),
+    PLUME_FIELDS
+    + ("r_gas_per_ppm_m", "r_gas_log", "observe", "episode", "observe_frame", "r_gas_found", "r_gas_high"),
+)
+
+
+def _digest(doc: Any) -> str:
     import hashlib
+
+    text = json.dumps(doc, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def plume_record(config: Any) -> dict[str, Any]:
+    """The `PLUME_FIELDS` of a GasConfig as plain values (stored in the run's summary.json)."""
+    from lfscan_cli.config import to_dict
+
+    doc = to_dict(config)
+    return {k: doc[k] for k in PLUME_FIELDS}
+
+
+def gas_config_digest(config: Any) -> str:
+    """A short digest of the plume and sensor of a GasConfig (which plume a run's beams came from)."""
+    return _digest(plume_record(config))
+
+
+def legacy_gas_digests(config: Any) -> set[str]:
+    """The digests a run recorded before `PLUME_FIELDS` (of the whole GasConfig, as it then was) for
+    this plume: each older field set with this config's other settings or their defaults."""
+    import dataclasses
 
     from lfscan_cli.config import to_dict
 
-    text = json.dumps(to_dict(config), sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    mine = to_dict(config)
+    default = to_dict(dataclasses.replace(type(config)(), **{k: getattr(config, k) for k in PLUME_FIELDS}))
+    return {_digest({k: doc[k] for k in keys}) for keys in _LEGACY_SCHEMAS for doc in (mine, default)}
+
+
+def _differences(stored: Any, obj: Any, where: str, only: tuple[str, ...] | None = None) -> list[str]:
+    """What differs between a stored plain record and a config value, as 'name there, here' texts (a
+    dataclass field the record lacks, added since, counts as its default); `only`: these fields."""
+    import dataclasses
+
+    from lfscan_cli.config import to_dict
+
+    if dataclasses.is_dataclass(obj) and isinstance(stored, dict):
+        out = []
+        for f in dataclasses.fields(obj):
+            if only is not None and f.name not in only:
+                continue
+            name = f"{where}.{f.name}" if where else f.name
+            if f.name in stored:
+                out += _differences(stored[f.name], getattr(obj, f.name), name)
+            elif f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                d = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                if to_dict_value(getattr(obj, f.name)) != to_dict_value(d):
+                    out.append(f"{name} (not recorded there) {to_dict_value(getattr(obj, f.name))!r} here")
+        return out
+    if isinstance(obj, tuple | list) and isinstance(stored, list):
+        if len(obj) != len(stored):
+            return [f"{where} ({len(stored)} there, {len(obj)} here)"]
+        return [
+            d
+            for i, (a, b) in enumerate(zip(stored, obj, strict=True))
+            for d in _differences(a, b, f"{where}[{i}]")
+        ]
+    mine = to_dict(obj) if dataclasses.is_dataclass(obj) else to_dict_value(obj)
+    return [] if mine == stored else [f"{where} {stored!r} there, {mine!r} here"]
+
+
+def to_dict_value(x: Any) -> Any:
+    """A config value as `to_dict` stores it (dataclasses as dicts, tuples as lists)."""
+    import dataclasses
+
+    from lfscan_cli.config import to_dict
+
+    if dataclasses.is_dataclass(x):
+        return to_dict(x)
+    if isinstance(x, tuple | list):
+        return [to_dict_value(v) for v in x]
+    return x
+
+
+def _has_plume_record(summary: dict[str, Any]) -> bool:
+    g = summary.get("gas")
+    return (
+        isinstance(g, dict) and ("plume_config" in g or "plume_digest" in g)
+    ) or "gas_plume_digest" in summary
+
+
+def plume_mismatch(summary: dict[str, Any], config: Any) -> str | None:
+    """Why an earlier run's beams came from another plume than GasConfig `config`, or None when they
+    did not (or the run recorded no plume: it flew without --gas, or was killed before its summary).
+
+    This version's runs store `plume_config` (`plume_record`): compared field by field. Older ones
+    stored only `plume_digest` of the whole config: accepted when it is one of `legacy_gas_digests`.
+    """
+    prev = summary.get("gas")
+    if not isinstance(prev, dict):
+        prev = {}
+    stored = prev.get("plume_config")
+    if isinstance(stored, dict):
+        diff = _differences(stored, config, "", PLUME_FIELDS)
+        return None if not diff else "; ".join(diff[:3]) + (" ..." if len(diff) > 3 else "")
+    theirs = prev.get("plume_digest") or summary.get("gas_plume_digest")
+    if not isinstance(theirs, str):
+        return None
+    if theirs == gas_config_digest(config) or theirs in legacy_gas_digests(config):
+        return None
+    return f"plume digest {theirs} there, {gas_config_digest(config)} here"
 
 
 def carry_beams(beams: Any, run_dir: Path) -> int:

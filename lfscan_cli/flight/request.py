@@ -253,17 +253,18 @@ class FlyRequest:
                 sim_over["response_delay_s"] = self.response_delay_s
             check_sim_table(sim_over)
         gas = None
-        digest = None
         if self.gas_file is not None:
-            from lfscan_cli.flight.report import gas_config_digest
             from lfscan_cli.gas.config import load_gas_config
 
             gas = load_gas_config(self.gas_file)
-            digest = gas_config_digest(gas)
         policy, env_cfg, pinfo = self._policy_and_env(doc, gas)
         world, winfo = self._world(env_cfg)
         if gas is not None:
+            from lfscan_cli.flight.report import gas_config_digest
+
             winfo["gas"] = str(self.gas_file)
+            # In every summary from the first one on: a killed flight's beams still name their plume.
+            winfo["gas_plume_digest"] = gas_config_digest(gas)
         run_dir = Path(self.out) if self.out is not None else default_run_dir()
         from lfscan_cli.mavlink_signing import resolve_key
 
@@ -273,7 +274,7 @@ class FlyRequest:
             from lfscan_cli.flight.report import campaign_sortie, load_campaign_beams, load_campaign_map
 
             inputs.measured, record = load_campaign_map(Path(self.continue_run), world)
-            inputs.campaign_beams = load_campaign_beams(Path(self.continue_run), digest)
+            inputs.campaign_beams = load_campaign_beams(Path(self.continue_run), gas)
             record["beams"] = 0 if inputs.campaign_beams is None else len(inputs.campaign_beams)
             inputs.info["continues"] = record
             inputs.info["campaign_sortie"] = campaign_sortie(record)

@@ -17,25 +17,38 @@ Excess features are `excess_feature(x) = min(log1p(max(x, 0) / 5 ppm*m) / 6, 1)`
 turns the five quantities into the features; the batched env (`env/batched.py`) and the flight loop
 both call it, so the two cannot drift apart.
 
-In the env every step has one beam (at the pair's new voxels; its excess is 0 when the line is
-blocked). In flight the laser measures at its own rate (10 Hz) while the pair moves: `LiveGasFeatures`
-reads the run's `beams.csv` as the recorder writes it and, at each decision of the policy, folds in
-the beams written since the previous decision: "last" is the excess of the newest of them (0 when
-none was measured since the previous decision: all blocked, stale or out of range, as the env's
-blocked beam), the largest excess and the block map take all of them. The excess is the beam's
-`ppm_m` minus the background the policy's env assumes (`[gas] background_ppm`) times the beam's
-length (from its two ends as written), the block is that of the leader's voxel at the beam. The
-wind is what the operator is told (a met station): the flight's `--gas` `[gas.wind]`, speed and
-direction as configured (the simulated turbulence's meander is not known to the operator).
+In the env every step has one beam (between the pair's voxel centres after the step; its excess is
+0 when the line is blocked), noise-free. In flight the laser measures at its own rate (10 Hz) while
+the pair moves, with the sensor's noise: `LiveGasFeatures` reads the run's `beams.csv` as the
+recorder writes it and, at each decision of the policy, folds in the beams written since the
+previous decision, so that the policy sees what the env would have shown it:
+
+- "last" is the step's beam (`step_beam`): the mean excess of the step's beams taken with the leader
+  and the follower in the decision's voxels (where the pair hovers on arrival, as the env's beam is
+  between the voxels after the step; the value of those beams when they are constant), or the newest
+  beam of the step when none was taken there; 0 when none was measured since the previous decision
+  (all blocked, stale or out of range: the env's blocked beam);
+- the largest excess and the block map take every beam and the step's beam;
+- every excess first goes through `noise_gate`: below NOISE_GATE_SIGMA (4) standard deviations of
+  the flight's sensor's stated noise (`[gas.sensor]` noise_ppm_m and noise_rel of the reading; over
+  sqrt(n) for the step's mean of n beams) it is 0 (the env's noise-free beams show 0 where no plume
+  is; without the gate noise alone put about 0.08 into every block the pair flew through), above it
+  the excess is unchanged; with a noise-free sensor (None) nothing changes.
+
+The excess is the beam's `ppm_m` minus the background the policy's env assumes (`[gas]
+background_ppm`) times the beam's length (from its two ends as written), the block is that of the
+leader's voxel at the beam. The wind is what the operator is told (a met station): the flight's
+`--gas` `[gas.wind]`, speed and direction as configured (the simulated turbulence's meander is not
+known to the operator).
 
 A campaign's later sortie (`fly --continue`) has the earlier sorties' beams at the head of its
 beams.csv (`carried`): they feed the largest excess and the block map from the first decision on
 (the same plume: `fly --continue` refuses a run simulated with another one; the block map is the
 campaign's memory of where the plume was found, as the measured map is its memory of what was
-seen), but never "last", which is this sortie's newest beam.
+seen), but never "last", which is this sortie's step beam.
 
 `replay_features` recomputes every decision's features from a finished run's beams.csv and the
-counts the flight logged, for checks and analysis.
+counts and voxels the flight logged, for checks and analysis.
 """
 
 from __future__ import annotations
@@ -131,14 +144,42 @@ def write_gas_features(
         out[:, GAS_OBS_FIXED + nb :] = frame
 
 
+NOISE_GATE_SIGMA = 4.0
+"""In flight, an excess counts only above this many standard deviations of the sensor's stated noise
+(`noise_gate`); the env's beams are noise-free, and a noise-free sensor's excesses pass unchanged."""
+
+
 def beam_excess(beams, world, background_ppm: float) -> tuple[np.ndarray, np.ndarray]:
     """(excess ppm*m (M,), leader voxel (M, 3)) of beams (gas.Beams) over a background in ppm."""
+    excess, vox, _ = _beam_geometry(beams, world, background_ppm)
+    return excess, vox
+
+
+def _beam_geometry(beams, world, background_ppm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     a, b = beams.local_m(world)
     length_m = np.linalg.norm(b - a, axis=1)
     excess = np.asarray(beams.ppm_m, dtype=np.float64) - float(background_ppm) * length_m
     v = world.voxel_m
-    vox = np.floor(a / v).astype(np.int64)
-    return excess, vox
+    return excess, np.floor(a / v).astype(np.int64), np.floor(b / v).astype(np.int64)
+
+
+def noise_sd_ppm_m(reading_ppm_m, sensor) -> np.ndarray:
+    """The sensor's stated noise of a reading, ppm*m: sqrt(noise_ppm_m^2 + (noise_rel * reading)^2), as
+    the simulated laser draws it (`gas.beams.BeamSimulator`); 0 for `sensor` None (noise-free)."""
+    r = np.asarray(reading_ppm_m, dtype=np.float64)
+    if sensor is None:
+        return np.zeros_like(r)
+    return np.sqrt(float(sensor.noise_ppm_m) ** 2 + (float(sensor.noise_rel) * r) ** 2)
+
+
+def noise_gate(excess_ppm_m, reading_ppm_m, sensor, n=1) -> np.ndarray:
+    """Excess (ppm*m) with what the sensor's noise alone could show set to 0: an excess of the mean of
+    `n` readings counts only above NOISE_GATE_SIGMA x the noise / sqrt(n) (a noise-only beam passes
+    with probability 3e-5); above it, and for a noise-free sensor (`sensor` None, the env's beams),
+    it is unchanged."""
+    x = np.asarray(excess_ppm_m, dtype=np.float64)
+    sd = noise_sd_ppm_m(reading_ppm_m, sensor) / np.sqrt(np.maximum(np.asarray(n, dtype=np.float64), 1.0))
+    return np.where(x > NOISE_GATE_SIGMA * sd, x, 0.0)
 
 
 class LiveGasFeatures:
@@ -146,10 +187,13 @@ class LiveGasFeatures:
 
     `beams_path`: the run's beams.csv (may not exist yet); `env_config`: the policy's (blocks,
     background); `wind`: the operator's WindConfig; `carried`: rows at the head of the file from
-    earlier sorties.
+    earlier sorties; `sensor`: the flight's SensorConfig (`--gas` `[gas.sensor]`), whose stated noise
+    `noise_gate` keeps out of the features (None: noise-free beams, taken as they are).
     """
 
-    def __init__(self, beams_path: str | Path, world, env_config, wind, *, carried: int = 0) -> None:
+    def __init__(
+        self, beams_path: str | Path, world, env_config, wind, *, carried: int = 0, sensor=None
+    ) -> None:
         from lfscan_cli.gas.plume import wind_to_unit
 
         self.path = Path(beams_path)
@@ -161,6 +205,7 @@ class LiveGasFeatures:
         self.downwind_ne = np.array([float(wn), float(we)])
         self.speed_mps = float(wind.speed_mps)
         self.carried = int(carried)
+        self.sensor = sensor
         self.frame = bool(getattr(gas, "observe_frame", False)) if gas is not None else False
         self.count = gas_feature_count(env_config)
         self._ground_top = world.ground_top_vox() if self.frame else None
@@ -169,6 +214,8 @@ class LiveGasFeatures:
         self.last_ppm_m = 0.0
         self.max_ppm_m = 0.0
         self.block_max = np.zeros(self.blocks[0] * self.blocks[1])
+        self._own: list[tuple[np.ndarray, ...]] = []
+        """This step's own beams so far: (excess, reading, leader voxel, follower voxel) arrays."""
         self._offset = 0
         self._header = True
 
@@ -205,28 +252,57 @@ class LiveGasFeatures:
         return Beams(rows[:, 0], rows[:, 1:4], rows[:, 4:7], rows[:, 7])
 
     def feed(self, beams) -> int:
-        """Fold beams (gas.Beams, in file order, continuing the rows so far) in; returns this
-        sortie's beams among them."""
+        """Fold beams (gas.Beams, in file order, continuing the rows so far) into the largest excess and
+        the block map (each beam through `noise_gate`); returns this sortie's beams among them, which
+        are kept for the step's beam (`step`)."""
         m = len(beams)
         if m == 0:
             return 0
-        excess, vox = beam_excess(beams, self.world, self.background_ppm)
+        excess, vox, fvox = _beam_geometry(beams, self.world, self.background_ppm)
+        reading = np.asarray(beams.ppm_m, dtype=np.float64)
+        gated = noise_gate(excess, reading, self.sensor)
         blk = block_index(vox, self.world.shape, self.blocks)
-        np.maximum.at(self.block_max, blk, excess)
-        self.max_ppm_m = max(self.max_ppm_m, float(np.max(excess)))
+        np.maximum.at(self.block_max, blk, gated)
+        self.max_ppm_m = max(self.max_ppm_m, float(np.max(gated)))
         own = np.arange(self.rows, self.rows + m) >= self.carried
         self.rows += m
         if own.any():
-            self.last_ppm_m = float(excess[np.flatnonzero(own)[-1]])
+            self._own.append((excess[own], reading[own], vox[own], fvox[own]))
         return int(own.sum())
 
-    def step(self, beams, leader_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
-        """One decision from the beams since the previous one (gas.Beams) and the leader's voxel (3,)
-        (needed with `observe_frame`): (features (F,) float32, the record for the step log: rows read,
-        this sortie's new beams, the features)."""
+    def step_beam(self, leader_vox=None, follower_vox=None) -> tuple[float, int]:
+        """(excess ppm*m, beams averaged) of this step's beam, folded into the largest excess and the block
+        map, as the env's: the env measures one beam
+        per step, between the pair's voxels after the step. Here: the mean of this step's beams taken
+        with the leader and the follower in the decision's voxels (the pair hovering where it arrived;
+        when the readings are constant it is their value), through `noise_gate` with the noise of
+        that mean; without such a beam (or the voxels), the newest beam of the step; (0, 0) without
+        any (all blocked, stale or out of range: the env's blocked beam)."""
+        if not self._own:
+            return 0.0, 0
+        excess, reading, lv, fv = (np.concatenate(c) for c in zip(*self._own, strict=True))
+        sel = np.zeros(len(excess), dtype=bool)
+        if leader_vox is not None and follower_vox is not None:
+            sel = np.all(lv == np.asarray(leader_vox).reshape(1, 3), axis=1)
+            sel &= np.all(fv == np.asarray(follower_vox).reshape(1, 3), axis=1)
+        if not sel.any():
+            sel[-1] = True
+        n = int(sel.sum())
+        x = float(noise_gate(float(excess[sel].mean()), float(reading[sel].mean()), self.sensor, n))
+        # The step's beam is in the map too (the mean can show what no single noisy beam could).
+        k = block_index(lv[np.flatnonzero(sel)[-1]], self.world.shape, self.blocks)[0]
+        self.block_max[k] = max(self.block_max[k], x)
+        self.max_ppm_m = max(self.max_ppm_m, x)
+        return x, n
+
+    def step(self, beams, leader_vox=None, follower_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
+        """One decision from the beams since the previous one (gas.Beams) and the pair's voxels (3,)
+        (the leader's needed with `observe_frame`; both for the step's beam, `step_beam`): (features
+        (F,) float32, the record for the step log: rows read, this sortie's new beams, the beams the
+        step's beam averages, the features, the voxels)."""
         new = self.feed(beams)
-        if new == 0:
-            self.last_ppm_m = 0.0  # nothing measured since the previous decision (the env's blocked beam)
+        self.last_ppm_m, averaged = self.step_beam(leader_vox, follower_vox)
+        self._own = []
         frame = None
         if self.frame:
             if leader_vox is None:
@@ -245,25 +321,43 @@ class LiveGasFeatures:
             self.block_max[None],
             frame,
         )
-        rec = {"beams_read": self.rows, "new_beams": new, "features": [float(x) for x in out[0]]}
-        if self.frame:
+        rec: dict[str, Any] = {
+            "beams_read": self.rows,
+            "new_beams": new,
+            "step_beams": averaged,
+            "features": [float(x) for x in out[0]],
+        }
+        if leader_vox is not None:
             rec["leader_vox"] = [int(v) for v in np.asarray(leader_vox).reshape(3)]
+        if follower_vox is not None:
+            rec["follower_vox"] = [int(v) for v in np.asarray(follower_vox).reshape(3)]
         return out[0], rec
 
-    def decide(self, leader_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
+    def decide(self, leader_vox=None, follower_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
         """At a decision of the flight: `step` with the rows written to the file since the previous one."""
-        return self.step(self._read_new(), leader_vox)
+        return self.step(self._read_new(), leader_vox, follower_vox)
 
 
 def replay_features(
-    beams, world, env_config, wind, decisions, *, carried: int = 0, leader_vox=None
+    beams,
+    world,
+    env_config,
+    wind,
+    decisions,
+    *,
+    carried: int = 0,
+    leader_vox=None,
+    follower_vox=None,
+    sensor=None,
 ) -> np.ndarray:
     """(D, F) the features of each decision from a run's beams (gas.Beams) and, per decision, the rows
-    it had read (`beams_read` of the step log, in order) and, with `observe_frame`, the leader's voxel."""
-    live = LiveGasFeatures(Path("beams.csv"), world, env_config, wind, carried=carried)
+    it had read (`beams_read` of the step log, in order), the pair's voxels (`leader_vox`,
+    `follower_vox` of the log; None: not logged) and the flight's sensor (its noise gate)."""
+    live = LiveGasFeatures(Path("beams.csv"), world, env_config, wind, carried=carried, sensor=sensor)
     lvs = [None] * len(decisions) if leader_vox is None else list(leader_vox)
+    fvs = [None] * len(decisions) if follower_vox is None else list(follower_vox)
     out = [
-        live.step(beams.subset(np.arange(live.rows, int(n))), lv)[0]
-        for n, lv in zip(decisions, lvs, strict=True)
+        live.step(beams.subset(np.arange(live.rows, int(n))), lv, fv)[0]
+        for n, lv, fv in zip(decisions, lvs, fvs, strict=True)
     ]
     return np.array(out, dtype=np.float32).reshape(len(out), live.count)

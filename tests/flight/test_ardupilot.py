@@ -370,6 +370,9 @@ def test_fly_sitl_binary_plume_policy_mirror(pair) -> None:
         load_policy(PLUME_POLICY).env_config,
         load_gas_config(GAS_TOML).wind,
         [e["beams_read"] for e in dec],
+        leader_vox=[e["leader_vox"] for e in dec],
+        follower_vox=[e["follower_vox"] for e in dec],
+        sensor=load_gas_config(GAS_TOML).sensor,
     )
     np.testing.assert_allclose(got, want, atol=1e-6)
     floor = [e for e in ev if e["kind"] == "sitl_floor"]

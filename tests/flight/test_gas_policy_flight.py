@@ -3,7 +3,8 @@
 One real flight on the embedded simulator (real MAVSDK links, the shipped world and plume of the
 README's gas example, ~35 s): it exits 0, both land at launch, beams.csv is written, and the gas
 features the policy saw at each decision (events.jsonl `gas_features`) are recomputed from beams.csv
-by a slow per-beam reference written here (pymap3d and the feature formulas of the env's docstring).
+by a slow per-beam reference written here (pymap3d, the feature formulas of the env's docstring, the
+noise gate and the step's beam of gas/live.py's).
 """
 
 from __future__ import annotations
@@ -44,8 +45,12 @@ wind_gust_m_s = 0.05
 """
 
 
-def reference_features(rows, world, decisions, background_ppm, from_deg, speed_mps, blocks=(4, 4)):
-    """The features of each decision, beam by beam (the env's definitions, written out again)."""
+def reference_features(
+    rows, world, decisions, voxels, background_ppm, from_deg, speed_mps, sensor, blocks=(4, 4)
+):
+    """The features of each decision, beam by beam (the env's definitions, written out again): a beam
+    counts above 4 sd of the sensor's noise; "last" is the mean of the step's beams with the pair in
+    the decision's voxels (`voxels`: (leader, follower) per decision), else the step's newest."""
     import pymap3d
 
     lat0, lon0, alt0 = world.origin_lla
@@ -55,23 +60,38 @@ def reference_features(rows, world, decisions, background_ppm, from_deg, speed_m
     def feat(v: float) -> float:
         return min(math.log1p(max(v, 0.0) / 5.0) / 6.0, 1.0)
 
-    best, block = 0.0, [0.0] * (blocks[0] * blocks[1])
+    def gate(excess: float, reading: float, n: int) -> float:
+        sd = math.hypot(sensor.noise_ppm_m, sensor.noise_rel * reading) / math.sqrt(n)
+        return excess if excess > 4.0 * sd else 0.0
+
+    def block(n_m: float, e_m: float) -> int:
+        k = min(max(int(n_m // world.voxel_m), 0), x - 1) // en * blocks[1]
+        return k + min(max(int(e_m // world.voxel_m), 0), y - 1) // ee
+
+    best, bmax = 0.0, [0.0] * (blocks[0] * blocks[1])
     out, done = [], 0
-    for n in decisions:
-        last = 0.0
+    for n, (lv, fv) in zip(decisions, voxels, strict=True):
+        step = []
         for i in range(done, n):
             t, la, lo, al, fla, flo, fal, ppm_m = rows[i]
             a = pymap3d.geodetic2ned(la, lo, al, lat0, lon0, alt0)
             b = pymap3d.geodetic2ned(fla, flo, fal, lat0, lon0, alt0)
             excess = ppm_m - background_ppm * math.dist(a, b)
-            k = min(max(int(a[0] // world.voxel_m), 0), x - 1) // en * blocks[1]
-            k += min(max(int(a[1] // world.voxel_m), 0), y - 1) // ee
-            block[k] = max(block[k], excess)
-            best = max(best, excess)
-            last = excess
+            k = block(a[0], a[1])
+            bmax[k] = max(bmax[k], gate(excess, ppm_m, 1))
+            best = max(best, gate(excess, ppm_m, 1))
+            vox_a = [int(a[0] // world.voxel_m), int(a[1] // world.voxel_m), int(-a[2] // world.voxel_m)]
+            vox_b = [int(b[0] // world.voxel_m), int(b[1] // world.voxel_m), int(-b[2] // world.voxel_m)]
+            step.append((excess, ppm_m, k, vox_a == list(lv) and vox_b == list(fv)))
         done = n
+        last = 0.0
+        if step:
+            here = [s for s in step if s[3]] or step[-1:]
+            last = gate(sum(s[0] for s in here) / len(here), sum(s[1] for s in here) / len(here), len(here))
+            bmax[here[-1][2]] = max(bmax[here[-1][2]], last)
+            best = max(best, last)
         wn, we = -math.cos(math.radians(from_deg)), -math.sin(math.radians(from_deg))
-        out.append([wn, we, min(speed_mps / 10.0, 1.0), feat(last), feat(best), *(feat(v) for v in block)])
+        out.append([wn, we, min(speed_mps / 10.0, 1.0), feat(last), feat(best), *(feat(v) for v in bmax)])
     return np.array(out)
 
 
@@ -102,8 +122,13 @@ def test_plume_policy_flies_on_live_gas_features(run_cli, tmp_path) -> None:
     assert counts == sorted(counts) and counts[-1] <= len(beams) and counts[0] > 0  # take-off beams count
     seen = np.array([e["features"] for e in decisions])
     rows = np.loadtxt(run / "beams.csv", delimiter=",", skiprows=1, ndmin=2)
-    ref = reference_features(rows, load_world(WORLD), counts, 1.9, 180.0, 4.0)
+    from lfscan_cli.gas.config import load_gas_config
+
+    voxels = [(e["leader_vox"], e["follower_vox"]) for e in decisions]
+    sensor = load_gas_config(PLUME_FLY).sensor
+    ref = reference_features(rows, load_world(WORLD), counts, voxels, 1.9, 180.0, 4.0, sensor)
     np.testing.assert_allclose(seen, ref, atol=2e-6)
+    assert all(e["step_beams"] >= 1 for e in decisions)  # the step's beam: where the pair hovered
     np.testing.assert_allclose(
         seen[:, 0:3], np.tile([1.0, 0.0, 0.4], (len(seen), 1)), atol=1e-7
     )  # wind from the south, 4 m/s

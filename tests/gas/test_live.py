@@ -1,8 +1,9 @@
 """Live gas features (gas/live.py): the env's definitions, from a beams.csv as it is written.
 
-Cheap (under a second): beams written row by row with the flight's BeamsWriter into a file that the
+Cheap (about a second): beams written row by row with the flight's BeamsWriter into a file that the
 live reader tails; the features against the formulas written out here; a campaign's carried rows
-feed the map but never "last"; the env still writes its gas features through the same function.
+feed the map but never "last"; the env still writes its gas features through the same function; the
+step's beam is the env's one beam per step; the sensor's noise stays out of the features.
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ def test_features_follow_the_rows_written_since_the_previous_decision(world, tmp
     np.testing.assert_allclose(
         f[:3], [-math.cos(math.radians(270)), -math.sin(math.radians(270)), 1.0], atol=1e-7
     )
-    assert rec == {"beams_read": 0, "new_beams": 0, "features": [float(x) for x in f]} and f[3:].max() == 0
+    assert rec == {"beams_read": 0, "new_beams": 0, "step_beams": 0, "features": [float(x) for x in f]}
+    assert f[3:].max() == 0
     bg = 1.9 * 12.0
     w = BeamsWriter(path)
     w.write(*_beam(world, (5.0, 5.0), bg + 40.0, 1.0))  # block 0: excess 40
@@ -70,7 +72,7 @@ def test_features_follow_the_rows_written_since_the_previous_decision(world, tmp
     w.write(*_beam(world, (5.0, 5.0), bg - 2.0, 3.0))  # below background: feature 0, the maxima stay
     w.close()
     f, rec = live.decide()
-    assert rec == {"beams_read": 3, "new_beams": 1, "features": [float(x) for x in f]}
+    assert rec == {"beams_read": 3, "new_beams": 1, "step_beams": 1, "features": [float(x) for x in f]}
     assert f[3] == 0.0 and f[5] == pytest.approx(excess_feature(40.0), abs=1e-4)
 
 
@@ -160,3 +162,81 @@ def test_a_damaged_row_is_one_error(world, tmp_path) -> None:
         fh.write("2.0,47.1,8.5,500\n")  # 4 of 8 columns
     with pytest.raises(GasError, match="not 8 numbers"):
         LiveGasFeatures(path, world, EnvConfig(), WindConfig()).decide()
+
+
+def _vox_beam(world, lv, fv, excess, t, bg=1.9):
+    """A row between the centres of voxels `lv` and `fv` reading background + `excess`."""
+    import pymap3d
+
+    v = world.voxel_m
+    a, b = (np.asarray(lv) + 0.5) * v, (np.asarray(fv) + 0.5) * v
+    la = pymap3d.ned2geodetic(a[0], a[1], -a[2], *world.origin_lla)
+    fo = pymap3d.ned2geodetic(b[0], b[1], -b[2], *world.origin_lla)
+    return [t], [la], [fo], [bg * float(np.linalg.norm(b - a)) + excess]
+
+
+def test_the_steps_beam_is_the_envs_one_beam_per_step(world, tmp_path) -> None:
+    """The env measures one beam per step, between the pair's voxels after it: in flight "last" is the
+    mean of the step's beams in the decision's voxels (their value when constant), not the newest."""
+    cfg = EnvConfig()
+    path = tmp_path / "beams.csv"
+    live = LiveGasFeatures(path, world, cfg, WindConfig())
+    lv, fv = np.array([2, 2, 5]), np.array([2, 5, 5])
+    with BeamsWriter(path) as w:
+        w.write(*_vox_beam(world, lv - [1, 0, 0], fv - [1, 0, 0], 30.0, 1.0))  # on the way: elsewhere
+        for k, x in enumerate((8.0, 12.0, 10.0)):  # hovering where it arrived
+            w.write(*_vox_beam(world, lv, fv, x, 2.0 + k))
+        w.write(*_vox_beam(world, lv + [0, 0, 1], fv + [0, 0, 1], 50.0, 6.0))  # newest, another voxel
+    f, rec = live.decide(lv, fv)
+    assert rec["step_beams"] == 3 and rec["follower_vox"] == [2, 5, 5]
+    assert f[3] == pytest.approx(excess_feature(10.0), abs=1e-4)
+    assert f[4] == pytest.approx(excess_feature(50.0), abs=1e-4)  # the map still takes every beam
+    # No beam in the decision's voxels (or no voxels given): the newest beam of the step.
+    with BeamsWriter(path) as w:
+        w.write(*_vox_beam(world, lv, fv, 7.0, 7.0))
+        w.write(*_vox_beam(world, lv + [1, 0, 0], fv + [1, 0, 0], 4.0, 8.0))
+    f, rec = live.decide(lv + [5, 5, 0], fv + [5, 5, 0])
+    assert rec["step_beams"] == 1 and f[3] == pytest.approx(excess_feature(4.0), abs=1e-4)
+    f, rec = live.decide(lv, fv)  # nothing new: the env's blocked beam
+    assert rec["step_beams"] == 0 and f[3] == 0.0
+
+
+def test_the_sensors_noise_stays_out_of_the_features(world, tmp_path) -> None:
+    """Noise-only beams (the simulated laser's noise model, seeded) lift the block map to about 0.08
+    without the gate and leave it at 0 with it; a plume's excess passes unchanged; the mean of the
+    step's beams shows an excess no single noisy beam could."""
+    from lfscan_cli.gas.beamsfile import Beams
+    from lfscan_cli.gas.config import SensorConfig
+    from lfscan_cli.gas.live import noise_gate, noise_sd_ppm_m
+
+    sensor = SensorConfig()
+    assert noise_gate(3.0, 25.0, None) == 3.0  # noise-free (the env's beams): unchanged
+    sd = noise_sd_ppm_m(25.8, sensor)
+    assert sd == pytest.approx(math.hypot(1.0, 0.02 * 25.8))
+    assert noise_gate(3.0, 25.8, sensor) == 0.0 and noise_gate(40.0, 62.8, sensor) == 40.0
+    assert noise_gate(3.0, 25.8, sensor, n=9) == 3.0  # 4 sd / 3 = 1.5
+    rng = np.random.default_rng(7)
+    m = 3000
+    t = np.arange(m, dtype=np.float64)
+    n_m = rng.uniform(2.0, 60.0, m)
+    e_m = rng.uniform(2.0, 60.0, m)
+    lla = np.stack(_lla(world, n_m, e_m, np.full(m, 20.0)), axis=1)
+    fla = np.stack(_lla(world, n_m, e_m + 12.0, np.full(m, 20.0)), axis=1)
+    true = np.full(m, 1.9 * 12.0)
+    noisy = true + noise_sd_ppm_m(true, sensor) * rng.standard_normal(m)
+    beams = Beams(t, lla, fla, noisy)
+    cfg, wind = EnvConfig(), WindConfig()
+    plain = replay_features(beams, world, cfg, wind, [m])[0]
+    gated = replay_features(beams, world, cfg, wind, [m], sensor=sensor)[0]
+    assert plain[5:].min() > 0.05 and 0.07 < plain[5:].mean() < 0.09 and plain[4] > 0.09  # noise alone
+    assert gated[3:].max() == 0.0
+    # A crossing: 9 beams reading 3 ppm*m above the background at the decision's voxels.
+    path = tmp_path / "beams.csv"
+    live = LiveGasFeatures(path, world, cfg, wind, sensor=sensor)
+    lv, fv = np.array([3, 3, 5]), np.array([3, 6, 5])
+    with BeamsWriter(path) as w:
+        for k in range(9):
+            w.write(*_vox_beam(world, lv, fv, 3.0 + (0.5 if k % 2 else -0.5) * (k < 8), float(k)))
+    f, rec = live.decide(lv, fv)
+    assert rec["step_beams"] == 9 and f[3] == pytest.approx(excess_feature(3.0), abs=1e-4)
+    assert f[4] == f[3] and f[5:].max() == f[3]  # the step's beam is in the map, no single beam is
