@@ -78,6 +78,14 @@ class BatchedScanEnv:
     first obs of its next episode (gymnasium's SAME_STEP mode). Its terminal obs is in `final_obs`
     (rows where `final_mask`), its metrics are queued for `pop_episode_stats()`.
 
+    Campaigns (`config.campaign_sorties` = S > 1, only with `[gas]`: without a plume they are
+    SwarmScanEnv's): when a pair's sortie ends (return, depletion, step limit) and it has flown fewer
+    than S, its next sortie begins at once (`_next_sortie`): the same world and plume, the launch voxel
+    and bearing, fresh batteries, step 0, the measured map and the gas memory carried, as
+    benchmarks/gas_targets.py flies a campaign; after S sorties a fresh world. `sortie` (N,) and the
+    episode stats' `sortie` say which sortie it is / was. `[env] r_gas_cell` pays each new
+    (downwind, crosswind, height) cell of a campaign in which a beam reads the plume (`_gas_cell_reward`).
+
     Randomness: only at resets (world draw, spawn), from counter-based per-pair streams: pair i of a
     batch seeded s behaves exactly like a single env seeded s + i (gymnasium's SyncVectorEnv seeding
     convention), which is what makes batched == N single envs testable. `reset(seed=None)` continues
@@ -147,11 +155,13 @@ class BatchedScanEnv:
                 f"env.pairs = {cfg.pairs}: this env holds one pair per world; several pairs are "
                 "lfscan_cli.env.swarm.SwarmScanEnv (lfscan eval --pairs, lfscan fly --pairs)"
             )
-        if cfg.campaign_sorties != 1:
-            # Campaign starts (the map carried over) are SwarmScanEnv's; with K = 1 it is this env.
+        if cfg.campaign_sorties != 1 and cfg.gas is None:
+            # Campaign starts (the map carried over) without a plume are SwarmScanEnv's (K = 1 is this
+            # env); with [gas] they are this env's (SwarmScanEnv carries no plume).
             raise EnvError(
                 f"env.campaign_sorties = {cfg.campaign_sorties}: this env starts every episode on a "
-                "fresh map; campaign starts are lfscan_cli.env.swarm.SwarmScanEnv (pairs = 1 is this env)"
+                "fresh map unless it carries [gas]; campaign starts are lfscan_cli.env.swarm.SwarmScanEnv "
+                "(pairs = 1 is this env)"
             )
         if not isinstance(num_envs, int | np.integer) or int(num_envs) < 1:
             raise EnvError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -182,6 +192,11 @@ class BatchedScanEnv:
 
             self._gas = EnvPlume(cfg.gas, self.worlds, cfg)
             self._state_arrays = self._STATE_ARRAYS + _GAS_ARRAYS
+        self._campaign = cfg.campaign_sorties > 1
+        if self._campaign:
+            self._state_arrays = self._state_arrays + _CAMPAIGN_ARRAYS
+        if cfg.r_gas_cell:
+            self._state_arrays = self._state_arrays + ("_gas_cells",)
         self._procedural = cfg.procedural and pool.size > 1
         self._alloc(self.num_envs)
         self._make_spaces()
@@ -236,6 +251,20 @@ class BatchedScanEnv:
             self._gas_max = np.zeros((n,))
             self._gas_block_max = np.zeros((n, bn * be))
             """[gas]: per horizontal block the largest beam excess with the leader in it, ppm*m."""
+            if cfg.r_gas_cell:
+                x, y, z = pool.shape
+                self._cell_half = float(np.ceil(0.5 * np.hypot(x, y)))
+                self._cell_dims = (
+                    int(np.ceil(2 * self._cell_half / cfg.gas_cell_downwind_vox)),
+                    int(np.ceil(2 * self._cell_half / cfg.gas_cell_crosswind_vox)),
+                    cfg.gas_cell_heights_vox,
+                )
+                self._gas_cells = np.zeros((n, int(np.prod(self._cell_dims))), dtype=bool)
+                """[gas] r_gas_cell: the campaign's cells (downwind, crosswind, height) a beam found gas in."""
+        self.sortie = np.ones((n,), dtype=np.int64)
+        """(N,) each pair's sortie of its campaign, from 1 (`config.campaign_sorties`; always 1 without)."""
+        self._home_bearing = np.zeros((n,), dtype=np.int64)
+        """The bearing each pair launched with (a campaign's later sorties launch with it again)."""
         self._stream_keys = np.zeros((n,), dtype=np.uint64)
         self._episode_counter = np.zeros((n,), dtype=np.uint64)
         self.obs: dict[str, np.ndarray] = {
@@ -395,6 +424,8 @@ class BatchedScanEnv:
                 rew = rew + cfg.gas.r_gas_log * np.log1p(gas_ppm_m / EXCESS_SCALE_PPM_M) * (new_vox > 0)
             if cfg.gas.r_gas_found or cfg.gas.r_gas_high:
                 rew = rew + self._gas_search_reward(gas_max_before)
+            if cfg.r_gas_cell:
+                rew = rew + self._gas_cell_reward(gas_ppm_m)
         self.reward[:] = rew
         self.step_idx += 1
         np.logical_or(is_ret, depleted, out=self.terminated)
@@ -411,7 +442,12 @@ class BatchedScanEnv:
             self._record(rows, depleted[rows], (is_ret & ~depleted)[rows])
             self.final_obs["map"][rows] = self.obs["map"][rows]
             self.final_obs["vec"][rows] = self.obs["vec"][rows]
-            self._reset_rows(rows)
+            if self._campaign:
+                more = self.sortie[rows] < cfg.campaign_sorties
+                self._next_sortie(rows[more])
+                self._reset_rows(rows[~more])
+            else:
+                self._reset_rows(rows)
             self._write_obs(rows)
         return self.obs, self.reward, self.terminated, self.truncated
 
@@ -423,8 +459,9 @@ class BatchedScanEnv:
         returned_home = ended by return to launch without depletion. Order: by finishing step, then env.
         """
         keys = EPISODE_STAT_KEYS + (("gas_excess_ppm_m",) if self._gas is not None else ())
+        keys += ("sortie",) if self._campaign else ()
         if not self._stats:
-            dtypes = {**_STAT_DTYPES, "gas_excess_ppm_m": np.float64}
+            dtypes = {**_STAT_DTYPES, "gas_excess_ppm_m": np.float64, "sortie": np.int64}
             out: dict[str, np.ndarray] = {k: np.zeros((0,), dtype=dtypes[k]) for k in keys}
         else:
             out = {k: np.concatenate([s[k] for s in self._stats]) for k in keys}
@@ -631,6 +668,42 @@ class BatchedScanEnv:
             out = out - g.r_gas_high * agl * searching
         return out
 
+    def _gas_cell_reward(self, excess: np.ndarray) -> np.ndarray:
+        """[env] r_gas_cell: for each pair whose beam this step reads >= FOUND_PPM_M with the leader in a
+        cell (downwind, crosswind bins of the wind's frame from the grid's centre; height above the
+        column's ground below gas_cell_heights_vox) no beam of its campaign found gas in before, the
+        bonus times the beam's crosswind share (|sin| of the angle between beam and wind, horizontal)."""
+        from lfscan_cli.gas.envplume import FOUND_PPM_M
+
+        cfg = self.config
+        out = np.zeros(self.num_envs)
+        rows = np.flatnonzero(excess >= FOUND_PPM_M)
+        if not rows.size:
+            return out
+        lv = self.leader_vox[rows]
+        w = self._gas_wind[rows, 0:2]
+        x, y, _ = self.pool.shape
+        dn = lv[:, 0] + 0.5 - 0.5 * x
+        de = lv[:, 1] + 0.5 - 0.5 * y
+        nd, nc, nh = self._cell_dims
+        half = self._cell_half
+        di = np.clip(((dn * w[:, 0] + de * w[:, 1] + half) // cfg.gas_cell_downwind_vox), 0, nd - 1)
+        ci = np.clip(((-dn * w[:, 1] + de * w[:, 0] + half) // cfg.gas_cell_crosswind_vox), 0, nc - 1)
+        hi = lv[:, 2] - self._gas.ground_top[self.world_idx[rows], lv[:, 0], lv[:, 1]]
+        idx = ((di.astype(np.int64) * nc + ci.astype(np.int64)) * nh + hi).astype(np.int64)
+        new = (hi >= 0) & (hi < nh)
+        new[new] = ~self._gas_cells[rows[new], idx[new]]
+        if not new.any():
+            return out
+        r, k = rows[new], idx[new]
+        self._gas_cells[r, k] = True
+        b = (self.follower_vox[r] - self.leader_vox[r])[:, 0:2].astype(np.float64)
+        ww = w[new]
+        norm = np.hypot(b[:, 0], b[:, 1])
+        share = np.abs(b[:, 0] * ww[:, 1] - b[:, 1] * ww[:, 0]) / np.maximum(norm, 1e-12)
+        out[r] = cfg.r_gas_cell * share
+        return out
+
     def gas_episode_config(self, row: int):
         """[gas]: the GasConfig of pair `row`'s steady plume this episode (with the env's turbulence and
         sensor settings)."""
@@ -662,6 +735,8 @@ class BatchedScanEnv:
         self.battery_frac[rows] = self._battery_start
         self.step_idx[rows] = 0
         self._home_cost_frac[rows] = 0.0
+        self.sortie[rows] = 1
+        self._home_bearing[rows] = c[:, 3]
         self._occupied[rows] = pool.occupied[widx]
         self._measured_padded[rows] = False
         if self._bit_windows is not None:
@@ -681,10 +756,41 @@ class BatchedScanEnv:
             self._gas_last[rows] = 0.0
             self._gas_max[rows] = 0.0
             self._gas_block_max[rows] = 0.0
+            if self.config.r_gas_cell:
+                self._gas_cells[rows] = False
         self._episode_collisions[rows] = 0
         self._episode_boundary_hits[rows] = 0
         # The beam is on from the start: the spawn line counts for coverage (no reward).
         self._measure(rows, widx * pool.padded_size)
+
+    def _next_sortie(self, rows: np.ndarray) -> None:
+        """Campaign (`config.campaign_sorties` > 1): pairs `rows` begin their next sortie at once, as an
+        operator flies it (`benchmarks/gas_targets.py`'s sequential campaign; SwarmScanEnv's campaign
+        starts): the same world and plume, the pair back at its launch voxel and bearing, fresh batteries,
+        step 0, the measured map, coverage and coarse map kept, and with [gas] the gas memory (largest
+        excess, per-block largest excess, r_gas_cell's cells) kept; the last beam's excess is 0 (the
+        pair flew home without reading; a flight continued with `--continue` starts so too). The beam
+        measures from the launch (no reward). No random draw is spent."""
+        if not len(rows):
+            return
+        pool = self.pool
+        self.sortie[rows] += 1
+        home = self.home_vox[rows]
+        b = self._home_bearing[rows]
+        self.leader_vox[rows] = home
+        self.bearing_idx[rows] = b
+        self.follower_vox[rows] = home + pool.tables.formation[b]
+        self._leader_flat[rows] = (home + pool.half_window) @ pool.strides
+        self.battery_frac[rows] = self._battery_start
+        self.step_idx[rows] = 0
+        self._home_cost_frac[rows] = 0.0
+        self._episode_reward[rows] = 0.0
+        self._episode_gas[rows] = 0.0
+        self._episode_collisions[rows] = 0
+        self._episode_boundary_hits[rows] = 0
+        if self._gas is not None:
+            self._gas_last[rows] = 0.0
+        self._measure(rows, self.world_idx[rows] * pool.padded_size)
 
     def _record(self, rows: np.ndarray, depleted: np.ndarray, returned: np.ndarray) -> None:
         self._stats.append(
@@ -706,6 +812,8 @@ class BatchedScanEnv:
         )
         if self._gas is not None:  # [gas]: the episode's summed beam excess over background
             self._stats[-1]["gas_excess_ppm_m"] = self._episode_gas[rows].copy()
+        if self._campaign:  # the campaign sortie each ended episode was (1 = a fresh map)
+            self._stats[-1]["sortie"] = self.sortie[rows].copy()
 
     def _write_obs(self, rows: np.ndarray | None, *, hits: _Hits | None = None) -> None:
         """Fill the observation buffers for `rows` (None = all) from the current state.
@@ -836,6 +944,8 @@ class BatchedScanEnv:
 
 _GAS_ARRAYS = ("_gas_sources", "_gas_wind", "_gas_last", "_gas_max", "_gas_block_max")
 """[gas] only: the per-pair plume and the gas observation's memory (in snapshots of such envs)."""
+_CAMPAIGN_ARRAYS = ("sortie", "_home_bearing")
+"""campaign_sorties > 1 only: each pair's sortie and launch bearing (in snapshots of such envs)."""
 
 
 class _Hits(NamedTuple):

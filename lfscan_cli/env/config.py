@@ -98,6 +98,15 @@ class EnvConfig:
     campaign_sorties: int = setting(1, ge=1, le=64)
     """Sorties per world at auto-reset, the measured map carried over (SwarmScanEnv; 1 = fresh map each)."""
 
+    r_gas_cell: float = setting(0.0, ge=0.0, le=MAX_REWARD)
+    """[gas] bonus per new campaign cell (downwind, crosswind, height) with a beam >= 5 ppm*m, x crosswind share."""
+    gas_cell_downwind_vox: int = setting(2, ge=1, le=1024)
+    """Downwind edge of an r_gas_cell cell in the wind's frame, voxels."""
+    gas_cell_crosswind_vox: int = setting(1, ge=1, le=1024)
+    """Crosswind edge of an r_gas_cell cell in the wind's frame, voxels."""
+    gas_cell_heights_vox: int = setting(4, ge=1, le=1024)
+    """Leader heights above its column's ground (0 = the lowest free voxel) whose cells r_gas_cell pays."""
+
     def __post_init__(self) -> None:
         check(self)
         w = self.window_vox
@@ -109,6 +118,8 @@ class EnvConfig:
             )
         if min(self.world.shape[:2]) <= self.spacing_vox:
             raise invalid(self, "spacing_vox", f"({self.spacing_vox}) must be less than the grid's width")
+        if self.r_gas_cell and self.gas is None:
+            raise invalid(self, "r_gas_cell", "needs a [gas] plume (the cells are where beams read it)")
         cb = self.coarse_blocks
         if any(b == 0 for b in cb) and any(b > 0 for b in cb):
             raise invalid(

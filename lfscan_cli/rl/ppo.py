@@ -12,7 +12,8 @@ execution). The rollout is (steps, N * K) like N * K single-agent envs; GAE runs
 sortie ends with `done`, so nothing after it is bootstrapped into it); samples where a pair was idle
 (its sortie over while other pairs of its world still fly: the env ignored its action) are dropped
 before the update, so they enter neither the losses nor the statistics of updates.csv. With one pair
-and no campaign the env is BatchedScanEnv and every sample counts: the shipped recipe's numbers.
+and no campaign the env is BatchedScanEnv and every sample counts: the shipped recipe's numbers. One pair
+with `[gas]` is BatchedScanEnv with or without a campaign (its campaign sorties carry the gas memory too).
 
 Exact resume: a checkpoint is written only between updates (never mid-rollout) and holds the
 network, the optimizer moments, torch's RNG, the environment's arrays and generator, and the
@@ -226,11 +227,12 @@ def budget_fraction(settings: TrainSettings, episodes: int, env_steps: int) -> f
 
 
 def make_envs(config: TrainConfig):
-    """The training envs: BatchedScanEnv of num_envs pairs (one pair, no campaign: the shipped recipe),
-    else (`env.pairs` > 1 or `env.campaign_sorties` > 1: later sorties start from the map the earlier
-    ones of their world measured) a SwarmScanEnv of num_envs worlds x env.pairs pairs."""
+    """The training envs: BatchedScanEnv of num_envs pairs (one pair, no campaign: the shipped recipe;
+    one pair with `[gas]`, campaign or not: BatchedScanEnv's campaign sorties carry the map and the gas
+    memory), else (`env.pairs` > 1 or `env.campaign_sorties` > 1: later sorties start from the map the
+    earlier ones of their world measured) a SwarmScanEnv of num_envs worlds x env.pairs pairs."""
     ts = config.train
-    if config.env.pairs == 1 and config.env.campaign_sorties == 1:
+    if config.env.pairs == 1 and (config.env.campaign_sorties == 1 or config.env.gas is not None):
         return BatchedScanEnv(config.env, ts.num_envs, ts.seed)
     from lfscan_cli.env.swarm import SwarmScanEnv
 
