@@ -142,8 +142,11 @@ def main(argv=None) -> int:
     if a.replay == "new":
         logged = replay_features(beams, world, env_config, wind, counts, carried=carried, leader_vox=lvs,
                                  follower_vox=fvs, sensor=sensor)  # fmt: skip
-    elif a.replay == "old":  # no follower voxel: the step's beam is the newest beam; no sensor: no gate
-        logged = replay_features(beams, world, env_config, wind, counts, carried=carried, leader_vox=lvs)
+    elif a.replay == "old":
+        # No follower voxel: the step's beam is the newest beam; no sensor: no gate; a decision before
+        # the first, at no rows: the take-off's beams are in the first decision's features.
+        logged = replay_features(beams, world, env_config, wind, [carried, *counts], carried=carried,
+                                 leader_vox=[lvs[0], *lvs])[1:]  # fmt: skip
     frame_rows = logged[:, -3:] if frame else None
     ref = env_reference(world, env_config, plume, wind,
                         [(s["leader_vox"], s["follower_vox"]) for s in steps],
@@ -190,7 +193,7 @@ def main(argv=None) -> int:
     else:
         for k, v in res.items():
             if isinstance(v, dict):
-                print(k + ": " + ", ".join(f"{kk} {vv:.4f}" for kk, vv in v.items()))
+                print(k + ": " + ", ".join(f"{kk} {vv:.6f}" for kk, vv in v.items()))
             else:
                 print(f"{k}: {v}")
     return 0

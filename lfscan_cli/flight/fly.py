@@ -194,6 +194,8 @@ def fly_vehicles(
 
             recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
             live = live_gas_features(mission, inputs, recorder.path, carried)
+            if mission.gas_live is not None:  # a failed recorder ends the flight (RTL), not blind features
+                mission.gas_live.feed_error = lambda: recorder.error
             recorder.start(lambda: (leader.state(), follower.state()))
             try:
                 result = mission.run()

@@ -29,6 +29,9 @@ previous decision, so that the policy sees what the env would have shown it:
   beam of the step when none was taken there; 0 when none was measured since the previous decision
   (all blocked, stale or out of range: the env's blocked beam);
 - the largest excess and the block map take every beam and the step's beam;
+- the features start with the mission, as the env's episode starts at the launch voxels with nothing
+  measured: the beams of the take-off and the climb to formation (read at the first decision) are
+  in beams.csv (and the reconstruction) but not in the features (`take_off_beams` in its record);
 - every excess first goes through `noise_gate`: below NOISE_GATE_SIGMA (4) standard deviations of
   the flight's sensor's stated noise (`[gas.sensor]` noise_ppm_m and noise_rel of the reading; over
   sqrt(n) for the step's mean of n beams) it is 0 (the env's noise-free beams show 0 where no plume
@@ -211,9 +214,13 @@ class LiveGasFeatures:
         self._ground_top = world.ground_top_vox() if self.frame else None
         self.rows = 0
         """Beams read so far (carried ones included)."""
+        self.decisions = 0
+        """Decisions so far (`step` calls)."""
         self.last_ppm_m = 0.0
         self.max_ppm_m = 0.0
         self.block_max = np.zeros(self.blocks[0] * self.blocks[1])
+        self.feed_error: Any = None
+        """None, or a callable returning why the beams stopped coming (the flight's recorder failed)."""
         self._own: list[tuple[np.ndarray, ...]] = []
         """This step's own beams so far: (excess, reading, leader voxel, follower voxel) arrays."""
         self._offset = 0
@@ -251,10 +258,11 @@ class LiveGasFeatures:
             ) from None
         return Beams(rows[:, 0], rows[:, 1:4], rows[:, 4:7], rows[:, 7])
 
-    def feed(self, beams) -> int:
+    def feed(self, beams, *, own: bool = True) -> int:
         """Fold beams (gas.Beams, in file order, continuing the rows so far) into the largest excess and
         the block map (each beam through `noise_gate`); returns this sortie's beams among them, which
-        are kept for the step's beam (`step`)."""
+        are kept for the step's beam (`step`). `own` False: this sortie's beams are read past, not
+        folded in (the take-off's, before the first decision); carried ones always are."""
         m = len(beams)
         if m == 0:
             return 0
@@ -262,13 +270,15 @@ class LiveGasFeatures:
         reading = np.asarray(beams.ppm_m, dtype=np.float64)
         gated = noise_gate(excess, reading, self.sensor)
         blk = block_index(vox, self.world.shape, self.blocks)
-        np.maximum.at(self.block_max, blk, gated)
-        self.max_ppm_m = max(self.max_ppm_m, float(np.max(gated)))
-        own = np.arange(self.rows, self.rows + m) >= self.carried
+        mine = np.arange(self.rows, self.rows + m) >= self.carried
+        fold = ~mine | own
+        if fold.any():
+            np.maximum.at(self.block_max, blk[fold], gated[fold])
+            self.max_ppm_m = max(self.max_ppm_m, float(np.max(gated[fold])))
         self.rows += m
-        if own.any():
-            self._own.append((excess[own], reading[own], vox[own], fvox[own]))
-        return int(own.sum())
+        if mine.any() and own:
+            self._own.append((excess[mine], reading[mine], vox[mine], fvox[mine]))
+        return int(mine.sum())
 
     def step_beam(self, leader_vox=None, follower_vox=None) -> tuple[float, int]:
         """(excess ppm*m, beams averaged) of this step's beam, folded into the largest excess and the block
@@ -300,9 +310,11 @@ class LiveGasFeatures:
         (the leader's needed with `observe_frame`; both for the step's beam, `step_beam`): (features
         (F,) float32, the record for the step log: rows read, this sortie's new beams, the beams the
         step's beam averages, the features, the voxels)."""
-        new = self.feed(beams)
+        first = self.decisions == 0  # the env's episode starts with nothing measured: no take-off beams
+        new = self.feed(beams, own=not first)
         self.last_ppm_m, averaged = self.step_beam(leader_vox, follower_vox)
         self._own = []
+        self.decisions += 1
         frame = None
         if self.frame:
             if leader_vox is None:
@@ -327,6 +339,8 @@ class LiveGasFeatures:
             "step_beams": averaged,
             "features": [float(x) for x in out[0]],
         }
+        if first:
+            rec["take_off_beams"] = new  # in beams.csv, not in the features
         if leader_vox is not None:
             rec["leader_vox"] = [int(v) for v in np.asarray(leader_vox).reshape(3)]
         if follower_vox is not None:
@@ -334,7 +348,15 @@ class LiveGasFeatures:
         return out[0], rec
 
     def decide(self, leader_vox=None, follower_vox=None) -> tuple[np.ndarray, dict[str, Any]]:
-        """At a decision of the flight: `step` with the rows written to the file since the previous one."""
+        """At a decision of the flight: `step` with the rows written to the file since the previous one.
+
+        GasError (the flight returns both vehicles) when the file cannot be read or `feed_error` says
+        the beams stopped: the policy would fly on features that no longer change."""
+        from lfscan_cli.errors import GasError
+
+        why = self.feed_error() if self.feed_error is not None else None
+        if why:
+            raise GasError(f"the laser's beams stopped ({why}): the policy's gas features would go blind")
         return self.step(self._read_new(), leader_vox, follower_vox)
 
 

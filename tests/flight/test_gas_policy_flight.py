@@ -50,7 +50,8 @@ def reference_features(
 ):
     """The features of each decision, beam by beam (the env's definitions, written out again): a beam
     counts above 4 sd of the sensor's noise; "last" is the mean of the step's beams with the pair in
-    the decision's voxels (`voxels`: (leader, follower) per decision), else the step's newest."""
+    the decision's voxels (`voxels`: (leader, follower) per decision), else the step's newest; the
+    beams before the first decision (take-off) are not in them."""
     import pymap3d
 
     lat0, lon0, alt0 = world.origin_lla
@@ -69,7 +70,7 @@ def reference_features(
         return k + min(max(int(e_m // world.voxel_m), 0), y - 1) // ee
 
     best, bmax = 0.0, [0.0] * (blocks[0] * blocks[1])
-    out, done = [], 0
+    out, done = [], decisions[0]  # the take-off's beams (read at the first decision) are not shown
     for n, (lv, fv) in zip(decisions, voxels, strict=True):
         step = []
         for i in range(done, n):
@@ -119,7 +120,8 @@ def test_plume_policy_flies_on_live_gas_features(run_cli, tmp_path) -> None:
     decisions = [e for e in read_events(run / "events.jsonl") if e["kind"] == "gas_features"]
     assert s["steps"] <= len(decisions) <= s["steps"] + 1  # each step, and a last decision to return
     counts = [int(e["beams_read"]) for e in decisions]
-    assert counts == sorted(counts) and counts[-1] <= len(beams) and counts[0] > 0  # take-off beams count
+    assert counts == sorted(counts) and counts[-1] <= len(beams) and counts[0] > 0  # take-off beams
+    assert decisions[0]["take_off_beams"] == counts[0] and decisions[0]["features"][3:5] == [0.0, 0.0]
     seen = np.array([e["features"] for e in decisions])
     rows = np.loadtxt(run / "beams.csv", delimiter=",", skiprows=1, ndmin=2)
     from lfscan_cli.gas.config import load_gas_config
@@ -128,7 +130,7 @@ def test_plume_policy_flies_on_live_gas_features(run_cli, tmp_path) -> None:
     sensor = load_gas_config(PLUME_FLY).sensor
     ref = reference_features(rows, load_world(WORLD), counts, voxels, 1.9, 180.0, 4.0, sensor)
     np.testing.assert_allclose(seen, ref, atol=2e-6)
-    assert all(e["step_beams"] >= 1 for e in decisions)  # the step's beam: where the pair hovered
+    assert all(e["step_beams"] >= 1 for e in decisions[1:])  # the step's beam: where the pair hovered
     np.testing.assert_allclose(
         seen[:, 0:3], np.tile([1.0, 0.0, 0.4], (len(seen), 1)), atol=1e-7
     )  # wind from the south, 4 m/s
@@ -162,3 +164,49 @@ def test_plume_survey_flies_crosswind_of_the_flights_wind(run_cli, tmp_path) -> 
     dec = [e for e in read_events(run / "events.jsonl") if e["kind"] == "gas_features"]
     assert len(steps) <= len(dec) <= len(steps) + 1 and s["gas"]["live_features"]["features"] > 5
     np.testing.assert_allclose([e["features"][:3] for e in dec], [[0.0, 1.0, 0.4]] * len(dec), atol=1e-7)
+
+
+@pytest.mark.slow
+def test_a_beams_file_damaged_in_flight_ends_in_return_to_launch(run_cli, tmp_path) -> None:
+    """A way out of a gas flight (~30 s): the live features cannot read beams.csv any more (a row that
+    is not 8 numbers appended after the first step): one-line error, exit 1, both vehicles back at
+    launch and landed, and the logs as they were written (events, summary with the gas record)."""
+    import threading
+    import time
+
+    from tests.flight.conftest import free_udp_pair
+
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text(FAST.format(port=free_udp_pair()))
+    run = tmp_path / "run"
+    done = threading.Event()
+
+    def damage() -> None:
+        ev = run / "events.jsonl"
+        while not done.is_set():
+            if ev.exists() and any(e["kind"] == "step" for e in read_events(ev)):
+                with (run / "beams.csv").open("a") as fh:
+                    fh.write("not,a,beam\n")
+                return
+            time.sleep(0.2)
+
+    t = threading.Thread(target=damage, daemon=True)
+    t.start()
+    try:
+        r = run_cli(
+            "fly", "--sitl", "--policy", PLUME_POLICY, "--gas", PLUME_FLY, "--world", WORLD, "--config", cfg,
+            "--max-steps", "6", "--out", run, "--json",
+        )  # fmt: skip
+    finally:
+        done.set()
+        t.join(timeout=5)
+    assert r.code == 1, r.err
+    s = json.loads(r.out)
+    assert s["end_reason"] == "error" and "not 8 numbers" in s["message"] and 1 <= s["steps"] < 6
+    assert s["landed"] and all(v["distance_from_launch_m"] < 1.5 for v in s["vehicles"].values())
+    assert all(v["mode"] == "RTL" for v in s["vehicles"].values())
+    assert s["gas"]["beams"] > 0 and s["gas"]["plume_digest"] and s["gas"]["plume_config"]["sources"]
+    ev = read_events(run / "events.jsonl")
+    assert [e["kind"] for e in ev].count("landed") == 2 and any(e["kind"] == "mission_end" for e in ev)
+    assert json.loads((run / "summary.json").read_text())["end_reason"] == "error"
+    assert "\n" not in s["message"]

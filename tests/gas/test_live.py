@@ -47,7 +47,9 @@ def test_features_follow_the_rows_written_since_the_previous_decision(world, tmp
     np.testing.assert_allclose(
         f[:3], [-math.cos(math.radians(270)), -math.sin(math.radians(270)), 1.0], atol=1e-7
     )
-    assert rec == {"beams_read": 0, "new_beams": 0, "step_beams": 0, "features": [float(x) for x in f]}
+    assert rec == {
+        "beams_read": 0, "new_beams": 0, "step_beams": 0, "features": [float(x) for x in f], "take_off_beams": 0
+    }  # fmt: skip
     assert f[3:].max() == 0
     bg = 1.9 * 12.0
     w = BeamsWriter(path)
@@ -182,6 +184,7 @@ def test_the_steps_beam_is_the_envs_one_beam_per_step(world, tmp_path) -> None:
     path = tmp_path / "beams.csv"
     live = LiveGasFeatures(path, world, cfg, WindConfig())
     lv, fv = np.array([2, 2, 5]), np.array([2, 5, 5])
+    live.decide(lv, fv)  # the mission's first decision
     with BeamsWriter(path) as w:
         w.write(*_vox_beam(world, lv - [1, 0, 0], fv - [1, 0, 0], 30.0, 1.0))  # on the way: elsewhere
         for k, x in enumerate((8.0, 12.0, 10.0)):  # hovering where it arrived
@@ -226,17 +229,47 @@ def test_the_sensors_noise_stays_out_of_the_features(world, tmp_path) -> None:
     noisy = true + noise_sd_ppm_m(true, sensor) * rng.standard_normal(m)
     beams = Beams(t, lla, fla, noisy)
     cfg, wind = EnvConfig(), WindConfig()
-    plain = replay_features(beams, world, cfg, wind, [m])[0]
-    gated = replay_features(beams, world, cfg, wind, [m], sensor=sensor)[0]
+    plain = replay_features(beams, world, cfg, wind, [0, m])[1]
+    gated = replay_features(beams, world, cfg, wind, [0, m], sensor=sensor)[1]
     assert plain[5:].min() > 0.05 and 0.07 < plain[5:].mean() < 0.09 and plain[4] > 0.09  # noise alone
     assert gated[3:].max() == 0.0
     # A crossing: 9 beams reading 3 ppm*m above the background at the decision's voxels.
     path = tmp_path / "beams.csv"
     live = LiveGasFeatures(path, world, cfg, wind, sensor=sensor)
     lv, fv = np.array([3, 3, 5]), np.array([3, 6, 5])
+    live.decide(lv, fv)
     with BeamsWriter(path) as w:
         for k in range(9):
             w.write(*_vox_beam(world, lv, fv, 3.0 + (0.5 if k % 2 else -0.5) * (k < 8), float(k)))
     f, rec = live.decide(lv, fv)
     assert rec["step_beams"] == 9 and f[3] == pytest.approx(excess_feature(3.0), abs=1e-4)
     assert f[4] == f[3] and f[5:].max() == f[3]  # the step's beam is in the map, no single beam is
+
+
+def test_beams_that_stopped_coming_are_one_error(world, tmp_path) -> None:
+    """The flight's recorder failed: the decision raises (the flight returns both) instead of going blind."""
+    live = LiveGasFeatures(tmp_path / "beams.csv", world, EnvConfig(), WindConfig())
+    why = [None]
+    live.feed_error = lambda: why[0]
+    live.decide()
+    why[0] = "OSError: disk full"
+    with pytest.raises(GasError, match=r"beams stopped \(OSError: disk full\)"):
+        live.decide()
+
+
+def test_the_take_offs_beams_are_not_in_the_features(world, tmp_path) -> None:
+    """The env's episode starts at the launch voxels with nothing measured: the beams before the first
+    decision (take-off, climb to formation) stay in beams.csv, out of the features; carried ones count."""
+    path = tmp_path / "beams.csv"
+    with BeamsWriter(path) as w:
+        w.write(*_beam(world, (50.0, 50.0), 1.9 * 12 + 80.0, 1.0))  # an earlier sortie's
+        w.write(*_beam(world, (5.0, 5.0), 1.9 * 12 + 300.0, 2.0))  # climbing through a plume at launch
+    live = LiveGasFeatures(path, world, EnvConfig(), WindConfig(), carried=1)
+    f, rec = live.decide()
+    assert rec["take_off_beams"] == 1 and rec["beams_read"] == 2 and rec["step_beams"] == 0
+    assert f[3] == 0.0 and f[4] == pytest.approx(excess_feature(80.0), abs=1e-4) and f[5] == 0.0
+    with BeamsWriter(path) as w:
+        w.write(*_beam(world, (5.0, 5.0), 1.9 * 12 + 30.0, 3.0))
+    f, rec = live.decide()
+    assert "take_off_beams" not in rec and f[3] == pytest.approx(excess_feature(30.0), abs=1e-4)
+    assert f[5] == f[3]
