@@ -217,8 +217,8 @@ def load_campaign_beams(run_dir: Path, gas: Any) -> Any:
 
     `gas` is this flight's GasConfig (None without --gas): a run that recorded simulated beams of
     another plume is refused (the campaign's beams would mix two truths). Only what makes the beams
-    counts (`PLUME_FIELDS`: sources, wind, turbulence, air, sensor, seed), not the env-only settings
-    (observation, rewards, `[gas.episode]`): `plume_mismatch` reads what the run recorded, in this
+    counts (`PLUME_FIELDS`: sources, wind, turbulence, air, background, sensor), not the seed or the
+    env's settings (observation, rewards, `[gas.episode]`): `plume_mismatch` reads what the run recorded, in this
     version's form or an older one. FlightError (one line) for another plume or a beams.csv that
     cannot be read.
     """
@@ -264,20 +264,29 @@ PLUME_FIELDS = (
     "pressure_pa",
     "molar_mass_g_mol",
     "source_sigma_m",
-    "seed",
 )
-"""The GasConfig fields that make a flight's simulated beams: the plume and the sensor. The others
-(`r_gas_*`, `observe*`, `episode`) are the env's observation and reward settings."""
+"""The GasConfig fields that define a flight's simulated beams: the plume and the sensor. Not the
+`seed` (which draw of the turbulence and the noise: another sortie of the same plume may take
+another) nor the env's observation and reward settings (`r_gas_*`, `observe*`, `episode`)."""
 
 # GasConfig's top-level fields in the versions whose runs stored the digest of the whole config
 # (`legacy_gas_digests`): from fly --continue with beams (6945207) on, then with the env's gas
 # observation (afdf819), then with observe_frame and the search rewards (6c65bb1). The nested tables
 # (sources, wind, turbulence, sensor) have not changed since the first.
 _LEGACY_SCHEMAS = (
-    PLUME_FIELDS + ("r_gas_per_ppm_m",),
-    PLUME_FIELDS + ("r_gas_per_ppm_m", "r_gas_log", "observe", "episode"),
+    PLUME_FIELDS + ("seed", "r_gas_per_ppm_m"),
+    PLUME_FIELDS + ("seed", "r_gas_per_ppm_m", "r_gas_log", "observe", "episode"),
     PLUME_FIELDS
-    + ("r_gas_per_ppm_m", "r_gas_log", "observe", "episode", "observe_frame", "r_gas_found", "r_gas_high"),
+    + (
+        "seed",
+        "r_gas_per_ppm_m",
+        "r_gas_log",
+        "observe",
+        "episode",
+        "observe_frame",
+        "r_gas_found",
+        "r_gas_high",
+    ),
 )
 
 
@@ -303,13 +312,14 @@ def gas_config_digest(config: Any) -> str:
 
 def legacy_gas_digests(config: Any) -> set[str]:
     """The digests a run recorded before `PLUME_FIELDS` (of the whole GasConfig, as it then was) for
-    this plume: each older field set with this config's other settings or their defaults."""
+    this plume and seed: each older field set with this config's env settings or their defaults."""
     import dataclasses
 
     from lfscan_cli.config import to_dict
 
     mine = to_dict(config)
-    default = to_dict(dataclasses.replace(type(config)(), **{k: getattr(config, k) for k in PLUME_FIELDS}))
+    keep = (*PLUME_FIELDS, "seed")  # the seed was in every older digest: this config's
+    default = to_dict(dataclasses.replace(type(config)(), **{k: getattr(config, k) for k in keep}))
     return {_digest({k: doc[k] for k in keys}) for keys in _LEGACY_SCHEMAS for doc in (mine, default)}
 
 

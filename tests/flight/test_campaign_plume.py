@@ -118,6 +118,10 @@ def test_this_versions_runs_compare_the_plume_and_sensor_only(earlier_run, tmp_p
     plume = plume_file(tmp_path)
     assert gas_config_digest(load_gas_config(plume)) == gas_config_digest(training)
     assert len(resolve(earlier_run, run, plume, tmp_path).inputs.campaign_beams) == 2
+    # Another seed is another draw of the same plume's turbulence and noise: the same plume.
+    redrawn = tmp_path / "redrawn.toml"
+    redrawn.write_text(plume.read_text().replace("seed = 3", "seed = 11"))
+    assert len(resolve(earlier_run, run, redrawn, tmp_path).inputs.campaign_beams) == 2
     # Another wind, or another sensor, is another set of beams: refused, naming what differs.
     with pytest.raises(FlightError, match=r"another plume \(t.toml: wind.from_deg 180.0 there, 90.0 here\)"):
         resolve(earlier_run, run, plume_file(tmp_path, 90.0), tmp_path)
