@@ -8,8 +8,8 @@ metres or in lat/lon; by default the envelope of benchmarks/gas_targets.py's cas
 widths upwind of the world's centre and 0.15 widths across the wind). It never sees the source.
 
 Plan (per pair, made at the first step of a sortie from the world, the wind and the measured map):
-- Planes perpendicular to the wind at `planes_m` metres downwind of the area's centre (default 6-78 m:
-  8 m apart near the release, 12 m farther on). A ground release in stable air (class E), or a weak
+- Planes perpendicular to the wind at `planes_m` metres downwind of the area's centre (default 9, from
+  4 m upwind to 76 m downwind of it: 8 m apart near the release, 12 m farther on). A ground release in stable air (class E), or a weak
   one in a fast wind, shows only within a few tens of metres of it before its plume (which keeps its
   source's ground altitude) runs into rising ground or falls under the sensor's floor: the near planes
   catch it, whichever part of the area it is in; several distances let the source inversion place the
@@ -31,7 +31,7 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   the plume has shown on some layers, the rest of the campaign flies the layers from one below to
   one above those first, on every configured plane (the stack grows while the top layer still reads
   the plume), the layers beyond after them, the planes in between last (an operator stacks
-  transects until the plume's top is passed). With the eight default planes this reorders little:
+  transects until the plume's top is passed). With the nine default planes this reorders little:
   the test cases read as many plume beams as the blind plan.
   What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
   afresh); a new object (`lfscan fly --continue` in a new process) has only the measured map.

@@ -10,7 +10,7 @@ the release relative to the wind, a real site does not - give the box there).
     [survey]
     release_north_m = [40.0, 60.0]     # or release_lat_deg = [47.3981, 47.3983]
     release_east_m = [20.0, 44.0]      #    release_lon_deg = [8.5459, 8.5462]
-    planes_m = [6.0, 14.0, 22.0, 30.0, 42.0, 54.0, 66.0, 78.0]
+    planes_m = [-4.0, 4.0, 12.0, 20.0, 28.0, 40.0, 52.0, 64.0, 76.0]
     margin_m = 21.0
     stack_layers = 3
 
@@ -30,10 +30,11 @@ import numpy as np
 from lfscan_cli.config import check, from_dict, invalid, load_toml, setting
 from lfscan_cli.errors import ConfigError
 
-PLANES_M = (6.0, 14.0, 22.0, 30.0, 42.0, 54.0, 66.0, 78.0)
-"""Default planes, metres downwind of the release area's centre (the envelope's centre lies 0.325
-widths upwind of the world's centre: 41.6 m in the default 128 m world, so these are 35.6 m upwind to
-36.4 m downwind of the world's centre)."""
+PLANES_M = (-4.0, 4.0, 12.0, 20.0, 28.0, 40.0, 52.0, 64.0, 76.0)
+"""Default planes, metres downwind of the release area's centre: 8 m apart from inside the area to
+28 m beyond its centre (a ground release in stable air, or a weak one in a fast wind, shows only in
+its first tens of metres), then 12 m apart. The envelope's centre lies 0.325 widths upwind of the
+world's centre (41.6 m in the default 128 m world): 45.6 m upwind to 34.4 m downwind of it."""
 
 
 @dataclass(frozen=True)
