@@ -62,7 +62,7 @@ class FluxConfig:
     """With a model: a slab counts when the support holds at least this share of the model's flux."""
     fit_stabilities: str = "ABCDEF"
     """Pasquill-Gifford classes the inversion fits (each refined; the least residual wins) unless given."""
-    starts: int = setting(2, ge=1, le=50)
+    starts: int = setting(3, ge=1, le=50)
     """Distinct grid cells refined per stability class (multi-start least squares)."""
     refine_nfev: int = setting(40, ge=1, le=10_000)
     """Most residual evaluations of one least-squares refinement."""
@@ -340,8 +340,11 @@ def invert_source(
     check_wind(wind)
     cfg = cfg or FluxConfig()
     a, b, y, L = system.leader_m, system.follower_m, system.y_ppm_m, system.length_m
-    # Grid-search beams: the strongest readings above the median background and an even spread of the rest.
-    bg0 = float(np.median(y / L))
+    # Grid-search beams: the strongest readings above the background (of the beams that miss the
+    # plume: `reconstruct.background_estimate`) and an even spread of the rest.
+    from lfscan_cli.gas.reconstruct import background_estimate
+
+    bg0 = background_estimate(y, L)[0]
     ex = y - bg0 * L
     order = np.argsort(-ex)
     k = min(cfg.search_beams, len(y))

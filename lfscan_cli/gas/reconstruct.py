@@ -50,6 +50,10 @@ class ReconstructConfig:
     """Beam noise for the L1 weight, ppm*m; None = estimated from the beams nearest the background."""
     support_vox: int = setting(1, ge=0, le=5)
     """Unknowns: the voxels beams cross grown by this many free neighbours (smoothness bridges gaps)."""
+    background_tol_sigma: float = setting(0.5, ge=0.0, le=1e3)
+    """The solve keeps the background within this many beam-noise sigmas (per metre of the median beam)
+    of the background beams' estimate (`background_estimate`): the L1 term would otherwise lift it
+    where most beams are in the plume (a uniform lift costs nothing, voxels do)."""
     prior_damping: float = setting(10.0, ge=0.0, le=1e3)
     """Model-based option: ridge weight on the correction to the prior, relative as `damping`."""
     max_iter: int = setting(3000, ge=1, le=1_000_000)
@@ -189,18 +193,53 @@ def neighbour_differences(voxels: np.ndarray, shape: tuple[int, int, int]) -> sp
     return sp.csr_matrix((data, (r, c)), shape=(p, n))
 
 
-def noise_estimate_ppm_m(y: np.ndarray, length_m: np.ndarray) -> float:
-    """Beam noise, ppm*m, from the lower half of the readings about the median background.
+def background_estimate(y: np.ndarray, length_m: np.ndarray) -> tuple[float, float]:
+    """(background ppm, beam noise ppm*m) from the lowest path-averaged readings.
 
-    Beams that miss the plume read background * length + noise; the half below the median is mostly
-    such beams, and for a normal distribution its mean squared deviation from the median is sigma^2.
-    A plume wider than half the beams makes this larger (more regularisation), never smaller.
+    Beams that miss the plume read background * length + noise; the plume only adds, so those beams
+    form the lowest cluster of path averages y / L. Not the median of all beams: a policy that seeks
+    the plume can keep most of its beams in it (a learned policy's campaign had the median at 8.1
+    ppm over a 1.9 ppm background, and then every beam looked like background). From the 1st
+    percentile of y / L upwards, repeated to convergence: the noise sigma is the rms of the readings
+    below the background (beams of the cluster only; for a normal distribution their mean square is
+    sigma^2) and the background the median path average of the beams reading at most 2.5 sigma
+    above it (the cluster; from below it climbs to the cluster's median, the plume's beams above
+    stay out). Needs only a few per cent of the beams to miss the plume; with no plume it is the
+    median of all beams (clipped at 2.5 sigma). Readings of 0 or less (below the sensor's detection
+    floor, or dropouts: a path through air always reads its background) say nothing about the
+    level and are left out.
     """
-    b0 = float(np.median(y / length_m))
-    e = y - b0 * length_m
-    med = float(np.median(e))
-    low = e[e <= med] - med
-    return float(np.sqrt(np.mean(low * low))) if low.size else 1.0
+    y = np.asarray(y, dtype=np.float64)
+    L = np.asarray(length_m, dtype=np.float64)
+    pos = (y > 0) & (L > 0)
+    if pos.sum() < 2:
+        return 0.0, 1.0
+    y, L = y[pos], L[pos]
+    v = y / L
+    b = float(np.percentile(v, 1))
+    sigma = 1.0
+    for _ in range(60):
+        e = y - b * L
+        neg = e[e <= 0]
+        sigma = float(np.sqrt(np.mean(neg * neg))) if neg.size else sigma
+        b_new = float(np.median(v[e <= 2.5 * sigma]))
+        done = abs(b_new - b) * float(np.median(L)) <= 1e-3 * sigma
+        b = b_new
+        if done:
+            break
+    e = y - b * L
+    neg = e[e <= 0]
+    sigma = float(np.sqrt(np.mean(neg * neg))) if neg.size else sigma
+    return b, sigma
+
+
+def noise_estimate_ppm_m(y: np.ndarray, length_m: np.ndarray) -> float:
+    """Beam noise, ppm*m: the rms of the readings below the background (`background_estimate`).
+
+    Beams that miss the plume read background * length + noise; those below the background are
+    such beams (the plume only adds), and for a normal distribution their mean square is sigma^2.
+    """
+    return background_estimate(y, length_m)[1]
 
 
 def regularisation_weights(
@@ -217,12 +256,13 @@ def regularisation_weights(
 
 
 def no_plume_check(system: BeamSystem, noise_ppm_m: float = 1.0) -> None:
-    """GasError when no beam reads clearly above the background (median ppm/m of all beams)."""
+    """GasError when no beam reads clearly above the background: 5 noise sigmas (at least 5
+    `noise_ppm_m`) over the background, both from the background beams (`background_estimate`; not
+    the spread of all beams, which a plume in most of them makes as wide as the plume itself)."""
     y, L = system.y_ppm_m, system.length_m
-    bg = float(np.median(y / L))
+    bg, sigma = background_estimate(y, L)
     ex = y - bg * L
-    mad = float(np.median(np.abs(ex - np.median(ex)))) * 1.4826
-    thr = 5.0 * max(mad, noise_ppm_m)
+    thr = 5.0 * max(sigma, noise_ppm_m)
     if not (ex > thr).any():
         raise GasError(
             f"no beam passes through the plume: all {len(y)} beams are within {thr:.2g} ppm*m of the "
@@ -266,7 +306,8 @@ def solve_system(
     n = A.shape[1]
     D = neighbour_differences(system.voxels, shape)
     DtD = (D.T @ D).tocsr()
-    noise = config.noise_ppm_m or noise_estimate_ppm_m(y, L)
+    bg_est, noise_est = background_estimate(y, L)
+    noise = config.noise_ppm_m or noise_est
     lam_s, lam_d, lam_1 = regularisation_weights(A, config, noise)
     x_p = np.zeros(n) if prior is None else np.asarray(prior, dtype=np.float64)
     if prior is not None:
@@ -275,10 +316,12 @@ def solve_system(
         lam_1 = 0.0
         lam_d = regularisation_weights(A, dataclasses.replace(config, damping=config.prior_damping))[1]
     y_eff = y - A @ x_p  # the data the correction explains
-    # Start: background from the lowest readings per metre, field 0.
-    b0 = float(np.percentile(y / L, 10))
+    # Start: the background of the beams that miss the plume, field 0.
+    b0 = bg_est
     z0 = np.zeros(n + 1)
     z0[-1] = max(b0, 0.0)
+    tol = config.background_tol_sigma * noise_est / float(np.median(L))
+    b_lo, b_hi = max(b0 - tol, 0.0), max(b0 + tol, 0.0)
     scale = float(np.dot(y, y)) or 1.0
     y = y_eff
 
@@ -302,7 +345,7 @@ def solve_system(
             z0,
             jac=True,
             method="L-BFGS-B",
-            bounds=[(-float(v), None) for v in x_p] + [(0.0, None)],
+            bounds=[(-float(v), None) for v in x_p] + [(b_lo, b_hi)],
             options={"maxiter": config.max_iter, "ftol": config.rel_tol, "gtol": 1e-12, "maxcor": 20},
         )
     return x_p + res.x[:-1], float(res.x[-1]), int(res.nit)

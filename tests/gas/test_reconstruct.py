@@ -73,7 +73,11 @@ def test_solver_agrees_with_nnls():
     x_true = 20.0 * np.exp(-np.sum((ijk - [4, 3, 1]) ** 2, axis=1) / 3.0)
     y = sys0.A @ x_true + 1.9 * sys0.length_m + rng.normal(0, 0.5, len(a))
     system = build_system_local(a, b, y, w)
-    cfg = ReconstructConfig(smooth=0.3, damping=1e-3, sparsity_sigma=2.0, noise_ppm_m=0.5)
+    # The reference solves the objective with the background free (b >= 0 only): the solver's bound
+    # on it (`background_tol_sigma`) is opened for the comparison.
+    cfg = ReconstructConfig(
+        smooth=0.3, damping=1e-3, sparsity_sigma=2.0, noise_ppm_m=0.5, background_tol_sigma=1e3
+    )
     x, bg, _ = solve_system(system, cfg, w.shape)
     x_ref, bg_ref = nnls_reference(system, cfg, w.shape)
     assert bg == pytest.approx(bg_ref, abs=2e-3)
@@ -177,3 +181,41 @@ def test_an_altitude_of_1e308_m_is_outside_without_an_overflow_warning():
         warnings.simplefilter("error")
         system = build_system_local(a, b, np.full(len(a), 30.0), w)
     assert not system.used[2] and system.used.sum() >= 20
+
+
+def test_background_from_the_beams_that_miss_a_plume_holding_most_beams():
+    """A policy that seeks the plume keeps most beams in it: 95 % of 1,500 crosswind beams lie in a
+    wide plume 44-64 m downwind of a 3 g/s vent, 5 % upwind of it. The median path average is 10.5
+    ppm (background 1.9): the old estimate took it for the background and refused the beams ("no beam
+    passes through the plume: all 1500 beams are within 1.4e+02 ppm*m of the background (10.5 ppm)").
+    The background comes from the lowest cluster of path averages, the solve keeps it there. ~2 s."""
+    occ = np.zeros((20, 20, 8), dtype=bool)
+    occ[:, :, 0] = True
+    w = World(occ, 4.0)
+    cfg = GasConfig(
+        sources=(SourceConfig(40.0, 12.0, 1.0, 3.0),),
+        wind=WindConfig(speed_mps=4.0, from_deg=270.0, stability="C"),
+    )
+    plume = Plume(cfg, w)
+    rng = np.random.default_rng(0)
+    m = 1500
+    e, h, n0 = rng.uniform(56, 76, m), rng.uniform(4.5, 9, m), rng.uniform(37, 43, m)
+    a, b = np.c_[n0 - 6, e, h], np.c_[n0 + 6, e + rng.normal(0, 1, m), h]
+    a[:75, 1] = b[:75, 1] = rng.uniform(1, 8, 75)  # upwind of the vent (east 12 m, wind from the west)
+    y, ok = BeamSimulator(plume, w).measure(None, a, b)
+    system = build_system_local(a[ok], b[ok], y[ok], w)
+    assert np.median(system.y_ppm_m / system.length_m) > 8.0  # most beams are in the plume
+    rec = reconstruct_system(system, w)
+    assert rec.background_ppm == pytest.approx(1.9, abs=0.15)
+    m_ = truth_metrics(rec, voxel_mean_excess_ppm(plume, w, points=3), w.voxel_m, plume.ppm_per_g_m3)
+    assert m_["correlation"] > 0.75
+    from lfscan_cli.gas.reconstruct import background_estimate
+
+    bg, sigma = background_estimate(system.y_ppm_m, system.length_m)
+    assert bg == pytest.approx(1.9, abs=0.1) and 0.5 < sigma < 3.0  # sensor: 1 ppm*m + 2 %
+    # With no plume the estimate is the median of the beams, and zeros (below the floor) are left out.
+    L = rng.uniform(10, 14, 500)
+    yy = 1.9 * L + rng.normal(0, 1.0, 500)
+    yy[:20] = 0.0
+    bg0, s0 = background_estimate(yy, L)
+    assert bg0 == pytest.approx(1.9, abs=0.02) and s0 == pytest.approx(1.0, rel=0.2)
