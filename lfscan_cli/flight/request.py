@@ -26,7 +26,7 @@ from lfscan_cli.flight.safety import SafetyConfig
 from lfscan_cli.world import World
 
 BASELINES = ("random", "lawnmower", "greedy", "plume-survey")
-CONFIG_TABLES = ("flight", "safety", "sim", "env", "world")
+CONFIG_TABLES = ("flight", "safety", "sim", "env", "world", "survey")
 
 
 def default_policy_dir() -> Path:
@@ -253,17 +253,20 @@ class FlyRequest:
                 sim_over["response_delay_s"] = self.response_delay_s
             check_sim_table(sim_over)
         gas = None
-        digest = None
         if self.gas_file is not None:
-            from lfscan_cli.flight.report import gas_config_digest
             from lfscan_cli.gas.config import load_gas_config
 
             gas = load_gas_config(self.gas_file)
-            digest = gas_config_digest(gas)
         policy, env_cfg, pinfo = self._policy_and_env(doc, gas)
         world, winfo = self._world(env_cfg)
+        if "survey" in doc:
+            policy, pinfo["survey"] = self._survey_policy(doc["survey"], env_cfg, world)
         if gas is not None:
+            from lfscan_cli.flight.report import gas_config_digest
+
             winfo["gas"] = str(self.gas_file)
+            # In every summary from the first one on: a killed flight's beams still name their plume.
+            winfo["gas_plume_digest"] = gas_config_digest(gas)
         run_dir = Path(self.out) if self.out is not None else default_run_dir()
         from lfscan_cli.mavlink_signing import resolve_key
 
@@ -273,7 +276,7 @@ class FlyRequest:
             from lfscan_cli.flight.report import campaign_sortie, load_campaign_beams, load_campaign_map
 
             inputs.measured, record = load_campaign_map(Path(self.continue_run), world)
-            inputs.campaign_beams = load_campaign_beams(Path(self.continue_run), digest)
+            inputs.campaign_beams = load_campaign_beams(Path(self.continue_run), gas)
             record["beams"] = 0 if inputs.campaign_beams is None else len(inputs.campaign_beams)
             inputs.info["continues"] = record
             inputs.info["campaign_sortie"] = campaign_sortie(record)
@@ -361,6 +364,22 @@ class FlyRequest:
                 "[env]/[world] (use --world FILE for another map)"
             )
         return pol, pol.env_config, {"policy": str(path)}
+
+    def _survey_policy(self, table: Any, env_cfg: Any, world: World) -> tuple[Any, dict[str, Any]]:
+        """--baseline plume-survey with the --config file's [survey] table (release area, planes:
+        rl/survey_config.py), the area placed in `world`; the table as flown, for summary.json."""
+        if self.baseline != "plume-survey":
+            raise ConfigError(
+                "the --config file's [survey] table sets up --baseline plume-survey; this flight flies "
+                f"{'--baseline ' + self.baseline if self.baseline else 'a policy'}: remove [survey] or fly "
+                "--baseline plume-survey"
+            )
+        from lfscan_cli.config import to_dict
+        from lfscan_cli.rl.baselines import make_baseline
+        from lfscan_cli.rl.survey_config import load_survey_config
+
+        survey = load_survey_config(table).in_world(world)
+        return make_baseline("plume-survey", env_cfg, self.seed, survey=survey), to_dict(survey)
 
     def _world(self, env_cfg: Any) -> tuple[World, dict[str, Any]]:
         from lfscan_cli.world import generate_world, load_world
