@@ -365,16 +365,55 @@ def _headline_err(r: dict) -> float:
 
 
 def rows_from_output(paths: list[Path]) -> list[dict]:
-    """The per-case JSON lines this script printed (several runs' outputs; the first row of a case wins)."""
+    """The per-case rows of saved runs: the JSON lines this script printed, or a `--json` file (a JSON
+    list); several runs' outputs, the first row of a case and policy wins."""
     out, seen = [], set()
     for p in paths:
-        for line in p.read_text().splitlines():
-            if line.startswith("{"):
-                r = json.loads(line)
-                if (r["case"], r["policy"]) not in seen:
-                    seen.add((r["case"], r["policy"]))
-                    out.append(r)
+        text = p.read_text()
+        rows = json.loads(text) if text.lstrip().startswith("[") else [
+            json.loads(line) for line in text.splitlines() if line.startswith("{")
+        ]  # fmt: skip
+        for r in rows:
+            if (r["case"], r["policy"]) not in seen:
+                seen.add((r["case"], r["policy"]))
+                out.append(r)
     return out
+
+
+CALIBRATION_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
+
+
+def print_calibration(rows: list[dict]) -> float | None:
+    """Coverage of the headline's 95 % interval over the crossed rows (every policy's) for each model
+    error of CALIBRATION_GRID, recomputed from each row's block-bootstrap interval of the inversion
+    with the estimator's own rule (`flux._calibrated_ci`); the rule of `FluxConfig.model_error_rel`:
+    the smallest value whose coverage is at least 95 %. Returns it (None when none reaches 95 %)."""
+    from lfscan_cli.gas.flux import _calibrated_ci
+
+    ok = [r for r in rows if "error" not in r and r.get("inversion_ci95_bootstrap_g_s") is not None]
+    print(
+        f"interval calibration over {len(ok)} crossed rows ({', '.join(sorted({r['policy'] for r in ok}))})"
+    )
+    print("| model error (log std) | 95 % CI holds the truth | median width (log hi/lo) |")
+    print("|---|---|---|")
+    chosen = None
+    for s in CALIBRATION_GRID:
+        cov, wid = 0, []
+        for r in ok:
+            lo, hi = _calibrated_ci(
+                r["inversion_ci95_bootstrap_g_s"], r["inversion_g_s"], r["emission_g_s"], s
+            )
+            if lo is not None:
+                cov += lo <= r["rate_g_s"] <= hi
+                wid.append(math.log(hi / lo) if lo > 0 else float("inf"))
+        frac = cov / len(ok) if ok else float("nan")
+        print(
+            f"| {s:g} | {cov} of {len(ok)} ({frac * 100:.1f} %) | {np.median(wid) if wid else float('nan'):.2f} |"
+        )
+        if chosen is None and frac >= 0.95:
+            chosen = s
+    print(f"smallest model error with coverage >= 95 %: {chosen}")
+    return chosen
 
 
 def load_policy_by_name(
@@ -457,6 +496,11 @@ def main() -> int:
     ap.add_argument(
         "--table-from", type=Path, nargs="+", default=None, help="print the table from saved outputs"
     )
+    ap.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="with --table-from: the intervals' coverage per model error (FluxConfig.model_error_rel)",
+    )
     args = ap.parse_args()
 
     from lfscan_cli.rl.policy import load_policy
@@ -473,7 +517,11 @@ def main() -> int:
 
         survey = load_survey_file(args.survey)
     if args.table_from:
-        print_table(rows_from_output(args.table_from), names)
+        rows = rows_from_output(args.table_from)
+        if args.calibrate:
+            print_calibration(rows)
+            return 0
+        print_table(rows, names)
         return 0
     rows = []
     for k in range(args.first_case, args.first_case + args.cases):

@@ -196,3 +196,28 @@ def test_debiased_field_recovers_the_mass_the_l1_term_shrinks():
     assert m0 < m1 and abs(m1 - 1.0) < abs(m0 - 1.0)
     assert deb.background_ppm == rec.background_ppm
     assert np.all(deb.excess_ppm[rec.excess_ppm == 0] == 0)
+
+
+def test_interval_calibration_picks_the_smallest_model_error_covering_95_percent(capsys):
+    """benchmarks/gas_targets.py --table-from ROWS --calibrate: the headline's intervals recomputed from
+    saved rows with the estimator's own rule. 40 rows, bootstrap +-5 %, the truth off by log errors
+    spread 0..0.5 evenly: a model error s covers a row when its 95 % interval (log half-width
+    hypot(0.049, 1.96 s)) reaches the error. Instant."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from gas_targets import CALIBRATION_GRID, print_calibration
+
+    errs = np.linspace(0.0, 0.5, 40)
+    rows = [
+        {"case": i, "policy": "p", "rate_g_s": float(np.exp(e)), "emission_g_s": 1.0, "inversion_g_s": 1.0,
+         "inversion_ci95_bootstrap_g_s": [0.95, 1.05]}
+        for i, e in enumerate(errs)
+    ]  # fmt: skip
+    rows.append({"case": 99, "policy": "p", "error": "no beam passes through the plume"})
+    s = print_calibration(rows)
+    half = [np.hypot(np.log(1.05), 1.959964 * v) for v in CALIBRATION_GRID]
+    want = next(v for v, h in zip(CALIBRATION_GRID, half, strict=True) if np.mean(errs <= h) >= 0.95)
+    assert s == want == 0.25
+    assert "over 40 crossed rows" in capsys.readouterr().out
