@@ -314,6 +314,8 @@ class PlumeSurveyPolicy:
             for li, u in enumerate(layers):
                 order = planes if li % 2 == 0 else planes[::-1]
                 for pi, s in enumerate(order):
+                    if s < self.survey.near_plane_m and u not in self._levels:
+                        continue  # near the release the plume is still at its ground's level
                     p0 = centre + s * d + (side_lo - margin) * c
                     p1 = centre + s * d + (side_hi + margin - proj) * c
                     if (li * len(order) + pi) % 2 == 1:
@@ -339,11 +341,13 @@ class PlumeSurveyPolicy:
         if not len(g):
             g = ground[ground < z - 1]
         if not len(g):
+            self._levels = set()
             return []
         # A release's plume stays at its ground's altitude: the layers of the area's ground levels and
         # up to `stack_layers` - 1 above each, lowest first (a low plume shows in the valleys of a
         # line the terrain lifts elsewhere; the stack then follows it up).
         levels = np.unique(g)
+        self._levels = {int(lv) for lv in levels}
         layers = {int(lv) + k for lv in levels for k in range(self.stack_layers)}
         return sorted(u for u in layers if u < z - 1)
 

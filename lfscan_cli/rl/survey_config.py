@@ -11,6 +11,7 @@ the release relative to the wind, a real site does not - give the box there).
     release_north_m = [40.0, 60.0]     # or release_lat_deg = [47.3981, 47.3983]
     release_east_m = [20.0, 44.0]      #    release_lon_deg = [8.5459, 8.5462]
     planes_m = [-4.0, 4.0, 12.0, 20.0, 28.0, 40.0, 52.0, 64.0, 76.0]
+    near_plane_m = 24.0
     margin_m = 21.0
     stack_layers = 3
 
@@ -57,6 +58,8 @@ class SurveyConfig:
     """Without a given area: its half-width across the wind, world widths."""
     planes_m: tuple[float, ...] = setting(PLANES_M, ge=-1000.0, le=1000.0)
     """Transect planes, metres downwind of the release area's centre (flown nearest first)."""
+    near_plane_m: float = setting(24.0, ge=-1000.0, le=1000.0)
+    """Planes nearer than this (m downwind of the area's centre) fly only the area's ground levels, no stack."""
     margin_m: float = setting(21.0, ge=0.0, le=1000.0)
     """How far a transect reaches beyond the area's crosswind edges, metres."""
     stack_layers: int = setting(3, ge=1, le=16)

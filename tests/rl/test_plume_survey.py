@@ -255,7 +255,7 @@ def test_survey_release_area_moves_the_transects(world):
     assert np.allclose(local.release_north_m, (20.0, 40.0), atol=0.05)
     assert np.allclose(local.release_east_m, (8.0, 24.0), atol=0.3)
     c_along, _ = _leg_positions(PlumeSurveyPolicy(cfg, survey=local).plan_legs(world.occupied, down)[1], down)
-    assert np.median(c_along) == np.median(a_along)
+    assert abs(np.median(c_along) - np.median(a_along)) < 0.5
 
 
 @pytest.mark.parametrize("from_deg", [20.0, 160.0, 250.0])
@@ -327,3 +327,24 @@ def test_fly_takes_the_survey_table(run_cli, tmp_path):
     f.write_text("[survey]\nplanes_m = [10.0]\n")
     r = run_cli("fly", "--sitl", "--baseline", "greedy", "--world", world_file, "--config", f)
     assert r.code == 1 and "[survey]" in r.err and len(r.err.strip().splitlines()) == 1, r.err
+
+
+@pytest.mark.parametrize("from_deg", [30.0, 300.0])
+def test_near_planes_cross_a_weak_plume_deep_in_the_area(world, from_deg):
+    """A weak release (0.15 g/s, class C, 7 m/s) 48 m upwind of the world's centre, deep in the
+    envelope: its plume falls under a beam's 6 ppm*m within a few tens of metres. The default planes
+    (8 m apart from inside the area) cross it in one sortie; session 4's layout (5 planes from 12 m
+    upwind of the world's centre, here as a [survey] setting) does not."""
+    from lfscan_cli.rl.survey_config import SurveyConfig
+
+    wn, we = wind_to_unit(from_deg)
+    n, e = 64.0 - 48.0 * wn - 8.0 * we, 64.0 - 48.0 * we + 8.0 * wn
+    wind = WindConfig(speed_mps=7.0, from_deg=from_deg, stability="C")
+    gas = GasConfig(sources=(SourceConfig(north_m=n, east_m=e, rate_g_s=0.15),), wind=wind)
+    cfg = EnvConfig(world=WORLD, procedural=False, max_steps=400, gas=gas)
+    session4 = SurveyConfig(planes_m=(29.6, 41.6, 53.6, 65.6, 77.6), margin_m=20.8)
+    above = []
+    for survey in (None, session4):
+        lead, fol, _, _ = fly(cfg, world, pol=PlumeSurveyPolicy(cfg, survey=survey))
+        above.append(int((beam_excess(cfg, world, lead, fol) > 6.0).sum()))
+    assert above[0] >= 5 and above[1] < above[0], above
