@@ -77,7 +77,8 @@ class FluxConfig:
     ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
     """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
     model_error_rel: float = setting(0.15, ge=0.0, le=5.0)
-    """Model error (log std: meander, puffs, the class) added to the bootstrap's 95 % interval."""
+    """Model error (log std: meander, puffs, the class) added to the bootstrap's 95 % interval
+    (calibrated: `benchmarks/gas_targets.py --table-from ROWS --calibrate`, 87 of 90 dev campaigns)."""
     combine_min_share: float = setting(0.5, ge=0.0, le=1.0)
     """Headline: the model-based mass balance when the beams' support holds this share of the flux."""
 
@@ -623,7 +624,9 @@ def estimate_emission(
     ci = inv["ci95_g_s"] if head is not mbm else mbm["ci95_g_s"]
     ci_method = (
         f"{inv['ci_method']}, widened by a model error of {cfg.model_error_rel:g} (log std, added in "
-        "quadrature on each side; calibrated on the dev cases 1000+ of benchmarks/gas_targets.py)"
+        "quadrature on each side; the default 0.15 is the smallest whose intervals held the truth in >= 95 % of "
+        "the crossed dev campaigns, cases 1000+ of benchmarks/gas_targets.py: 87 of 90, both policies; "
+        "`--table-from ROWS --calibrate`)"
     )
     return {
         "emission_g_s": head["emission_g_s"],
