@@ -192,7 +192,9 @@ def fly_vehicles(
             from lfscan_cli.flight.report import gas_config_digest, plume_record
             from lfscan_cli.gas.recorder import GasRecorder
 
-            recorder = GasRecorder(inputs.gas, inputs.world, folder.path)  # fly --gas: beams.csv as it flies
+            # fly --gas: beams.csv as it flies; each sortie of a campaign draws its own sensor noise
+            sortie = int(inputs.info.get("campaign_sortie") or 1)
+            recorder = GasRecorder(inputs.gas, inputs.world, folder.path, noise_stream=sortie - 1)
             live = live_gas_features(mission, inputs, recorder.path, carried)
             if mission.gas_live is not None:  # a failed recorder ends the flight (RTL), not blind features
                 mission.gas_live.feed_error = lambda: recorder.error

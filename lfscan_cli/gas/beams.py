@@ -158,12 +158,21 @@ class BeamSimulator:
     """
 
     def __init__(
-        self, plume: Plume, world=None, sensor: SensorConfig | None = None, *, seed: int | None = None
+        self,
+        plume: Plume,
+        world=None,
+        sensor: SensorConfig | None = None,
+        *,
+        seed: int | None = None,
+        noise_stream: int = 0,
     ):
         self.plume = plume
         self.world = world
         self.sensor = sensor or plume.config.sensor
-        self.rng = np.random.default_rng([plume.config.seed if seed is None else seed, 0xBEA])
+        # One noise sequence per (seed, stream): a campaign's sorties pass their number as the stream, so
+        # sortie k's i-th reading does not repeat sortie 1's i-th noise draw. Stream 0 is the single run.
+        key = [plume.config.seed if seed is None else seed, 0xBEA] + ([noise_stream] if noise_stream else [])
+        self.rng = np.random.default_rng(key)
 
     def true_ppm_m(self, t_s, leader_m, follower_m) -> np.ndarray:
         """The noiseless path integral including background, ppm*m (no line-of-sight test)."""

@@ -34,11 +34,20 @@ from lfscan_cli.gas.plume import Plume
 class GasRecorder:
     """Simulated open-path laser on a flying pair (see the module docstring)."""
 
-    def __init__(self, config: GasConfig, world, run_dir: str | Path, *, max_age_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        config: GasConfig,
+        world,
+        run_dir: str | Path,
+        *,
+        max_age_s: float = 1.0,
+        noise_stream: int = 0,
+    ) -> None:
+        """`noise_stream`: the sensor noise's stream (a campaign's sortie number - 1, so sorties differ)."""
         self.config = config
         self.world = world
         self.path = Path(run_dir) / "beams.csv"
-        self.sim = BeamSimulator(Plume(config, world), world)
+        self.sim = BeamSimulator(Plume(config, world), world, noise_stream=noise_stream)
         self.max_age_s = max_age_s
         self.period_s = 1.0 / config.sensor.rate_hz
         self.samples = 0

@@ -64,3 +64,24 @@ def test_recorder_writes_exact_beams_at_the_rate(tmp_path):
     assert ref.min() > 12 * 1.9 + 1.0  # the beam crosses the plume 20-32 m downwind of the source
     np.testing.assert_allclose(np.linalg.norm(b - a, axis=1), 12.0, atol=0.01)
     assert s["error"] is None
+
+
+def test_noise_streams_differ_and_stream_0_is_the_single_run():
+    """A campaign's sorties draw their own sensor noise (the same seed used to repeat sortie 1's draws)."""
+    occ = np.zeros((16, 16, 8), dtype=bool)
+    w = World(occ, 4.0, (47.0, 8.0, 400.0))
+    cfg = GasConfig(sources=(SourceConfig(20.0, 10.0, 1.0, 2.0),), wind=WindConfig(from_deg=270.0))
+    a = np.tile([[22.0, 30.0, 10.0]], (50, 1))
+    b = np.tile([[22.0, 42.0, 10.0]], (50, 1))
+    t = np.arange(50.0)
+
+    def noise(**kw):
+        sim = BeamSimulator(Plume(cfg, w), w, **kw)
+        y, ok = sim.measure(t, a, b)
+        assert ok.all()
+        return y - sim.true_ppm_m(t, a, b)
+
+    n0, n0_again, n1, n2 = noise(), noise(noise_stream=0), noise(noise_stream=1), noise(noise_stream=2)
+    np.testing.assert_array_equal(n0, n0_again)  # seeded: the single run is reproducible, as before
+    assert np.std(n0) > 0.5  # the default sensor's 1 ppm*m noise is there
+    assert abs(np.corrcoef(n0, n1)[0, 1]) < 0.5 and abs(np.corrcoef(n1, n2)[0, 1]) < 0.5
