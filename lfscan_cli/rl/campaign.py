@@ -164,6 +164,13 @@ def _campaign(
 ) -> CampaignResult:
     check_campaign_args(sorties, pairs)
     cfg = env_config
+    gas = getattr(cfg, "gas", None)
+    if gas is not None and gas.observe:
+        # SwarmScanEnv carries no plume: a gas-observing policy would fly on all-zero gas inputs.
+        raise ConfigError(
+            "eval --sorties/--pairs flies coverage campaigns without a plume, and this policy observes gas: "
+            "evaluate its gas campaigns with benchmarks/gas_targets.py --sorties N --policies POLICY"
+        )
     world_list = [generate_world(cfg.world, ws) for ws in eval_world_seeds(worlds, seed)]
     env = SwarmScanEnv(cfg, worlds, pairs, seed=seed * EVAL_SEED_STRIDE, worlds=world_list, autoreset=False)
     widx = np.arange(worlds, dtype=np.int64)

@@ -105,3 +105,13 @@ def test_resuming_lawnmower_gets_past_obstacles_on_its_way_back() -> None:
     camp = evaluate_campaign(make_baseline("lawnmower", cfg), cfg, sorties=4, worlds=1, seed=0)
     gains = np.diff(np.r_[0.0, camp.coverage[0]])
     assert np.all(gains[2:] > 0.01), gains
+
+
+def test_eval_campaign_refuses_a_gas_observing_policy(capsys) -> None:
+    """Coverage campaigns carry no plume: policies/plume3 would fly on all-zero gas inputs (one line, exit 1)."""
+    from lfscan_cli.cli.main import main
+
+    assert main(["eval", "policies/plume3", "--sorties", "2", "--episodes", "2"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "observes gas" in err and "gas_targets.py" in err and len(err.splitlines()) == 1
+    assert "Traceback" not in err
