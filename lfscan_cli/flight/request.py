@@ -126,7 +126,7 @@ class FlyRequest:
     response_delay_s: float | None = None
     """Embedded simulator only: motion commands act after this delay, seconds."""
     config_file: Path | None = None
-    """TOML with [flight], [safety], [sim], [env], [world] tables."""
+    """TOML with [flight], [safety], [sim], [env], [world] (and for plume-survey [survey]) tables."""
     tables: dict[str, Any] | None = None
     """The same tables as a dict (a Python caller's alternative to `config_file`)."""
     signing_key_file: Path | None = None

@@ -327,6 +327,16 @@ def test_fly_takes_the_survey_table(run_cli, tmp_path):
     f.write_text("[survey]\nplanes_m = [10.0]\n")
     r = run_cli("fly", "--sitl", "--baseline", "greedy", "--world", world_file, "--config", f)
     assert r.code == 1 and "[survey]" in r.err and len(r.err.strip().splitlines()) == 1, r.err
+    # The shipped site file (examples/survey_site.toml: a box around examples/plume.toml's vent).
+    site = FlyRequest(
+        sitl=True,
+        baseline="plume-survey",
+        gas_file=gas,
+        world_file=world_file,
+        config_file=repo / "examples" / "survey_site.toml",
+    ).resolve()
+    assert site.inputs.policy.survey.release_north_m == (54.0, 74.0)
+    assert site.inputs.policy.survey.release_east_m == (10.0, 30.0)
 
 
 @pytest.mark.parametrize("from_deg", [30.0, 300.0])
