@@ -60,8 +60,8 @@ def fly_campaign(
     Sequential (the default since session 4): ONE pair flies the sorties one after another in one env,
     as an operator flies a campaign: sortie 1 from the env's seeded spawn; every later sortie from the
     same launch voxel and bearing, fresh batteries, step 0, with the measured map (and, for a policy
-    that observes gas, the env's gas memory) of the sorties before carried over (`env.place` keeps
-    both). A sortie ends when the policy chooses return (the env is not stepped: the pair flies home,
+    that observes gas, the env's gas memory) of the sorties before carried over (`env.next_sortie`,
+    what the training env's `campaign_sorties` does; the last beam's excess starts at 0). A sortie ends when the policy chooses return (the env is not stepped: the pair flies home,
     no beams), one step before the env's step limit, or when the env ends it (a depleted battery: the
     env then resets the map, so the sorties after that one start on a fresh map; counted in
     `info["map_lost"]`). The beams' times increase across sorties (a sortie starts 60 s after the last
@@ -83,8 +83,6 @@ def fly_campaign(
     env = BatchedScanEnv(cfg, num_envs=1, seed=seed, world=world)
     obs = env.reset(seed=seed)
     st = env.state
-    launch = st.leader_vox[0].copy()
-    launch_b = int(st.bearing_idx[0])
     vm = world.voxel_m
     step_s = vm / speed_mps
     k = max(int(round(step_s * rate_hz)), 1)
@@ -94,11 +92,8 @@ def fly_campaign(
     info = info if info is not None else {}
     info.update(sortie_steps=[], sortie_end=[], map_lost=0)
     for s in range(sorties):
-        if s > 0:
-            env.step_idx[0] = 0
-            obs = env.place(
-                0, launch, launch_b, home_vox=launch, battery_frac=np.array(cfg.battery_start_frac)
-            )
+        if s > 0:  # as the training env's campaign (and a --continue flight): "last" starts at 0
+            obs = env.next_sortie([0])
         policy.reset(np.ones(1, dtype=bool))
         steps, end = 0, "steps"
         while True:

@@ -524,6 +524,16 @@ class BatchedScanEnv:
         self._write_obs(rows)
         return self.obs
 
+    def next_sortie(self, rows) -> dict[str, np.ndarray]:
+        """Begin pairs `rows`' next campaign sortie now, exactly as `config.campaign_sorties` begins it
+        after a return (`_next_sortie`: back at the launch voxel and bearing, fresh batteries, step 0,
+        the map and gas memory kept, the last beam's excess 0); returns the updated obs buffers. For a
+        caller that ends sorties itself (benchmarks/gas_targets.py's sequential campaign)."""
+        rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        self._next_sortie(rows)
+        self._write_obs(rows)
+        return self.obs
+
     def snapshot(self) -> dict[str, Any]:
         """Copies of everything that changes while the env runs: arrays by name, plus "obs.map",
         "obs.vec" and the scalar "seeded". `restore(snapshot)` puts them back exactly. Not in it:

@@ -57,9 +57,9 @@ def _moves(env: BatchedScanEnv, rng) -> np.ndarray:
 
 
 def test_a_campaign_sortie_starts_as_the_sequential_harness_places_it() -> None:
-    """The env's next sortie == benchmarks/gas_targets.fly_campaign's `place` at the launch (fresh
-    batteries, step 0, the map and gas memory carried); only the last beam's excess differs (0 in the
-    env, as a flight continued with --continue); from the next step on they are bit for bit the same."""
+    """The env's next sortie after a return == benchmarks/gas_targets.fly_campaign's `next_sortie` call
+    (fresh batteries, step 0 at the launch, the map and gas memory carried, the last beam's excess 0, as
+    a flight continued with --continue); from then on they are bit for bit the same."""
     camp, one = BatchedScanEnv(_config(campaign_sorties=3), 1, seed=4), BatchedScanEnv(_config(), 1, seed=4)
     camp.reset(), one.reset()
     launch, launch_b = one.leader_vox[0].copy(), int(one.bearing_idx[0])
@@ -72,16 +72,14 @@ def test_a_campaign_sortie_starts_as_the_sequential_harness_places_it() -> None:
     measured = one.measured_count.copy()
     o_c, _, term, _ = camp.step(np.array([A.RETURN]))
     assert term[0] and camp.sortie[0] == 2 and camp.pop_episode_stats()["sortie"].tolist() == [1]
-    # The harness: the sortie ends on return without stepping; the pair is placed at the launch.
-    one.step_idx[0] = 0
-    o_1 = one.place(0, launch, launch_b, home_vox=launch, battery_frac=np.array([1.0, 1.0]))
-    gas = camp._layout["gas"]
-    last = gas.start + 3
-    keep = np.ones(o_c["vec"].shape[1], dtype=bool)
-    keep[last] = False
+    # The harness: the sortie ends on return without stepping; the next one begins at the launch.
+    o_1 = one.next_sortie([0])
+    assert one.step_idx[0] == 0 and one.leader_vox[0].tolist() == launch.tolist()
+    assert int(one.bearing_idx[0]) == launch_b
+    last = camp._layout["gas"].start + 3
+    assert o_c["vec"][0, last] == 0.0 and o_1["vec"][0, last] == 0.0
+    np.testing.assert_array_equal(o_c["vec"], o_1["vec"])
     np.testing.assert_array_equal(o_c["map"], o_1["map"])
-    np.testing.assert_array_equal(o_c["vec"][:, keep], o_1["vec"][:, keep])
-    assert o_c["vec"][0, last] == 0.0
     assert camp.measured_count[0] >= measured[0] and camp.measured_count[0] == one.measured_count[0]
     np.testing.assert_array_equal(camp._gas_block_max, one._gas_block_max)
     np.testing.assert_array_equal(camp.leader_vox, one.leader_vox)
