@@ -176,10 +176,10 @@ def flux(
     method: Annotated[
         str,
         typer.Option(
-            help="Headline estimate: auto (the model-based mass balance where the beams sample the "
-            "cross-section, else the inversion), inversion, mass-balance or model-mass-balance."
+            help="Headline estimate: inversion (default), auto (the model-based mass balance where the "
+            "beams sample the cross-section, else the inversion), mass-balance or model-mass-balance."
         ),
-    ] = "auto",
+    ] = "inversion",
     truth: Annotated[
         Path | None, typer.Option(help="The true plume ([gas] TOML): adds each method's relative error.")
     ] = None,
@@ -191,8 +191,8 @@ def flux(
     that the beams span. Inversion: source position and rate by least squares on the Gaussian plume
     with this wind. Model-based mass balance: the flux of the fitted plume corrected by the beams
     where they sample it. All are shown; the headline (emission_g_s, ci95_g_s, method) is the
-    model-based mass balance where the beams hold half the plume's flux, else the inversion
-    (--method picks another). The 95 % interval adds a model error to the bootstrap's.
+    inversion (--method picks another; auto: the model-based mass balance where the beams hold half
+    the plume's flux, else the inversion). The 95 % interval adds a model error to the bootstrap's.
 
     \b
     Examples:

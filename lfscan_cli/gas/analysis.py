@@ -144,16 +144,16 @@ def emission(
     *,
     world_path: str | Path | None = None,
     wind: WindConfig,
-    method: Literal["auto", "inversion", "mass_balance", "model_mass_balance"] = "auto",
+    method: Literal["auto", "inversion", "mass_balance", "model_mass_balance"] = "inversion",
     stability_known: bool = False,
     truth_path: str | Path | None = None,
     gas: GasConfig | None = None,
     rconfig: ReconstructConfig | None = None,
     fconfig: FluxConfig | None = None,
 ) -> dict:
-    """Emission rate by every method (`flux.estimate_emission`); the top-level numbers are the
-    headline's (`auto`: the model-based mass balance where the beams sample the cross-section, else
-    the inversion) or those of `method`."""
+    """Emission rate by every method (`flux.estimate_emission`); the top-level numbers are those of
+    `method` (`auto`: the model-based mass balance where the beams sample the cross-section, else
+    the inversion - `FluxConfig.headline` "auto")."""
     if not (math.isfinite(wind.speed_mps) and wind.speed_mps > 0):
         raise GasError("wind speed must be > 0 m/s")
     world = load_world_for(input_path, world_path)
@@ -162,6 +162,8 @@ def emission(
     gas = dataclasses.replace(gas or GasConfig(), wind=wind)
     system = build_system(beams, world, dilate_vox=rconfig.support_vox)
     rec = reconstruct_system(system, world, rconfig)
+    if method == "auto":
+        fconfig = dataclasses.replace(fconfig or FluxConfig(), headline="auto")
     est = estimate_emission(
         system,
         world,

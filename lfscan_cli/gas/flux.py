@@ -79,13 +79,19 @@ class FluxConfig:
     model_error_rel: float = setting(0.15, ge=0.0, le=5.0)
     """Model error (log std: meander, puffs, the class) added to the bootstrap's 95 % interval
     (calibrated: `benchmarks/gas_targets.py --table-from ROWS --calibrate`, 87 of 90 dev campaigns)."""
+    headline: str = "inversion"
+    """The reported estimate: `inversion`, or `auto` (the model-based mass balance when the beams'
+    support holds `combine_min_share` of the fitted plume's flux, else the inversion; the headline of
+    sessions 4-5). The inversion alone was the better on every dev set measured (README, Gas)."""
     combine_min_share: float = setting(0.5, ge=0.0, le=1.0)
-    """Headline: the model-based mass balance when the beams' support holds this share of the flux."""
+    """`auto` headline: the model-based mass balance when the beams' support holds this share of the flux."""
 
     def __post_init__(self) -> None:
         check(self)
         if not self.search_heights_m:
             raise invalid(self, "search_heights_m", "must hold at least one height")
+        if self.headline not in ("inversion", "auto"):
+            raise invalid(self, "headline", f"must be inversion or auto, got {self.headline!r}")
         if not self.fit_stabilities or any(c not in STABILITY_CLASSES for c in self.fit_stabilities):
             raise invalid(self, "fit_stabilities", f"must be letters of A-F, got {self.fit_stabilities!r}")
 
@@ -584,8 +590,9 @@ def estimate_emission(
       shape. It does not carry the tomographic field's low bias (the L1 term and the background trade
       mass for background) nor the inversion's all-or-nothing rate.
 
-    The headline (`method`): `model_mass_balance` when the beams' support holds at least
-    `cfg.combine_min_share` of the fitted plume's flux in its cross-sections, else `inversion`.
+    The headline (`method`): `inversion` (`cfg.headline`, the default), or with `auto`
+    `model_mass_balance` when the beams' support holds at least `cfg.combine_min_share` of the fitted
+    plume's flux in its cross-sections, else `inversion`.
     Returns {"emission_g_s", "ci95_g_s", "method", "inversion", "mass_balance", "model_mass_balance",
     "model_ppm", "model_reconstruction"}."""
     from lfscan_cli.gas.reconstruct import ReconstructConfig, debiased, reconstruct_system
@@ -612,7 +619,8 @@ def estimate_emission(
     mbm["method"] = "model_mass_balance"
     share = mbm["sampled_flux_share"]
     use_mb = (
-        q_inv > 0
+        cfg.headline == "auto"
+        and q_inv > 0
         and math.isfinite(mbm["emission_g_s"])
         and share is not None
         and share >= cfg.combine_min_share

@@ -101,7 +101,8 @@ def test_flux_json_and_bad_input(run_cli, tmp_path):
     )
     assert r.code == 0, r.err
     d = json.loads(r.out)
-    assert d["method"] in ("inversion", "model_mass_balance")  # auto: the headline says which
+    assert d["method"] == "inversion"  # the default headline (--method auto: the share rule)
+    assert d["emission_g_s"] == d["estimates"]["inversion"]["emission_g_s"]
     # examples/plume.toml: 1 g/s; one lawnmower sortie at 20-24 m sees only the lifted plume
     assert 0.5 < d["emission_g_s"] < 2.0
     assert d["estimates"]["inversion"]["emission_g_s"] == pytest.approx(1.0, rel=0.2)

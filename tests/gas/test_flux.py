@@ -159,12 +159,19 @@ def test_mass_balance_of_the_true_field_is_the_rate():
 
 
 def test_headline_estimate_says_its_method_and_widens_the_bootstrap_interval():
-    """estimate_emission on a well-sampled plume: the model-based mass balance is the headline, near the
-    rate, its interval the bootstrap's widened by the model error (and holding the truth). ~4 s."""
+    """estimate_emission on a well-sampled plume: with the `auto` headline the model-based mass balance
+    is the headline, near the rate, its interval the bootstrap's widened by the model error (and
+    holding the truth); the default headline is the inversion, the same fit's rate. ~6 s."""
     from lfscan_cli.gas.flux import estimate_emission
 
     w, cfg, plume, system = _case(rate=2.0)
-    fc = FluxConfig(grid_step_vox=2, search_heights_m=(1.0,), fit_stabilities="CDE", bootstrap=200)
+    kw = dict(grid_step_vox=2, search_heights_m=(1.0,), fit_stabilities="CDE", bootstrap=200)
+    default = estimate_emission(system, w, cfg, cfg.wind, cfg=FluxConfig(**kw))
+    assert default["method"] == "inversion"
+    assert default["emission_g_s"] == default["inversion"]["emission_g_s"]
+    assert default["ci95_g_s"] == default["inversion"]["ci95_g_s"]
+    assert default["emission_g_s"] == pytest.approx(2.0, rel=0.2)
+    fc = FluxConfig(**kw, headline="auto")
     est = estimate_emission(system, w, cfg, cfg.wind, cfg=fc)
     assert est["method"] == "model_mass_balance"
     assert est["model_mass_balance"]["sampled_flux_share"] >= fc.combine_min_share
@@ -221,3 +228,12 @@ def test_interval_calibration_picks_the_smallest_model_error_covering_95_percent
     want = next(v for v, h in zip(CALIBRATION_GRID, half, strict=True) if np.mean(errs <= h) >= 0.95)
     assert s == want == 0.25
     assert "over 40 crossed rows" in capsys.readouterr().out
+
+
+def test_headline_setting_is_checked():
+    """FluxConfig.headline takes inversion or auto; anything else is a one-line config error."""
+    from lfscan_cli.errors import ConfigError
+
+    assert FluxConfig().headline == "inversion"
+    with pytest.raises(ConfigError, match="headline"):
+        FluxConfig(headline="best")
