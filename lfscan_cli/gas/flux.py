@@ -457,7 +457,7 @@ def invert_source(
     best_cls = min(fits, key=lambda c: fits[c]["rss"])
     f = fits[best_cls]
     p, q, bg = f["p"], f["q"], f["b"]
-    ci, chosen = _block_bootstrap(fits, _blocks(system, cfg.ci_block_s), cfg)
+    ci, chosen, bagged = _block_bootstrap(fits, _blocks(system, cfg.ci_block_s), cfg)
     lat, lon, alt = _local_to_lla(world, p[0], p[1], _ground_m(world, p[0], p[1]) + p[2])
     return {
         "method": "inversion",
@@ -473,6 +473,7 @@ def invert_source(
         "source_lla": [lat, lon, alt],
         "stability": best_cls,
         "stability_share": chosen,
+        "bootstrap_median_g_s": bagged,
         "meander_deg": float(math.degrees(p[3])),
         "class_fits": {c: {"emission_g_s": v["q"], "rss": v["rss"]} for c, v in fits.items()},
         "background_ppm": bg,
@@ -480,13 +481,13 @@ def invert_source(
     }
 
 
-def _block_bootstrap(fits: dict, blocks: np.ndarray, cfg: FluxConfig) -> tuple[list, dict]:
+def _block_bootstrap(fits: dict, blocks: np.ndarray, cfg: FluxConfig) -> tuple[list, dict, float | None]:
     """95 % interval of the rate by resampling passes: per resample and class, one Gauss-Newton step of
     the weighted least squares from the full-data fit (exact for the linear q, b; linearised in the
     position and meander), then the class of least weighted residual. Returns (ci, class shares)."""
     nb = int(blocks.max()) + 1 if len(blocks) else 0
     if cfg.bootstrap == 0 or nb < 3:
-        return [None, None], {}
+        return [None, None], {}, None
     rng = np.random.default_rng([cfg.seed, 0xB007])
     counts = np.stack([np.bincount(rng.integers(0, nb, nb), minlength=nb) for _ in range(cfg.bootstrap)])
     qs, rs = [], []
@@ -513,7 +514,7 @@ def _block_bootstrap(fits: dict, blocks: np.ndarray, cfg: FluxConfig) -> tuple[l
     q = np.stack(qs)[pick, np.arange(len(pick))]
     names = list(fits)
     shares = {names[i]: float(np.mean(pick == i)) for i in range(len(names))}
-    return [float(np.percentile(q, 2.5)), float(np.percentile(q, 97.5))], shares
+    return [float(np.percentile(q, 2.5)), float(np.percentile(q, 97.5))], shares, float(np.median(q))
 
 
 def model_field(inv: dict, world, gas: GasConfig, wind: WindConfig, *, points: int = 3) -> np.ndarray:

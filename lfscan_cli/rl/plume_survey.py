@@ -35,6 +35,17 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   the test cases read as many plume beams as the blind plan.
   What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
   afresh); a new object (`lfscan fly --continue` in a new process) has only the measured map.
+- Passes again over the plume (with `[gas] observe`): the part of a leg on which the plume read,
+  from `repeat_pad_m` before the first reading to as far after the last, is remembered for the
+  campaign. Every later sortie starts by flying each of those segments `revisit_passes` times (back
+  and forth), then the rest of its plan; `repeat_passes` flies them again right after the leg (off by
+  default). The plume is unsteady (meander, puffs), and the emission estimate's error is set by how
+  many independent samples of it the beams hold: on dev cases the same flight's beams measured a
+  second time at an independent time took the median error from 16.8 % to 9.5 %. Passes right after
+  one another are not independent (the meander's time scale is a minute, a puff's tens of seconds at
+  low wind) and did not help on fresh dev cases; a later sortie's are minutes apart (README, Gas).
+  A segment is part of a planned leg, so it keeps the plan's safety (inside the volume, in free air,
+  above the terrain).
 
 Moves are only those `valid_action_mask` allows (blocked: climb); a target not reached within its
 distance plus `stall_steps` is skipped. Returns to launch by the baselines' battery rule
@@ -163,8 +174,10 @@ class PlumeSurveyPolicy:
                 # A fresh map (no more than the spawn's beam measured): a new campaign, nothing read yet.
                 if np.count_nonzero(state.measured[i]) <= 2 * (cfg.spacing_vox + 1):
                     self.found[i] = set()
+                    self.revisit[i] = []
                 self.downwind[i] = down[i]
                 self._plan(i, state, down[i])
+                self._prepend_revisits(i, state)
             self.fresh[:] = False
         if self._observes_gas():
             self._note_gas(obs, state)
@@ -246,17 +259,98 @@ class PlumeSurveyPolicy:
                 continue
             j = int(self.idx[i])
             leg = int(self.path_leg[i, j])
-            u = self.leg_layer[i][leg]
+            prev = int(self.path_leg[i, j - 1]) if j > 0 else leg
+            # The reading is of the beam just flown: at a leg's first target, the previous leg's end.
+            read_leg = prev if leg != prev else leg
+            u = self.leg_layer[i][read_leg]
             if excess[i] >= self.found_ppm_m:
                 self.found[i].add(u)
-            prev = int(self.path_leg[i, j - 1]) if j > 0 else leg
-            if leg != prev and self.found[i] != self.planned_found[i]:
+                self.hot[i].setdefault(read_leg, []).append(state.leader_vox[i].copy())
+            if leg == prev:
+                continue
+            seg = self._hot_segment(i, prev)
+            if seg is not None:
+                self.revisit[i].append((seg, u))
+            reps = int(self.survey.repeat_passes)
+            repeat = (
+                np.concatenate([seg[::-1] if k % 2 == 0 else seg for k in range(reps)])
+                if seg is not None and reps > 0
+                else None
+            )
+            if self.found[i] != self.planned_found[i]:
                 self._plan(i, state, self.downwind[i])
+            if repeat is not None:
+                self._insert(i, repeat, u, state.leader_vox[i])
+
+    def _prepend_revisits(self, i: int, state: ScanState) -> None:
+        """At a later sortie's start: every plume segment of the campaign so far, `revisit_passes`
+        passes each (back and forth), before the rest of the plan - minutes after the first passes,
+        so the meander and the puffs have changed (new samples, where immediate repeats are not)."""
+        reps = int(self.survey.revisit_passes)
+        if reps <= 0 or not self.revisit[i]:
+            return
+        pos = state.leader_vox[i].copy()
+        parts = []
+        todo = list(self.revisit[i])
+        while todo:
+            # The nearest segment end next.
+            best = min(
+                range(len(todo)),
+                key=lambda k: min(np.abs(todo[k][0][0] - pos).sum(), np.abs(todo[k][0][-1] - pos).sum()),
+            )
+            seg, u = todo.pop(best)
+            if np.abs(seg[-1] - pos).sum() < np.abs(seg[0] - pos).sum():
+                seg = seg[::-1]
+            path = np.concatenate([seg if k % 2 == 0 else seg[::-1] for k in range(reps)])
+            parts.append((path, u))
+            pos = path[-1]
+        for path, u in reversed(parts):
+            self._insert(i, path, u, state.leader_vox[i])
+
+    def _hot_segment(self, i: int, leg: int) -> np.ndarray | None:
+        """The part of leg `leg` (a plan's leg, not a repeat) on which the plume read, from
+        `repeat_pad_m` before the first to as far after the last reading voxel; None if it did not."""
+        hits = self.hot[i].get(leg)
+        if not hits or leg in self.repeat_legs[i] or leg >= len(self.legs[i]):
+            return None
+        path = self.legs[i][leg]
+        if len(path) < 2:
+            return None
+        hv = np.array(hits)
+        # Each reading's nearest leg voxel; the span between them, padded along the leg.
+        dist = np.abs(path[:, None, :] - hv[None, :, :]).sum(axis=2)
+        near = np.argmin(dist, axis=0)
+        pad = int(math.ceil(float(self.survey.repeat_pad_m) / self.env_config.world.voxel_m))
+        a, b = max(int(near.min()) - pad, 0), min(int(near.max()) + pad, len(path) - 1)
+        seg = path[a : b + 1]
+        return seg if len(seg) >= 2 else None
+
+    def _insert(self, i: int, path_part: np.ndarray, layer: int, lead: np.ndarray) -> None:
+        """Pair i flies `path_part` next (a repeat over the plume), then the rest of its plan."""
+        j = int(self.idx[i])
+        k = len(self.legs[i])
+        self.legs[i].append(path_part)
+        self.leg_layer[i].append(int(layer))
+        self.leg_mid[i].append(False)
+        self.repeat_legs[i].add(k)
+        rest = self.path[i, j : self.path_len[i]].copy()
+        rest_leg = self.path_leg[i, j : self.path_len[i]].copy()
+        path = np.concatenate([path_part, rest])
+        path_leg = np.concatenate([np.full(len(path_part), k, dtype=np.int64), rest_leg])
+        self._set_path(i, path, path_leg)
+        self.stall[i] = 0
+        self.budget[i] = int(np.abs(path[0] - lead).sum()) + self.stall_steps
 
     def _alloc(self, n: int) -> None:
         self.n = n
         self.found: list[set[int]] = [set() for _ in range(n)]
         """Per pair: nominal layers of the legs on which a beam read the plume (this campaign)."""
+        self.hot: list[dict[int, list[np.ndarray]]] = [{} for _ in range(n)]
+        """Per pair: the leader voxels where the plume read, per leg of the current plan."""
+        self.repeat_legs: list[set[int]] = [set() for _ in range(n)]
+        """Per pair: the legs of the current plan that are repeat passes (never repeated again)."""
+        self.revisit: list[list[tuple[np.ndarray, int]]] = [[] for _ in range(n)]
+        """Per pair: the campaign's plume segments (leader voxels, layer), revisited by later sorties."""
         self.planned_found: list[set[int]] = [set() for _ in range(n)]
         self.leg_layer: list[list[int]] = [[] for _ in range(n)]
         self.leg_mid: list[list[bool]] = [[] for _ in range(n)]
@@ -408,8 +502,19 @@ class PlumeSurveyPolicy:
         self.legs[i] = out
         self.leg_layer[i] = out_layer
         self.leg_mid[i] = out_mid
+        # Leg ids are the new plan's: readings of the old legs are done with (their repeats decided).
+        self.hot[i] = {}
+        self.repeat_legs[i] = set()
         path = np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
         path_leg = np.repeat(np.arange(len(out)), [len(leg) for leg in out]) if out else np.zeros(0, np.int64)
+        self._set_path(i, path, path_leg)
+        self.stall[i] = 0
+        self.budget[i] = (np.abs(path[0] - state.leader_vox[i]).sum() if len(path) else 0) + self.stall_steps
+        self.bearing[i] = b
+        self.orbit_tries[i] = 0
+
+    def _set_path(self, i: int, path: np.ndarray, path_leg: np.ndarray) -> None:
+        """Pair i's path (leader voxels) and each voxel's leg id, flown from its start."""
         self.paths[i] = path
         if len(path) > self.path.shape[1]:
             grown = np.zeros((self.n, len(path), 3), dtype=np.int64)
@@ -422,10 +527,6 @@ class PlumeSurveyPolicy:
         self.path_leg[i, : len(path)] = path_leg
         self.path_len[i] = len(path)
         self.idx[i] = 0
-        self.stall[i] = 0
-        self.budget[i] = (np.abs(path[0] - state.leader_vox[i]).sum() if len(path) else 0) + self.stall_steps
-        self.bearing[i] = b
-        self.orbit_tries[i] = 0
 
 
 def _ground_top(occupied: np.ndarray) -> np.ndarray:

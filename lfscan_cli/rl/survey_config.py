@@ -14,6 +14,9 @@ the release relative to the wind, a real site does not - give the box there).
     near_plane_m = 24.0
     margin_m = 21.0
     stack_layers = 3
+    repeat_passes = 0
+    revisit_passes = 2
+    repeat_pad_m = 12.0
 
 The transects are crosswind lines in planes `planes_m` metres downwind of the area's centre (a
 negative or small distance is a plane inside the area, downwind of the releases in its upwind part),
@@ -64,6 +67,14 @@ class SurveyConfig:
     """How far a transect reaches beyond the area's crosswind edges, metres."""
     stack_layers: int = setting(3, ge=1, le=16)
     """Layers flown per ground level of the area: that level and the ones above it, voxels."""
+    repeat_passes: int = setting(0, ge=0, le=20)
+    """With the laser read live: passes flown again over the part of a leg where the plume read,
+    right after the leg (back and forth; each a new sample of the unsteady plume). 0: none."""
+    revisit_passes: int = setting(2, ge=0, le=20)
+    """With the laser read live: at the start of every later sortie, passes over each plume segment
+    the campaign has read so far (back and forth), before the rest of the plan. 0: none."""
+    repeat_pad_m: float = setting(12.0, ge=0.0, le=1000.0)
+    """A repeat pass reaches this far beyond where the plume read, metres along the leg."""
 
     def __post_init__(self) -> None:
         check(self)

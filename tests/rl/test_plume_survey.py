@@ -169,13 +169,46 @@ def test_reading_the_plume_stacks_around_it(world):
     lead, fol, _, _ = fly(seeing, world, sorties=2, pol=pol)
     assert pol.found[0]
     lo, hi = min(pol.found[0]) - 1, max(pol.found[0]) + 1
-    rank = [(mid, not lo <= u <= hi) for u, mid in zip(pol.leg_layer[0], pol.leg_mid[0], strict=True)]
+    rank = [
+        (mid, not lo <= u <= hi)
+        for k, (u, mid) in enumerate(zip(pol.leg_layer[0], pol.leg_mid[0], strict=True))
+        if k not in pol.repeat_legs[0]
+    ]
     assert rank == sorted(rank) and not rank[0][1]  # the plan after the last replan
     blind = plume_case()
     floor = blind.gas.sensor.floor_ppm_m
     seen = (beam_excess(blind, world, lead, fol) > floor).sum()
     lead_b, fol_b, _, _ = fly(blind, world, sorties=2)
     assert seen >= (beam_excess(blind, world, lead_b, fol_b) > floor).sum() > 10
+
+
+def test_plume_segments_are_flown_again(world):
+    """With the laser read live, the part of a leg on which the plume read (padded) is flown again:
+    `repeat_passes` right after the leg, `revisit_passes` at the start of each later sortie. Both put
+    more beams through the plume in the same sorties; every repeat voxel lies on a planned leg (so
+    inside the volume, in free air, above the terrain); without the live readings there are none."""
+    from lfscan_cli.rl.survey_config import SurveyConfig
+
+    seeing = plume_case(observe=True)
+    floor = seeing.gas.sensor.floor_ppm_m
+    counts = {}
+    for rep, rev in ((0, 0), (2, 0), (0, 2)):
+        pol = PlumeSurveyPolicy(seeing, survey=SurveyConfig(repeat_passes=rep, revisit_passes=rev))
+        lead, fol, _, _ = fly(seeing, world, sorties=3, pol=pol)
+        counts[rep, rev] = int((beam_excess(seeing, world, lead, fol) > floor).sum())
+        if rev:
+            assert pol.revisit[0] and pol.repeat_legs[0]  # the last sortie began with the revisits
+            off = pol.offsets[pol.bearing[0]]
+            for k in pol.repeat_legs[0]:
+                for v in pol.legs[0][k]:
+                    for p in (v, v + off):
+                        assert all(0 <= p[d] < world.occupied.shape[d] for d in range(3))
+                        assert not world.occupied[tuple(p)]
+    assert counts[2, 0] >= 1.3 * counts[0, 0] > 10
+    assert counts[0, 2] >= 2 * counts[0, 0]
+    blind = PlumeSurveyPolicy(plume_case())
+    fly(plume_case(), world, sorties=2, pol=blind)
+    assert not blind.repeat_legs[0] and not blind.hot[0] and not blind.revisit[0]
 
 
 def test_gas_targets_flies_the_sorties_in_sequence(world):
