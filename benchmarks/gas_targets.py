@@ -490,6 +490,19 @@ def main() -> int:
         "--stability-given", action="store_true", help="give the analysis the true stability class"
     )
     ap.add_argument("--classes", default="CDE", help="stability classes the inversion fits among")
+    ap.add_argument(
+        "--turbulence",
+        choices=("as-cased", "no-meander", "no-puffs", "steady"),
+        default="as-cased",
+        help="diagnosis: the cases' plumes without their meander, puffs or both",
+    )
+    ap.add_argument(
+        "--remeasure",
+        type=int,
+        default=0,
+        help="diagnosis: the flight's beam positions measured N more times, 5,000 s apart (independent "
+        "meander and puffs), all beams analysed together",
+    )
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
     ap.add_argument(
         "--table-from", type=Path, nargs="+", default=None, help="print the table from saved outputs"
@@ -525,6 +538,14 @@ def main() -> int:
     for k in range(args.first_case, args.first_case + args.cases):
         world = generate_world(env_config.world, int(1e9) + k)
         gas = make_case(k, world)
+        if args.turbulence != "as-cased":
+            t = gas.turbulence
+            t = dataclasses.replace(
+                t,
+                meander_deg=t.meander_deg if args.turbulence == "no-puffs" else 0.0,
+                puff_rel=t.puff_rel if args.turbulence == "no-meander" else 0.0,
+            )
+            gas = dataclasses.replace(gas, turbulence=t)
         for name in names:
             pol = load_policy_by_name(name, env_config, gas, parallel=args.parallel_sorties, survey=survey)
             t0 = time.perf_counter()
@@ -542,6 +563,19 @@ def main() -> int:
                 info=flown,
             )
             beams = simulate_beams(gas, world, t, lead, fol)
+            if args.remeasure:
+                from lfscan_cli.gas.beamsfile import Beams
+
+                parts = [beams] + [
+                    simulate_beams(gas, world, t + 5000.0 * d, lead, fol)
+                    for d in range(1, args.remeasure + 1)
+                ]
+                beams = Beams(
+                    *(
+                        np.concatenate([getattr(b, f) for b in parts])
+                        for f in ("t_unix_s", "leader_lla", "follower_lla", "ppm_m")
+                    )
+                )
             r = evaluate_case(beams, gas, world, stability_given=args.stability_given, classes=args.classes)
             r.update(
                 case=k,
