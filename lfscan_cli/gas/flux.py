@@ -76,9 +76,10 @@ class FluxConfig:
     """Largest wander the fit allows, degrees."""
     ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
     """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
-    model_error_rel: float = setting(0.15, ge=0.0, le=5.0)
+    model_error_rel: float = setting(0.25, ge=0.0, le=5.0)
     """Model error (log std: meander, puffs, the class) added to the bootstrap's 95 % interval
-    (calibrated: `benchmarks/gas_targets.py --table-from ROWS --calibrate`, 87 of 90 dev campaigns)."""
+    (calibrated: `benchmarks/gas_targets.py --table-from benchmarks/gas_calibration_dev_rows6.jsonl
+    --calibrate`, 133 of 138 crossed dev campaigns with the inversion as the headline)."""
     headline: str = "inversion"
     """The reported estimate: `inversion`, or `auto` (the model-based mass balance when the beams'
     support holds `combine_min_share` of the fitted plume's flux, else the inversion; the headline of
@@ -633,9 +634,9 @@ def estimate_emission(
     ci = inv["ci95_g_s"] if head is not mbm else mbm["ci95_g_s"]
     ci_method = (
         f"{inv['ci_method']}, widened by a model error of {cfg.model_error_rel:g} (log std, added in "
-        "quadrature on each side; the default 0.15 is the smallest whose intervals held the truth in >= 95 % of "
-        "the crossed dev campaigns, cases 1000+ of benchmarks/gas_targets.py: 87 of 90, both policies; "
-        "`--table-from ROWS --calibrate`)"
+        "quadrature on each side; the default 0.25 is the smallest whose intervals held the truth in >= 95 % of "
+        "the crossed dev campaigns, cases 1000+ of benchmarks/gas_targets.py: 133 of 138, plume-survey and "
+        "plume2; `--table-from benchmarks/gas_calibration_dev_rows6.jsonl --calibrate`)"
     )
     return {
         "emission_g_s": head["emission_g_s"],
