@@ -278,6 +278,9 @@ class FlyRequest:
             inputs.measured, record = load_campaign_map(Path(self.continue_run), world)
             inputs.campaign_beams = load_campaign_beams(Path(self.continue_run), gas)
             record["beams"] = 0 if inputs.campaign_beams is None else len(inputs.campaign_beams)
+            record["plume_readings_carried"] = self._carry_readings(
+                policy, env_cfg, world, inputs.campaign_beams
+            )
             inputs.info["continues"] = record
             inputs.info["campaign_sortie"] = campaign_sortie(record)
         return FlyPlan(
@@ -289,6 +292,19 @@ class FlyRequest:
             run_dir=run_dir,
             signing_key=key,
         )
+
+    @staticmethod
+    def _carry_readings(policy: Any, env_cfg: Any, world: World, beams: Any) -> int:
+        """plume-survey continuing a campaign: where the earlier sorties' beams read the plume (excess
+        over the env's background >= the policy's threshold), for its revisits. Returns how many."""
+        if beams is None or not hasattr(policy, "carry_readings") or env_cfg.gas is None:
+            return 0
+        from lfscan_cli.gas.live import beam_excess
+
+        excess, vox = beam_excess(beams, world, env_cfg.gas.background_ppm)
+        hits = vox[excess >= policy.found_ppm_m]
+        policy.carry_readings(hits)
+        return int(len(hits))
 
     # --- loading ------------------------------------------------------------------------------
 

@@ -152,6 +152,8 @@ class PlumeSurveyPolicy:
         self.min_on_layer_frac = float(min_on_layer_frac)
         self.found_ppm_m = float(found_ppm_m)
         self.offsets = formation_offsets_table(env_config.spacing_vox)
+        self.carried_hits: np.ndarray | None = None
+        """Readings of the campaign's earlier sorties (`carry_readings`), used at the first plan."""
         self.n = -1
         self.paths: list[np.ndarray] = []
         self.legs: list[list[np.ndarray]] = []
@@ -176,8 +178,11 @@ class PlumeSurveyPolicy:
                     self.found[i] = set()
                     self.revisit[i] = []
                 self.downwind[i] = down[i]
+                if self.carried_hits is not None and not self.revisit[i]:
+                    self._revisits_from_hits(i, state, self.carried_hits)
                 self._plan(i, state, down[i])
                 self._prepend_revisits(i, state)
+            self.carried_hits = None
             self.fresh[:] = False
         if self._observes_gas():
             self._note_gas(obs, state)
@@ -281,6 +286,31 @@ class PlumeSurveyPolicy:
                 self._plan(i, state, self.downwind[i])
             if repeat is not None:
                 self._insert(i, repeat, u, state.leader_vox[i])
+
+    def carry_readings(self, leader_vox: np.ndarray) -> None:
+        """`lfscan fly --continue`: the leader voxels where earlier sorties of the campaign read the
+        plume (their beams.csv, excess >= `found_ppm_m`). This policy object is new, so its memory of
+        the campaign's plume segments is rebuilt from them at the first plan: the parts of the plan's
+        legs (flown or not) through those voxels, which the sortie then revisits first."""
+        v = np.asarray(leader_vox, dtype=np.int64).reshape(-1, 3)
+        self.carried_hits = v if len(v) else None
+
+    def _revisits_from_hits(self, i: int, state: ScanState, hits: np.ndarray) -> None:
+        """The campaign's plume segments from carried readings: per leg of the full plan (measured or
+        not), the readings on it (within a voxel of its path at its layer) make a segment."""
+        _, legs = self.plan_legs(state.occupied[i], self.downwind[i])
+        layers = self._last_layers
+        pad = int(math.ceil(float(self.survey.repeat_pad_m) / self.env_config.world.voxel_m))
+        for leg, u in zip(legs, layers, strict=True):
+            dist = np.abs(leg[:, None, :] - hits[None, :, :]).sum(axis=2)  # (K, H)
+            on = dist.min(axis=0) <= 1
+            if not on.any():
+                continue
+            near = np.argmin(dist[:, on], axis=0)
+            a, b = max(int(near.min()) - pad, 0), min(int(near.max()) + pad, len(leg) - 1)
+            if b > a:
+                self.revisit[i].append((leg[a : b + 1], int(u)))
+                self.found[i].add(int(u))
 
     def _prepend_revisits(self, i: int, state: ScanState) -> None:
         """At a later sortie's start: every plume segment of the campaign so far, `revisit_passes`

@@ -211,6 +211,53 @@ def test_plume_segments_are_flown_again(world):
     assert not blind.repeat_legs[0] and not blind.hot[0] and not blind.revisit[0]
 
 
+def test_a_continued_campaign_revisits_from_the_carried_readings(world):
+    """`lfscan fly --continue` builds a new policy object: given the voxels where earlier sorties read
+    the plume (`carry_readings`, from their beams.csv), its first plan starts with revisits of the
+    same segments the campaign's own object would have flown."""
+    seeing = plume_case(observe=True)
+    first = PlumeSurveyPolicy(seeing)
+
+    class Continued:
+        """Sortie 1 by `first`; sortie 2 by a new object that only has first's readings."""
+
+        def __init__(self):
+            self.cur, self.sorties = first, 0
+
+        def reset(self, mask):
+            self.sorties += 1
+            if self.sorties == 2:
+                hits = np.concatenate([seg for seg, _ in first.revisit[0]])
+                self.cur = PlumeSurveyPolicy(seeing)
+                self.cur.carry_readings(hits)
+            self.cur.reset(mask)
+
+        def act(self, obs, st):
+            a = self.cur.act(obs, st)
+            if self.sorties == 2 and self.path2 is None:
+                self.path2 = self.cur.paths[0].copy()  # sortie 2's path as planned at its first step
+            return a
+
+        path2 = None
+
+        @property
+        def legs(self):
+            return self.cur.legs
+
+    pol = Continued()
+    fly(seeing, world, sorties=2, pol=pol)
+    assert first.revisit[0], "sortie 1 read the plume"
+    second = pol.cur
+    want = {tuple(v) for seg, _ in first.revisit[0] for v in seg}
+    got = {tuple(v) for seg, _ in second.revisit[0] for v in seg}
+    assert want <= got
+    # Sortie 2's plan starts with the revisits (each segment twice: there and back).
+    n_first = sum(2 * len(seg) for seg, _ in second.revisit[0])
+    start = pol.path2[:n_first]
+    assert {tuple(v) for v in start} == got
+    assert second.carried_hits is None  # used once
+
+
 def test_gas_targets_flies_the_sorties_in_sequence(world):
     """benchmarks/gas_targets.py's campaign: one pair, sortie after sortie from the same launch, the
     map carried over (the second sortie flies other legs), beam times increasing throughout."""
