@@ -485,7 +485,8 @@ def invert_source(
 def _block_bootstrap(fits: dict, blocks: np.ndarray, cfg: FluxConfig) -> tuple[list, dict, float | None]:
     """95 % interval of the rate by resampling passes: per resample and class, one Gauss-Newton step of
     the weighted least squares from the full-data fit (exact for the linear q, b; linearised in the
-    position and meander), then the class of least weighted residual. Returns (ci, class shares)."""
+    position and meander), then the class of least weighted residual. Returns (ci, class shares, the
+    resamples' median rate)."""
     nb = int(blocks.max()) + 1 if len(blocks) else 0
     if cfg.bootstrap == 0 or nb < 3:
         return [None, None], {}, None

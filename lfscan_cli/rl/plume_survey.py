@@ -34,7 +34,8 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   transects until the plume's top is passed). With the nine default planes this reorders little:
   the test cases read as many plume beams as the blind plan.
   What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
-  afresh); a new object (`lfscan fly --continue` in a new process) has only the measured map.
+  afresh); a new object (`lfscan fly --continue` in a new process) has the measured map and, for the
+  revisits below, the plume readings of the run's beams.csv (`carry_readings`), not the layers' order.
 - Passes again over the plume (with `[gas] observe`): the part of a leg on which the plume read,
   from `repeat_pad_m` before the first reading to as far after the last, is remembered for the
   campaign. Every later sortie starts by flying each of those segments `revisit_passes` times (back
