@@ -35,7 +35,8 @@ Plan (per pair, made at the first step of a sortie from the world, the wind and 
   the test cases read as many plume beams as the blind plan.
   What was read is remembered by the policy object for the campaign (a sortie on a fresh map starts
   afresh); a new object (`lfscan fly --continue` in a new process) has the measured map and, for the
-  revisits below, the plume readings of the run's beams.csv (`carry_readings`), not the layers' order.
+  revisits below, the plume readings of the run's beams.csv (`carry_readings`: the plan's segments
+  through them, and their layers as the layers where the plume read).
 - Passes again over the plume (with `[gas] observe`): the part of a leg on which the plume read,
   from `repeat_pad_m` before the first reading to as far after the last, is remembered for the
   campaign. Every later sortie starts by flying each of those segments `revisit_passes` times (back
