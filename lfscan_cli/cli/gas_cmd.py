@@ -239,6 +239,7 @@ def flux(
             ("source (inversion)", _fmt_lla(s["source_lla"])),
             ("source height above ground", f"{s['source_height_m']:.1f} m"),
             ("stability", s["stability"]),
+            ("wind direction offset (fitted)", f"{s['direction_offset_deg']:+.1f} deg"),
             ("cross-sections used (mass balance)", mb["slabs_used"]),
             ("beams used", s["beams_used"]),
         ],

@@ -189,6 +189,8 @@ def emission(
         "source_east_m": inv["source_east_m"],
         "source_height_m": inv["source_height_m"],
         "stability": inv["stability"],
+        "meander_deg": inv["meander_deg"],
+        "direction_offset_deg": inv["direction_offset_deg"],
         "beams_used": rec.beams_used,
         "background_ppm": rec.background_ppm,
         "estimates": estimates,

@@ -16,7 +16,10 @@ Source inversion: y_i = b L_i + q G_i(n, e, h) + noise with G_i the beam integra
 plume (the given wind, a stability class given or chosen by the fit) from a source at (n, e) and h m
 above the ground there. q >= 0 and b are linear (solved exactly for each position); the position is
 found by a grid search over the world's ground columns then refined by least squares (all beams,
-adaptive integrals). The 95 % interval of q is from the linearised least-squares covariance of
+adaptive integrals), with the wind's wander (meander) and then an offset of its mean direction from
+the given one (`fit_direction`: a met station's mean is not the mean over the campaign's passes; a
+Gaussian prior of `direction_prior_deg` in units of one pass's residual keeps it to what the beams
+insist on). The 95 % interval of q is from the linearised least-squares covariance of
 (n, e, h, q, b) with the residual variance: it knows the noise and the fit, not model error such as
 meandering, which the target table measures instead.
 """
@@ -74,6 +77,13 @@ class FluxConfig:
     """Wander the grid search assumes, degrees."""
     meander_max_deg: float = setting(20.0, ge=0.0, le=45.0)
     """Largest wander the fit allows, degrees."""
+    fit_direction: bool = True
+    """Fit an offset of the campaign's mean wind direction from the given one (a met station's mean
+    is not the mean over the campaign's passes: the wander's slow part shifts it by degrees)."""
+    direction_max_deg: float = setting(10.0, ge=0.0, le=45.0)
+    """Largest direction offset the fit allows, degrees."""
+    direction_prior_deg: float = setting(2.0, gt=0.0, le=45.0)
+    """Standard deviation of the offset's prior, degrees (the slow wander's mean over a campaign)."""
     ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
     """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
     model_error_rel: float = setting(0.25, ge=0.0, le=5.0)
@@ -243,6 +253,17 @@ def _fixed_rule(pieces: int, points: int) -> tuple[np.ndarray, np.ndarray]:
     return s, np.tile(gw / 2 / pieces, pieces)
 
 
+def _turned(wrow: np.ndarray, delta_rad: float) -> np.ndarray:
+    """A `wind_row` with the wind's FROM direction turned clockwise by `delta_rad` (its downwind unit
+    (north, east) turned with it)."""
+    if delta_rad == 0.0:
+        return wrow
+    c, s = math.cos(delta_rad), math.sin(delta_rad)
+    out = wrow.copy()
+    out[0], out[1] = c * wrow[0] - s * wrow[1], s * wrow[0] + c * wrow[1]
+    return out
+
+
 def _sources(world, wind: WindConfig, n_m, e_m, h_m) -> np.ndarray:
     """(C, 1, 6) unit-rate candidate sources at local (n, e) and h m above the ground of their column."""
     n_m, e_m, h_m = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (n_m, e_m, h_m))
@@ -380,6 +401,7 @@ def invert_source(
     nw = min(len(weak), max(cfg.search_beams, len(strong)))
     rb = np.union1d(strong, weak[np.linspace(0, len(weak) - 1, nw).astype(int)] if nw else weak)
     n_max, e_max = x * vm - 1e-6, yy * vm - 1e-6
+    blocks = _blocks(system, cfg.ci_block_s)
     fits: dict[str, dict] = {}
     for cls in classes:
         wcls = dataclasses.replace(wind, stability=cls)
@@ -395,7 +417,7 @@ def invert_source(
                 world, wcls, min(max(p[0], 0.0), n_max), min(max(p[1], 0.0), e_max), max(p[2], 0.0)
             )
             aa, bb = (a, b) if rows is None else (a[rows], b[rows])
-            return _integrals(gas, src, wr, np.array([max(p[3], 0.0)]), aa, bb, fine)[0]
+            return _integrals(gas, src, _turned(wr, p[4]), np.array([max(p[3], 0.0)]), aa, bb, fine)[0]
 
         # ... plus every beam that a start's plume reaches (its zeros say where the plume is not).
         Gs = _integrals(
@@ -416,37 +438,63 @@ def invert_source(
             q, bg, _ = _linear_fits(g[None], L[rows], y[rows])
             return y[rows] - bg[0] * L[rows] - q[0] * g
 
-        lo = [0.0, 0.0, 0.0, 0.0]
-        hi = [n_max, e_max, 50.0, math.radians(cfg.meander_max_deg) if cfg.fit_meander else 1e-9]
+        # The grid's starts are refined with the given direction; the direction offset is then freed
+        # from the best of them (its prior keeps it to what the data insist on, see `direction_prior_deg`).
+        fixed = 1e-9
+        lo = [0.0, 0.0, 0.0, 0.0, -fixed]
+        hi = [n_max, e_max, 50.0, math.radians(cfg.meander_max_deg) if cfg.fit_meander else fixed, fixed]
         # Multi-start: the residual surface has local minima (puffs, meander), so the best few distinct
         # grid cells are each refined and the lowest residual kept.
         sols = []
         for c0 in starts:
-            p0 = np.clip([cn[c0], ce[c0], ch[c0], theta0 if cfg.fit_meander else 0.0], lo, hi)
+            p0 = np.clip([cn[c0], ce[c0], ch[c0], theta0 if cfg.fit_meander else 0.0, 0.0], lo, hi)
             sols.append(
                 least_squares(
                     resid,
                     p0,
                     bounds=(lo, hi),
-                    x_scale=[vm, vm, 2.0, 0.05],
+                    x_scale=[vm, vm, 2.0, 0.05, 0.05],
                     diff_step=1e-3,
                     max_nfev=cfg.refine_nfev,
                     ftol=cfg.refine_ftol,
                 )
             )
         p = min(sols, key=lambda r: r.cost).x
+        if cfg.fit_direction and cfg.direction_max_deg > 0:
+            r0 = resid(p)
+            # The prior in the residual's units: the residual variance per independent pass (the
+            # beams of a pass share their puffs), so the offset must pay like one more pass's worth.
+            n_pass = max(len(np.unique(blocks[rows])), 1)
+            w = math.sqrt(float(r0 @ r0) / n_pass) / math.radians(cfg.direction_prior_deg)
+
+            def resid_d(p: np.ndarray, resid=resid, w=w) -> np.ndarray:
+                return np.append(resid(p), w * p[4])
+
+            d_max = math.radians(cfg.direction_max_deg)
+            sol = least_squares(
+                resid_d,
+                p,
+                bounds=(lo[:4] + [-d_max], hi[:4] + [d_max]),
+                x_scale=[vm, vm, 2.0, 0.05, 0.05],
+                diff_step=1e-3,
+                max_nfev=cfg.refine_nfev,
+                ftol=cfg.refine_ftol,
+            )
+            if sol.cost < 0.5 * float(r0 @ r0):
+                p = sol.x
         g = G_all(p)
         q, bg, rss_c = (float(v[0]) for v in _linear_fits(g[None], L, y))
-        # Jacobian of the full model y ~ b L + q G(p) in (n, e, h, theta, q, b) for the bootstrap.
-        eps = np.array([0.05 * vm, 0.05 * vm, 0.1, 0.005])
+        # Jacobian of the full model y ~ b L + q G(p) in (n, e, h, theta, delta, q, b) for the bootstrap.
+        eps = np.array([0.05 * vm, 0.05 * vm, 0.1, 0.005, 0.005])
         cols = []
-        for d in range(4):
-            if d == 3 and not cfg.fit_meander:
+        for d in range(5):
+            if (d == 3 and not cfg.fit_meander) or (d == 4 and not cfg.fit_direction):
                 cols.append(np.zeros_like(g))
                 continue
-            dp = np.zeros(4)
+            dp = np.zeros(5)
             dp[d] = eps[d]
-            cols.append(q * (G_all(p + dp) - G_all(np.maximum(p - dp, lo))) / (eps[d] + min(eps[d], p[d])))
+            lo_d = np.maximum(p - dp, lo)
+            cols.append(q * (G_all(p + dp) - G_all(lo_d)) / (p[d] + eps[d] - lo_d[d]))
         fits[cls] = {
             "p": p,
             "q": q,
@@ -458,7 +506,7 @@ def invert_source(
     best_cls = min(fits, key=lambda c: fits[c]["rss"])
     f = fits[best_cls]
     p, q, bg = f["p"], f["q"], f["b"]
-    ci, chosen, bagged = _block_bootstrap(fits, _blocks(system, cfg.ci_block_s), cfg)
+    ci, chosen, bagged = _block_bootstrap(fits, blocks, cfg)
     lat, lon, alt = _local_to_lla(world, p[0], p[1], _ground_m(world, p[0], p[1]) + p[2])
     return {
         "method": "inversion",
@@ -476,6 +524,7 @@ def invert_source(
         "stability_share": chosen,
         "bootstrap_median_g_s": bagged,
         "meander_deg": float(math.degrees(p[3])),
+        "direction_offset_deg": float(math.degrees(p[4])),
         "class_fits": {c: {"emission_g_s": v["q"], "rss": v["rss"]} for c, v in fits.items()},
         "background_ppm": bg,
         "residual_rms_ppm_m": float(math.sqrt(f["rss"] / len(y))),
@@ -506,11 +555,11 @@ def _block_bootstrap(fits: dict, blocks: np.ndarray, cfg: FluxConfig) -> tuple[l
         # step from an ill-conditioned fit jumps far beyond where the linearisation holds.
         diag = np.einsum("bii->bi", A)
         damp = np.zeros(J.shape[1])
-        damp[:4] = 0.1
+        damp[:-2] = 0.1
         ridge = (diag * damp + 1e-12 * diag.sum(axis=1, keepdims=True))[:, :, None] * np.eye(J.shape[1])
         d = np.linalg.solve(A + ridge, g[..., None])[..., 0]
         rss = counts @ rr - 2 * np.einsum("bi,bi->b", d, g) + np.einsum("bi,bij,bj->b", d, A, d)
-        qs.append(np.maximum(v["q"] + d[:, 4], 0.0))
+        qs.append(np.maximum(v["q"] + d[:, -2], 0.0))
         rs.append(rss)
     pick = np.argmin(np.stack(rs), axis=0)
     q = np.stack(qs)[pick, np.arange(len(pick))]
@@ -526,7 +575,7 @@ def model_field(inv: dict, world, gas: GasConfig, wind: WindConfig, *, points: i
     wcls = dataclasses.replace(wind, stability=inv["stability"])
     src = _sources(world, wcls, inv["source_north_m"], inv["source_east_m"], inv["source_height_m"])
     src[:, :, 4] = inv["emission_g_s"]
-    wr = wind_row(wcls)[None]
+    wr = _turned(wind_row(wcls), math.radians(inv.get("direction_offset_deg", 0.0)))[None]
     theta = np.array([math.radians(inv.get("meander_deg", 0.0))])
     gx, gw = np.polynomial.legendre.leggauss(points)
     off, wts = (gx + 1.0) * 0.5, gw * 0.5

@@ -107,6 +107,8 @@ def test_flux_json_and_bad_input(run_cli, tmp_path):
     assert 0.5 < d["emission_g_s"] < 2.0
     assert d["estimates"]["inversion"]["emission_g_s"] == pytest.approx(1.0, rel=0.2)
     assert len(d["ci95_g_s"]) == 2 and len(d["source_lla"]) == 3
+    # examples/plume.toml's wind is the one given: the fitted offset of its direction stays small
+    assert abs(d["direction_offset_deg"]) < 3.0 and d["meander_deg"] >= 0.0
     assert set(d["estimates"]) == {"inversion", "mass_balance", "model_mass_balance"}
     bad = [
         (["--wind-speed-mps", "0", "--wind-from-deg", "270"], "wind"),

@@ -237,3 +237,41 @@ def test_headline_setting_is_checked():
     assert FluxConfig().headline == "inversion"
     with pytest.raises(ConfigError, match="headline"):
         FluxConfig(headline="best")
+
+
+def test_direction_offset_is_fitted_when_the_campaign_wind_is_turned():
+    """The plume blew from 275 deg while the met station said 270: the fit finds the turn (and the source
+    stays where it is) instead of moving the source across the wind to make up for it."""
+    import dataclasses
+
+    occ = np.zeros((24, 24, 8), dtype=bool)
+    occ[:, :, 0] = True
+    w = World(occ, 4.0)
+    true_cfg = GasConfig(
+        sources=(SourceConfig(48.0, 10.0, 1.0, 1.2),),
+        wind=WindConfig(speed_mps=3.0, from_deg=275.0, stability="D"),
+        seed=3,
+    )
+    rng = np.random.default_rng(3)
+    free = np.argwhere(~w.occupied)
+    pick = free[rng.integers(0, len(free), 6000)]
+    a = (pick + rng.uniform(0, 1, pick.shape)) * 4.0
+    ang = rng.integers(0, 8, len(a)) * np.pi / 4
+    b = a + 12.0 * np.c_[np.cos(ang), np.sin(ang), np.zeros(len(a))]
+    y, ok = BeamSimulator(Plume(true_cfg, w), w).measure(None, a, b)
+    system = build_system_local(a[ok][:3000], b[ok][:3000], y[ok][:3000], w)
+    given = dataclasses.replace(true_cfg.wind, from_deg=270.0)
+    fc = FluxConfig(search_heights_m=(1.0,), bootstrap=100)
+    r = invert_source(system, w, true_cfg, given, stability="D", cfg=fc)
+    assert r["direction_offset_deg"] == pytest.approx(5.0, abs=1.5)
+    assert r["source_north_m"] == pytest.approx(48.0, abs=2.0)
+    assert r["source_east_m"] == pytest.approx(10.0, abs=3.0)
+    assert r["emission_g_s"] == pytest.approx(1.2, rel=0.1)
+    fixed = invert_source(
+        system, w, true_cfg, given, stability="D", cfg=dataclasses.replace(fc, fit_direction=False)
+    )
+    assert fixed["direction_offset_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert fixed["residual_rms_ppm_m"] > 1.5 * r["residual_rms_ppm_m"]
+    # A station that is right: the prior keeps the offset near 0.
+    same = invert_source(system, w, true_cfg, true_cfg.wind, stability="D", cfg=fc)
+    assert abs(same["direction_offset_deg"]) < 0.5
