@@ -305,6 +305,7 @@ def evaluate_case(
     out["eval_seconds"] = time.perf_counter() - t_start
     out["stability_fit"] = inv["stability"]
     out["meander_fit_deg"] = inv["meander_deg"]
+    out["direction_offset_fit_deg"] = inv["direction_offset_deg"]
     out["class_fits"] = inv["class_fits"]
     out["stability_share"] = inv["stability_share"]
     out["bootstrap_median_g_s"] = inv["bootstrap_median_g_s"]
