@@ -19,9 +19,9 @@ found by a grid search over the world's ground columns then refined by least squ
 adaptive integrals), with the wind's wander (meander) and then an offset of its mean direction from
 the given one (`fit_direction`: a met station's mean is not the mean over the campaign's passes; a
 Gaussian prior of `direction_prior_deg` in units of one pass's residual keeps it to what the beams
-insist on). The 95 % interval of q is from the linearised least-squares covariance of
-(n, e, h, q, b) with the residual variance: it knows the noise and the fit, not model error such as
-meandering, which the target table measures instead.
+insist on). The 95 % interval of q is a block bootstrap over 30 s passes (linearised refits of
+(n, e, h, wander, direction offset, q, b), the class re-chosen in each), widened by a calibrated
+model error (`model_error_rel`: meander, puffs, the class).
 """
 
 from __future__ import annotations
@@ -402,6 +402,7 @@ def invert_source(
     rb = np.union1d(strong, weak[np.linspace(0, len(weak) - 1, nw).astype(int)] if nw else weak)
     n_max, e_max = x * vm - 1e-6, yy * vm - 1e-6
     blocks = _blocks(system, cfg.ci_block_s)
+    free_dir = cfg.fit_direction and cfg.direction_max_deg > 0
     fits: dict[str, dict] = {}
     for cls in classes:
         wcls = dataclasses.replace(wind, stability=cls)
@@ -460,7 +461,7 @@ def invert_source(
                 )
             )
         p = min(sols, key=lambda r: r.cost).x
-        if cfg.fit_direction and cfg.direction_max_deg > 0:
+        if free_dir:
             r0 = resid(p)
             # The prior in the residual's units: the residual variance per independent pass (the
             # beams of a pass share their puffs), so the offset must pay like one more pass's worth.
@@ -488,7 +489,7 @@ def invert_source(
         eps = np.array([0.05 * vm, 0.05 * vm, 0.1, 0.005, 0.005])
         cols = []
         for d in range(5):
-            if (d == 3 and not cfg.fit_meander) or (d == 4 and not cfg.fit_direction):
+            if (d == 3 and not cfg.fit_meander) or (d == 4 and not free_dir):
                 cols.append(np.zeros_like(g))
                 continue
             dp = np.zeros(5)
@@ -514,7 +515,8 @@ def invert_source(
         "ci95_g_s": ci,
         "ci_method": (
             f"block bootstrap over {cfg.ci_block_s:g} s passes ({cfg.bootstrap} resamples; linearised refit of "
-            "position, meander, rate and background; the stability class re-chosen in every resample)"
+            "position, meander, direction offset, rate and background; the stability class re-chosen in every "
+            "resample)"
         ),
         "source_north_m": float(p[0]),
         "source_east_m": float(p[1]),
