@@ -233,8 +233,19 @@ def simulate_beams(gas: GasConfig, world, t, lead, fol):
     return Beams(t[ok], to_lla(world, lead[ok]), to_lla(world, fol[ok]), y[ok])
 
 
+def station_record(gas: GasConfig, world, t_unix_s: np.ndarray, *, noise_deg: float = 3.0):
+    """A met station's 1 Hz record of the case's wind over the campaign (30 s either side): the plume's
+    direction with its meander plus `noise_deg` white noise, the speed with 10 % (`windfile.simulated_station`)."""
+    from lfscan_cli.gas.plume import Plume
+    from lfscan_cli.gas.windfile import simulated_station
+
+    ts = np.arange(float(np.min(t_unix_s)) - 30.0, float(np.max(t_unix_s)) + 30.0, 1.0)
+    rng = np.random.default_rng([gas.seed, 0x57A7])
+    return simulated_station(Plume(gas, world), ts, rng, direction_noise_deg=noise_deg)
+
+
 def evaluate_case(
-    beams, gas: GasConfig, world, *, stability_given: bool = False, classes: str = "CDE"
+    beams, gas: GasConfig, world, *, stability_given: bool = False, classes: str = "CDE", wind_record=None
 ) -> dict:
     from lfscan_cli.errors import GasError
     from lfscan_cli.gas.analysis import truth_field
@@ -270,6 +281,7 @@ def evaluate_case(
         cfg=fc,
         rconfig=rc,
         rec=rec,
+        wind_record=wind_record,
     )
     inv, mb, mbm = est["inversion"], est["mass_balance"], est["model_mass_balance"]
     # Model-based reconstruction: the fitted plume as the prior, the beams correct it where they reach.
@@ -504,6 +516,17 @@ def main() -> int:
         help="diagnosis: the flight's beam positions measured N more times, 5,000 s apart (independent "
         "meander and puffs), all beams analysed together",
     )
+    ap.add_argument(
+        "--wind-record",
+        action="store_true",
+        help="give the analysis a met station's 1 Hz record of the wind too (station_record; as gas flux --wind-file)",
+    )
+    ap.add_argument(
+        "--station-noise-deg",
+        type=float,
+        default=3.0,
+        help="with --wind-record: the readings' direction noise",
+    )
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
     ap.add_argument(
         "--table-from", type=Path, nargs="+", default=None, help="print the table from saved outputs"
@@ -577,7 +600,17 @@ def main() -> int:
                         for f in ("t_unix_s", "leader_lla", "follower_lla", "ppm_m")
                     )
                 )
-            r = evaluate_case(beams, gas, world, stability_given=args.stability_given, classes=args.classes)
+            record = None
+            if args.wind_record:
+                record = station_record(gas, world, beams.t_unix_s, noise_deg=args.station_noise_deg)
+            r = evaluate_case(
+                beams,
+                gas,
+                world,
+                stability_given=args.stability_given,
+                classes=args.classes,
+                wind_record=record,
+            )
             r.update(
                 case=k,
                 policy=name,
@@ -585,6 +618,7 @@ def main() -> int:
                 wind_mps=gas.wind.speed_mps,
                 stability=gas.wind.stability,
                 seconds=time.perf_counter() - t0,
+                wind_record=args.wind_record,
                 **flown,
             )
             rows.append(r)
@@ -601,10 +635,11 @@ def main() -> int:
 
 def write_examples(args, env_config) -> int:
     """examples/gas: beams.csv of a lawnmower campaign in examples/world.npz with examples/plume.toml,
-    and a synthetic real flight (flight.tlog at 5 Hz, the follower 1 s behind) with its sensor log."""
+    the site's met station's record of it (wind.csv), and a synthetic real flight (flight.tlog at 5 Hz, the follower 1 s behind) with its sensor log."""
     from lfscan_cli.gas.beamsfile import write_beams
     from lfscan_cli.gas.config import load_gas_config
     from lfscan_cli.gas.plume import Plume
+    from lfscan_cli.gas.windfile import write_wind
     from lfscan_cli.logs.tlog_writer import TlogWriter
     from lfscan_cli.world.grid import load_world
 
@@ -618,6 +653,7 @@ def write_examples(args, env_config) -> int:
     )
     beams = simulate_beams(gas, world, t, lead, fol)
     write_beams(out / "beams.csv", beams)
+    write_wind(out / "wind.csv", station_record(gas, world, beams.t_unix_s))
     # A 'real' flight: the leader's path from the same campaign (first 150 s), the follower 1 s late.
     sel = t < t[0] + 150.0
     tt, la, fo = t[sel], lead[sel], fol[sel]

@@ -31,6 +31,18 @@ def _fmt_lla(lla) -> str:
     return f"{lla[0]:.6f}, {lla[1]:.6f}, {lla[2]:.1f} m"
 
 
+WindFileOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--wind-file",
+        help="A met station's wind record (CSV t_unix_s,from_deg,speed_mps; default: the run folder's wind.csv).",
+    ),
+]
+NoWindFileOpt = Annotated[
+    bool, typer.Option("--no-wind-file", help="Ignore the run folder's wind.csv: the mean wind only.")
+]
+
+
 @gas_app.command("reconstruct")
 def reconstruct(
     beams: InputArg,
@@ -49,8 +61,8 @@ def reconstruct(
         bool,
         typer.Option(
             "--model-based",
-            help="Fit the plume model first (needs --wind-speed-mps and --wind-from-deg) and use it as "
-            "the prior: the beams correct it where they reach, it stands elsewhere.",
+            help="Fit the plume model first (needs --wind-speed-mps and --wind-from-deg, or a wind "
+            "record) and use it as the prior: the beams correct it where they reach, it stands elsewhere.",
         ),
     ] = False,
     wind_speed_mps: Annotated[
@@ -62,6 +74,8 @@ def reconstruct(
     stability: Annotated[
         str | None, typer.Option(help="Pasquill-Gifford class A-F for --model-based (default: fitted).")
     ] = None,
+    wind_file: WindFileOpt = None,
+    no_wind_file: NoWindFileOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Reconstruct the 3D excess-methane field on the world's voxels from all beams.
@@ -87,12 +101,20 @@ def reconstruct(
     from lfscan_cli.errors import ConfigError
 
     model_wind = None
+    if no_wind_file and wind_file is not None:
+        raise ConfigError("--wind-file and --no-wind-file contradict each other")
     if model_based:
-        if wind_speed_mps is None or wind_from_deg is None:
-            raise ConfigError("--model-based needs the mean wind: give --wind-speed-mps and --wind-from-deg")
-        model_wind = _wind(wind_speed_mps, wind_from_deg, 10.0, "rural", stability)
-    elif wind_speed_mps is not None or wind_from_deg is not None or stability is not None:
-        raise ConfigError("--wind-speed-mps, --wind-from-deg and --stability go with --model-based")
+        model_wind = _wind(
+            1.0 if wind_speed_mps is None else wind_speed_mps,
+            0.0 if wind_from_deg is None else wind_from_deg,
+            10.0,
+            "rural",
+            stability,
+        )
+    elif wind_speed_mps is not None or wind_from_deg is not None or stability is not None or wind_file:
+        raise ConfigError(
+            "--wind-speed-mps, --wind-from-deg, --wind-file and --stability go with --model-based"
+        )
     if out is None and beams.is_dir():
         out = beams / "field.npz"
     s = reconstruct_beams(
@@ -103,6 +125,10 @@ def reconstruct(
         config=cfg,
         model_wind=model_wind,
         stability_known=stability is not None,
+        wind_file=wind_file,
+        use_run_record=not no_wind_file,
+        speed_given=wind_speed_mps is not None,
+        direction_given=wind_from_deg is not None,
     )
     if json_out:
         print_json(s)
@@ -122,6 +148,7 @@ def reconstruct(
         rows += [
             ("prior: fitted plume", f"{s['model_emission_g_s']:.4g} g/s, class {s['model_stability']}"),
             ("prior source", _fmt_lla(s["model_source_lla"])),
+            ("wind record", s["wind_record"] or "none (the mean wind only)"),
         ]
     if "correlation" in s:
         rows += [
@@ -161,12 +188,21 @@ def _wind(speed_mps: float, from_deg: float, reference_height_m: float, terrain:
 def flux(
     beams: InputArg,
     wind_speed_mps: Annotated[
-        float,
+        float | None,
         typer.Option(
-            "--wind-speed-mps", "--wind-speed-m-s", help="Mean wind speed at the reference height, m/s."
+            "--wind-speed-mps",
+            "--wind-speed-m-s",
+            help="Mean wind speed at the reference height, m/s (default: the wind record's mean).",
         ),
-    ],
-    wind_from_deg: Annotated[float, typer.Option(help="Direction the wind blows FROM, degrees from north.")],
+    ] = None,
+    wind_from_deg: Annotated[
+        float | None,
+        typer.Option(
+            help="Direction the wind blows FROM, degrees from north (default: the wind record's mean)."
+        ),
+    ] = None,
+    wind_file: WindFileOpt = None,
+    no_wind_file: NoWindFileOpt = False,
     world: WorldOpt = None,
     reference_height_m: Annotated[float, typer.Option(help="Height of the wind measurement, m.")] = 10.0,
     stability: Annotated[
@@ -193,18 +229,30 @@ def flux(
     where they sample it. All are shown; the headline (emission_g_s, ci95_g_s, method) is the
     inversion (--method picks another; auto: the model-based mass balance where the beams hold half
     the plume's flux, else the inversion). The 95 % interval adds a model error to the bootstrap's.
+    A met station's record of the wind (--wind-file, or the run folder's wind.csv: columns t_unix_s,
+    from_deg, speed_mps) turns each beam's plume to that moment's wind, and gives the mean wind when
+    --wind-speed-mps / --wind-from-deg are not given.
 
     \b
     Examples:
       lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-speed-mps 4 --wind-from-deg 270
       lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-speed-mps 4 --wind-from-deg 270 --stability D --json
+      lfscan gas flux examples/gas/beams.csv --world examples/world.npz --wind-file examples/gas/wind.csv
     """
     from lfscan_cli.errors import ConfigError
     from lfscan_cli.gas.analysis import emission
 
     if method not in _METHODS:
         raise ConfigError(f"--method must be one of {', '.join(_METHODS)}, got {method!r}")
-    wind = _wind(wind_speed_mps, wind_from_deg, reference_height_m, terrain, stability)
+    wind = _wind(
+        1.0 if wind_speed_mps is None else wind_speed_mps,
+        0.0 if wind_from_deg is None else wind_from_deg,
+        reference_height_m,
+        terrain,
+        stability,
+    )
+    if no_wind_file and wind_file is not None:
+        raise ConfigError("--wind-file and --no-wind-file contradict each other")
     s = emission(
         beams,
         world_path=world,
@@ -212,6 +260,10 @@ def flux(
         method=method.replace("-", "_"),
         stability_known=stability is not None,
         truth_path=truth,
+        wind_file=wind_file,
+        use_run_record=not no_wind_file,
+        speed_given=wind_speed_mps is not None,
+        direction_given=wind_from_deg is not None,
     )
     if json_out:
         print_json(s)
@@ -239,6 +291,8 @@ def flux(
             ("source (inversion)", _fmt_lla(s["source_lla"])),
             ("source height above ground", f"{s['source_height_m']:.1f} m"),
             ("stability", s["stability"]),
+            ("mean wind", f"{s['wind_speed_mps']:.2f} m/s from {s['wind_from_deg']:.1f} deg"),
+            ("wind record", s["wind_record"] or "none (the mean wind only)"),
             ("wind direction offset (fitted)", f"{s['direction_offset_deg']:+.1f} deg"),
             ("cross-sections used (mass balance)", mb["slabs_used"]),
             ("beams used", s["beams_used"]),

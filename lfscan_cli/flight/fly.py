@@ -273,7 +273,20 @@ def carry_campaign_beams(inputs: FlightInputs, run_dir: Path) -> dict[str, Any] 
     except LfscanError as e:
         raise FlightError(f"cannot carry the campaign's beams into {run_dir}: {e}") from None
     prev = inputs.info.get("continues") or {}
-    return {"beams_carried": n, "carried_from": str(Path(str(prev.get("run_dir", ""))) / "beams.csv")}
+    out = {"beams_carried": n, "carried_from": str(Path(str(prev.get("run_dir", ""))) / "beams.csv")}
+    # The station's record of the campaign so far goes on too (this sortie's readings are appended).
+    wind = Path(str(prev.get("run_dir", ""))) / "wind.csv"
+    if n and prev.get("run_dir") and wind.is_file():
+        import shutil
+
+        try:
+            shutil.copyfile(wind, run_dir / "wind.csv")
+        except OSError as e:
+            raise FlightError(
+                f"cannot carry the campaign's wind record into {run_dir}: {e.strerror or e}"
+            ) from None
+        out["wind_carried_from"] = str(wind)
+    return out
 
 
 def sim_placement(world: World, launch: LaunchPlan, spacing_vox: int) -> dict[str, Any]:

@@ -5,7 +5,9 @@
     ingest_run(sensor, run, ...)                              -> dict (lfscan gas ingest)
 
 `input` is a run folder (its beams.csv) or a beams file; the world is a world file, or for a flight
-run folder its coverage.npz (the world it flew).
+run folder its coverage.npz (the world it flew). A met station's wind record (`windfile`) is a given
+wind.csv, or a run folder's own (a flight with --gas writes one) unless told not to; with one, the
+mean wind not given is the record's over the beams' span.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 from lfscan_cli.errors import GasError
 from lfscan_cli.gas.beamsfile import read_beams, resolve_beams_path, write_beams
 from lfscan_cli.gas.config import GasConfig, WindConfig, load_gas_config
-from lfscan_cli.gas.flux import FluxConfig, estimate_emission, invert_source, model_field
+from lfscan_cli.gas.flux import FluxConfig, estimate_emission, invert_source, model_field, record_wander
 from lfscan_cli.gas.plume import Plume, voxel_mean_excess_ppm
 from lfscan_cli.gas.reconstruct import (
     ReconstructConfig,
@@ -67,6 +69,36 @@ def truth_field(plume_cfg: GasConfig, world, t_unix_s: np.ndarray | None) -> tup
     return plume, voxel_mean_excess_ppm(Plume(mean_cfg, world), world, points=3, times_s=times)
 
 
+def wind_record_for(input_path: str | Path, wind_file: str | Path | None, use_run_record: bool = True):
+    """(record, its path) - the given wind file's, else a run folder's wind.csv (when
+    `use_run_record`), else (None, None)."""
+    from lfscan_cli.gas.windfile import read_wind, resolve_wind_path
+
+    if wind_file is not None:
+        return read_wind(wind_file), str(resolve_wind_path(wind_file))
+    p = Path(input_path)
+    if use_run_record and p.is_dir() and (p / "wind.csv").exists():
+        return read_wind(p), str(p / "wind.csv")
+    return None, None
+
+
+def _mean_wind(wind: WindConfig, record, t_unix_s: np.ndarray, speed_given: bool, direction_given: bool):
+    """The wind with its mean speed / direction taken from the record over the beams' span where not given."""
+    if speed_given and direction_given:
+        return wind
+    if record is None:
+        raise GasError(
+            "give the mean wind (--wind-speed-mps and --wind-from-deg) or a wind record (--wind-file)"
+        )
+    t0, t1 = float(np.min(t_unix_s)), float(np.max(t_unix_s))
+    speed = wind.speed_mps if speed_given else record.mean_speed_mps(t0, t1)
+    if not speed > 0:
+        raise GasError(f"the wind record's mean speed over the beams is {speed:g} m/s; a plume needs wind")
+    return dataclasses.replace(
+        wind, speed_mps=speed, from_deg=wind.from_deg if direction_given else record.mean_from_deg(t0, t1)
+    )
+
+
 def reconstruct_beams(
     input_path: str | Path,
     *,
@@ -77,12 +109,17 @@ def reconstruct_beams(
     model_wind: WindConfig | None = None,
     stability_known: bool = False,
     fconfig: FluxConfig | None = None,
+    wind_file: str | Path | None = None,
+    use_run_record: bool = True,
+    speed_given: bool = True,
+    direction_given: bool = True,
 ) -> dict:
     """Reconstruct the field of a run's or a file's beams; with a truth plume, the error metrics.
 
     `model_wind` (the mean wind): the model-based reconstruction - the plume fitted to the beams
     (`invert_source`, the class given when `stability_known`) is the prior, the beams correct it
-    where they reach and it stands elsewhere; without it the purely tomographic field."""
+    where they reach and it stands elsewhere; without it the purely tomographic field. With a wind
+    record (`wind_record_for`) the fitted plume follows the record's wander."""
     config = config or ReconstructConfig()
     world = load_world_for(input_path, world_path)
     beams = read_beams(input_path)
@@ -91,10 +128,13 @@ def reconstruct_beams(
     rec = reconstruct_system(system, world, config)
     model_info: dict = {}
     if model_wind is not None:
+        record, record_path = wind_record_for(input_path, wind_file, use_run_record)
+        model_wind = _mean_wind(model_wind, record, beams.t_unix_s, speed_given, direction_given)
         gas = dataclasses.replace(GasConfig(), wind=model_wind)  # the sensor's ppm at 288 K, 1 atm
+        fconfig = fconfig or FluxConfig()
         inv = invert_source(
             system, world, gas, model_wind, stability=model_wind.stability if stability_known else None,
-            cfg=fconfig,
+            cfg=fconfig, **record_wander(record, system, model_wind, fconfig),
         )  # fmt: skip
         prior = model_field(inv, world, gas, model_wind)
         rec = reconstruct_system(system, world, config, prior_ppm=prior, check_plume=False)
@@ -103,6 +143,9 @@ def reconstruct_beams(
             "model_source_lla": inv["source_lla"],
             "model_stability": inv["stability"],
             "model_meander_deg": inv["meander_deg"],
+            "wind_speed_mps": model_wind.speed_mps,
+            "wind_from_deg": model_wind.from_deg,
+            "wind_record": record_path,
         }
     pk, pk_lla = peak(rec, world)
     summary: dict = {
@@ -150,14 +193,21 @@ def emission(
     gas: GasConfig | None = None,
     rconfig: ReconstructConfig | None = None,
     fconfig: FluxConfig | None = None,
+    wind_file: str | Path | None = None,
+    use_run_record: bool = True,
+    speed_given: bool = True,
+    direction_given: bool = True,
 ) -> dict:
     """Emission rate by every method (`flux.estimate_emission`); the top-level numbers are those of
     `method` (`auto`: the model-based mass balance where the beams sample the cross-section, else
-    the inversion - `FluxConfig.headline` "auto")."""
-    if not (math.isfinite(wind.speed_mps) and wind.speed_mps > 0):
+    the inversion - `FluxConfig.headline` "auto"). With a wind record (`wind_record_for`) the
+    inversion follows its wander; `wind`'s speed / direction not given come from the record."""
+    if speed_given and not (math.isfinite(wind.speed_mps) and wind.speed_mps > 0):
         raise GasError("wind speed must be > 0 m/s")
     world = load_world_for(input_path, world_path)
     beams = read_beams(input_path)
+    record, record_path = wind_record_for(input_path, wind_file, use_run_record)
+    wind = _mean_wind(wind, record, beams.t_unix_s, speed_given, direction_given)
     rconfig = rconfig or ReconstructConfig()
     gas = dataclasses.replace(gas or GasConfig(), wind=wind)
     system = build_system(beams, world, dilate_vox=rconfig.support_vox)
@@ -173,6 +223,7 @@ def emission(
         cfg=fconfig,
         rconfig=rconfig,
         rec=rec,
+        wind_record=record,
     )
     inv = est["inversion"]
     estimates = {k: est[k] for k in ("inversion", "mass_balance", "model_mass_balance")}
@@ -191,6 +242,9 @@ def emission(
         "stability": inv["stability"],
         "meander_deg": inv["meander_deg"],
         "direction_offset_deg": inv["direction_offset_deg"],
+        "wind_speed_mps": wind.speed_mps,
+        "wind_from_deg": wind.from_deg,
+        "wind_record": record_path,
         "beams_used": rec.beams_used,
         "background_ppm": rec.background_ppm,
         "estimates": estimates,

@@ -84,6 +84,12 @@ class FluxConfig:
     """Largest direction offset the fit allows, degrees."""
     direction_prior_deg: float = setting(2.0, gt=0.0, le=45.0)
     """Standard deviation of the offset's prior, degrees (the slow wander's mean over a campaign)."""
+    fit_meander_with_record: bool = False
+    """With a station's wind record: fit the Gifford widening as well (the record resolves the wander
+    the widening stands in for; on dev the record alone was the better)."""
+    record_smooth_s: float = setting(10.0, ge=0.0, le=3600.0)
+    """A station's readings are averaged over this window before they turn the plume, seconds (single
+    readings carry gusts the plume does not follow)."""
     ci_block_s: float = setting(30.0, gt=0.0, le=1e6)
     """Pass length of the block bootstrap, seconds (longer than the plume's puffs and a crossing)."""
     model_error_rel: float = setting(0.25, ge=0.0, le=5.0)
@@ -264,6 +270,17 @@ def _turned(wrow: np.ndarray, delta_rad: float) -> np.ndarray:
     return out
 
 
+def _rotated(a: np.ndarray, n_m: float, e_m: float, delta_rad: np.ndarray) -> np.ndarray:
+    """(M, 3) points `a` turned about the vertical through (n_m, e_m) by -delta_rad per point: the plume
+    of a wind whose FROM direction is turned clockwise by delta_rad, seen in the unturned wind's frame."""
+    c, s = np.cos(delta_rad), np.sin(delta_rad)
+    dn, de = a[:, 0] - n_m, a[:, 1] - e_m
+    out = a.copy()
+    out[:, 0] = n_m + c * dn + s * de
+    out[:, 1] = e_m - s * dn + c * de
+    return out
+
+
 def _sources(world, wind: WindConfig, n_m, e_m, h_m) -> np.ndarray:
     """(C, 1, 6) unit-rate candidate sources at local (n, e) and h m above the ground of their column."""
     n_m, e_m, h_m = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (n_m, e_m, h_m))
@@ -360,8 +377,15 @@ def invert_source(
     *,
     stability: str | None = None,
     cfg: FluxConfig | None = None,
+    wander_deg: np.ndarray | None = None,
+    wander_series_deg: list[float] | None = None,
 ) -> dict:
-    """Source position and rate by least squares on the plume model (see the module docstring)."""
+    """Source position and rate by least squares on the plume model (see the module docstring).
+
+    `wander_deg` (M,): per beam, the wind's FROM direction at its time minus the given mean (a met
+    station's record, `windfile.WindRecord.wander_deg`): each beam is then integrated through the
+    plume of that moment's wind, the Gifford widening is not fitted (`fit_meander_with_record`), and
+    `wander_series_deg` (the wander at the times `model_field` averages over) is carried to the result."""
     from scipy.optimize import least_squares
 
     from lfscan_cli.gas.plume import wind_row
@@ -390,7 +414,11 @@ def invert_source(
     cn, ce = (gi[ok] + 0.5) * vm, (gj[ok] + 0.5) * vm
     heights = np.asarray(cfg.search_heights_m, dtype=np.float64)
     cn, ce, ch = np.repeat(cn, len(heights)), np.repeat(ce, len(heights)), np.tile(heights, len(cn))
-    theta0 = math.radians(cfg.meander_start_deg) if cfg.fit_meander else 0.0
+    wander = None if wander_deg is None else np.radians(np.asarray(wander_deg, dtype=np.float64))
+    if wander is not None and wander.shape != y.shape:
+        raise GasError(f"the wind record's wander has {wander.size} values for {y.size} beams")
+    fit_meander = cfg.fit_meander and (wander is None or cfg.fit_meander_with_record)
+    theta0 = math.radians(cfg.meander_start_deg) if fit_meander else 0.0
     classes = [stability] if stability else list(cfg.fit_stabilities)
     coarse, fine = _fixed_rule(4, 6), _fixed_rule(6, 4)
     # The refinement's beams: those reading above the noise and an even spread of the rest (the
@@ -418,6 +446,10 @@ def invert_source(
                 world, wcls, min(max(p[0], 0.0), n_max), min(max(p[1], 0.0), e_max), max(p[2], 0.0)
             )
             aa, bb = (a, b) if rows is None else (a[rows], b[rows])
+            if wander is not None:
+                dw = wander if rows is None else wander[rows]
+                pn, pe = min(max(p[0], 0.0), n_max), min(max(p[1], 0.0), e_max)
+                aa, bb = _rotated(aa, pn, pe, dw), _rotated(bb, pn, pe, dw)
             return _integrals(gas, src, _turned(wr, p[4]), np.array([max(p[3], 0.0)]), aa, bb, fine)[0]
 
         # ... plus every beam that a start's plume reaches (its zeros say where the plume is not).
@@ -443,12 +475,12 @@ def invert_source(
         # from the best of them (its prior keeps it to what the data insist on, see `direction_prior_deg`).
         fixed = 1e-9
         lo = [0.0, 0.0, 0.0, 0.0, -fixed]
-        hi = [n_max, e_max, 50.0, math.radians(cfg.meander_max_deg) if cfg.fit_meander else fixed, fixed]
+        hi = [n_max, e_max, 50.0, math.radians(cfg.meander_max_deg) if fit_meander else fixed, fixed]
         # Multi-start: the residual surface has local minima (puffs, meander), so the best few distinct
         # grid cells are each refined and the lowest residual kept.
         sols = []
         for c0 in starts:
-            p0 = np.clip([cn[c0], ce[c0], ch[c0], theta0 if cfg.fit_meander else 0.0, 0.0], lo, hi)
+            p0 = np.clip([cn[c0], ce[c0], ch[c0], theta0 if fit_meander else 0.0, 0.0], lo, hi)
             sols.append(
                 least_squares(
                     resid,
@@ -489,7 +521,7 @@ def invert_source(
         eps = np.array([0.05 * vm, 0.05 * vm, 0.1, 0.005, 0.005])
         cols = []
         for d in range(5):
-            if (d == 3 and not cfg.fit_meander) or (d == 4 and not free_dir):
+            if (d == 3 and not fit_meander) or (d == 4 and not free_dir):
                 cols.append(np.zeros_like(g))
                 continue
             dp = np.zeros(5)
@@ -527,6 +559,8 @@ def invert_source(
         "bootstrap_median_g_s": bagged,
         "meander_deg": float(math.degrees(p[3])),
         "direction_offset_deg": float(math.degrees(p[4])),
+        "wander_series_deg": None if wander is None else wander_series_deg,
+        "wind_record": wander is not None,
         "class_fits": {c: {"emission_g_s": v["q"], "rss": v["rss"]} for c, v in fits.items()},
         "background_ppm": bg,
         "residual_rms_ppm_m": float(math.sqrt(f["rss"] / len(y))),
@@ -577,7 +611,10 @@ def model_field(inv: dict, world, gas: GasConfig, wind: WindConfig, *, points: i
     wcls = dataclasses.replace(wind, stability=inv["stability"])
     src = _sources(world, wcls, inv["source_north_m"], inv["source_east_m"], inv["source_height_m"])
     src[:, :, 4] = inv["emission_g_s"]
-    wr = _turned(wind_row(wcls), math.radians(inv.get("direction_offset_deg", 0.0)))[None]
+    # With a station's record: the mean over the campaign of the plumes of its moments' winds.
+    series = inv.get("wander_series_deg") or [0.0]
+    off = inv.get("direction_offset_deg", 0.0)
+    wrs = [_turned(wind_row(wcls), math.radians(off + d))[None] for d in series]
     theta = np.array([math.radians(inv.get("meander_deg", 0.0))])
     gx, gw = np.polynomial.legendre.leggauss(points)
     off, wts = (gx + 1.0) * 0.5, gw * 0.5
@@ -589,15 +626,16 @@ def model_field(inv: dict, world, gas: GasConfig, wind: WindConfig, *, points: i
         for j, oj in enumerate(off):
             for k, ok in enumerate(off):
                 pts = [((idx[:, d] + o) * vm)[None] for d, o in enumerate((oi, oj, ok))]
-                f = gaussian_ppm(
-                    src,
-                    wr,
-                    *pts,
-                    s0sq=gas.source_sigma_m**2,
-                    ppm_per_g_m3=gas.ppm_per_g_m3,
-                    sigma_theta_rad=theta,
-                )
-                acc += wts[i] * wts[j] * wts[k] * f[0]
+                for wr in wrs:
+                    f = gaussian_ppm(
+                        src,
+                        wr,
+                        *pts,
+                        s0sq=gas.source_sigma_m**2,
+                        ppm_per_g_m3=gas.ppm_per_g_m3,
+                        sigma_theta_rad=theta,
+                    )
+                    acc += wts[i] * wts[j] * wts[k] * f[0] / len(wrs)
     field = np.zeros(world.shape)
     field[free] = acc
     return field
@@ -630,8 +668,12 @@ def estimate_emission(
     cfg: FluxConfig | None = None,
     rconfig=None,
     rec: Reconstruction | None = None,
+    wind_record=None,
 ) -> dict:
     """Every emission estimate of a campaign's beams and the headline one.
+
+    `wind_record` (a `windfile.WindRecord`, a met station's readings over the campaign): the inversion
+    turns each beam's plume by the record's wander at its time (`invert_source(wander_deg=...)`).
 
     - `inversion`: `invert_source` (the plume model fitted to all beams).
     - `mass_balance`: the flux through the downwind cross-sections of the tomographic field (`rec`,
@@ -655,7 +697,15 @@ def estimate_emission(
     rconfig = rconfig or ReconstructConfig()
     if rec is None:
         rec = reconstruct_system(system, world, rconfig)
-    inv = invert_source(system, world, gas, wind, stability=stability, cfg=cfg)
+    inv = invert_source(
+        system,
+        world,
+        gas,
+        wind,
+        stability=stability,
+        cfg=cfg,
+        **record_wander(wind_record, system, wind, cfg),
+    )
     model = model_field(inv, world, gas, wind)
     q_inv = inv["emission_g_s"]
     # The tomographic field's mass without the L1 term's shrinkage (its active set and background kept).
@@ -700,6 +750,24 @@ def estimate_emission(
         "model_mass_balance": mbm,
         "model_ppm": model,
         "model_reconstruction": rec_m,
+    }
+
+
+def record_wander(wind_record, system: BeamSystem, wind: WindConfig, cfg: FluxConfig) -> dict:
+    """`invert_source`'s wander arguments from a station's record ({} without one): the smoothed
+    wander at each beam's time and at the 24 times over the beams' span `model_field` averages."""
+    if wind_record is None:
+        return {}
+    if system.t_s is None or not len(system.t_s):
+        raise GasError("a wind record needs the beams' times")
+    wind_record.check_spans(system.t_s)
+    t = system.t_s
+    ts = np.linspace(float(t.min()), float(t.max()), 24)
+    return {
+        "wander_deg": wind_record.wander_deg(t, wind.from_deg, cfg.record_smooth_s),
+        "wander_series_deg": [
+            float(v) for v in wind_record.wander_deg(ts, wind.from_deg, cfg.record_smooth_s)
+        ],
     }
 
 

@@ -12,6 +12,10 @@ vehicles report armed (from arming for take-off to the disarm after landing: "du
 beam measured; samples on the ground are counted as `on_ground`, not written (hundreds of identical
 beams at the launch point would otherwise weigh on the reconstruction). A state without an `armed`
 attribute counts as armed.
+
+The site's met station is simulated too: once a second, armed or not, the plume's wind (its mean and
+meander) as a station reads it (`windfile.simulated_station`: gusts of a few degrees, 10 % on the
+speed) is appended to the run's wind.csv, the record `lfscan gas flux RUN` then uses.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from lfscan_cli.gas.beams import BeamSimulator
 from lfscan_cli.gas.beamsfile import BeamsWriter
 from lfscan_cli.gas.config import GasConfig
 from lfscan_cli.gas.plume import Plume
+from lfscan_cli.gas.windfile import WindWriter, simulated_station
 
 
 class GasRecorder:
@@ -47,7 +52,11 @@ class GasRecorder:
         self.config = config
         self.world = world
         self.path = Path(run_dir) / "beams.csv"
-        self.sim = BeamSimulator(Plume(config, world), world, noise_stream=noise_stream)
+        self.wind_path = Path(run_dir) / "wind.csv"
+        self.plume = Plume(config, world)
+        self.sim = BeamSimulator(self.plume, world, noise_stream=noise_stream)
+        self._station_rng = np.random.default_rng([config.seed, 0x57A7, noise_stream])
+        self.wind_readings = 0
         self.max_age_s = max_age_s
         self.period_s = 1.0 / config.sensor.rate_hz
         self.samples = 0
@@ -59,10 +68,12 @@ class GasRecorder:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._writer: BeamsWriter | None = None
+        self._wind: WindWriter | None = None
 
     def start(self, states: Callable[[], tuple[Any, Any]]) -> None:
         """Start sampling; `states()` returns (leader_state, follower_state)."""
         self._writer = BeamsWriter(self.path)
+        self._wind = WindWriter(self.wind_path)
         self._thread = threading.Thread(target=self._run, args=(states,), name="gas-beams", daemon=True)
         self._thread.start()
 
@@ -73,9 +84,13 @@ class GasRecorder:
             self._thread.join(timeout=5.0)
         if self._writer is not None:
             self._writer.close()
+        if self._wind is not None:
+            self._wind.close()
         return {
             "beams_file": str(self.path),
             "beams": self.beams,
+            "wind_file": str(self.wind_path),
+            "wind_readings": self.wind_readings,
             "samples": self.samples,
             "blocked_or_out_of_range": self.blocked,
             "stale_positions": self.stale,
@@ -103,6 +118,7 @@ class GasRecorder:
 
         lat0, lon0, alt0 = self.world.origin_lla
         next_t = time.monotonic()
+        next_wind_t = 0.0
         while not self._stop.is_set():
             next_t += self.period_s
             delay = next_t - time.monotonic()
@@ -114,6 +130,12 @@ class GasRecorder:
                 # thread descheduled after its wait) is followed by the next one a full period later,
                 # never in a burst (catching up put two samples 3 ms apart: a flaky test).
                 next_t = max(next_t, time.monotonic())
+                if t >= next_wind_t:
+                    r = simulated_station(self.plume, np.array([t]), self._station_rng)
+                    assert self._wind is not None
+                    self._wind.write(t, float(r.from_deg[0]), float(r.speed_mps[0]))
+                    self.wind_readings += 1
+                    next_wind_t = t + 1.0
                 lead, fol = states()
                 a, b = self._local(lead, t), self._local(fol, t)
                 self.samples += 1

@@ -17,6 +17,7 @@ from lfscan_cli.errors import ConfigError, FlightError
 from lfscan_cli.flight.request import FlyRequest
 from lfscan_cli.flight.runlog import read_events
 from lfscan_cli.gas.beamsfile import read_beams
+from lfscan_cli.gas.windfile import read_wind
 
 # A vent in the small world (12 x 12 x 8 voxels of 3 m): wind from the south carries the plume north
 # over where the greedy pair flies its first steps from launch seed 0 (north 25-32 m, east 1-8 m).
@@ -85,6 +86,12 @@ def test_continue_carries_the_map_and_the_beams(run_cli, small_toml, tmp_path) -
         assert armed <= b.t_unix_s[0] and b.t_unix_s[-1] <= landed + 1.0
     assert s2["gas"]["on_ground"] > 0  # the sensor ran before take-off, and those samples were dropped
     assert json.loads((second / "summary.json").read_text())["gas"]["campaign_beams"] == len(b2)
+    # The station's record goes on with the campaign: the first sortie's readings, then the second's,
+    # covering every beam (so `gas flux` on the last run can follow the wind through all of them).
+    w1, w2 = read_wind(first), read_wind(second)
+    assert len(w2) > len(w1) >= 10 and g["wind_carried_from"] == str(first / "wind.csv")
+    np.testing.assert_array_equal(w2.t_unix_s[: len(w1)], w1.t_unix_s)
+    w2.check_spans(b2.t_unix_s)
     # The reconstruction of the last run reads the whole campaign's beams.
     r = run_cli("gas", "reconstruct", second, "--truth", plume, "--json")
     assert r.code == 0, r.err

@@ -187,3 +187,33 @@ def test_ingest_estimates_the_clock_offset_and_refuses_to_overwrite(run_cli, tmp
     far.write_text("t_unix_s,ppm_m\n" + "".join(f"{1e9 + i * 0.1},{30 + i % 7}\n" for i in range(500)))
     r = _run(run_cli, "gas", "ingest", far, run, "-o", tmp_path / "o.csv")
     assert r.code == 1 and "clock-offset" in r.err
+
+
+def test_a_run_folders_wind_record_is_used_and_gives_the_mean_wind(run_cli, tmp_path):
+    """A run folder with the station's wind.csv (a flight with --gas writes one): `gas flux` and
+    `gas reconstruct --model-based` follow it and take the mean wind from it when none is given."""
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(EX / "beams.csv", run / "beams.csv")
+    shutil.copy(EX / "wind.csv", run / "wind.csv")
+    r = _run(run_cli, "gas", "flux", run, "--world", WORLD, "--stability", "D", "--json")
+    assert r.code == 0, r.err
+    d = json.loads(r.out)
+    assert d["wind_record"] == str(run / "wind.csv")
+    # examples/plume.toml: 4 m/s from 270 deg, 1 g/s
+    assert d["wind_speed_mps"] == pytest.approx(4.0, abs=0.2)
+    assert d["wind_from_deg"] == pytest.approx(270.0, abs=3.0)
+    assert d["estimates"]["inversion"]["emission_g_s"] == pytest.approx(1.0, rel=0.3)
+    r = _run(run_cli, "gas", "reconstruct", run, "--world", WORLD, "--model-based", "--json")
+    assert r.code == 0, r.err
+    d = json.loads(r.out)
+    assert d["reconstruction"] == "model-based" and d["wind_record"] == str(run / "wind.csv")
+    # Told to ignore it, the mean wind must be given; a beams file is not a wind record.
+    for extra, needle in (
+        (["--no-wind-file"], "give the mean wind"),
+        (["--wind-file", EX / "beams.csv"], "not a wind file"),
+        (["--wind-file", tmp_path / "none.csv"], "no such wind file"),
+        (["--wind-file", EX / "wind.csv", "--no-wind-file"], "contradict"),
+    ):
+        r = _run(run_cli, "gas", "flux", run, "--world", WORLD, *extra)
+        assert r.code == 1 and needle in r.err and r.err.count("\n") == 1, r.err

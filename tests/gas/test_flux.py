@@ -275,3 +275,50 @@ def test_direction_offset_is_fitted_when_the_campaign_wind_is_turned():
     # A station that is right: the prior keeps the offset near 0.
     same = invert_source(system, w, true_cfg, true_cfg.wind, stability="D", cfg=fc)
     assert abs(same["direction_offset_deg"]) < 0.5
+
+
+def test_a_station_record_turns_each_beam_to_its_moment_of_wind():
+    """A plume meandering 10 deg (60 s): with the station's record (1 Hz, 3 deg gusts) each beam is
+    integrated through the plume of its moment, and the fit's residual falls to the noise's scale
+    (the widened mean plume cannot follow a swing); the source and rate come out right."""
+    import dataclasses
+
+    from lfscan_cli.gas.config import TurbulenceConfig
+    from lfscan_cli.gas.flux import record_wander
+    from lfscan_cli.gas.windfile import simulated_station
+
+    occ = np.zeros((24, 24, 8), dtype=bool)
+    occ[:, :, 0] = True
+    w = World(occ, 4.0)
+    cfg = GasConfig(
+        sources=(SourceConfig(48.0, 10.0, 1.0, 1.2),),
+        wind=WindConfig(speed_mps=3.0, from_deg=270.0, stability="D"),
+        turbulence=TurbulenceConfig(meander_deg=10.0, meander_tau_s=60.0, puff_rel=0.0),
+        seed=5,
+    )
+    plume = Plume(cfg, w)
+    rng = np.random.default_rng(5)
+    free = np.argwhere(~w.occupied)
+    pick = free[rng.integers(0, len(free), 6000)]
+    a = (pick + rng.uniform(0, 1, pick.shape)) * 4.0
+    ang = rng.integers(0, 8, len(a)) * np.pi / 4
+    b = a + 12.0 * np.c_[np.cos(ang), np.sin(ang), np.zeros(len(a))]
+    t = 1.7e9 + np.sort(rng.uniform(0.0, 900.0, len(a)))
+    y, ok = BeamSimulator(plume, w).measure(t, a, b)
+    system = build_system_local(a[ok][:3000], b[ok][:3000], y[ok][:3000], w, t_s=t[ok][:3000])
+    station = simulated_station(plume, np.arange(1.7e9 - 30, 1.7e9 + 930, 1.0), np.random.default_rng(1))
+    fc = FluxConfig(search_heights_m=(1.0,), bootstrap=100)
+    mean_only = invert_source(system, w, cfg, cfg.wind, stability="D", cfg=fc)
+    rec = invert_source(
+        system, w, cfg, cfg.wind, stability="D", cfg=fc, **record_wander(station, system, cfg.wind, fc)
+    )
+    assert rec["wind_record"] and not mean_only["wind_record"]
+    assert len(rec["wander_series_deg"]) == 24
+    assert rec["source_north_m"] == pytest.approx(48.0, abs=2.0)
+    assert rec["source_east_m"] == pytest.approx(10.0, abs=2.0)
+    assert rec["emission_g_s"] == pytest.approx(1.2, rel=0.1)
+    assert rec["residual_rms_ppm_m"] < 0.5 * mean_only["residual_rms_ppm_m"]
+    # A record that does not cover the beams is refused, not extrapolated.
+    late = dataclasses.replace(station, t_unix_s=station.t_unix_s + 2000.0)
+    with pytest.raises(GasError, match="does not cover"):
+        record_wander(late, system, cfg.wind, fc)

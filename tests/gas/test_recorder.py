@@ -64,6 +64,11 @@ def test_recorder_writes_exact_beams_at_the_rate(tmp_path):
     assert ref.min() > 12 * 1.9 + 1.0  # the beam crosses the plume 20-32 m downwind of the source
     np.testing.assert_allclose(np.linalg.norm(b - a, axis=1), 12.0, atol=0.01)
     assert s["error"] is None
+    # The site's station: a reading a second from the start, the plume's wind (from 270 deg, 3 deg gusts).
+    lines = (tmp_path / "wind.csv").read_text().splitlines()
+    assert lines[0] == "t_unix_s,from_deg,speed_mps" and s["wind_readings"] == len(lines) - 1 >= 1
+    t_w, d_w, v_w = (float(x) for x in lines[1].split(","))
+    assert t_w >= t0 and abs(d_w - 270.0) < 15.0 and v_w > 0
 
 
 def test_noise_streams_differ_and_stream_0_is_the_single_run():
