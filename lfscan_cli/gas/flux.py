@@ -21,7 +21,10 @@ the given one (`fit_direction`: a met station's mean is not the mean over the ca
 Gaussian prior of `direction_prior_deg` in units of one pass's residual keeps it to what the beams
 insist on). The 95 % interval of q is a block bootstrap over 30 s passes (linearised refits of
 (n, e, h, wander, direction offset, q, b), the class re-chosen in each), widened by a calibrated
-model error (`model_error_rel`: meander, puffs, the class).
+model error (`model_error_rel`: meander, puffs, the class). With a met station's record of the wind
+(`windfile`, `estimate_emission(wind_record=...)`) each beam is integrated through the plume of the
+wind at its time instead (its end points turned about the source by the record's smoothed wander),
+and the widening is not fitted.
 """
 
 from __future__ import annotations
@@ -613,8 +616,8 @@ def model_field(inv: dict, world, gas: GasConfig, wind: WindConfig, *, points: i
     src[:, :, 4] = inv["emission_g_s"]
     # With a station's record: the mean over the campaign of the plumes of its moments' winds.
     series = inv.get("wander_series_deg") or [0.0]
-    off = inv.get("direction_offset_deg", 0.0)
-    wrs = [_turned(wind_row(wcls), math.radians(off + d))[None] for d in series]
+    offset_deg = inv.get("direction_offset_deg", 0.0)
+    wrs = [_turned(wind_row(wcls), math.radians(offset_deg + d))[None] for d in series]
     theta = np.array([math.radians(inv.get("meander_deg", 0.0))])
     gx, gw = np.polynomial.legendre.leggauss(points)
     off, wts = (gx + 1.0) * 0.5, gw * 0.5
