@@ -76,6 +76,10 @@ def seeds(tmp_path_factory, cli_worker) -> dict[str, Path]:
     if beams.exists():  # the first 60 beams: parsing and checks, not the (slow) plume solver
         (d / "beams.csv").write_text("".join(beams.read_text().splitlines(keepends=True)[:61]))
         s["beams"] = d / "beams.csv"
+    wind = ROOT / "examples" / "gas" / "wind.csv"
+    if wind.exists():  # the station's first 40 readings: they cover those 60 beams
+        (d / "wind.csv").write_text("".join(wind.read_text().splitlines(keepends=True)[:41]))
+        s["wind"] = d / "wind.csv"
     r = cli_worker.run("train", "-c", s["toml"], "--episodes", "4", "--num-envs", "2", "-o", d / "train")
     assert r.code == 0, r.err
     s["train"], s["policy"] = d / "train", d / "train" / "policy"
@@ -314,3 +318,29 @@ def test_beams_csv(cli_worker, seeds, scratch, edits, mode, which, cell) -> None
     check_call(
         cli_worker.run("gas", "flux", f, "--world", world, "--wind-speed-mps", "4", "--wind-from-deg", "270")
     )
+
+
+@FUZZ
+@given(
+    edits=mu.EDITS,
+    mode=st.sampled_from(["cell", "cell", "bytes", "header"]),
+    which=st.integers(0, 10**6),
+    cell=st.sampled_from(CSV_CELLS),
+)
+def test_wind_csv(cli_worker, seeds, scratch, edits, mode, which, cell) -> None:
+    if "wind" not in seeds or "beams" not in seeds:
+        pytest.skip("no examples/gas/wind.csv and beams.csv to start from")
+    TRIED["wind.csv"] += 1
+    f = _fresh(scratch) / "wind.csv"
+    raw = seeds["wind"].read_text()
+    lines = raw.splitlines()
+    if mode == "bytes":
+        f.write_bytes(mu.apply_edits(raw.encode(), edits))
+    else:
+        row = 0 if mode == "header" else 1 + which % (len(lines) - 1)
+        cells = lines[row].split(",")
+        cells[which % len(cells)] = cell if mode == "cell" else cell + "_col"
+        lines[row] = ",".join(cells)
+        f.write_text("\n".join(lines) + "\n")
+    world = ROOT / "examples" / "world.npz"
+    check_call(cli_worker.run("gas", "flux", seeds["beams"], "--world", world, "--wind-file", f))
