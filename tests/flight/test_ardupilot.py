@@ -356,6 +356,13 @@ def test_fly_sitl_binary_plume_policy_mirror(pair) -> None:
     for p in beams.local_m(world):  # both ends inside the mission volume
         assert np.all(p >= 0) and np.all(p <= extent), (p.min(axis=0), p.max(axis=0))
     assert np.all(beams.ppm_m >= 0)
+    # The site's simulated station wrote its record beside them, once a second, covering every beam.
+    from lfscan_cli.gas.windfile import read_wind
+
+    wind = read_wind(run)
+    assert g["wind_readings"] == len(wind) and wind.t_unix_s[0] <= beams.t_unix_s[0]
+    assert np.all(np.diff(wind.t_unix_s) > 0.5)
+    wind.check_spans(beams.t_unix_s)
     # policies/plume flew on live gas features from these beams: every decision's, recomputed.
     from lfscan_cli.gas.config import load_gas_config
     from lfscan_cli.gas.live import replay_features
