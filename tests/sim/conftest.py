@@ -20,7 +20,9 @@ def free_udp_base(count: int) -> int:
     """A base port with `count` consecutive free UDP ports (and TCP ports for TCP tests)."""
     rng = random.Random()
     for _ in range(200):
-        base = rng.randrange(20000, 60000)
+        # Below Linux's ephemeral range (32768-60999): a port found free there can be taken a moment
+        # later by any parallel test's unbound UDP socket (a CI run failed so: EADDRINUSE at the bind).
+        base = rng.randrange(20000, 32000 - count)
         socks = []
         try:
             for i in range(count):
