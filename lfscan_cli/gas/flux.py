@@ -14,9 +14,9 @@ is optimistic).
 
 Source inversion: y_i = b L_i + q G_i(n, e, h) + noise with G_i the beam integral of a unit-rate steady
 plume (the given wind, a stability class given or chosen by the fit) from a source at (n, e) and h m
-above the ground there. q >= 0 and b are linear (solved exactly for each position); the position is
-found by a grid search over the world's ground columns then refined by least squares (all beams,
-adaptive integrals), with the wind's wander (meander) and then an offset of its mean direction from
+above the ground there. q >= 0 and b are linear (solved exactly for each position, always against
+every beam: the plume is evaluated only on the beams it can reach, 0 elsewhere); the position is
+found by a grid search over the world's ground columns then refined by least squares, with the wind's wander (meander) and then an offset of its mean direction from
 the given one (`fit_direction`: a met station's mean is not the mean over the campaign's passes; a
 Gaussian prior of `direction_prior_deg` in units of one pass's residual keeps it to what the beams
 insist on). The 95 % interval of q is a block bootstrap over 30 s passes (linearised refits of
@@ -57,7 +57,12 @@ class FluxConfig:
     min_coverage_rel: float = setting(0.5, gt=0.0, le=1.0)
     """A slab counts when its reconstructed share is at least this fraction of the best slab's."""
     grid_step_vox: int = setting(2, ge=1, le=64)
-    """Source search grid: every this many ground columns along north and east."""
+    """Source search grid: every this many ground columns along north and east (without a record)."""
+    record_grid_step_vox: int = setting(1, ge=1, le=64)
+    """The grid's step with a station's wind record: the plumes of its moments are not widened by a
+    fitted wander, and near a ground release their basin of low residual can be narrower than two
+    columns (dev: every second column missed it in 3 of 96 campaigns; without a record every column
+    found lower residuals but not better rates)."""
     search_heights_m: tuple[float, ...] = setting((0.5, 1.5, 3.0), ge=0.0, le=500.0)
     """Source heights above ground tried in the grid search, metres."""
     search_beams: int = setting(400, ge=10, le=1_000_000)
@@ -90,6 +95,9 @@ class FluxConfig:
     fit_meander_with_record: bool = False
     """With a station's wind record: fit the Gifford widening as well (the record resolves the wander
     the widening stands in for; on dev the record alone was the better)."""
+    search_with_record: bool = True
+    """With a station's record: the grid search and the starts' reach also see each beam in its
+    moment's plume (else the mean wind's, and only the refinement turns the beams)."""
     record_smooth_s: float = setting(10.0, ge=0.0, le=3600.0)
     """A station's readings are averaged over this window before they turn the plume, seconds (single
     readings carry gusts the plume does not follow)."""
@@ -298,9 +306,20 @@ def _sources(world, wind: WindConfig, n_m, e_m, h_m) -> np.ndarray:
 
 
 def _integrals(
-    gas: GasConfig, src: np.ndarray, wrow: np.ndarray, theta: np.ndarray, a, b, rule, chunk: int = 32
+    gas: GasConfig,
+    src: np.ndarray,
+    wrow: np.ndarray,
+    theta: np.ndarray,
+    a,
+    b,
+    rule,
+    chunk: int = 32,
+    wander: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(C, M) beam integrals (ppm*m) of C candidate plumes over M beams by a fixed rule."""
+    """(C, M) beam integrals (ppm*m) of C candidate plumes over M beams by a fixed rule.
+
+    `wander` (M,) radians: each beam is seen in the plume of its moment's wind, turned about each
+    candidate's own source (`_rotated`, per candidate)."""
     from lfscan_cli.gas.plume import gaussian_ppm
 
     s, w = rule
@@ -308,15 +327,22 @@ def _integrals(
     length = np.linalg.norm(b - a, axis=1)
     m, k = p.shape[:2]
     pn, pe, pu = (p[..., d].reshape(1, -1) for d in range(3))
+    if wander is not None:
+        cw, sw = (np.repeat(f(wander), k)[None] for f in (np.cos, np.sin))
     out = np.empty((len(src), m))
     for c0 in range(0, len(src), chunk):
         sl = slice(c0, c0 + chunk)
         kk = len(src[sl])
+        qn, qe = np.broadcast_to(pn, (kk, pn.shape[1])), np.broadcast_to(pe, (kk, pe.shape[1]))
+        if wander is not None:
+            sn, se = src[sl, 0, 0:1], src[sl, 0, 1:2]
+            dn, de = qn - sn, qe - se
+            qn, qe = sn + cw * dn + sw * de, se - sw * dn + cw * de
         f = gaussian_ppm(
             src[sl],
             np.broadcast_to(wrow, (kk, len(wrow))),
-            np.broadcast_to(pn, (kk, pn.shape[1])),
-            np.broadcast_to(pe, (kk, pe.shape[1])),
+            qn,
+            qe,
             np.broadcast_to(pu, (kk, pu.shape[1])),
             s0sq=gas.source_sigma_m**2,
             ppm_per_g_m3=gas.ppm_per_g_m3,
@@ -411,7 +437,7 @@ def invert_source(
     x, yy, _ = world.shape
     vm = world.voxel_m
     ground = world.ground_top_vox()
-    step = cfg.grid_step_vox
+    step = cfg.grid_step_vox if wander_deg is None else cfg.record_grid_step_vox
     gi, gj = np.meshgrid(np.arange(step // 2, x, step), np.arange(step // 2, yy, step), indexing="ij")
     ok = ground[gi, gj] < world.shape[2]
     cn, ce = (gi[ok] + 0.5) * vm, (gj[ok] + 0.5) * vm
@@ -439,9 +465,20 @@ def invert_source(
         wcls = dataclasses.replace(wind, stability=cls)
         wr = wind_row(wcls)
         G = _integrals(
-            gas, _sources(world, wcls, cn, ce, ch), wr, np.full(len(cn), theta0), a[sb], b[sb], coarse
+            gas,
+            _sources(world, wcls, cn, ce, ch),
+            wr,
+            np.full(len(cn), theta0),
+            a[sb],
+            b[sb],
+            coarse,
+            wander=None if wander is None or not cfg.search_with_record else wander[sb],
         )
-        _, _, rss = _linear_fits(G, L[sb], y[sb])
+        # The grid's rates and backgrounds are fitted to every beam, its plumes 0 off the search beams
+        # (on those alone, half of them the strongest, the background takes the plume's part).
+        Gp = np.zeros((len(G), len(y)))
+        Gp[:, sb] = G
+        _, _, rss = _linear_fits(Gp, L, y)
         starts = _distinct_best(rss, cn, ce, cfg.starts, 2.0 * step * vm)
 
         def G_all(p: np.ndarray, rows=None, wcls=wcls, wr=wr) -> np.ndarray:
@@ -464,15 +501,20 @@ def invert_source(
             a,
             b,
             coarse,
+            wander=None if wander is None or not cfg.search_with_record else wander,
         )
         qs, _, _ = _linear_fits(Gs, L, y)
         reach = np.flatnonzero((qs[:, None] * Gs > noise).any(axis=0))
         rows = np.union1d(rb, reach)
 
         def resid(p: np.ndarray, G_all=G_all, rows=rows) -> np.ndarray:
-            g = G_all(p, rows)
-            q, bg, _ = _linear_fits(g[None], L[rows], y[rows])
-            return y[rows] - bg[0] * L[rows] - q[0] * g
+            # The plume is evaluated on the rows only (0 elsewhere), but the rate and the background
+            # are fitted to every beam: on the rows alone (mostly beams in the plume) the background
+            # takes the plume's part and the rate can come out at 0, where the residual is flat.
+            g = np.zeros_like(y)
+            g[rows] = G_all(p, rows)
+            q, bg, _ = _linear_fits(g[None], L, y)
+            return y - bg[0] * L - q[0] * g
 
         # The grid's starts are refined with the given direction; the direction offset is then freed
         # from the best of them (its prior keeps it to what the data insist on, see `direction_prior_deg`).
@@ -500,7 +542,7 @@ def invert_source(
             r0 = resid(p)
             # The prior in the residual's units: the residual variance per independent pass (the
             # beams of a pass share their puffs), so the offset must pay like one more pass's worth.
-            n_pass = max(len(np.unique(blocks[rows])), 1)
+            n_pass = max(len(np.unique(blocks)), 1)
             w = math.sqrt(float(r0 @ r0) / n_pass) / math.radians(cfg.direction_prior_deg)
 
             def resid_d(p: np.ndarray, resid=resid, w=w) -> np.ndarray:

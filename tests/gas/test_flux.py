@@ -322,3 +322,44 @@ def test_a_station_record_turns_each_beam_to_its_moment_of_wind():
     late = dataclasses.replace(station, t_unix_s=station.t_unix_s + 2000.0)
     with pytest.raises(GasError, match="does not cover"):
         record_wander(late, system, cfg.wind, fc)
+
+
+@pytest.mark.slow
+def test_a_narrow_ground_plume_is_found_with_a_station_record():
+    """Dev campaign 1016 of benchmarks/gas_targets.py (a 0.28 g/s ground release in a 6 m/s wind, class
+    D; the survey's 3 sorties, 4,405 beams; the station's record): its plume is narrower than two
+    ground columns near the source. The refinement used to fit the rate and the background to its
+    rows only (mostly beams in the plume): the background took the plume's part, every start's rate
+    came out at 0 where the residual is flat, and the fit stayed 10 m off at -72 %, correlation 0.68.
+    Rate and background now come from every beam and the grid with a record takes every column:
+    the source within 3 m, the rate within 20 %, the model-based field's correlation >= 0.8
+    (measured 1.6 m, +2 %, 0.95). A real flight of the survey policy and real beams; ~25 s."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import gas_targets as gt
+
+    from lfscan_cli.rl.policy import load_policy
+    from lfscan_cli.world.grid import generate_world
+
+    k = 1016
+    env_config = load_policy(gt.REPO / "policies" / "default").env_config
+    world = generate_world(env_config.world, int(1e9) + k)
+    gas = gt.make_case(k, world)
+    pol = gt.load_policy_by_name("plume-survey", env_config, gas)
+    t, lead, fol = gt.fly_campaign(
+        pol,
+        gt.campaign_env_config(pol, env_config, gas),
+        world,
+        sorties=3,
+        seed=k,
+        speed_mps=4.0,
+        rate_hz=5.0,
+        t0=1.7e9 + k * 1e5,
+    )
+    beams = gt.simulate_beams(gas, world, t, lead, fol)
+    r = gt.evaluate_case(beams, gas, world, wind_record=gt.station_record(gas, world, beams.t_unix_s))
+    assert r["source_offset_m"] < 3.0
+    assert abs(r["emission_err"]) < 0.2
+    assert r["correlation"] >= 0.8
