@@ -61,8 +61,9 @@ class FluxConfig:
     record_grid_step_vox: int = setting(1, ge=1, le=64)
     """The grid's step with a station's wind record: the plumes of its moments are not widened by a
     fitted wander, and near a ground release their basin of low residual can be narrower than two
-    columns (dev: every second column missed it in 3 of 96 campaigns; without a record every column
-    found lower residuals but not better rates)."""
+    columns (dev, 96 survey campaigns with a record: correlation >= 0.8 in 91 with every column, 89
+    with every second; without a record every column gave lower residuals, not better rates:
+    median error 13.5 % -> 15.5 %; `benchmarks/gas_search_dev9_*.jsonl`)."""
     search_heights_m: tuple[float, ...] = setting((0.5, 1.5, 3.0), ge=0.0, le=500.0)
     """Source heights above ground tried in the grid search, metres."""
     search_beams: int = setting(400, ge=10, le=1_000_000)
