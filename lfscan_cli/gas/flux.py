@@ -16,10 +16,11 @@ Source inversion: y_i = b L_i + q G_i(n, e, h) + noise with G_i the beam integra
 plume (the given wind, a stability class given or chosen by the fit) from a source at (n, e) and h m
 above the ground there. q >= 0 and b are linear (solved exactly for each position, always against
 every beam: the plume is evaluated only on the beams it can reach, 0 elsewhere); the position is
-found by a grid search over the world's ground columns then refined by least squares, with the wind's wander (meander) and then an offset of its mean direction from
-the given one (`fit_direction`: a met station's mean is not the mean over the campaign's passes; a
-Gaussian prior of `direction_prior_deg` in units of one pass's residual keeps it to what the beams
-insist on). The 95 % interval of q is a block bootstrap over 30 s passes (linearised refits of
+found by a grid search over the world's ground columns (every second one; every one with a
+station's record) then refined by least squares, with the wind's wander (meander) and then an offset
+of its mean direction from the given one (`fit_direction`: a met station's mean is not the mean over
+the campaign's passes; a Gaussian prior of `direction_prior_deg` in units of one pass's residual
+keeps it to what the beams insist on). The 95 % interval of q is a block bootstrap over 30 s passes (linearised refits of
 (n, e, h, wander, direction offset, q, b), the class re-chosen in each), widened by a calibrated
 model error (`model_error_rel`: meander, puffs, the class). With a met station's record of the wind
 (`windfile`, `estimate_emission(wind_record=...)`) each beam is integrated through the plume of the
@@ -353,9 +354,14 @@ def _integrals(
     return out
 
 
-def _linear_fits(G: np.ndarray, L: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(q >= 0, b, rss) per row of G (C, M): least squares of y = b L + q G."""
-    LL, Ly, yy = L @ L, L @ y, y @ y
+def _linear_fits(
+    G: np.ndarray, L: np.ndarray, y: np.ndarray, totals: tuple[float, float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q >= 0, b, rss) per row of G (C, M): least squares of y = b L + q G.
+
+    `totals` (L.L, L.y, y.y) of a larger set of beams that holds these M: the fit is then to all of
+    them, with G 0 on the others (without building G there)."""
+    LL, Ly, yy = totals if totals is not None else (L @ L, L @ y, y @ y)
     # A candidate far off its beams' scale can overflow the normal equations: it is then no fit
     # (q = 0, residual of the background alone), not a warning.
     with np.errstate(over="ignore", invalid="ignore"):
@@ -477,9 +483,7 @@ def invert_source(
         )
         # The grid's rates and backgrounds are fitted to every beam, its plumes 0 off the search beams
         # (on those alone, half of them the strongest, the background takes the plume's part).
-        Gp = np.zeros((len(G), len(y)))
-        Gp[:, sb] = G
-        _, _, rss = _linear_fits(Gp, L, y)
+        _, _, rss = _linear_fits(G, L[sb], y[sb], totals=(L @ L, L @ y, y @ y))
         starts = _distinct_best(rss, cn, ce, cfg.starts, 2.0 * step * vm)
 
         def G_all(p: np.ndarray, rows=None, wcls=wcls, wr=wr) -> np.ndarray:
