@@ -183,6 +183,28 @@ def test_example_plume_toml_loads():
     assert g.sources and g.sensor.rate_hz > 0
 
 
+def test_the_stack_example_is_the_example_plume_raised_above_sitls_floor():
+    """examples/plume_stack.toml is plume.toml with the release 8 m up: near the source (8-32 m
+    downwind) the ground release's time-mean plume peaks below 16 m in examples/world.npz's frame,
+    under ArduPilot SITL's flat-ground floor (targets >= 17 m there), the stack's at 16 m or above."""
+    import dataclasses
+    from pathlib import Path
+
+    from lfscan_cli.gas.plume import voxel_mean_excess_ppm
+    from lfscan_cli.world.grid import load_world
+
+    ex = Path(__file__).parents[2] / "examples"
+    ground, stack = (load_gas_config(ex / f) for f in ("plume.toml", "plume_stack.toml"))
+    assert stack.sources[0].height_m == 8.0
+    assert dataclasses.replace(stack, sources=ground.sources) == ground
+    world = load_world(ex / "world.npz")
+    for g, low in ((ground, True), (stack, False)):
+        field = voxel_mean_excess_ppm(Plume(g, world), world, points=2)
+        near = field[15:17, 7:13, :]  # north 60-68 m, east 28-52 m (the source: north 64, east 20)
+        z_peak_m = (np.unravel_index(int(np.argmax(near)), near.shape)[2] + 0.5) * world.voxel_m
+        assert (z_peak_m < 16.0) == low, (z_peak_m, low)
+
+
 def test_every_number_of_the_gas_config_has_a_range():
     from lfscan_cli.config import unranged_numbers
     from lfscan_cli.gas.config import SensorConfig, TurbulenceConfig
