@@ -20,12 +20,12 @@ found by a grid search over the world's ground columns (every second one; every 
 station's record) then refined by least squares, with the wind's wander (meander) and then an offset
 of its mean direction from the given one (`fit_direction`: a met station's mean is not the mean over
 the campaign's passes; a Gaussian prior of `direction_prior_deg` in units of one pass's residual
-keeps it to what the beams insist on). The 95 % interval of q is a block bootstrap over 30 s passes (linearised refits of
-(n, e, h, wander, direction offset, q, b), the class re-chosen in each), widened by a calibrated
-model error (`model_error_rel`: meander, puffs, the class). With a met station's record of the wind
-(`windfile`, `estimate_emission(wind_record=...)`) each beam is integrated through the plume of the
-wind at its time instead (its end points turned about the source by the record's smoothed wander),
-and the widening is not fitted.
+keeps it to what the beams insist on). The 95 % interval of q is a block bootstrap over 30 s passes
+(linearised refits of (n, e, h, wander, direction offset, q, b), the class re-chosen in each),
+widened by a calibrated model error (`model_error_rel`: meander, puffs, the class). With a met
+station's record of the wind (`windfile`, `estimate_emission(wind_record=...)`) each beam is
+integrated through the plume of the wind at its time instead (its end points turned about the source
+by the record's smoothed wander), and the widening is not fitted.
 """
 
 from __future__ import annotations
