@@ -21,6 +21,8 @@ carries the case's steady plume. Printed: per case and per policy the relative e
 field's correlation with the truth (the time-averaged plume on the voxels the beams crossed; the
 model-based reconstruction, and the tomographic one alone); then the table, where a plume no beam
 crossed counts as a 100 % error in the "all" column. The same campaign machinery writes the example files with `--write-examples DIR`.
+`--release-height-m H` raises every case's release to H m above the ground (a vent stack), and
+`--height-given` tells the analysis that height (`gas flux --source-height-m`).
 """
 
 from __future__ import annotations
@@ -245,7 +247,14 @@ def station_record(gas: GasConfig, world, t_unix_s: np.ndarray, *, noise_deg: fl
 
 
 def evaluate_case(
-    beams, gas: GasConfig, world, *, stability_given: bool = False, classes: str = "CDE", wind_record=None
+    beams,
+    gas: GasConfig,
+    world,
+    *,
+    stability_given: bool = False,
+    classes: str = "CDE",
+    wind_record=None,
+    source_height_m: float | None = None,
 ) -> dict:
     from lfscan_cli.errors import GasError
     from lfscan_cli.gas.analysis import truth_field
@@ -271,7 +280,7 @@ def evaluate_case(
     # wind profile takes class D's exponent), nor the meander, the puffs or the source.
     # --stability-given hands it the true class.
     mean_wind = gas.wind if stability_given else dataclasses.replace(gas.wind, stability="D")
-    fc = FluxConfig(fit_stabilities=classes)
+    fc = FluxConfig(fit_stabilities=classes, source_height_m=source_height_m)
     est = estimate_emission(
         system,
         world,
@@ -314,6 +323,7 @@ def evaluate_case(
     out["source_offset_m"] = float(
         np.hypot(inv["source_north_m"] - s.north_m, inv["source_east_m"] - s.east_m)
     )
+    out["source_height_fit_m"] = inv["source_height_m"]
     out["eval_seconds"] = time.perf_counter() - t_start
     out["stability_fit"] = inv["stability"]
     out["meander_fit_deg"] = inv["meander_deg"]
@@ -527,6 +537,17 @@ def main() -> int:
         default=3.0,
         help="with --wind-record: the readings' direction noise",
     )
+    ap.add_argument(
+        "--release-height-m",
+        type=float,
+        default=None,
+        help="every case's source this high above the ground (a vent stack; default: 0.5-2 m as cased)",
+    )
+    ap.add_argument(
+        "--height-given",
+        action="store_true",
+        help="with --release-height-m: the analysis is told the height (gas flux --source-height-m)",
+    )
     ap.add_argument("--write-examples", type=Path, default=None, help="write examples/gas files and stop")
     ap.add_argument(
         "--table-from", type=Path, nargs="+", default=None, help="print the table from saved outputs"
@@ -537,6 +558,8 @@ def main() -> int:
         help="with --table-from: the intervals' coverage per model error (FluxConfig.model_error_rel)",
     )
     args = ap.parse_args()
+    if args.height_given and args.release_height_m is None:
+        ap.error("--height-given needs --release-height-m")
 
     from lfscan_cli.rl.policy import load_policy
     from lfscan_cli.world.grid import generate_world
@@ -562,6 +585,9 @@ def main() -> int:
     for k in range(args.first_case, args.first_case + args.cases):
         world = generate_world(env_config.world, int(1e9) + k)
         gas = make_case(k, world)
+        if args.release_height_m is not None:
+            src = dataclasses.replace(gas.sources[0], height_m=args.release_height_m)
+            gas = dataclasses.replace(gas, sources=(src,))
         if args.turbulence != "as-cased":
             t = gas.turbulence
             t = dataclasses.replace(
@@ -610,6 +636,7 @@ def main() -> int:
                 stability_given=args.stability_given,
                 classes=args.classes,
                 wind_record=record,
+                source_height_m=args.release_height_m if args.height_given else None,
             )
             r.update(
                 case=k,

@@ -41,6 +41,27 @@ WindFileOpt = Annotated[
 NoWindFileOpt = Annotated[
     bool, typer.Option("--no-wind-file", help="Ignore the run folder's wind.csv: the mean wind only.")
 ]
+SourceHeightOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--source-height-m",
+        help="The release's height above the ground when known (a vent stack), m: the inversion holds "
+        "it (default: searched at 0.5-10 m, then fitted).",
+    ),
+]
+
+
+def _flux_config(source_height_m: float | None):
+    from lfscan_cli.errors import ConfigError
+    from lfscan_cli.gas.flux import FluxConfig
+
+    if source_height_m is None:
+        return FluxConfig()
+    if not 0.0 <= source_height_m <= 500.0:
+        raise ConfigError(
+            f"--source-height-m must be in [0, 500] m above the ground, got {source_height_m:g}"
+        )
+    return FluxConfig(source_height_m=source_height_m)
 
 
 @gas_app.command("reconstruct")
@@ -76,6 +97,7 @@ def reconstruct(
     ] = None,
     wind_file: WindFileOpt = None,
     no_wind_file: NoWindFileOpt = False,
+    source_height_m: SourceHeightOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Reconstruct the 3D excess-methane field on the world's voxels from all beams.
@@ -111,10 +133,18 @@ def reconstruct(
             "rural",
             stability,
         )
-    elif wind_speed_mps is not None or wind_from_deg is not None or stability is not None or wind_file:
+    elif (
+        wind_speed_mps is not None
+        or wind_from_deg is not None
+        or stability is not None
+        or wind_file
+        or source_height_m is not None
+    ):
         raise ConfigError(
-            "--wind-speed-mps, --wind-from-deg, --wind-file and --stability go with --model-based"
+            "--wind-speed-mps, --wind-from-deg, --wind-file, --stability and --source-height-m go with "
+            "--model-based"
         )
+    fconfig = _flux_config(source_height_m)
     if out is None and beams.is_dir():
         out = beams / "field.npz"
     s = reconstruct_beams(
@@ -125,6 +155,7 @@ def reconstruct(
         config=cfg,
         model_wind=model_wind,
         stability_known=stability is not None,
+        fconfig=fconfig,
         wind_file=wind_file,
         use_run_record=not no_wind_file,
         speed_given=wind_speed_mps is not None,
@@ -219,6 +250,7 @@ def flux(
     truth: Annotated[
         Path | None, typer.Option(help="The true plume ([gas] TOML): adds each method's relative error.")
     ] = None,
+    source_height_m: SourceHeightOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Emission rate of the plume the beams saw: mass balance and source inversion.
@@ -253,6 +285,7 @@ def flux(
     )
     if no_wind_file and wind_file is not None:
         raise ConfigError("--wind-file and --no-wind-file contradict each other")
+    fconfig = _flux_config(source_height_m)
     s = emission(
         beams,
         world_path=world,
@@ -260,6 +293,7 @@ def flux(
         method=method.replace("-", "_"),
         stability_known=stability is not None,
         truth_path=truth,
+        fconfig=fconfig,
         wind_file=wind_file,
         use_run_record=not no_wind_file,
         speed_given=wind_speed_mps is not None,
@@ -289,7 +323,10 @@ def flux(
         None,
         [
             ("source (inversion)", _fmt_lla(s["source_lla"])),
-            ("source height above ground", f"{s['source_height_m']:.1f} m"),
+            (
+                "source height above ground",
+                f"{s['source_height_m']:.1f} m" + (" (given)" if source_height_m is not None else ""),
+            ),
             ("stability", s["stability"]),
             ("mean wind", f"{s['wind_speed_mps']:.2f} m/s from {s['wind_from_deg']:.1f} deg"),
             ("wind record", s["wind_record"] or "none (the mean wind only)"),

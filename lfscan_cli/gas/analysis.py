@@ -239,6 +239,7 @@ def emission(
         "source_north_m": inv["source_north_m"],
         "source_east_m": inv["source_east_m"],
         "source_height_m": inv["source_height_m"],
+        "source_height_given": fconfig is not None and fconfig.source_height_m is not None,
         "stability": inv["stability"],
         "meander_deg": inv["meander_deg"],
         "direction_offset_deg": inv["direction_offset_deg"],

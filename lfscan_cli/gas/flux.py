@@ -65,8 +65,16 @@ class FluxConfig:
     columns (dev, 96 survey campaigns with a record: correlation >= 0.8 in 91 with every column, 89
     with every second; without a record every column gave lower residuals, not better rates:
     median error 13.5 % -> 15.5 %; `benchmarks/gas_search_dev9_*.jsonl`)."""
-    search_heights_m: tuple[float, ...] = setting((0.5, 1.5, 3.0), ge=0.0, le=500.0)
-    """Source heights above ground tried in the grid search, metres."""
+    search_heights_m: tuple[float, ...] = setting((0.5, 1.5, 3.0, 6.0, 10.0), ge=0.0, le=500.0)
+    """Source heights above ground tried in the grid search, metres (the refinement frees the height).
+    Up to 10 m since session 10: with 0.5-3 m only, an 8 m vent stack's release came out lower and
+    farther upwind (dev, 48 survey campaigns with a record, the release raised to 8 m: median error
+    11.6 % -> 6.6 %, correlation >= 0.8 in 36 -> 43 of 45 crossed); on the 96 ground releases the
+    same 6.9 %, 90 against 91 (`benchmarks/gas_height_dev10_*.jsonl`)."""
+    source_height_m: float | None = setting(None, ge=0.0, le=500.0)
+    """The release's height above the ground when known (a vent stack, a tank hatch), metres: the
+    search tries it alone and the fit holds it (None: `search_heights_m`, then fitted). An elevated
+    release fitted as a ground one comes out lower and farther upwind, with its rate off."""
     search_beams: int = setting(400, ge=10, le=1_000_000)
     """Beams used in the grid search (the strongest half and an even spread of the rest)."""
     seed: int = setting(0, ge=0, le=2**63 - 1)
@@ -448,7 +456,8 @@ def invert_source(
     gi, gj = np.meshgrid(np.arange(step // 2, x, step), np.arange(step // 2, yy, step), indexing="ij")
     ok = ground[gi, gj] < world.shape[2]
     cn, ce = (gi[ok] + 0.5) * vm, (gj[ok] + 0.5) * vm
-    heights = np.asarray(cfg.search_heights_m, dtype=np.float64)
+    held_h = cfg.source_height_m is not None
+    heights = np.asarray([cfg.source_height_m] if held_h else cfg.search_heights_m, dtype=np.float64)
     cn, ce, ch = np.repeat(cn, len(heights)), np.repeat(ce, len(heights)), np.tile(heights, len(cn))
     wander = None if wander_deg is None else np.radians(np.asarray(wander_deg, dtype=np.float64))
     if wander is not None and wander.shape != y.shape:
@@ -524,8 +533,9 @@ def invert_source(
         # The grid's starts are refined with the given direction; the direction offset is then freed
         # from the best of them (its prior keeps it to what the data insist on, see `direction_prior_deg`).
         fixed = 1e-9
-        lo = [0.0, 0.0, 0.0, 0.0, -fixed]
-        hi = [n_max, e_max, 50.0, math.radians(cfg.meander_max_deg) if fit_meander else fixed, fixed]
+        h_lo, h_hi = (heights[0], heights[0] + fixed) if held_h else (0.0, 50.0)
+        lo = [0.0, 0.0, h_lo, 0.0, -fixed]
+        hi = [n_max, e_max, h_hi, math.radians(cfg.meander_max_deg) if fit_meander else fixed, fixed]
         # Multi-start: the residual surface has local minima (puffs, meander), so the best few distinct
         # grid cells are each refined and the lowest residual kept.
         sols = []
@@ -571,7 +581,7 @@ def invert_source(
         eps = np.array([0.05 * vm, 0.05 * vm, 0.1, 0.005, 0.005])
         cols = []
         for d in range(5):
-            if (d == 3 and not fit_meander) or (d == 4 and not free_dir):
+            if (d == 2 and held_h) or (d == 3 and not fit_meander) or (d == 4 and not free_dir):
                 cols.append(np.zeros_like(g))
                 continue
             dp = np.zeros(5)

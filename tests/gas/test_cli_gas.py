@@ -110,10 +110,21 @@ def test_flux_json_and_bad_input(run_cli, tmp_path):
     # examples/plume.toml's wind is the one given: the fitted offset of its direction stays small
     assert abs(d["direction_offset_deg"]) < 3.0 and d["meander_deg"] >= 0.0
     assert set(d["estimates"]) == {"inversion", "mass_balance", "model_mass_balance"}
+    # A release height given (a vent stack) is held by the fit.
+    r = _run(
+        run_cli, "gas", "flux", EX / "beams.csv", "--world", WORLD, "--wind-speed-mps", "4",
+        "--wind-from-deg", "270", "--stability", "D", "--source-height-m", "1.5", "--json",
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    held = json.loads(r.out)
+    assert held["source_height_m"] == pytest.approx(1.5, abs=1e-6) and held["source_height_given"]
+    assert not d["source_height_given"]
+    assert held["source_height_m"] != pytest.approx(d["source_height_m"], abs=0.01)
     bad = [
         (["--wind-speed-mps", "0", "--wind-from-deg", "270"], "wind"),
         (["--wind-speed-mps", "4", "--wind-from-deg", "270", "--stability", "Q"], "stability"),
         (["--wind-speed-mps", "4", "--wind-from-deg", "400"], "from_deg"),
+        (["--wind-speed-mps", "4", "--wind-from-deg", "270", "--source-height-m", "-1"], "--source-height-m"),
     ]
     for extra, needle in bad:
         r = _run(run_cli, "gas", "flux", EX / "beams.csv", "--world", WORLD, *extra)
@@ -156,6 +167,10 @@ def test_bad_inputs_are_one_line(run_cli, tmp_path):
             "no beam passes",
         ),
         (["plot", "gas", not_beams], "not a field file"),
+        (
+            ["gas", "reconstruct", EX / "beams.csv", "--world", WORLD, "--source-height-m", "8"],
+            "go with --model-based",
+        ),
     ]:
         r = _run(run_cli, *args)
         assert r.code == 1, (args, r.out)

@@ -333,7 +333,38 @@ def test_a_narrow_ground_plume_is_found_with_a_station_record():
     came out at 0 where the residual is flat, and the fit stayed 10 m off at -72 %, correlation 0.68.
     Rate and background now come from every beam and the grid with a record takes every column:
     the source within 3 m, the rate within 20 %, the model-based field's correlation >= 0.8
-    (measured 1.6 m, +2 %, 0.95). A real flight of the survey policy and real beams; ~25 s."""
+    (measured 1.7 m, +2 %, 0.95). A real flight of the survey policy and real beams; ~15 s."""
+    gt, world, gas, beams = _survey_campaign(1016)
+    r = gt.evaluate_case(beams, gas, world, wind_record=gt.station_record(gas, world, beams.t_unix_s))
+    assert r["source_offset_m"] < 3.0
+    assert abs(r["emission_err"]) < 0.2
+    assert r["correlation"] >= 0.8
+
+
+@pytest.mark.slow
+def test_a_vent_stacks_release_is_found_with_and_without_its_height():
+    """Dev campaign 1003 of benchmarks/gas_targets.py with its release raised to an 8 m vent stack
+    (`--release-height-m 8`; the survey's 3 sorties, the station's record). Session 9's search tried
+    heights of 0.5-3 m only and fitted this plume as a ground release 7.5 m upwind at -52 %,
+    correlation 0.65. The search now tries up to 10 m (measured +9 %, 0.98); told the height
+    (`FluxConfig.source_height_m`, `gas flux --source-height-m`) the fit holds it (+8 %, 0.8 m off,
+    0.98). Both: the source within 3 m, the rate within 20 %, correlation >= 0.8. A real flight of
+    the survey policy and real beams; ~20 s."""
+    gt, world, gas, beams = _survey_campaign(1003, release_height_m=8.0)
+    record = gt.station_record(gas, world, beams.t_unix_s)
+    for given in (None, 8.0):
+        r = gt.evaluate_case(beams, gas, world, wind_record=record, source_height_m=given)
+        if given is not None:
+            assert r["source_height_fit_m"] == pytest.approx(8.0, abs=1e-6)
+        assert r["source_offset_m"] < 3.0, given
+        assert abs(r["emission_err"]) < 0.2, given
+        assert r["correlation"] >= 0.8, given
+
+
+def _survey_campaign(k: int, release_height_m: float | None = None):
+    """(gas_targets, world, plume, beams) of benchmarks/gas_targets.py's case k flown by the survey
+    policy: 3 sorties, the release raised to `release_height_m` when given."""
+    import dataclasses
     import sys
     from pathlib import Path
 
@@ -343,10 +374,12 @@ def test_a_narrow_ground_plume_is_found_with_a_station_record():
     from lfscan_cli.rl.policy import load_policy
     from lfscan_cli.world.grid import generate_world
 
-    k = 1016
     env_config = load_policy(gt.REPO / "policies" / "default").env_config
     world = generate_world(env_config.world, int(1e9) + k)
     gas = gt.make_case(k, world)
+    if release_height_m is not None:
+        src = dataclasses.replace(gas.sources[0], height_m=release_height_m)
+        gas = dataclasses.replace(gas, sources=(src,))
     pol = gt.load_policy_by_name("plume-survey", env_config, gas)
     t, lead, fol = gt.fly_campaign(
         pol,
@@ -358,8 +391,4 @@ def test_a_narrow_ground_plume_is_found_with_a_station_record():
         rate_hz=5.0,
         t0=1.7e9 + k * 1e5,
     )
-    beams = gt.simulate_beams(gas, world, t, lead, fol)
-    r = gt.evaluate_case(beams, gas, world, wind_record=gt.station_record(gas, world, beams.t_unix_s))
-    assert r["source_offset_m"] < 3.0
-    assert abs(r["emission_err"]) < 0.2
-    assert r["correlation"] >= 0.8
+    return gt, world, gas, gt.simulate_beams(gas, world, t, lead, fol)
